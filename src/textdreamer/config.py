@@ -1,0 +1,131 @@
+"""The one config system: dataclass sections, YAML presets in ``textdreamer/configs/``, key=value overrides.
+
+A preset file holds any of the sections below; an override is ``section.field=value`` (the value is
+parsed as YAML, then checked against the field's type). Unknown presets, sections or fields are a
+one-line ConfigError (exit 2).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from .errors import ConfigError
+
+PRESET_DIR = Path(__file__).resolve().parent / "configs"
+PRESETS = ("tiny", "cpu", "paper")
+
+
+def _sections() -> dict[str, type]:
+    # Each stage owns its section dataclass next to its code.
+    from .brains.config import BrainConfig, LMConfig
+    from .policy.config import PolicyConfig, TrainConfig
+    from .world.config import WorldConfig
+    return {"world": WorldConfig, "lm": LMConfig, "brain": BrainConfig, "policy": PolicyConfig, "train": TrainConfig}
+
+
+@dataclass
+class Config:
+    """All sections; ``preset`` names the YAML file they came from."""
+
+    preset: str = "cpu"
+    sections: dict = field(default_factory=dict)
+
+    def __getattr__(self, name):
+        try:
+            return self.__dict__["sections"][name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def to_dict(self) -> dict:
+        return {"preset": self.preset, **{k: dataclasses.asdict(v) for k, v in self.sections.items()}}
+
+    def digest(self, *section_names: str) -> str:
+        """Short hash of the named sections (all when none): stages use it to skip finished work."""
+        d = self.to_dict()
+        sub = {k: d[k] for k in (section_names or sorted(self.sections))}
+        return hashlib.sha256(json.dumps(sub, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def _coerce(value, tp, key: str):
+    origin = typing.get_origin(tp)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"config key {key}: expected true/false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"config key {key}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"config key {key}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        return str(value)
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"config key {key}: expected a list, got {value!r}")
+        (inner, *_) = typing.get_args(tp) or (object,)
+        return [(_coerce(v, inner, key) if inner is not object else v) for v in value]
+    if origin is typing.Union or str(origin) == "types.UnionType":
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(value, args[0], key)
+    return value
+
+
+def _apply(section_obj, values: dict, where: str):
+    hints = typing.get_type_hints(type(section_obj))
+    names = {f.name for f in dataclasses.fields(section_obj)}
+    for k, v in values.items():
+        if k not in names:
+            raise ConfigError(f"{where}: unknown config key {k!r} (known: {', '.join(sorted(names))})")
+        setattr(section_obj, k, _coerce(v, hints[k], f"{where}.{k}"))
+
+
+def load_config(preset: str = "cpu", overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Build the config of a preset (name or YAML path) with ``section.key=value`` overrides."""
+    path = Path(preset)
+    if not path.suffix:
+        if preset not in PRESETS:
+            raise ConfigError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+        path = PRESET_DIR / f"{preset}.yaml"
+    if not path.is_file():
+        raise ConfigError(f"{path}: preset file not found")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: malformed YAML ({e.__class__.__name__})") from None
+    sections = {name: cls() for name, cls in _sections().items()}
+    for name, values in raw.items():
+        if name not in sections:
+            raise ConfigError(f"{path}: unknown config section {name!r} (known: {', '.join(sections)})")
+        _apply(sections[name], values or {}, f"{path.name}:{name}")
+    for ov in overrides:
+        if "=" not in ov:
+            raise ConfigError(f"override {ov!r}: expected section.key=value")
+        key, val = ov.split("=", 1)
+        if "." not in key:
+            # bare key: accept when exactly one section has it
+            owners = [n for n, s in sections.items() if key in {f.name for f in dataclasses.fields(s)}]
+            if len(owners) != 1:
+                raise ConfigError(f"override {ov!r}: unknown config key {key!r}" if not owners else
+                                  f"override {ov!r}: key {key!r} is ambiguous, write one of "
+                                  + ", ".join(f"{o}.{key}" for o in owners))
+            key = f"{owners[0]}.{key}"
+        sec, name = key.split(".", 1)
+        if sec not in sections:
+            raise ConfigError(f"override {ov!r}: unknown config section {sec!r} (known: {', '.join(sections)})")
+        try:
+            parsed = yaml.safe_load(val)
+        except yaml.YAMLError:
+            parsed = val
+        _apply(sections[sec], {name: parsed}, f"override {sec}")
+    return Config(preset=path.stem, sections=sections)

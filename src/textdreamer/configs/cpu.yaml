@@ -1,0 +1,1 @@
+# preset cpu: sections world, lm, brain, policy, train

@@ -1,0 +1,1 @@
+# preset paper: sections world, lm, brain, policy, train

@@ -1,0 +1,1 @@
+# preset tiny: sections world, lm, brain, policy, train

@@ -1,0 +1,1 @@
+"""Dataset root: formats, loaders, validation, featurizing (see DESIGN.md section 1)."""

@@ -1,0 +1,1 @@
+"""Batched graph environment (no MatterSim): observations, stepping, teacher and pseudo-demonstrator."""

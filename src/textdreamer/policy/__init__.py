@@ -1,0 +1,1 @@
+"""DUET-style topological graph policy with GASA, SGCA and MCA injection."""

@@ -1,0 +1,1 @@
+"""Plots (PNG, matplotlib): houses, trajectories, attention maps, curves."""

@@ -1,0 +1,1 @@
+"""SYN: the embedded synthetic world, written in exactly the real dataset-root formats."""
