@@ -14,7 +14,8 @@ from .errors import TextdreamerError
 # Modules that define ``register(subparsers)``; each owns its subcommands.
 COMMAND_MODULES = (
     "textdreamer.data.cli",      # data check, data featurize
-    "textdreamer.eval.cli",      # score, eval
+    "textdreamer.eval.cli",      # score
+    "textdreamer.agents.cli",    # eval (reference agents and trained policies)
     "textdreamer.world.cli",     # world generate
     "textdreamer.viz.cli",       # plot house, plot episode
     "textdreamer.policy.cli",    # policy train
