@@ -1,8 +1,11 @@
-"""The one config system: dataclass sections, YAML presets in ``textdreamer/configs/``, key=value overrides.
+"""The one config system: dataclass sections, YAML presets, key=value overrides.
 
-A preset file holds any of the sections below; an override is ``section.field=value`` (the value is
-parsed as YAML, then checked against the field's type). Unknown presets, sections or fields are a
-one-line ConfigError (exit 2).
+A named preset (tiny, cpu, paper) reads ``textdreamer/configs/{section}/{preset}.yaml`` for each
+section that has one (a section without a file keeps its dataclass defaults). A preset given as a
+path is one YAML file holding any of the sections. An override is ``section.field=value`` (the value
+is parsed as YAML, then checked against the field's type); a bare ``field=value`` is accepted when
+exactly one section has that field. Unknown presets, sections or fields are a one-line ConfigError
+(exit 2).
 """
 from __future__ import annotations
 
@@ -90,24 +93,37 @@ def _apply(section_obj, values: dict, where: str):
         setattr(section_obj, k, _coerce(v, hints[k], f"{where}.{k}"))
 
 
+def _read_yaml(path: Path) -> dict:
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: malformed YAML ({e.__class__.__name__})") from None
+    if raw is not None and not isinstance(raw, dict):
+        raise ConfigError(f"{path}: expected a mapping")
+    return raw or {}
+
+
 def load_config(preset: str = "cpu", overrides: list[str] | tuple[str, ...] = ()) -> Config:
     """Build the config of a preset (name or YAML path) with ``section.key=value`` overrides."""
+    sections = {name: cls() for name, cls in _sections().items()}
     path = Path(preset)
     if not path.suffix:
         if preset not in PRESETS:
             raise ConfigError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
-        path = PRESET_DIR / f"{preset}.yaml"
-    if not path.is_file():
-        raise ConfigError(f"{path}: preset file not found")
-    try:
-        raw = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: malformed YAML ({e.__class__.__name__})") from None
-    sections = {name: cls() for name, cls in _sections().items()}
+        files = [(name, PRESET_DIR / name / f"{preset}.yaml") for name in sections]
+        raw = {name: _read_yaml(f) for name, f in files if f.is_file()}
+        where = {name: f"{name}/{preset}.yaml" for name in sections}
+    else:
+        if not path.is_file():
+            raise ConfigError(f"{path}: preset file not found")
+        raw = _read_yaml(path)
+        where = {name: f"{path.name}:{name}" for name in sections}
     for name, values in raw.items():
         if name not in sections:
             raise ConfigError(f"{path}: unknown config section {name!r} (known: {', '.join(sections)})")
-        _apply(sections[name], values or {}, f"{path.name}:{name}")
+        if values is not None and not isinstance(values, dict):
+            raise ConfigError(f"{where[name]}: expected a mapping of keys to values")
+        _apply(sections[name], values or {}, where[name])
     for ov in overrides:
         if "=" not in ov:
             raise ConfigError(f"override {ov!r}: expected section.key=value")

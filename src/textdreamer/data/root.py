@@ -8,6 +8,9 @@ Layout (DESIGN.md section 1)::
     ROOT/captions/langnav/r2r_blip_DETR_vis2text/{scan}.json.gz
     ROOT/features/{name}.hdf5
     ROOT/labels/{brain}_{split}.jsonl
+
+Derived files (features/, labels/) are written to ``work`` (the root itself when it is writable) and
+read from ``work`` first, then from the root.
 """
 from __future__ import annotations
 
@@ -32,15 +35,24 @@ def real_data_root() -> Path | None:
     return None
 
 
+def default_work_dir(root: Path) -> Path:
+    """Where derived files (features, labels) go: the root itself when writable, else
+    ``$TEXTDREAMER_WORK/{root name}`` (default ``./runs/data/{root name}``), e.g. for the read-only real data."""
+    if os.access(root, os.W_OK):
+        return root
+    return Path(os.environ.get("TEXTDREAMER_WORK", "runs/data")) / root.resolve().name
+
+
 class DatasetRoot:
     """Lazy, cached access to everything under a dataset root."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, work: str | Path | None = None):
         self.path = Path(path)
         if not self.path.is_dir():
             raise DataError(self.path, None, "dataset root not found")
         if not (self.path / "connectivity").is_dir():
             raise DataError(self.path / "connectivity", None, "missing connectivity/ folder")
+        self.work = Path(work) if work else default_work_dir(self.path)
         self._graphs: dict[str, ScanGraph] = {}
         self._episodes: dict[tuple[str, str], list[Episode]] = {}
         self._captions: dict[str, dict] = {}
@@ -139,17 +151,25 @@ class DatasetRoot:
 
     # ---- features -----------------------------------------------------------------------------
     def features_dir(self) -> Path:
-        return self.path / "features"
+        """Where new feature files are written."""
+        return self.work / "features"
+
+    def labels_dir(self) -> Path:
+        """Where brain labels are written and read."""
+        return self.work / "labels"
 
     def feature_files(self) -> list[Path]:
-        return sorted(self.features_dir().glob("*.hdf5"))
+        found = {p.name: p for p in sorted((self.path / "features").glob("*.hdf5"))}
+        found.update({p.name: p for p in sorted(self.features_dir().glob("*.hdf5"))})
+        return sorted(found.values())
 
     def feature_file(self, name: str | None = None) -> Path:
         """``features/{name}.hdf5``; with no name, the root's only feature file."""
         if name:
             p = Path(name)
             if not p.suffix:
-                p = self.features_dir() / f"{name}.hdf5"
+                cands = [d / f"{name}.hdf5" for d in (self.features_dir(), self.path / "features")]
+                p = next((c for c in cands if c.is_file()), cands[0])
             if not p.is_file():
                 raise DataError(p, None, "feature file not found")
             return p

@@ -1,1 +1,0 @@
-# preset cpu: sections world, lm, brain, policy, train

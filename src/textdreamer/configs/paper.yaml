@@ -1,1 +1,0 @@
-# preset paper: sections world, lm, brain, policy, train

@@ -1,1 +1,0 @@
-# preset tiny: sections world, lm, brain, policy, train
