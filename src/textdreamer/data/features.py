@@ -1,0 +1,145 @@
+"""Per-viewpoint view features in HDF5: dataset ``"{scan}_{vp}"`` -> [36, D] (one row per view).
+
+File attributes: ``name`` (feature name, e.g. ``captions``), ``dim`` (D) and ``source`` (how the features
+were made). Files written elsewhere (e.g. a user's CLIP/ViT HDF5 of [36, D]) may lack the attributes;
+then ``dim`` is read from the first dataset.
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..errors import DataError
+from .connectivity import NUM_VIEWS
+
+
+def feature_key(scan: str, vp: str) -> str:
+    """The HDF5 dataset name of a viewpoint: ``"{scan}_{vp}"``."""
+    return f"{scan}_{vp}"
+
+
+class FeatureFile:
+    """Reader for one feature file; opens lazily, ``preload()`` loads every key into memory.
+
+    ``get`` returns [36, D] float32 whether or not the file is preloaded. Picklable (the open handle
+    is dropped, so data-loader workers reopen the file).
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise DataError(self.path, None, "feature file not found")
+        self._h5: h5py.File | None = None
+        self._mem: dict[str, np.ndarray] | None = None
+        f = self._file()
+        self.attrs = {k: (v.decode() if isinstance(v, bytes) else v.item() if hasattr(v, "item") else v)
+                      for k, v in f.attrs.items()}
+        self.name = str(self.attrs.get("name", self.path.stem))
+        if "dim" in self.attrs:
+            self.dim = int(self.attrs["dim"])
+        else:
+            first = next(iter(f.keys()), None)
+            if first is None:
+                raise DataError(self.path, None, "no datasets and no 'dim' attribute")
+            self.dim = int(f[first].shape[-1])
+
+    def _file(self) -> h5py.File:
+        if self._h5 is None:
+            try:
+                self._h5 = h5py.File(self.path, "r")
+            except OSError as e:
+                raise DataError(self.path, None, f"not a readable HDF5 file ({e})") from None
+        return self._h5
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_h5"] = None
+        return state
+
+    def close(self) -> None:
+        if self._h5 is not None:
+            self._h5.close()
+            self._h5 = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"FeatureFile({str(self.path)!r}, dim={self.dim})"
+
+    def keys(self) -> list[str]:
+        """All dataset names (``"{scan}_{vp}"``)."""
+        return list(self._mem) if self._mem is not None else list(self._file().keys())
+
+    def __len__(self) -> int:
+        return len(self._mem) if self._mem is not None else len(self._file())
+
+    def __contains__(self, key: str) -> bool:
+        return key in (self._mem if self._mem is not None else self._file())
+
+    def get(self, scan: str, vp: str) -> np.ndarray:
+        """[36, D] float32 features of the 36 views of viewpoint ``vp``; DataError if absent."""
+        key = feature_key(scan, vp)
+        if self._mem is not None:
+            arr = self._mem.get(key)
+        else:
+            ds = self._file().get(key)
+            arr = ds[()] if ds is not None else None
+        if arr is None:
+            raise DataError(self.path, key, "no features for this viewpoint")
+        return np.asarray(arr, dtype=np.float32)
+
+    def preload(self) -> dict[str, np.ndarray]:
+        """Read every key into memory as float16 [36, D] (then ``get`` reads from memory); returns the dict."""
+        if self._mem is None:
+            f = self._file()
+            self._mem = {k: np.asarray(f[k][()], dtype=np.float16) for k in f.keys()}
+            self.close()
+        return self._mem
+
+    def validate(self, expected_keys: Iterable[str]) -> None:
+        """Every expected key is present with shape [36, dim]; DataError naming the first bad key."""
+        f = None if self._mem is not None else self._file()
+        for key in expected_keys:
+            obj = self._mem.get(key) if f is None else f.get(key)
+            if obj is None:
+                raise DataError(self.path, key, "missing (an included viewpoint has no features)")
+            if tuple(obj.shape) != (NUM_VIEWS, self.dim):
+                raise DataError(self.path, key, f"expected shape [{NUM_VIEWS}, {self.dim}], got {list(obj.shape)}")
+
+
+def write_features(path: str | Path, items: Iterable[tuple[str, np.ndarray]], attrs: dict) -> Path:
+    """Write ``key -> [36, D]`` arrays (stored in their own dtype) and file ``attrs`` atomically.
+
+    The file is written as ``{path}.tmp`` and renamed at the end, so an interrupted run never leaves a
+    partial feature file. ``attrs`` should hold ``name`` and ``source``; ``dim`` is set from the arrays.
+    Returns the path.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    dim = attrs.get("dim")
+    try:
+        with h5py.File(tmp, "w") as f:
+            for key, arr in items:
+                arr = np.asarray(arr)
+                if arr.ndim != 2 or arr.shape[0] != NUM_VIEWS or (dim is not None and arr.shape[1] != dim):
+                    raise ValueError(f"{key}: expected [{NUM_VIEWS}, {dim or 'D'}], got {list(arr.shape)}")
+                dim = arr.shape[1]
+                f.create_dataset(key, data=arr)
+            for k, v in attrs.items():
+                f.attrs[k] = v
+            if dim is not None:
+                f.attrs["dim"] = int(dim)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
