@@ -33,6 +33,11 @@ def format_table(summary: dict, title: str) -> str:
     return f"{title}: {summary['episodes']} episodes\n{head}\n{vals}"
 
 
+def summary_json(summary: dict) -> dict:
+    """The ``--json`` object: ``TL NE SR OSR SPL nDTW sDTW CLS`` rounded to DECIMALS, then ``episodes``."""
+    return {k: round(summary[k], DECIMALS) for k in METRICS} | {"episodes": summary["episodes"]}
+
+
 def run_score(args) -> int:
     root = DatasetRoot(args.root)
     available = root.datasets()
@@ -41,7 +46,7 @@ def run_score(args) -> int:
         raise DataError(root.path / "annotations", f"{args.dataset}_{args.split}.json", f"no such annotation file (have {have})")
     summary, _ = score_file(root, args.dataset, args.split, args.preds, allow_partial=args.allow_partial)
     if args.json:
-        print(json.dumps({k: round(summary[k], DECIMALS) for k in METRICS} | {"episodes": summary["episodes"]}))
+        print(json.dumps(summary_json(summary)))
     else:
         print(format_table(summary, f"{args.dataset} {args.split}"))
     return 0
