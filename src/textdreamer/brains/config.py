@@ -4,9 +4,52 @@ from dataclasses import dataclass
 
 @dataclass
 class LMConfig:
+    vocab_size: int = 4000  # tokenizer vocabulary, sentinels and <pad>/</s>/<unk> included
+    extra_ids: int = 32  # T5 sentinel tokens <extra_id_0>... for span corruption
     d_model: int = 128  # T5 width
+    d_ff: int = 512  # T5 feed-forward width
+    d_kv: int = 32  # T5 per-head key/value width
+    num_layers: int = 2  # T5 encoder layers
+    num_decoder_layers: int = 2  # T5 decoder layers
+    num_heads: int = 4  # T5 attention heads
+    dropout: float = 0.1  # T5 dropout rate during pretraining
+    seq_len: int = 96  # packed pretraining sequence length before corruption (tokens)
+    noise_density: float = 0.15  # fraction of tokens masked by span corruption
+    mean_span: float = 3.0  # mean length of a masked span
+    heldout_frac: float = 0.05  # slice of the train text kept out of training for the held-out loss
+    steps: int = 1500  # optimizer steps
+    batch_size: int = 32  # sequences per step
+    lr: float = 2e-3  # AdamW peak learning rate (linear warmup, cosine decay)
+    warmup: int = 100  # warmup steps
+    weight_decay: float = 0.01  # AdamW weight decay
+    eval_every: int = 250  # steps between held-out evaluations
+    seed: int = 0  # seed of the text split, corruption and initialisation
 
 
 @dataclass
 class BrainConfig:
-    num_query_tokens: int = 8  # learnable Q-Former queries
+    num_query_tokens: int = 8  # learnable Q-Former queries (n); an InstructBLIP checkpoint brings its own
+    qformer_hidden: int = 128  # Q-Former width d1 (ignored when starting from InstructBLIP weights)
+    qformer_layers: int = 2  # Q-Former layers
+    qformer_heads: int = 4  # Q-Former attention heads
+    qformer_intermediate: int = 256  # Q-Former feed-forward width
+    cross_attention_frequency: int = 1  # a cross-attention to the views every k Q-Former layers
+    encoder_hidden: int = 128  # width the view tokens (feature + angle) are projected to (Q-Former encoder_hidden_size)
+    qformer_dropout: float = 0.1  # Q-Former hidden and attention dropout
+    max_instruction_tokens: int = 80  # instruction tokens given to the Q-Former and to the LM prompt
+    max_prompt_tokens: int = 112  # LM prompt tokens (system prompt + instruction + candidates)
+    max_target_tokens: int = 64  # target text tokens (longer labels are cut)
+    zero_visual: bool = False  # ablation: zero the Q-Former's visual input (the blind baseline)
+    lr: float = 3e-4  # AdamW learning rate (paper: 1e-5)
+    weight_decay: float = 0.05  # AdamW weight decay (paper: 0.05)
+    batch_size: int = 16  # records per step (paper: 1)
+    steps: int = 1500  # optimizer steps
+    warmup: int = 50  # linear warmup steps
+    grad_clip: float = 1.0  # gradient norm clip
+    eval_every: int = 250  # steps between validation and checkpoint
+    val_split: str = "val_unseen"  # labels split used for validation
+    max_val_records: int = 256  # validation records (a fixed, seeded sample)
+    max_train_records: int = 0  # cap on training records (0: all)
+    max_new_tokens: int = 48  # generation length for explain and text metrics
+    heading_bin_deg: float = 30.0  # heading bin of the embedding cache (and of encode's heading snap)
+    seed: int = 0  # seed of initialisation, sampling order and validation subset

@@ -1,0 +1,157 @@
+"""The frozen LM backbone: one loader for a Flan-T5 or an InstructBLIP-Flan-T5 checkpoint directory.
+
+Two sources, one code path: the embedded LM (``textdreamer lm pretrain``) is saved with
+``save_pretrained`` as a plain ``T5ForConditionalGeneration`` directory, exactly like a downloaded
+Flan-T5, so both load through :func:`load_backbone`. An InstructBLIP directory
+(``InstructBlipForConditionalGeneration.save_pretrained``) is read selectively from its safetensors:
+``language_model.*`` becomes the T5, and ``qformer.*``, ``query_tokens`` and ``language_projection.*``
+become :class:`QFormerInit`, the starting point of a brain. The vision tower is never loaded (the brains
+cross-attend to pre-extracted view features instead).
+
+The returned LM is frozen: ``requires_grad`` False on every parameter and eval mode.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from safetensors import safe_open
+from transformers import AutoTokenizer, InstructBlipConfig, InstructBlipQFormerConfig, T5Config, T5ForConditionalGeneration
+
+from ..errors import DataError
+
+
+@dataclass
+class QFormerInit:
+    """Q-Former starting state from an InstructBLIP checkpoint.
+
+    Attributes:
+        config: the checkpoint's Q-Former config (``encoder_hidden_size`` = its vision width).
+        qformer: ``InstructBlipQFormerModel`` state dict.
+        query_tokens: [1, n, d1] learned queries.
+        language_projection: state dict of the Linear(d1 -> d_lm).
+    """
+
+    config: InstructBlipQFormerConfig
+    qformer: dict
+    query_tokens: torch.Tensor
+    language_projection: dict
+
+
+@dataclass
+class Backbone:
+    """A frozen T5 with its tokenizer, plus the Q-Former state when the source was InstructBLIP.
+
+    ``qformer_tokenizer`` tokenizes the Q-Former's instruction input: the checkpoint's own
+    ``qformer_tokenizer/`` (InstructBLIP processors save a BERT tokenizer there) or the LM tokenizer.
+    ``fingerprint`` is a short hash of the checkpoint's config and weight files (names and sizes).
+    """
+
+    tokenizer: object
+    lm: T5ForConditionalGeneration
+    qformer_init: QFormerInit | None
+    qformer_tokenizer: object
+    kind: str  # "t5" or "instructblip"
+    path: Path
+    fingerprint: str
+
+    @property
+    def d_model(self) -> int:
+        return self.lm.config.d_model
+
+
+def _weight_files(path: Path) -> list[Path]:
+    index = path / "model.safetensors.index.json"
+    if index.is_file():
+        try:
+            names = sorted(set(json.loads(index.read_text())["weight_map"].values()))
+        except (json.JSONDecodeError, KeyError):
+            raise DataError(index, "weight_map", "malformed safetensors index") from None
+        return [path / n for n in names]
+    single = path / "model.safetensors"
+    if single.is_file():
+        return [single]
+    raise DataError(path, "model.safetensors", "no safetensors weights (pickle checkpoints are not loaded)")
+
+
+def _read_prefixed(files: list[Path], prefixes: tuple[str, ...]) -> dict[str, torch.Tensor]:
+    out = {}
+    for f in files:
+        with safe_open(str(f), framework="pt") as st:
+            for k in st.keys():
+                if k.startswith(prefixes):
+                    out[k] = st.get_tensor(k)
+    return out
+
+
+def _strip(sd: dict, prefix: str) -> dict:
+    return {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
+
+
+def freeze(lm: torch.nn.Module) -> torch.nn.Module:
+    """No gradients, eval mode."""
+    lm.requires_grad_(False)
+    return lm.eval()
+
+
+def _fingerprint(path: Path, files: list[Path]) -> str:
+    h = hashlib.sha256((path / "config.json").read_bytes())
+    for f in files:
+        h.update(f"{f.name}:{f.stat().st_size}".encode())
+    return h.hexdigest()[:16]
+
+
+def _load_tokenizer(path: Path, where: str):
+    try:
+        return AutoTokenizer.from_pretrained(str(path))
+    except (OSError, ValueError, TypeError) as e:
+        raise DataError(path, where, f"cannot load tokenizer ({type(e).__name__}: {str(e).splitlines()[0][:160]})") from None
+
+
+def load_backbone(path: str | Path) -> Backbone:
+    """Load a local Flan-T5 or InstructBLIP-Flan-T5 checkpoint directory (tokenizer included)."""
+    path = Path(path)
+    cfg_file = path / "config.json"
+    if not cfg_file.is_file():
+        raise DataError(path, "config.json", "not a checkpoint directory")
+    try:
+        raw = json.loads(cfg_file.read_text())
+    except json.JSONDecodeError as e:
+        raise DataError(cfg_file, f"line {e.lineno}", "malformed JSON") from None
+    kind = raw.get("model_type")
+    files = _weight_files(path)
+    tokenizer = _load_tokenizer(path, "tokenizer")
+    if kind == "t5":
+        lm = T5ForConditionalGeneration.from_pretrained(str(path), dtype=torch.float32)
+        qinit, qtok = None, tokenizer
+    elif kind == "instructblip":
+        cfg = InstructBlipConfig.from_pretrained(str(path))
+        if not isinstance(cfg.text_config, T5Config):
+            raise DataError(cfg_file, "text_config.model_type", f"expected t5, got {cfg.text_config.model_type}")
+        sd = _read_prefixed(files, ("language_model.", "qformer.", "query_tokens", "language_projection."))
+        lm = T5ForConditionalGeneration(cfg.text_config)
+        lm_sd = _strip(sd, "language_model.")
+        missing, unexpected = lm.load_state_dict(lm_sd, strict=False)
+        tied = {"encoder.embed_tokens.weight", "decoder.embed_tokens.weight"}
+        if cfg.text_config.tie_word_embeddings:
+            tied.add("lm_head.weight")
+        lm.tie_weights()
+        bad = [k for k in missing if k not in tied]
+        if bad or unexpected or "query_tokens" not in sd:
+            raise DataError(path, "model.safetensors", f"incomplete InstructBLIP weights (missing {bad[:3]}, "
+                            f"unexpected {list(unexpected)[:3]}, query_tokens {'query_tokens' in sd})")
+        qinit = QFormerInit(config=cfg.qformer_config, qformer=_strip(sd, "qformer."),
+                            query_tokens=sd["query_tokens"].float(),
+                            language_projection=_strip(sd, "language_projection."))
+        qdir = path / "qformer_tokenizer"
+        qtok = _load_tokenizer(qdir, "qformer_tokenizer") if qdir.is_dir() else tokenizer
+    else:
+        raise DataError(cfg_file, "model_type", f"expected t5 or instructblip, got {kind!r}")
+    lm = freeze(lm.float())
+    if tokenizer.pad_token_id is None:
+        raise DataError(path, "tokenizer", "tokenizer has no pad token")
+    return Backbone(tokenizer=tokenizer, lm=lm, qformer_init=qinit, qformer_tokenizer=qtok, kind=kind, path=path,
+                    fingerprint=_fingerprint(path, files))

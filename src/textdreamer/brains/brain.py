@@ -1,0 +1,250 @@
+"""The two brains (paper Sec. 3.1, Eqs. 1-4): a Q-Former over the panorama + a frozen T5.
+
+Both brains are one :class:`Brain`; :class:`StateEstimationBrain` (left) and :class:`ImaginationBrain`
+(right) differ only in their prompt. Per sample (InstructBLIP style, joined by hand):
+
+    view tokens   V = LayerNorm(W_v [f_i ; a_i])                 [B, 36, E]   f_i: view feature [D], a_i: angle [4]
+    queries       Q' = QFormer(Q, instruction tokens, cross-attn V)[:, :n]   [B, n, d1]      (Eq. 1 / 3)
+    LM input      X = [W_p Q' ; Embed(prompt tokens)]               [B, n + L, d_lm]
+    text          R_t / I_t = T5(X) (generate), loss = CE(T5(X), target)  (Eqs. 2, 4, 5)
+    State E_t / Imagine E_t = T5.encoder(X)                         [B, n + L, d_lm]
+
+Only the query tokens Q, the Q-Former, ``language_projection`` (W_p) and the view-input projection
+W_v (which maps the features to the Q-Former's ``encoder_hidden_size``) have gradients; the T5 stays
+frozen in eval mode. With an InstructBLIP backbone, Q, the Q-Former and W_p start from its weights.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from transformers import InstructBlipQFormerConfig, InstructBlipQFormerModel
+
+from .backbone import Backbone, freeze
+from .config import BrainConfig
+
+BRAIN_KINDS = ("state", "imagination")
+
+
+@dataclass
+class BrainInput:
+    """One batch of brain inputs.
+
+    Attributes:
+        instructions: B instruction strings.
+        views: [B, 36, D] float view features of the current panorama.
+        angles: [B, 36, 4] angle features of the views relative to the agent's heading.
+        candidates: per sample, the direction words of the candidate neighbours (imagination prompt).
+        targets: B target strings (training and validation only).
+    """
+
+    instructions: list[str]
+    views: torch.Tensor
+    angles: torch.Tensor
+    candidates: list[list[str]] | None = None
+    targets: list[str] | None = None
+
+    def __len__(self) -> int:
+        return len(self.instructions)
+
+
+class Brain(nn.Module):
+    """Q-Former + frozen T5. ``kind`` picks the prompt; subclasses name the paper's two brains."""
+
+    kind = "brain"
+    system_prompt = ""
+    task_prompt = ""
+
+    def __init__(self, backbone: Backbone, cfg: BrainConfig, feature_dim: int):
+        super().__init__()
+        self.cfg, self.feature_dim = cfg, feature_dim
+        self.tokenizer, self.qformer_tokenizer = backbone.tokenizer, backbone.qformer_tokenizer
+        self.lm = freeze(backbone.lm)
+        init = backbone.qformer_init
+        if init is not None:
+            qcfg = InstructBlipQFormerConfig(**{**init.config.to_dict(), "max_position_embeddings": max(
+                init.config.max_position_embeddings, cfg.max_instruction_tokens)})
+            n = init.query_tokens.shape[1]
+        else:
+            qcfg = InstructBlipQFormerConfig(
+                vocab_size=len(self.qformer_tokenizer), hidden_size=cfg.qformer_hidden,
+                num_hidden_layers=cfg.qformer_layers, num_attention_heads=cfg.qformer_heads,
+                intermediate_size=cfg.qformer_intermediate, cross_attention_frequency=cfg.cross_attention_frequency,
+                encoder_hidden_size=cfg.encoder_hidden, max_position_embeddings=cfg.max_instruction_tokens,
+                hidden_dropout_prob=cfg.qformer_dropout, attention_probs_dropout_prob=cfg.qformer_dropout,
+                pad_token_id=self.qformer_tokenizer.pad_token_id)
+            n = cfg.num_query_tokens
+        self.num_queries = n
+        self.view_proj = nn.Linear(feature_dim + 4, qcfg.encoder_hidden_size)
+        self.view_norm = nn.LayerNorm(qcfg.encoder_hidden_size)
+        self.query_tokens = nn.Parameter(torch.randn(1, n, qcfg.hidden_size) * qcfg.initializer_range)
+        self.qformer = InstructBlipQFormerModel(qcfg)
+        self.language_projection = nn.Linear(qcfg.hidden_size, self.lm.config.d_model)
+        if init is not None:
+            self._load_init(init, qcfg)
+
+    def _load_init(self, init, qcfg) -> None:
+        sd = dict(init.qformer)
+        key = "embeddings.word_embeddings.weight"
+        vocab = len(self.qformer_tokenizer)
+        if key in sd and sd[key].shape[0] != vocab:  # a tokenizer other than the checkpoint's: resize the rows
+            new = self.qformer.get_input_embeddings().weight.detach().clone()
+            k = min(vocab, sd[key].shape[0])
+            if new.shape[0] != vocab:
+                self.qformer.set_input_embeddings(nn.Embedding(vocab, qcfg.hidden_size, padding_idx=qcfg.pad_token_id))
+                new = self.qformer.get_input_embeddings().weight.detach().clone()
+            new[:k] = sd[key][:k]
+            sd[key] = new
+        pos = "embeddings.position_embeddings.weight"
+        if pos in sd and sd[pos].shape[0] < qcfg.max_position_embeddings:
+            grown = self.qformer.embeddings.position_embeddings.weight.detach().clone()
+            grown[:sd[pos].shape[0]] = sd[pos]
+            sd[pos] = grown
+        self.qformer.load_state_dict(sd, strict=False)
+        with torch.no_grad():
+            self.query_tokens.copy_(init.query_tokens)
+        self.language_projection.load_state_dict(init.language_projection)
+
+    # ---- modes and trainable state ------------------------------------------------------------------
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.lm.eval()  # the LM is frozen in both stages: never in train mode
+        return self
+
+    def trainable_state_dict(self) -> dict[str, torch.Tensor]:
+        """Only the trained weights (queries, Q-Former, projections): what a checkpoint stores."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith("lm.")}
+
+    def load_trainable_state_dict(self, sd: dict[str, torch.Tensor]) -> None:
+        missing, unexpected = self.load_state_dict(sd, strict=False)
+        missing = [k for k in missing if not k.startswith("lm.")]
+        if missing or unexpected:
+            raise ValueError(f"brain weights do not match: missing {missing[:3]}, unexpected {unexpected[:3]}")
+
+    @property
+    def device(self) -> torch.device:
+        return self.query_tokens.device
+
+    # ---- text ---------------------------------------------------------------------------------------
+    def prompt_parts(self, instruction: str, candidates: list[str] | None) -> tuple[str, str, str]:
+        """(prefix, instruction, suffix) of the LM prompt; only the instruction part is truncated."""
+        return f"{self.system_prompt} Instruction:", instruction, self.task_prompt
+
+    def _prompt_ids(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
+        tok, cfg = self.tokenizer, self.cfg
+        rows = []
+        for b, instr in enumerate(inp.instructions):
+            pre, mid, post = self.prompt_parts(instr, inp.candidates[b] if inp.candidates else None)
+            enc = tok([pre, mid, post], add_special_tokens=False)["input_ids"]
+            ids = enc[0] + enc[1][:cfg.max_instruction_tokens] + enc[2]
+            rows.append(ids[:cfg.max_prompt_tokens - 1] + [tok.eos_token_id])
+        return _pad(rows, tok.pad_token_id, self.device)
+
+    def _qformer_ids(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
+        qt = self.qformer_tokenizer
+        rows = [ids[:self.cfg.max_instruction_tokens] for ids in qt(list(inp.instructions))["input_ids"]]
+        return _pad(rows, qt.pad_token_id, self.device)
+
+    def _target_ids(self, targets: list[str]) -> torch.Tensor:
+        """[B, T] target ids ending in </s>, padded with -100."""
+        tok = self.tokenizer
+        rows = [ids[:self.cfg.max_target_tokens - 1] + [tok.eos_token_id]
+                for ids in tok(list(targets), add_special_tokens=False)["input_ids"]]
+        ids, mask = _pad(rows, tok.pad_token_id, self.device)
+        return ids.masked_fill(mask == 0, -100)
+
+    # ---- model --------------------------------------------------------------------------------------
+    def queries(self, inp: BrainInput) -> torch.Tensor:
+        """Q-Former query outputs projected to the LM width: [B, n, d_lm] (Eqs. 1, 3)."""
+        vis = torch.cat([inp.views, inp.angles], -1).to(self.device, torch.float32)  # [B, 36, D + 4]
+        if self.cfg.zero_visual:
+            vis = torch.zeros_like(vis)
+        enc = self.view_norm(self.view_proj(vis))  # [B, 36, E]
+        q_ids, q_mask = self._qformer_ids(inp)
+        b = len(inp)
+        query = self.query_tokens.expand(b, -1, -1)
+        attn = torch.cat([torch.ones(b, self.num_queries, dtype=q_mask.dtype, device=self.device), q_mask], 1)
+        out = self.qformer(input_ids=q_ids, attention_mask=attn, query_embeds=query, encoder_hidden_states=enc,
+                           encoder_attention_mask=torch.ones(enc.shape[:2], dtype=torch.long, device=self.device))
+        return self.language_projection(out.last_hidden_state[:, :self.num_queries])
+
+    def lm_inputs(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
+        """LM encoder input ``[projected queries ; prompt embeddings]``: embeds [B, n + L, d_lm], mask [B, n + L]."""
+        q = self.queries(inp)
+        p_ids, p_mask = self._prompt_ids(inp)
+        emb = self.lm.get_input_embeddings()(p_ids)
+        mask = torch.cat([torch.ones(q.shape[:2], dtype=p_mask.dtype, device=self.device), p_mask], 1)
+        return torch.cat([q, emb], 1), mask
+
+    def forward(self, inp: BrainInput) -> torch.Tensor:
+        """Mean token cross-entropy of the targets (Eq. 5); scalar."""
+        return self.loss_and_accuracy(inp)[0]
+
+    def loss_and_accuracy(self, inp: BrainInput) -> tuple[torch.Tensor, int, int]:
+        """(mean token CE, correct argmax target tokens, target tokens) under teacher forcing."""
+        if inp.targets is None:
+            raise ValueError("BrainInput.targets is required for the loss")
+        embeds, mask = self.lm_inputs(inp)
+        labels = self._target_ids(inp.targets)
+        out = self.lm(inputs_embeds=embeds, attention_mask=mask, labels=labels)
+        valid = labels != -100
+        correct = int(((out.logits.argmax(-1) == labels) & valid).sum())
+        return out.loss, correct, int(valid.sum())
+
+    def encode(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
+        """State E_t / Imagine E_t: frozen T5 encoder states of the prompt, hidden [B, m, d_lm], mask [B, m]."""
+        embeds, mask = self.lm_inputs(inp)
+        hidden = self.lm.get_encoder()(inputs_embeds=embeds, attention_mask=mask).last_hidden_state
+        return hidden, mask
+
+    @torch.no_grad()
+    def generate(self, inp: BrainInput, max_new_tokens: int | None = None) -> list[str]:
+        """Greedy decoding of the state / imagination text; B strings."""
+        embeds, mask = self.lm_inputs(inp)
+        ids = self.lm.generate(inputs_embeds=embeds, attention_mask=mask, do_sample=False, num_beams=1,
+                               max_new_tokens=max_new_tokens or self.cfg.max_new_tokens)
+        return [s.strip() for s in self.tokenizer.batch_decode(ids, skip_special_tokens=True)]
+
+
+class StateEstimationBrain(Brain):
+    """Left brain: estimates what is done, what to do now and the next landmark (Eqs. 1-2)."""
+
+    kind = "state"
+    system_prompt = "You are a navigation state estimator. Given the observation and the instruction, tell where the agent is in the instruction."
+    task_prompt = "Answer as: done: ...; now: ...; next landmark: ..."
+
+
+class ImaginationBrain(Brain):
+    """Right brain: imagines what each candidate direction leads to (Eqs. 3-4)."""
+
+    kind = "imagination"
+    system_prompt = "You are a navigation imagination model. Given the observation and the instruction, imagine the places the candidate directions lead to."
+    task_prompt = "Answer as: direction: what is there; ..."
+
+    def prompt_parts(self, instruction: str, candidates: list[str] | None) -> tuple[str, str, str]:
+        pre, mid, post = super().prompt_parts(instruction, candidates)
+        dirs = ", ".join(candidates) if candidates else "none"
+        return pre, mid, f"Candidates: {dirs}. {post}"
+
+
+BRAINS = {"state": StateEstimationBrain, "imagination": ImaginationBrain}
+
+
+def make_brain(kind: str, backbone: Backbone, cfg: BrainConfig, feature_dim: int) -> Brain:
+    """The named brain (state | imagination), seeded by ``cfg.seed``."""
+    if kind not in BRAINS:
+        raise ValueError(f"unknown brain {kind!r} (choose from {', '.join(BRAINS)})")
+    torch.manual_seed(cfg.seed)
+    return BRAINS[kind](backbone, cfg, feature_dim)
+
+
+def _pad(rows: list[list[int]], pad: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Right-pad id lists: ids [B, L] and mask [B, L]."""
+    width = max(1, max(len(r) for r in rows))
+    ids = torch.full((len(rows), width), pad, dtype=torch.long)
+    mask = torch.zeros((len(rows), width), dtype=torch.long)
+    for b, r in enumerate(rows):
+        ids[b, :len(r)] = torch.tensor(r, dtype=torch.long)
+        mask[b, :len(r)] = 1
+    return ids.to(device), mask.to(device)
