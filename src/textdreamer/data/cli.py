@@ -1,5 +1,52 @@
-"""Subcommands of this area (registered by textdreamer.cli)."""
+"""``textdreamer data check`` and ``textdreamer data featurize`` (registered by textdreamer.cli)."""
+from __future__ import annotations
+
+import json
+
+from .root import DatasetRoot
 
 
 def register(sub) -> None:
-    """Add this area's subcommands to the top-level subparsers."""
+    """Add the ``data`` group (``check``, ``featurize``) to the top-level subparsers."""
+    from .featurize import DENSE_WEIGHT, SOURCES
+
+    p = sub.add_parser("data", help="dataset roots: validate, featurize")
+    group = p.add_subparsers(dest="data_command", required=True, parser_class=type(p))
+
+    c = group.add_parser("check", help="validate a dataset root and print its counts",
+                         description="Validate graphs, annotations, objects, captions and feature files of a root; "
+                                     "print per-dataset/split counts. Exit 2 with one line on the first problem.")
+    c.add_argument("--root", required=True, help="dataset root folder")
+    c.add_argument("--features", nargs="+", metavar="NAME",
+                   help="feature files to check (name under features/ or a path; default: all of the root's)")
+    c.add_argument("--captions", action="store_true",
+                   help="parse and validate every captions file (slower; by default only their presence is checked)")
+    c.set_defaults(func=run_check)
+
+    f = group.add_parser("featurize", help="MiniLM text features [36, 384] per viewpoint",
+                         description="Embed each view's captions (R2R-Cap) or visible object names (R2R-Obj) with "
+                                     "frozen all-MiniLM-L6-v2 into features/{source}.hdf5 (float16).")
+    f.add_argument("--root", required=True, help="dataset root folder")
+    f.add_argument("--source", required=True, choices=SOURCES, help="captions (BLIP + DETR) or objects (REVERIE boxes)")
+    f.add_argument("--out", help="output HDF5 file (default: the root's features dir / {source}.hdf5)")
+    f.add_argument("--batch-size", type=int, default=256, help="strings per MiniLM batch (default 256)")
+    f.add_argument("--dense-weight", type=float, default=DENSE_WEIGHT,
+                   help=f"captions: weight of the dense-caption mean against the global caption (default {DENSE_WEIGHT})")
+    f.set_defaults(func=run_featurize)
+
+
+def run_check(args) -> int:
+    from .check import check_root
+
+    check_root(DatasetRoot(args.root), features=args.features, captions=args.captions)
+    return 0
+
+
+def run_featurize(args) -> int:
+    from .featurize import featurize
+
+    stats = featurize(DatasetRoot(args.root), args.source, out=args.out, batch_size=args.batch_size,
+                      dense_weight=args.dense_weight)
+    print(json.dumps(stats.to_dict()))
+    print(f"wrote {stats.viewpoints} viewpoints ({stats.distinct_strings} distinct strings embedded) to {stats.path}")
+    return 0

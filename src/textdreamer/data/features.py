@@ -22,6 +22,11 @@ def feature_key(scan: str, vp: str) -> str:
     return f"{scan}_{vp}"
 
 
+def root_keys(root) -> list[str]:
+    """Feature keys of every included viewpoint (graph node) of a DatasetRoot, in scan order."""
+    return [feature_key(scan, vp) for scan in root.scans for vp in root.graph(scan).viewpoints]
+
+
 class FeatureFile:
     """Reader for one feature file; opens lazily, ``preload()`` loads every key into memory.
 

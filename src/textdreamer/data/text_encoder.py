@@ -41,9 +41,16 @@ def model_dir() -> Path:
 def _load(path: str, device: str):
     """(tokenizer, model) loaded once per (path, device) in this process."""
     from transformers import AutoModel, AutoTokenizer
+    from transformers.utils import logging as hf_logging
 
     tok = AutoTokenizer.from_pretrained(path, local_files_only=True)
-    model = AutoModel.from_pretrained(path, local_files_only=True, dtype=torch.float32).to(device)
+    bar = hf_logging.is_progress_bar_enabled()
+    hf_logging.disable_progress_bar()  # no "Loading weights" bar for a 22M-parameter model
+    try:
+        model = AutoModel.from_pretrained(path, local_files_only=True, dtype=torch.float32).to(device)
+    finally:
+        if bar:
+            hf_logging.enable_progress_bar()
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
