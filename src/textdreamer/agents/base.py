@@ -39,6 +39,9 @@ class Agent(ABC):
     max_steps: int | None = 15
     features = None
 
+    def check_episodes(self, episodes: Sequence[Episode]) -> None:
+        """Raise ConfigError when the agent cannot run these episodes (called before any rollout)."""
+
     @abstractmethod
     def rollout(self, env: NavBatchEnv, episodes: Sequence[Episode]) -> dict[str, Trajectory]:
         """Run ``episodes`` as one batch in ``env``; ``{instr_id: [(vp, heading, elevation), ...]}``."""
@@ -90,6 +93,7 @@ def run_agent(agent: Agent, root: DatasetRoot, episodes: Sequence[Episode], batc
     """
     if batch_size < 1:
         raise ConfigError(f"batch size must be >= 1, got {batch_size}")
+    agent.check_episodes(episodes)
     env = NavBatchEnv(root, features=agent.features, max_steps=agent.max_steps)
     out: dict[str, Trajectory] = {}
     with tqdm(total=len(episodes), desc=desc or f"eval {agent.name}", unit="ep", disable=not progress,

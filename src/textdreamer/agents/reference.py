@@ -32,13 +32,15 @@ class ShortestAgent(Agent):
     def __init__(self, root: DatasetRoot, seed: int = 0):
         self.root = root
 
-    def rollout(self, env: NavBatchEnv, episodes: Sequence[Episode]) -> dict[str, Trajectory]:
-        plans = {}
+    def check_episodes(self, episodes: Sequence[Episode]) -> None:
         for ep in episodes:
             if not ep.has_goal:
                 raise ConfigError(f"agent shortest: instr_id {ep.instr_id} has no goal (a test split): "
                                   "the shortest-path oracle needs goals")
-            plans[ep.instr_id] = self.root.graph(ep.scan).shortest_path(ep.start, ep.goal)
+
+    def rollout(self, env: NavBatchEnv, episodes: Sequence[Episode]) -> dict[str, Trajectory]:
+        self.check_episodes(episodes)
+        plans = {ep.instr_id: self.root.graph(ep.scan).shortest_path(ep.start, ep.goal) for ep in episodes}
         obs = env.reset(episodes)
         while not all(ob.done for ob in obs):
             obs = env.step([None if ob.done or ob.t + 1 >= len(plans[ob.instr_id]) else plans[ob.instr_id][ob.t + 1]

@@ -14,6 +14,8 @@ import numpy as np
 from ..data.annotations import Episode
 from ..data.connectivity import ScanGraph
 
+TIE_TOL = 1e-6  # metres: costs this close count as tied (nodes along one shortest path tie up to rounding)
+
 
 def _path_position(path: Sequence[str], current: str, visited: Sequence[str] | None) -> int | None:
     """Index of ``current`` on ``path`` (None when off the path).
@@ -64,14 +66,14 @@ def pid_target_index(dist_row_cur, dist_col_goal, candidate_idx) -> int:
         dist_row_cur: [N] metres from the current node to every node (``graph.dist[cur]``).
         dist_col_goal: [N] metres from every node to the goal (``graph.dist[:, goal]``).
         candidate_idx: [K] node indices of the unvisited candidates.
-    Ties go to the first candidate in ``candidate_idx`` order. STOP (current == goal) is the
+    Ties (within ``TIE_TOL``) go to the first candidate in ``candidate_idx`` order. STOP (current == goal) is the
     caller's check (:func:`pid_target` does it).
     """
     idx = np.asarray(candidate_idx, dtype=np.int64)
     if idx.size == 0:
         return -1
     cost = np.asarray(dist_row_cur, dtype=np.float64)[idx] + np.asarray(dist_col_goal, dtype=np.float64)[idx]
-    return int(np.argmin(cost))
+    return int(np.argmax(cost <= cost.min() + TIE_TOL))
 
 
 def pid_target_masked(dist_cur, dist_goal, mask) -> np.ndarray:
@@ -82,17 +84,18 @@ def pid_target_masked(dist_cur, dist_goal, mask) -> np.ndarray:
         dist_cur: [B, N] metres from each item's current node to the node in each slot.
         dist_goal: [B, N] metres from the node in each slot to the item's goal.
         mask: [B, N] bool, True for unvisited candidate slots.
-    Ties go to the lowest slot. (Torch tensors: pass ``.cpu().numpy()``.)
+    Ties (within ``TIE_TOL``) go to the lowest slot. (Torch tensors: pass ``.cpu().numpy()``.)
     """
     cost = np.where(np.asarray(mask, dtype=bool), np.asarray(dist_cur, float) + np.asarray(dist_goal, float), np.inf)
-    out = np.argmin(cost, axis=-1)
-    return np.where(np.isfinite(np.take_along_axis(cost, out[..., None], -1)[..., 0]), out, -1)
+    best = cost.min(axis=-1, keepdims=True)
+    out = np.argmax(cost <= best + TIE_TOL, axis=-1)
+    return np.where(np.isfinite(best[..., 0]), out, -1)
 
 
 def pid_target(graph: ScanGraph, current_vp: str, candidate_nodes: Iterable[str], goal: str) -> str | None:
     """DUET's pseudo-interactive demonstrator: None (STOP) when ``current_vp == goal``; else the
-    unvisited node j minimising ``d(current, j) + d(j, goal)`` on the full graph, ties broken by the
-    smallest viewpoint id.
+    unvisited node j minimising ``d(current, j) + d(j, goal)`` on the full graph, ties (within
+    ``TIE_TOL`` metres, e.g. nodes along one shortest path) broken by the smallest viewpoint id.
 
     Raises ValueError when there is no candidate (DUET ignores such items in the loss) or no
     candidate can reach the goal.
