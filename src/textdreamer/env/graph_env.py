@@ -176,19 +176,24 @@ class NavBatchEnv:
             self._obs.append(self._observe(k, ep.start, heading, 0.0, 0, done=self.max_steps == 0))
         return list(self._obs)
 
-    def step(self, actions: Sequence[str | None], headings: Sequence[float | None] | None = None) -> list[Observation]:
+    def step(self, actions: Sequence[str | None], headings: Sequence[float | None] | None = None,
+             wait: Sequence[bool] | None = None) -> list[Observation]:
         """Apply one action per item: a neighbouring viewpoint id to move to, or None to STOP.
 
         Ended items ignore their action. ``headings`` optionally gives, per item, the heading to face
         after its move (None: face the direction of the move, as DUET); elevation is 0 after a move.
-        An item ends on STOP or when it has made ``max_steps`` moves. Returns the new observations.
+        An item ends on STOP or when it has made ``max_steps`` moves. Items with ``wait[k]`` true keep
+        their pose and ignore their action (they wait while others move, e.g. along a graph policy's
+        multi-hop path). Returns the new observations.
         """
         if len(actions) != len(self._obs):
             raise InvalidAction(f"step: got {len(actions)} actions for a batch of {len(self._obs)}")
         if headings is not None and len(headings) != len(self._obs):
             raise InvalidAction(f"step: got {len(headings)} headings for a batch of {len(self._obs)}")
+        if wait is not None and len(wait) != len(self._obs):
+            raise InvalidAction(f"step: got {len(wait)} wait flags for a batch of {len(self._obs)}")
         for k, (ob, act) in enumerate(zip(self._obs, actions)):
-            if ob.done:
+            if ob.done or (wait is not None and wait[k]):
                 continue
             if act is None:
                 self._obs[k] = self._observe(k, ob.viewpoint, ob.heading, ob.elevation, ob.t, done=True)
