@@ -8,8 +8,6 @@ from pathlib import Path
 from ..data.root import DatasetRoot
 from ..errors import ConfigError
 
-SUMMARY_KEYS = ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "sDTW", "CLS", "episodes")
-
 
 def register(sub) -> None:
     """Add ``eval`` to the top-level subparsers."""
@@ -32,7 +30,7 @@ def default_out(dataset: str, split: str, agent: str) -> Path:
 
 
 def run_eval(args) -> int:
-    from ..eval.cli import DECIMALS, format_table
+    from ..eval.cli import format_table, summary_json
     from ..eval.leaderboard import write_leaderboard
     from ..eval.scorer import score
     from .base import make_agent, run_agent
@@ -56,8 +54,7 @@ def run_eval(args) -> int:
     summary, _ = score(root, args.dataset, args.split, {iid: [st[0] for st in t] for iid, t in trajs.items()},
                        source=str(out))
     if args.json:
-        print(json.dumps({k: round(summary[k], DECIMALS) for k in SUMMARY_KEYS if k != "episodes"}
-                         | {"episodes": summary["episodes"]}))
+        print(json.dumps(summary_json(summary)))
     else:
         print(format_table(summary, f"{args.dataset} {args.split} agent {args.agent} (leaderboard {out})"))
     return 0
