@@ -199,3 +199,15 @@ def test_cli_eval_errors_are_one_line(tiny_root, tmp_path, capsys, argv, what):
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
     assert what in err and err.startswith("textdreamer: error:") and "\n" not in err
+
+
+def test_reference_agents_on_real_data(real_root):
+    """Shortest scores 100; random lands near the R2R paper's random row (val unseen SR 16.3, NE 9.23)."""
+    root = DatasetRoot(real_root)
+    eps = root.episodes("R2R", "val_unseen")
+    preds = lambda name: {k: [st[0] for st in t] for k, t in run_agent(  # noqa: E731
+        make_agent(name, root, seed=0), root, eps, batch_size=128, progress=False).items()}
+    oracle, _ = scorer.score(root, "R2R", "val_unseen", preds("shortest"))
+    assert (oracle["SR"], oracle["OSR"], oracle["SPL"]) == (100.0, 100.0, 100.0)
+    rand, _ = scorer.score(root, "R2R", "val_unseen", preds("random"))
+    assert 13.0 < rand["SR"] < 19.5 and 8.5 < rand["NE"] < 10.0
