@@ -1,4 +1,4 @@
-"""``textdreamer data check`` and ``textdreamer data featurize`` (registered by textdreamer.cli)."""
+"""``textdreamer data check``, ``data featurize`` and ``data make-r4r`` (registered by textdreamer.cli)."""
 from __future__ import annotations
 
 import json
@@ -7,10 +7,10 @@ from .root import DatasetRoot
 
 
 def register(sub) -> None:
-    """Add the ``data`` group (``check``, ``featurize``) to the top-level subparsers."""
+    """Add the ``data`` group (``check``, ``featurize``, ``make-r4r``) to the top-level subparsers."""
     from .featurize import DENSE_WEIGHT, SOURCES
 
-    p = sub.add_parser("data", help="dataset roots: validate, featurize")
+    p = sub.add_parser("data", help="dataset roots: validate, featurize, build R4R")
     group = p.add_subparsers(dest="data_command", required=True, parser_class=type(p))
 
     c = group.add_parser("check", help="validate a dataset root and print its counts",
@@ -34,6 +34,21 @@ def register(sub) -> None:
                    help=f"captions: weight of the dense-caption mean against the global caption (default {DENSE_WEIGHT})")
     f.set_defaults(func=run_featurize)
 
+    from .r4r import DISTANCE_THRESHOLD, R4R_SPLITS
+
+    r = group.add_parser("make-r4r", help="build R4R (joined R2R paths) into the work dir's annotations/",
+                         description="Join R2R paths of a scan whose first ends within --threshold metres (shortest "
+                                     "path) of the second's start, as google-research r4r_generate_data.py; write "
+                                     "annotations/R4R_{split}.json under the root's work dir.")
+    r.add_argument("--root", required=True, help="dataset root folder")
+    r.add_argument("--splits", nargs="+", choices=R4R_SPLITS, default=list(R4R_SPLITS), help="R2R splits to join")
+    r.add_argument("--threshold", type=float, default=DISTANCE_THRESHOLD,
+                   help=f"max end-to-start shortest-path distance in metres (default {DISTANCE_THRESHOLD})")
+    r.add_argument("--seed", type=int, default=0, help="seed of the --max-per-split subsample (default 0)")
+    r.add_argument("--max-per-split", type=int, default=None, metavar="N",
+                   help="keep a random N of each split's joined paths (default: all)")
+    r.set_defaults(func=run_make_r4r)
+
 
 def run_check(args) -> int:
     from .check import check_root
@@ -49,4 +64,14 @@ def run_featurize(args) -> int:
                       dense_weight=args.dense_weight)
     print(json.dumps(stats.to_dict()))
     print(f"wrote {stats.viewpoints} viewpoints ({stats.distinct_strings} distinct strings embedded) to {stats.path}")
+    return 0
+
+
+def run_make_r4r(args) -> int:
+    from .r4r import make_r4r
+
+    for st in make_r4r(DatasetRoot(args.root), args.splits, threshold=args.threshold, seed=args.seed,
+                       max_paths=args.max_per_split):
+        print(json.dumps(st.to_dict()))
+        print(f"wrote {st.paths} paths ({st.instructions} instructions) to {st.file}")
     return 0

@@ -9,17 +9,18 @@ Layout (DESIGN.md section 1)::
     ROOT/features/{name}.hdf5
     ROOT/labels/{brain}_{split}.jsonl
 
-Derived files (features/, labels/) are written to ``work`` (the root itself when it is writable) and
-read from ``work`` first, then from the root.
+Derived files (features/, labels/, generated annotations such as R4R) are written to ``work`` (the root
+itself when it is writable) and read from ``work`` first, then from the root.
 """
 from __future__ import annotations
 
 import os
+import stat
 from functools import cached_property
 from pathlib import Path
 
 from ..errors import DataError
-from .annotations import Episode, annotation_file, load_episodes
+from .annotations import Episode, annotation_file, parse_episodes
 from .connectivity import ScanGraph, load_scan_graph
 from .jsonio import read_json
 
@@ -37,8 +38,9 @@ def real_data_root() -> Path | None:
 
 def default_work_dir(root: Path) -> Path:
     """Where derived files (features, labels) go: the root itself when writable, else
-    ``$TEXTDREAMER_WORK/{root name}`` (default ``./runs/data/{root name}``), e.g. for the read-only real data."""
-    if os.access(root, os.W_OK):
+    ``$TEXTDREAMER_WORK/{root name}`` (default ``./runs/data/{root name}``), e.g. for the read-only real data.
+    A folder without its owner-write bit counts as read-only even for a user (root) whom ``os.access`` lets write."""
+    if os.access(root, os.W_OK) and root.stat().st_mode & stat.S_IWUSR:
         return root
     return Path(os.environ.get("TEXTDREAMER_WORK", "runs/data")) / root.resolve().name
 
@@ -83,22 +85,30 @@ class DatasetRoot:
         return g
 
     # ---- annotations --------------------------------------------------------------------------
+    def annotation_file(self, dataset: str, split: str) -> Path:
+        """``annotations/{dataset}_{split}.json`` under ``work`` if it exists there (generated, e.g. R4R),
+        else under the root (returned even when absent, so errors name it)."""
+        work = annotation_file(self.work, dataset, split)
+        return work if work.is_file() else annotation_file(self.path, dataset, split)
+
     def datasets(self) -> dict[str, list[str]]:
-        """{dataset: [splits]} found under annotations/."""
+        """{dataset: [splits]} found under the work dir's and the root's annotations/."""
+        stems = {p.stem for d in (self.work, self.path) for p in (d / "annotations").glob("*.json")}
         out: dict[str, list[str]] = {}
-        for p in sorted((self.path / "annotations").glob("*.json")):
+        for stem in sorted(stems):
             for split in ("val_seen", "val_unseen", "train", "test"):
-                if p.stem.endswith("_" + split):
-                    out.setdefault(p.stem[: -len(split) - 1], []).append(split)
+                if stem.endswith("_" + split):
+                    out.setdefault(stem[: -len(split) - 1], []).append(split)
         return out
 
     def episodes(self, dataset: str, split: str, validate: bool = True) -> list[Episode]:
         """Episodes of a split; with ``validate`` every path viewpoint and step is checked on its graph."""
         key = (dataset, split)
         if key not in self._episodes:
-            eps = load_episodes(self.path, dataset, split)
+            file = self.annotation_file(dataset, split)
+            eps = parse_episodes(read_json(file), file, dataset, split)
             if validate:
-                self.validate_episodes(eps, annotation_file(self.path, dataset, split))
+                self.validate_episodes(eps, file)
             self._episodes[key] = eps
         return self._episodes[key]
 
