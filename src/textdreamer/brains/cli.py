@@ -1,5 +1,142 @@
-"""Subcommands of this area (registered by textdreamer.cli)."""
+"""Subcommands of the brains: ``lm pretrain``, ``labels collect``, ``brain train``, ``brain explain``."""
+from __future__ import annotations
+
+import json
+
+
+def _overrides(p) -> None:
+    p.add_argument("--config", default="cpu", help="preset (tiny, cpu, paper) or a YAML file")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. brain.lr=1e-4")
+
+
+def _config(args):
+    from ..config import load_config
+    from ..errors import ConfigError
+    for ov in args.overrides:
+        if "=" not in ov:
+            raise ConfigError(f"unexpected argument {ov!r}: overrides are key=value")
+    return load_config(args.config, args.overrides)
 
 
 def register(sub) -> None:
     """Add this area's subcommands to the top-level subparsers."""
+    lm = sub.add_parser("lm", help="the embedded language model", description="The embedded T5 backbone.")
+    lsub = lm.add_subparsers(dest="lm_command", required=True)
+    p = lsub.add_parser("pretrain", help="train a tokenizer and a small T5 (span corruption) on train-split text",
+                        description="Train a Unigram tokenizer and a small T5 with span corruption on the train "
+                                    "split's instructions and train-scan captions; save both with save_pretrained.")
+    p.add_argument("--root", required=True, help="dataset root folder")
+    p.add_argument("--dataset", default="SYN", help="annotation set whose train split gives the text")
+    p.add_argument("--out", required=True, help="checkpoint directory to write")
+    _overrides(p)
+    p.set_defaults(func=run_pretrain)
+
+    lab = sub.add_parser("labels", help="brain training targets", description="Brain training targets.")
+    labsub = lab.add_subparsers(dest="labels_command", required=True)
+    c = labsub.add_parser("collect", help="write state or imagination labels along the ground-truth paths",
+                          description="Write ROOT labels/{brain}_{split}.jsonl, one record per (instr_id, step); "
+                                      "resumable (existing records are kept and skipped).")
+    c.add_argument("--root", required=True, help="dataset root folder")
+    c.add_argument("--dataset", default="SYN", help="annotation set")
+    c.add_argument("--brain", required=True, choices=("state", "imagination"), help="which brain's targets")
+    c.add_argument("--teacher", choices=("oracle", "aligner", "api", "captions"), default=None,
+                   help="state: oracle (SYN alignment, default for SYN), aligner (default otherwise) or api; "
+                        "imagination: captions")
+    c.add_argument("--split", nargs="+", default=None, help="splits (default: all with paths)")
+    c.add_argument("--api-base-url", default="https://api.openai.com/v1", help="OpenAI-compatible API base URL")
+    c.add_argument("--api-model", default="gpt-4o-mini", help="teacher model name")
+    c.add_argument("--api-key-env", default="OPENAI_API_KEY", help="environment variable holding the API key")
+    c.add_argument("--api-workers", type=int, default=4, help="concurrent API requests")
+    c.add_argument("--api-cache", default=None, help="answer cache folder (default: LABELS_DIR/api_cache)")
+    c.set_defaults(func=run_labels)
+
+    b = sub.add_parser("brain", help="the two brains (Q-Former + frozen T5)", description="State and imagination brains.")
+    bsub = b.add_subparsers(dest="brain_command", required=True)
+    t = bsub.add_parser("train", help="stage 1: train a brain's Q-Former on its labels",
+                        description="Train query tokens, Q-Former and projections of a brain; the LM stays frozen.")
+    t.add_argument("--brain", required=True, choices=("state", "imagination"), help="which brain")
+    t.add_argument("--root", required=True, help="dataset root folder")
+    t.add_argument("--dataset", default="SYN", help="annotation set of the labels")
+    t.add_argument("--lm", required=True, help="LM checkpoint directory (Flan-T5, InstructBLIP-Flan-T5, or lm pretrain)")
+    t.add_argument("--features", default=None, help="feature file name under ROOT/features (default: the only one)")
+    t.add_argument("--out", required=True, help="brain checkpoint directory")
+    t.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    _overrides(t)
+    t.set_defaults(func=run_train)
+    e = bsub.add_parser("explain", help="print a brain's generated text next to its label",
+                        description="Generate the state or imagination text at one step of one episode.")
+    e.add_argument("--brain", required=True, help="trained brain directory (brain train --out)")
+    e.add_argument("--root", required=True, help="dataset root folder")
+    e.add_argument("--dataset", default="SYN", help="annotation set")
+    e.add_argument("--instr-id", required=True, help="instruction id, e.g. 12_0")
+    e.add_argument("--step", type=int, default=0, help="step along the ground-truth path")
+    e.add_argument("--features", default=None, help="feature file (default: the one the brain was trained on)")
+    e.set_defaults(func=run_explain)
+
+
+def run_pretrain(args) -> int:
+    from ..data.root import DatasetRoot
+    from .pretrain import pretrain_lm
+    cfg = _config(args)
+    m = pretrain_lm(DatasetRoot(args.root), args.dataset, cfg.lm, args.out)
+    print(json.dumps({k: m[k] for k in ("heldout_loss", "unigram_baseline", "steps", "train_texts", "wall_s")}))
+    return 0
+
+
+def run_labels(args) -> int:
+    from ..data.root import DatasetRoot
+    from .labels import collect_labels, default_splits
+    root = DatasetRoot(args.root)
+    api = None
+    if args.teacher == "api":
+        api = {"base_url": args.api_base_url, "model": args.api_model, "api_key_env": args.api_key_env,
+               "cache_dir": args.api_cache or str(root.labels_dir() / "api_cache"), "workers": args.api_workers}
+    splits = args.split or default_splits(root, args.dataset)
+    summary = collect_labels(root, args.dataset, args.brain, splits, args.teacher, api_options=api)
+    print(json.dumps(summary))
+    return 0
+
+
+def run_train(args) -> int:
+    from ..data.root import DatasetRoot
+    from ..train.brain_trainer import train_brain
+    cfg = _config(args)
+    meta = train_brain(args.brain, DatasetRoot(args.root), args.dataset, args.lm, cfg.brain, args.out,
+                       features=args.features, resume=args.resume)
+    print(json.dumps({"out": args.out, "step": meta["step"], "best": meta["best"]}))
+    return 0
+
+
+def run_explain(args) -> int:
+    from ..data.features import FeatureFile
+    from ..data.root import DatasetRoot
+    from ..errors import DataError
+    from ..train.brain_trainer import load_brain
+    from .directions import move_heading
+    from .inputs import Observer, Sample
+    from .labels import labels_path, read_labels
+    root = DatasetRoot(args.root)
+    brain, meta = load_brain(args.brain)
+    ep = next((e for s in root.datasets().get(args.dataset, []) for e in root.episodes(args.dataset, s)
+               if e.instr_id == args.instr_id), None)
+    if ep is None:
+        raise DataError(root.path / "annotations", args.instr_id, f"no {args.dataset} episode with this instr_id")
+    if not 0 <= args.step < len(ep.path):
+        raise DataError(root.path / "annotations", f"{args.instr_id}.step", f"step {args.step} outside 0..{len(ep.path) - 1}")
+    vp = ep.path[args.step]
+    heading = move_heading(root.graph(ep.scan), ep.path, args.step, ep.heading)
+    feats = FeatureFile(args.features and root.feature_file(args.features) or meta["features"])
+    obs = Observer(root, feats)
+    text = brain.generate(obs.batch([Sample(ep.instruction, ep.scan, vp, heading)]))[0]
+    key, label = f"{args.dataset}:{ep.instr_id}:{args.step}", None
+    for split in root.datasets().get(args.dataset, []):
+        p = labels_path(root, meta["kind"], split)
+        if p.is_file():
+            label = next((r["target"] for r in read_labels(p, args.dataset) if r["key"] == key), None)
+            if label is not None:
+                break
+    print(f"instruction: {ep.instruction}")
+    print(f"step {args.step} at {vp} (heading {heading:.2f} rad)")
+    print(f"{meta['kind']} brain: {text}")
+    print(f"label:       {label if label is not None else '(not collected)'}")
+    return 0

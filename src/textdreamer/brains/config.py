@@ -51,5 +51,4 @@ class BrainConfig:
     max_val_records: int = 256  # validation records (a fixed, seeded sample)
     max_train_records: int = 0  # cap on training records (0: all)
     max_new_tokens: int = 48  # generation length for explain and text metrics
-    heading_bin_deg: float = 30.0  # heading bin of the embedding cache (and of encode's heading snap)
     seed: int = 0  # seed of initialisation, sampling order and validation subset

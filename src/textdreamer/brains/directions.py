@@ -13,6 +13,7 @@ import numpy as np
 
 from ..data.connectivity import VIEW_ELEVATIONS, VIEW_HEADINGS, ScanGraph, angle_features
 
+HEADING_BIN_DEG = 30.0  # brain inputs use the heading snapped to this bin (the 36 views are 30 deg apart)
 STAIR_ELEVATION_DEG = 15.0  # |elevation| of an edge above which it is a stair step (up/down)
 DIRECTIONS = ("ahead", "right", "behind", "left", "up", "down")
 
@@ -24,13 +25,13 @@ def wrap(angle: float) -> float:
     return a - math.pi
 
 
-def snap_heading(heading: float, bin_deg: float) -> float:
+def snap_heading(heading: float, bin_deg: float = HEADING_BIN_DEG) -> float:
     """Heading rounded to the nearest multiple of ``bin_deg`` degrees, in [0, 2pi)."""
     step = math.radians(bin_deg)
     return (round(heading / step) * step) % (2 * math.pi)
 
 
-def heading_bin(heading: float, bin_deg: float) -> int:
+def heading_bin(heading: float, bin_deg: float = HEADING_BIN_DEG) -> int:
     """Index of the heading's ``bin_deg`` bin (bins centred on multiples of bin_deg)."""
     return int(round((heading % (2 * math.pi)) / math.radians(bin_deg))) % int(round(360 / bin_deg))
 

@@ -1,0 +1,179 @@
+"""Persistent cache of brain encoder states (State E_t / Imagine E_t) for stage 2.
+
+A brain's ``encode`` depends only on (instruction, viewpoint, heading bin) (see :mod:`inputs`), so its
+output is stored once per key::
+
+    HDF5 file:  /{brain digest}/{instr_id}/{scan}_{viewpoint}_{heading bin}  ->  [m, d_lm] (float16)
+
+Only the unpadded rows (mask = 1) are kept; :meth:`EmbeddingCache.get_batch` pads again. A miss is
+encoded in batches and returned as stored (rounded to the storage dtype), so a miss and every later
+hit of the same key return identical tensors.
+
+Sharing between processes (read-mostly): one writer, any number of readers.
+- ``mode="a"`` (writer, e.g. ``fill`` ahead of training): takes an exclusive ``flock`` on
+  ``{file}.lock``; a second writer gets a ConfigError. Misses are written to the file.
+- ``mode="r"`` (readers, e.g. data-loader workers or parallel evaluation): open the file read-only
+  under a shared lock; misses go to a per-process in-memory layer and are never written. While a
+  writer holds the file, a reader runs on its in-memory layer alone (and says so once).
+Hits and misses are counted (``hits``, ``misses``).
+"""
+from __future__ import annotations
+
+import fcntl
+import sys
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+from ..data.annotations import Episode
+from ..errors import ConfigError
+from .brain import Brain
+from .directions import heading_bin, snap_heading
+from .inputs import Observer, Sample
+
+
+@dataclass(frozen=True)
+class Query:
+    """One cache key and what is needed to compute it on a miss."""
+
+    instr_id: str
+    instruction: str
+    scan: str
+    viewpoint: str
+    heading: float
+
+    def path(self, digest: str) -> str:
+        iid = self.instr_id.replace("/", "|")
+        return f"{digest}/{iid}/{self.scan}_{self.viewpoint}_{heading_bin(self.heading)}"
+
+
+class EmbeddingCache:
+    """HDF5-backed cache of ``brain.encode`` outputs keyed by (brain digest, instr_id, viewpoint, heading bin)."""
+
+    def __init__(self, path: str | Path, brain: Brain, observer: Observer, mode: str = "r",
+                 dtype: str = "float16", batch_size: int = 32):
+        if mode not in ("r", "a"):
+            raise ValueError("mode must be 'r' (reader) or 'a' (the one writer)")
+        if not brain.digest:
+            raise ValueError("the brain has no digest: load it with train.brain_trainer.load_brain")
+        self.path, self.brain, self.obs, self.mode = Path(path), brain, observer, mode
+        self.dtype, self.batch_size = np.dtype(dtype), batch_size
+        self.hits = self.misses = 0
+        self.mem: dict[str, torch.Tensor] = {}
+        self._h5: h5py.File | None = None
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = open(f"{self.path}.lock", "a+")
+        try:
+            fcntl.flock(self._lock, (fcntl.LOCK_EX if mode == "a" else fcntl.LOCK_SH) | fcntl.LOCK_NB)
+            locked = True
+        except BlockingIOError:
+            locked = False
+        if mode == "a":
+            if not locked:
+                self._lock.close()
+                raise ConfigError(f"{self.path}: the embedding cache is being written by another process")
+            self._h5 = h5py.File(self.path, "a")
+        elif not locked:
+            print(f"textdreamer: {self.path} is being written by another process; using an in-memory cache",
+                  file=sys.stderr)
+        elif self.path.is_file():
+            self._h5 = h5py.File(self.path, "r")
+
+    def close(self) -> None:
+        if self._h5 is not None:
+            self._h5.close()
+            self._h5 = None
+        if not self._lock.closed:
+            fcntl.flock(self._lock, fcntl.LOCK_UN)
+            self._lock.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __len__(self) -> int:
+        """Entries of this brain in the file (not counting the in-memory layer)."""
+        if self._h5 is None or self.brain.digest not in self._h5:
+            return 0
+        return sum(len(g) for g in self._h5[self.brain.digest].values())
+
+    def _lookup(self, key: str) -> torch.Tensor | None:
+        got = self.mem.get(key)
+        if got is None and self._h5 is not None and key in self._h5:
+            got = self.mem[key] = torch.from_numpy(self._h5[key][()].astype(np.float32))
+        return got
+
+    @torch.no_grad()
+    def get(self, queries: list[Query]) -> list[torch.Tensor]:
+        """Encoder states of each query, [m_i, d_lm] float32 (misses are encoded in batches)."""
+        keys = [q.path(self.brain.digest) for q in queries]
+        out: list[torch.Tensor | None] = [self._lookup(k) for k in keys]
+        todo = [i for i, o in enumerate(out) if o is None]
+        self.hits += len(queries) - len(todo)
+        self.misses += len(todo)
+        self._compute([(keys[i], queries[i]) for i in todo])
+        return [o if o is not None else self.mem[keys[i]] for i, o in enumerate(out)]
+
+    def get_batch(self, queries: list[Query]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Padded encoder states: hidden [B, m, d_lm], mask [B, m]."""
+        rows = self.get(queries)
+        m = max(r.shape[0] for r in rows)
+        hidden = torch.zeros(len(rows), m, rows[0].shape[1])
+        mask = torch.zeros(len(rows), m, dtype=torch.long)
+        for b, r in enumerate(rows):
+            hidden[b, :len(r)] = r
+            mask[b, :len(r)] = 1
+        return hidden, mask
+
+    def _compute(self, items: list[tuple[str, Query]]) -> None:
+        """Encode (key, query) pairs not yet cached; store them (file for the writer, memory always)."""
+        items = list(dict(items).items())
+        was = self.brain.training
+        self.brain.eval()
+        for i in range(0, len(items), self.batch_size):
+            chunk = items[i:i + self.batch_size]
+            inp = self.obs.batch([Sample(q.instruction, q.scan, q.viewpoint, q.heading) for _, q in chunk])
+            hidden, mask = self.brain.encode(inp)
+            for (key, _), h, m in zip(chunk, hidden, mask):
+                arr = h[m.bool()].cpu().numpy().astype(self.dtype)
+                if self.mode == "a":
+                    if key in self._h5:
+                        del self._h5[key]
+                    self._h5.create_dataset(key, data=arr)
+                self.mem[key] = torch.from_numpy(arr.astype(np.float32))
+        if self.mode == "a":
+            self._h5.flush()
+        self.brain.train(was)
+
+    def fill(self, episodes: Iterable[Episode], k_hops: int = 1, progress: bool = True) -> int:
+        """Encode ahead, for each episode, every viewpoint within ``k_hops`` of its path at every heading
+        an agent can have there (arrival directions from its neighbours, plus the start heading).
+        Returns the number of entries computed (present ones are skipped)."""
+        from tqdm import tqdm
+        todo: dict[str, Query] = {}
+        for ep in episodes:
+            g = self.obs.root.graph(ep.scan)
+            path_ix = [g.idx(v) for v in ep.path if v in g]
+            near = np.where((g.hops[path_ix] <= k_hops).any(0))[0] if path_ix else []
+            for j in near:
+                vp = g.viewpoints[j]
+                heads = {heading_bin(g.heading_elevation(nb, vp)[0]): g.heading_elevation(nb, vp)[0]
+                         for nb in g.neighbor_ids(vp)}
+                if vp == ep.start:
+                    heads[heading_bin(ep.heading)] = ep.heading
+                for h in heads.values():
+                    q = Query(ep.instr_id, ep.instruction, ep.scan, vp, snap_heading(h))
+                    key = q.path(self.brain.digest)
+                    if key not in todo and self._lookup(key) is None:
+                        todo[key] = q
+        items = list(todo.items())
+        step = self.batch_size * 8
+        for i in tqdm(range(0, len(items), step), desc="cache fill", unit="chunk", disable=not progress or not items):
+            self._compute(items[i:i + step])
+        return len(items)

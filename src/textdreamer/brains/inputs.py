@@ -1,0 +1,54 @@
+"""From (instruction, scan, viewpoint, heading) to a :class:`BrainInput`: what a brain observes.
+
+The heading is snapped to ``HEADING_BIN_DEG`` (30 deg, the spacing of the 36 views) before the angle
+features and the candidate directions are computed, so a brain's output is a function of
+(instruction, viewpoint, heading bin) only: exactly what the embedding cache keys on.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..data.features import FeatureFile
+from ..data.root import DatasetRoot
+from .brain import BrainInput
+from .directions import candidates, snap_heading, view_angles
+
+
+@dataclass
+class Sample:
+    """One brain query (and its target when training)."""
+
+    instruction: str
+    scan: str
+    viewpoint: str
+    heading: float
+    target: str | None = None
+
+
+class Observer:
+    """Builds brain batches from a dataset root's graphs and a feature file (preloaded in memory)."""
+
+    def __init__(self, root: DatasetRoot, features: FeatureFile):
+        self.root, self.features = root, features
+        self.features.preload()
+
+    @property
+    def feature_dim(self) -> int:
+        return self.features.dim
+
+    def directions(self, scan: str, vp: str, heading: float) -> list[str]:
+        """Direction words of the candidates at the snapped heading (the imagination prompt)."""
+        return [w for _, w in candidates(self.root.graph(scan), vp, snap_heading(heading))]
+
+    def batch(self, samples: list[Sample]) -> BrainInput:
+        """BrainInput of B samples: views [B, 36, D], angles [B, 36, 4]."""
+        views = np.stack([self.features.get(s.scan, s.viewpoint) for s in samples])
+        angles = np.stack([view_angles(snap_heading(s.heading)) for s in samples])
+        targets = [s.target for s in samples] if all(s.target is not None for s in samples) else None
+        return BrainInput(instructions=[s.instruction for s in samples], views=torch.from_numpy(views),
+                          angles=torch.from_numpy(angles),
+                          candidates=[self.directions(s.scan, s.viewpoint, s.heading) for s in samples],
+                          targets=targets)

@@ -1,0 +1,268 @@
+"""Brain labels: one JSONL record per (instr_id, step) along each ground-truth path (``labels collect``).
+
+File: ``root.labels_dir()/{brain}_{split}.jsonl``; record::
+
+    {"key": "SYN:12_0:3", "dataset", "instr_id", "scan", "step", "viewpoint", "heading" (radians, the
+     agent's heading at that step = the direction of its last move; step 0: the episode heading),
+     "instruction", "target", "teacher", "candidates": [[viewpoint, direction], ...] (imagination)}
+
+Targets:
+- state: ``done: <completed sub-instructions, the last two, '... ' before them if more, or 'nothing
+  yet'>; now: <current sub-instruction>; next landmark: <landmark of the current sub-instruction, else
+  of the next one that has one, else 'none'>``. Sub-instructions come from SYN's ``sub_instructions``
+  (teacher ``oracle``), from the rule-based splitter + DP aligner (``aligner``, for R2R), or the whole
+  string from a chat model (``api``).
+- imagination (teacher ``captions``): for each candidate neighbour of the viewpoint, in the order of
+  :func:`directions.candidates`, ``<direction>: <condensed caption of the neighbour>`` joined by "; "
+  (see :mod:`text`); capped at ``MAX_TARGET_WORDS`` words by dropping objects (then rooms stay).
+
+Resumable: records are appended and flushed one by one; on start the existing file is read, a truncated
+last line is cut off (and redone), and keys already present are skipped.
+"""
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from ..data.annotations import Episode, annotation_file
+from ..data.root import DatasetRoot
+from ..data.views import ViewText
+from ..errors import ConfigError, DataError
+from .directions import candidates, move_heading, snap_heading
+from .text import Condenser, LandmarkFinder, landmark_vocabulary
+
+MAX_TARGET_WORDS = 48  # imagination targets longer than this drop object phrases (<= 64 tokens)
+TEACHERS = {"state": ("oracle", "aligner", "api"), "imagination": ("captions",)}
+
+
+@dataclass
+class LabelItem:
+    """One (episode, step) to label."""
+
+    dataset: str
+    split: str
+    episode: Episode
+    step: int
+    viewpoint: str
+    heading: float
+
+    @property
+    def key(self) -> str:
+        return f"{self.dataset}:{self.episode.instr_id}:{self.step}"
+
+
+def path_items(dataset: str, split: str, episodes: Iterable[Episode], root: DatasetRoot) -> Iterator[LabelItem]:
+    """Every step of every ground-truth path (test episodes without a goal are skipped)."""
+    for ep in episodes:
+        if not ep.has_goal:
+            continue
+        g = root.graph(ep.scan)
+        for t, vp in enumerate(ep.path):
+            yield LabelItem(dataset, split, ep, t, vp, move_heading(g, ep.path, t, ep.heading))
+
+
+# ---- state targets ----------------------------------------------------------------------------------
+def _clause(text: str) -> str:
+    """A sub-instruction as target text: whitespace collapsed, no end punctuation or leading and/then."""
+    return re.sub(r"^(and|then|and then)\s+", "", " ".join(text.strip().rstrip(".,;!").split()), flags=re.I)
+
+
+def state_target(segments: list[str], current: int, landmarks: LandmarkFinder) -> str:
+    """'done: ...; now: ...; next landmark: ...' for the agent executing ``segments[current]``."""
+    done = [_clause(s) for s in segments[:current]]
+    done_text = ("... " if len(done) > 2 else "") + ", ".join(done[-2:]) if done else "nothing yet"
+    landmark = next((lm for s in segments[current:] if (lm := landmarks.find(s))), None) or "none"
+    return f"done: {done_text}; now: {_clause(segments[current])}; next landmark: {landmark}"
+
+
+def oracle_current(sub_instructions: list[dict], step: int) -> int:
+    """Index of the sub-instruction whose span holds ``step`` (the last one starting at or before it)."""
+    return max(k for k, s in enumerate(sub_instructions) if s["span"][0] <= step)
+
+
+class OracleTeacher:
+    """State targets from SYN's per-step sub-instruction alignment."""
+
+    name = "oracle"
+
+    def __init__(self, root: DatasetRoot):
+        self.root, self.landmarks = root, LandmarkFinder(landmark_vocabulary(root))
+
+    def __call__(self, items: Iterable[LabelItem]) -> Iterator[tuple[LabelItem, str]]:
+        for it in items:
+            subs = it.episode.sub_instructions
+            if not subs:
+                raise DataError(annotation_file(self.root.path, it.dataset, it.split), f"path_id {it.episode.path_id}.sub_instructions",
+                                "missing: the oracle teacher needs SYN alignments (use --teacher aligner)")
+            yield it, state_target([s["text"] for s in subs], oracle_current(subs, it.step), self.landmarks)
+
+
+class AlignerTeacher:
+    """State targets from the rule-based splitter and the DP landmark aligner (:mod:`aligner`)."""
+
+    name = "aligner"
+
+    def __init__(self, root: DatasetRoot, views: ViewText):
+        from .aligner import Aligner
+        self.aligner = Aligner(root, views)
+        self._memo: dict[str, tuple[list[str], list[int]]] = {}
+
+    def __call__(self, items: Iterable[LabelItem]) -> Iterator[tuple[LabelItem, str]]:
+        for it in items:
+            ep = it.episode
+            if ep.instr_id not in self._memo:
+                self._memo = {ep.instr_id: self.aligner.align(ep)}
+            segs, steps = self._memo[ep.instr_id]
+            yield it, state_target(segs, steps[it.step], self.aligner.landmarks)
+
+
+# ---- imagination targets -------------------------------------------------------------------------------
+class CaptionTeacher:
+    """Imagination targets: the candidates' condensed captions by direction."""
+
+    name = "captions"
+
+    def __init__(self, root: DatasetRoot, views: ViewText):
+        self.root, self.condenser = root, Condenser(views)
+
+    def candidates(self, it: LabelItem) -> list[tuple[str, str]]:
+        return candidates(self.root.graph(it.episode.scan), it.viewpoint, snap_heading(it.heading))
+
+    def target(self, scan: str, cands: list[tuple[str, str]]) -> str:
+        for k in (self.condenser.max_objects, 1, 0):
+            text = "; ".join(f"{w}: {self.condenser.describe(scan, nb, k)}" for nb, w in cands)
+            if len(text.split()) <= MAX_TARGET_WORDS:
+                return text
+        return " ".join(text.split()[:MAX_TARGET_WORDS])
+
+    def __call__(self, items: Iterable[LabelItem]) -> Iterator[tuple[LabelItem, str]]:
+        for it in items:
+            yield it, self.target(it.episode.scan, self.candidates(it))
+
+
+# ---- resumable JSONL ------------------------------------------------------------------------------------
+class ResumableJSONL:
+    """Append-only JSONL keyed by ``record["key"]``: reads what exists, drops a truncated last line."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.done: set[str] = set()
+        self.dropped = 0
+        if self.path.is_file():
+            self._recover()
+        self._f = open(self.path, "a", encoding="utf-8")
+
+    def _recover(self) -> None:
+        data = self.path.read_bytes()
+        good = 0
+        for line in data.splitlines(keepends=True):
+            try:
+                if not line.endswith(b"\n"):
+                    raise ValueError("truncated")
+                self.done.add(json.loads(line)["key"])
+            except (ValueError, KeyError, TypeError):
+                break
+            good += len(line)
+        if good < len(data):
+            self.dropped = data[good:].count(b"\n") + (0 if data.endswith(b"\n") else 1)
+            with open(self.path, "r+b") as f:
+                f.truncate(good)
+
+    def append(self, record: dict) -> None:
+        self._f.write(json.dumps(record, ensure_ascii=False) + "\n")
+        self._f.flush()
+        self.done.add(record["key"])
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def read_labels(path: str | Path, dataset: str | None = None) -> list[dict]:
+    """Records of a labels file (of one dataset when given); DataError on a malformed line."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, None, "labels file not found (run textdreamer labels collect)")
+    out = []
+    with open(path, encoding="utf-8") as f:
+        for n, line in enumerate(f, 1):
+            try:
+                rec = json.loads(line)
+                for k in ("key", "instr_id", "scan", "viewpoint", "heading", "instruction", "target"):
+                    rec[k]
+            except (json.JSONDecodeError, KeyError, TypeError):
+                raise DataError(path, f"line {n}", "malformed label record") from None
+            if dataset is None or rec.get("dataset") == dataset:
+                out.append(rec)
+    return out
+
+
+def labels_path(root: DatasetRoot, brain: str, split: str) -> Path:
+    return root.labels_dir() / f"{brain}_{split}.jsonl"
+
+
+def make_teacher(root: DatasetRoot, dataset: str, brain: str, teacher: str | None, views: ViewText,
+                 api_options: dict | None = None):
+    """The teacher callable of a brain; the default is oracle (SYN) or aligner (others) for state."""
+    if brain not in TEACHERS:
+        raise ConfigError(f"unknown brain {brain!r} (choose from {', '.join(TEACHERS)})")
+    teacher = teacher or ("captions" if brain == "imagination" else "oracle" if dataset == "SYN" else "aligner")
+    if teacher not in TEACHERS[brain]:
+        raise ConfigError(f"teacher {teacher!r} does not make {brain} labels (choose from {', '.join(TEACHERS[brain])})")
+    if teacher == "captions":
+        return CaptionTeacher(root, views)
+    if teacher == "oracle":
+        return OracleTeacher(root)
+    if teacher == "aligner":
+        return AlignerTeacher(root, views)
+    from .api_teacher import ApiStateTeacher, ChatClient
+    opts = dict(api_options or {})
+    workers = opts.pop("workers", 4)
+    return ApiStateTeacher(ChatClient(**opts), Condenser(views), root, workers=workers)
+
+
+def collect_labels(root: DatasetRoot, dataset: str, brain: str, splits: Iterable[str], teacher: str | None = None,
+                   api_options: dict | None = None, limit: int | None = None,
+                   on_record: Callable[[dict], None] | None = None) -> dict[str, dict]:
+    """Write (or complete) the labels files of the splits; returns per split {written, skipped, path}."""
+    views = ViewText(root)
+    teach = make_teacher(root, dataset, brain, teacher, views, api_options)
+    summary = {}
+    for split in splits:
+        eps = root.episodes(dataset, split)
+        path = labels_path(root, brain, split)
+        with ResumableJSONL(path) as out:
+            items = [it for it in path_items(dataset, split, eps, root) if it.key not in out.done]
+            if limit is not None:
+                items = items[:limit]
+            skipped = sum(1 for _ in path_items(dataset, split, eps, root)) - len(items)
+            written = 0
+            for it, target in tqdm(teach(items), total=len(items), desc=f"labels {brain} {split}", unit="rec",
+                                   dynamic_ncols=True, disable=not items):
+                rec = {"key": it.key, "dataset": dataset, "instr_id": it.episode.instr_id, "scan": it.episode.scan,
+                       "step": it.step, "viewpoint": it.viewpoint, "heading": round(it.heading, 6),
+                       "instruction": it.episode.instruction, "target": target, "teacher": teach.name}
+                if brain == "imagination":
+                    rec["candidates"] = [list(c) for c in teach.candidates(it)]
+                out.append(rec)
+                written += 1
+                if on_record is not None:
+                    on_record(rec)
+            summary[split] = {"written": written, "skipped": skipped, "dropped_partial": out.dropped, "path": str(path)}
+    return summary
+
+
+def default_splits(root: DatasetRoot, dataset: str) -> list[str]:
+    """The dataset's splits that have paths (test has only start viewpoints and is skipped)."""
+    return [s for s in root.datasets().get(dataset, []) if s != "test"]
