@@ -79,7 +79,7 @@ class R4RStats:
         return asdict(self)
 
 
-def _r2r_records(root: DatasetRoot, split: str) -> tuple[list[dict], Path]:
+def _r2r_records(root: DatasetRoot, split: str) -> list[dict]:
     """The split's R2R path records, validated (graph steps via ``root.episodes``, plus ``distance``)."""
     file = root.annotation_file("R2R", split)
     episodes = root.episodes("R2R", split)  # raises DataError on malformed records or non-edge steps
@@ -90,7 +90,7 @@ def _r2r_records(root: DatasetRoot, split: str) -> tuple[list[dict], Path]:
         d = rec.get("distance")
         if not isinstance(d, (int, float)) or isinstance(d, bool) or not math.isfinite(d):
             raise DataError(file, f"path_id {rec['path_id']}.distance", "missing or not a finite number")
-    return records, file
+    return records
 
 
 def join_r2r(root: DatasetRoot, records: list[dict], threshold: float = DISTANCE_THRESHOLD,
@@ -163,7 +163,7 @@ def make_r4r_split(root: DatasetRoot, split: str, threshold: float = DISTANCE_TH
         raise ConfigError(f"--threshold must be a finite number >= 0 (metres), got {threshold}")
     if max_paths is not None and max_paths < 1:
         raise ConfigError(f"--max-per-split must be >= 1, got {max_paths}")
-    records, _ = _r2r_records(root, split)
+    records = _r2r_records(root, split)
     joined, pairs = join_r2r(root, records, threshold, desc=f"R4R {split}")
     kept = subsample(joined, max_paths, seed)
     out = annotation_file(root.work, "R4R", split)
