@@ -1,0 +1,12 @@
+# SYN paper = large (the world CLI accepts --preset large for it): R2R-sized, 90 houses.
+# houses of MP3D size (real scans: mean 117 viewpoints, degree 4.1, edge 2.3 m).
+train_houses: 61
+val_unseen_houses: 11
+test_houses: 18
+two_floor_prob: 0.85
+rooms_per_floor_min: 14
+rooms_per_floor_max: 22
+max_room_cells: 6
+train_paths_per_house: 77
+val_seen_paths_per_house: 6
+unseen_paths_per_house: 74
