@@ -1,5 +1,38 @@
-"""Subcommands of this area (registered by textdreamer.cli)."""
+"""``textdreamer policy train``: stage-2 training of the graph policy (BC + PID)."""
+from __future__ import annotations
+
+import json
 
 
 def register(sub) -> None:
-    """Add this area's subcommands to the top-level subparsers."""
+    """Add ``policy train`` to the top-level subparsers."""
+    p = sub.add_parser("policy", help="graph navigation policy", description="Graph navigation policy (DUET-style, GASA).")
+    psub = p.add_subparsers(dest="policy_command", required=True)
+    t = psub.add_parser("train", help="train the policy with lambda * BC + PID",
+                        description="Train the graph policy: teacher-forced BC + sampled PID rollouts, "
+                                    "greedy validation with the reference scorer, best checkpoint by val_unseen SPL.")
+    t.add_argument("--root", required=True, help="dataset root folder")
+    t.add_argument("--dataset", default="SYN", help="annotation set (SYN, R2R, ...)")
+    t.add_argument("--features", default=None, help="feature file name under ROOT/features (default: the only one)")
+    t.add_argument("--config", default="cpu", help="preset (tiny, cpu, paper) or a YAML file")
+    t.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. train.iterations=500")
+    t.add_argument("--out", required=True, help="run directory")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    t.add_argument("--quiet", action="store_true", help="no progress bars")
+    t.set_defaults(func=run_train)
+
+
+def run_train(args) -> int:
+    from ..config import load_config
+    from ..errors import ConfigError
+    from ..train.policy_trainer import PolicyTrainer
+
+    for ov in args.overrides:
+        if "=" not in ov:
+            raise ConfigError(f"unexpected argument {ov!r}: overrides are key=value")
+    cfg = load_config(args.config, args.overrides)
+    trainer = PolicyTrainer(cfg, args.root, args.dataset, args.out, features=args.features, progress=not args.quiet)
+    res = trainer.run(resume=args.resume)
+    print(json.dumps({"out": str(args.out), "iteration": res["iteration"], "best": res["best"],
+                      "val": {k: {m: round(v[m], 2) for m in ("SR", "SPL", "NE")} for k, v in res["last_val"].items()}}))
+    return 0

@@ -1,12 +1,47 @@
-"""Policy model (section ``policy``) and trainer (section ``train``) config."""
-from dataclasses import dataclass
+"""Policy model (section ``policy``) and trainer (section ``train``) config.
+
+Presets: ``configs/policy/{tiny,cpu,paper}.yaml`` and ``configs/train/{tiny,cpu,paper}.yaml``. The
+``paper`` sizes are DUET's (``run_r2r.sh``: hidden 768, 4 cross-modal layers, 12 heads, 2 panorama
+layers, batch 8, lr 1e-5, 200k iterations, ml_weight 0.2, max_action_len 15).
+"""
+from dataclasses import dataclass, field
 
 
 @dataclass
 class PolicyConfig:
-    hidden_size: int = 256  # width of node/text tokens
+    hidden_size: int = 256  # width of text, view and node tokens
+    num_heads: int = 4  # attention heads of every attention layer
+    pano_layers: int = 2  # pre-LN transformer layers of the panorama encoder
+    graph_layers: int = 2  # cross-modal graph layers (node->text cross-attention, GASA, FFN)
+    ffn_mult: int = 4  # FFN inner width = ffn_mult * hidden_size
+    dropout: float = 0.1  # dropout on embeddings, attention outputs and FFNs
+    feat_dropout: float = 0.0  # dropout on the raw view features (DUET: 0.4)
+    text_encoder: str = "minilm"  # instruction encoder: "minilm" (frozen all-MiniLM-L6-v2 token states)
+    text_max_len: int = 80  # instruction tokens kept ([CLS]/[SEP] included)
+    max_step_embed: int = 100  # size of the step-id embedding table (ids 0..max_step_embed-1)
+    gasa: bool = True  # add the partial-graph distance bias w*D + b to the node self-attention logits
+    gasa_shared: bool = True  # one scalar (w, b) shared by all heads and layers (DUET); else one per layer and head
+    max_steps: int = 15  # decisions per episode; the last one is always STOP (DUET max_action_len)
+    stop_at_best: bool = True  # at episode end move to the visited node with the highest STOP prob (DUET)
 
 
 @dataclass
 class TrainConfig:
-    seed: int = 0  # global seed
+    seed: int = 0  # seed of torch, numpy and random (initialisation, episode order, sampling, dropout)
+    iterations: int = 2000  # optimizer steps; each has one teacher-forced and one sampled rollout
+    batch_size: int = 16  # episodes per rollout
+    lr: float = 3e-4  # AdamW peak learning rate
+    weight_decay: float = 0.01  # AdamW weight decay
+    warmup_iters: int = 100  # linear warmup steps of the learning rate
+    schedule: str = "constant"  # after warmup: "constant" (DUET) or "cosine" (decay to 10% at the end)
+    grad_clip: float = 5.0  # max gradient norm (DUET: 40)
+    bc_weight: float = 0.2  # lambda in L = lambda * BC + PID (DUET ml_weight 0.2)
+    pid_weight: float = 1.0  # weight of the PID term (1 in the paper; 0 turns it off for ablations)
+    val_every: int = 200  # iterations between validations on val_seen and val_unseen (0: only at the end)
+    val_splits: list[str] = field(default_factory=lambda: ["val_seen", "val_unseen"])  # splits validated (default val_seen, val_unseen); best checkpoint by the last's SPL
+    val_max_episodes: int = 0  # episodes per validation split, the first n in file order (0: all)
+    eval_batch_size: int = 64  # episodes per greedy validation rollout
+    ckpt_every: int = 100  # iterations between resumable checkpoints (also written at the end)
+    log_every: int = 10  # iterations between metrics.jsonl / TensorBoard training records
+    train_max_episodes: int = 0  # use only the first n training episodes (0: all; for overfitting tests)
+    threads: int = 0  # torch intra-op threads (0: leave torch's default)

@@ -1,0 +1,14 @@
+# 2 CPU cores, ~15 minutes of training on SYN.
+iterations: 2000
+batch_size: 16
+lr: 0.0003
+weight_decay: 0.01
+warmup_iters: 100
+schedule: cosine
+grad_clip: 5.0
+bc_weight: 0.2
+val_every: 250
+eval_batch_size: 64
+ckpt_every: 250
+log_every: 25
+threads: 1

@@ -1,0 +1,88 @@
+"""A trained graph policy as an :class:`~textdreamer.agents.base.Agent` (``textdreamer eval --agent RUN_DIR``).
+
+``load_policy_agent(path, root)`` accepts a run directory (its best checkpoint, else its last) or a
+checkpoint directory. The checkpoint's ``meta.json`` names the policy config, the feature file and
+the widths; the features are looked up by name in the evaluation root (``--features`` style).
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from ..agents.base import Agent, Trajectory
+from ..data.annotations import Episode
+from ..data.features import FeatureFile
+from ..data.root import DatasetRoot
+from ..errors import ConfigError, DataError
+from ..train.checkpoint import is_checkpoint, load_weights, read_meta, read_pointer
+from .config import PolicyConfig
+from .instruction import InstructionCache, make_instruction_encoder
+from .model import GraphPolicy
+from .rollout import rollout
+
+
+def decode_batch(model: GraphPolicy, env, episodes: Sequence[Episode], texts: InstructionCache,
+                 cfg: PolicyConfig) -> dict[str, Trajectory]:
+    """Greedy (argmax) trajectories of one batch, STOP-at-best as ``cfg.stop_at_best``."""
+    with torch.no_grad():
+        res = rollout(model, env, list(episodes), texts, "argmax", cfg.max_steps, stop_at_best=cfg.stop_at_best)
+    return res.trajectories
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint directory from a run directory (best, else last) or a checkpoint directory."""
+    path = Path(path)
+    if is_checkpoint(path):
+        return path
+    pointer = read_pointer(path)
+    for key in ("best", "last"):
+        rel = pointer.get(key)
+        if rel and is_checkpoint(path / rel):
+            return path / rel
+    raise ConfigError(f"{path}: not a checkpoint and not a run directory with checkpoints (checkpoints.json)")
+
+
+class PolicyAgent(Agent):
+    """Greedy decoding of a trained :class:`GraphPolicy`; the env has no move limit (the policy
+    counts decisions itself, ``policy.max_steps``)."""
+
+    max_steps = None
+
+    def __init__(self, model: GraphPolicy, cfg: PolicyConfig, features: FeatureFile, texts: InstructionCache,
+                 name: str = "policy"):
+        self.model, self.cfg, self.features, self.texts, self.name = model.eval(), cfg, features, texts, name
+
+    def rollout(self, env, episodes: Sequence[Episode]) -> dict[str, Trajectory]:
+        return decode_batch(self.model, env, episodes, self.texts, self.cfg)
+
+
+def load_policy_agent(path: str | Path, root: DatasetRoot | str | Path, seed: int = 0,
+                      features: str | None = None, encoder=None, **_) -> PolicyAgent:
+    """Rebuild the policy of a run/checkpoint directory on ``root``'s features.
+
+    Args:
+        features: feature file name or path (default: the one the checkpoint was trained on).
+        encoder: an instruction encoder to use instead of the one ``meta.json`` names.
+    A missing feature file or one whose width differs from the checkpoint's is a one-line error.
+    """
+    root = root if isinstance(root, DatasetRoot) else DatasetRoot(root)
+    ckpt = resolve_checkpoint(path)
+    meta = read_meta(ckpt)
+    try:
+        cfg = PolicyConfig(**meta["policy"])
+    except TypeError as e:
+        raise DataError(ckpt / "meta.json", "policy", f"does not match this version's PolicyConfig ({e})") from None
+    ff = FeatureFile(root.feature_file(features or meta.get("features")))
+    if ff.dim != int(meta["feat_dim"]):
+        raise ConfigError(f"{ff.path}: features have dimension {ff.dim} but the checkpoint {ckpt} was trained "
+                          f"on dimension {meta['feat_dim']} ({meta.get('features')})")
+    ff.preload()
+    enc = encoder or make_instruction_encoder(cfg.text_encoder, cfg.text_max_len)
+    if enc.dim != int(meta["text_dim"]):
+        raise ConfigError(f"{ckpt}: instruction encoder width {enc.dim} != checkpoint text_dim {meta['text_dim']}")
+    torch.manual_seed(seed)
+    model = GraphPolicy(cfg, ff.dim, enc.dim)
+    load_weights(ckpt, model)
+    return PolicyAgent(model, cfg, ff, InstructionCache(enc), name=f"policy {Path(path).name}")

@@ -1,0 +1,221 @@
+"""Batched episodes of the graph policy on a :class:`~textdreamer.env.graph_env.NavBatchEnv`.
+
+One function, :func:`rollout`, serves training and evaluation (DUET ``GMapNavAgent.rollout``):
+
+* ``mode="teacher"`` (behaviour cloning): the agent follows the ground truth (``gt_next_hop``);
+  the loss is the cross-entropy of the policy on the ground-truth action.
+* ``mode="sample"`` (PID): the agent samples from the policy; the target is the pseudo
+  demonstrator's action (``pid_target`` over the unvisited nodes of its partial graph).
+* ``mode="argmax"``: greedy decoding, no targets (test splits work).
+
+In training modes an episode ends when the agent stands on the goal (DUET), on STOP, when no
+unvisited node is left, or at the last decision (``max_steps``: the last decision is always STOP).
+A chosen node that is not adjacent is reached along the partial-graph shortest path; every hop is
+an env step, so ``env.trajectories`` holds the full trajectory. With ``stop_at_best`` the agent ends
+at the visited node with the highest recorded STOP probability (DUET, also at evaluation).
+
+Multi-hop moves step the env hop by hop with ``wait`` flags for the items that have arrived. The
+env is used without a move limit (``max_steps=None``): the decision horizon is ``max_steps`` here.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..data.annotations import Episode
+from ..data.connectivity import NUM_VIEWS, angle_features
+from ..env.teacher import gt_next_hop, pid_target
+from .graph_map import GraphMap, collate_graph_maps
+from .instruction import InstructionCache
+from .model import GraphPolicy
+
+MODES = ("teacher", "sample", "argmax")
+IGNORE = -100  # cross-entropy ignore index (no target at this step)
+
+# extra per-step tokens for the policy's injection hook: f(active observations) -> (tokens [B, M, H_x], mask [B, M])
+StepTokens = Callable[[list], tuple[torch.Tensor, torch.Tensor]]
+
+
+@dataclass
+class RolloutResult:
+    """What one batched rollout produced.
+
+    Attributes:
+        loss: scalar tensor, the summed cross-entropy over all supervised decisions (0 in argmax mode).
+        targets: number of supervised decisions (ignored ones excluded).
+        decisions: number of policy decisions made.
+        trajectories: ``{instr_id: [(vp, heading, elevation), ...]}`` (every hop, as the env recorded it).
+        graph_maps: ``{instr_id: GraphMap}`` at the end (for inspection and plots).
+    """
+
+    loss: torch.Tensor
+    targets: int = 0
+    decisions: int = 0
+    trajectories: dict[str, list[tuple[str, float, float]]] = field(default_factory=dict)
+    graph_maps: dict[str, GraphMap] = field(default_factory=dict)
+
+
+def panorama_inputs(observations) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[int]]:
+    """Panorama tokens as DUET orders them: one token per candidate (its view's feature and the angle
+    of the exact neighbour direction, nav type 1), then the views no candidate uses (nav type 0).
+
+    Returns feats [B, P, D], angles [B, P, 4], nav_types [B, P] int64, mask [B, P] bool (P = the longest
+    panorama), and the candidate count of each item.
+    """
+    rows, counts = [], []
+    for ob in observations:
+        cands = ob.candidates
+        used = {c.view_index for c in cands}
+        rest = [ix for ix in range(NUM_VIEWS) if ix not in used]
+        view_ix = [c.view_index for c in cands] + rest
+        cand_ang = angle_features([c.rel_heading for c in cands], [c.rel_elevation for c in cands]).reshape(-1, 4)
+        ang = np.concatenate([cand_ang, ob.angle_feats[rest]], 0)
+        rows.append((ob.view_feats[view_ix], ang, len(cands)))
+        counts.append(len(cands))
+    p = max(r[0].shape[0] for r in rows)
+    d = rows[0][0].shape[1]
+    feats = np.zeros((len(rows), p, d), dtype=np.float32)
+    angles = np.zeros((len(rows), p, 4), dtype=np.float32)
+    types = np.zeros((len(rows), p), dtype=np.int64)
+    mask = np.zeros((len(rows), p), dtype=bool)
+    for k, (f, a, c) in enumerate(rows):
+        feats[k, : len(f)] = f
+        angles[k, : len(f)] = a
+        types[k, :c] = 1
+        mask[k, : len(f)] = True
+    return feats, angles, types, mask, counts
+
+
+def _targets(mode: str, graphs, episodes: list[Episode], obs, gmaps: list[GraphMap], vpids) -> tuple[list[int], list[str | None]]:
+    """Per active item: target index in ``vpids`` (IGNORE when none) and the teacher's viewpoint."""
+    idx, vps = [], []
+    for ep, ob, gm, ids in zip(episodes, obs, gmaps, vpids):
+        g = graphs(ep.scan)
+        if mode == "teacher":
+            vp = gt_next_hop(g, ep, ob.viewpoint, visited=gm.visit_order)
+        else:
+            unvisited = gm.unvisited_nodes()
+            if ob.viewpoint == ep.goal:
+                vp = None
+            elif not unvisited:
+                idx.append(IGNORE), vps.append(None)
+                continue
+            else:
+                try:
+                    vp = pid_target(g, ob.viewpoint, unvisited, ep.goal)
+                except ValueError:  # no candidate reaches the goal: DUET ignores the item
+                    idx.append(IGNORE), vps.append(None)
+                    continue
+        if vp is None:
+            idx.append(0)
+        else:
+            k = gm.index.get(vp)
+            idx.append(k + 1 if k is not None and not gm.visited(vp) else IGNORE)
+        vps.append(vp)
+    return idx, vps
+
+
+def _execute(env, plans: dict[int, list[str]], stops: set[int]) -> None:
+    """Walk each planned item along its hops (the others wait), then STOP the items in ``stops``."""
+    b = env.batch_size
+    rounds = max((len(p) for p in plans.values()), default=0)
+    for r in range(rounds):
+        acts = [plans[k][r] if k in plans and r < len(plans[k]) else None for k in range(b)]
+        env.step(acts, wait=[k not in plans or r >= len(plans[k]) for k in range(b)])
+    if stops:
+        env.step([None] * b, wait=[k not in stops for k in range(b)])
+
+
+def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: InstructionCache, mode: str,
+            max_steps: int, stop_at_best: bool = False, step_tokens: StepTokens | None = None,
+            device: str | torch.device = "cpu") -> RolloutResult:
+    """Run ``episodes`` as one batch; see the module docstring for the modes.
+
+    Gradients flow through every step's panorama and graph forward into ``loss`` unless the caller
+    runs it under ``torch.no_grad()``. Sampling uses torch's global RNG (seeded by the trainer).
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    train = mode != "argmax"
+    graphs = env.root.graph
+    obs = env.reset(episodes)
+    b = len(obs)
+    tok, tmask = texts.batch([ep.instr_id for ep in episodes], [ep.instruction for ep in episodes])
+    text = model.prepare_text(tok.to(device), tmask.to(device))
+    gmaps = [GraphMap(graphs(ep.scan), ep.start) for ep in episodes]
+    ended = [ob.done for ob in obs]
+    bank: list[torch.Tensor] = []
+    n_slots = 0
+    loss = torch.zeros((), device=device)
+    result = RolloutResult(loss=loss)
+    for t in range(max_steps):
+        active = [k for k in range(b) if not ended[k]]
+        if not active:
+            break
+        a_obs = [obs[k] for k in active]
+        rows = torch.as_tensor(active, device=device)
+        feats, angles, types, pmask, ncand = panorama_inputs(a_obs)
+        pmask_t = torch.from_numpy(pmask).to(device)
+        pano = model.encode_panorama(torch.from_numpy(feats).to(device), torch.from_numpy(angles).to(device),
+                                     torch.from_numpy(types).to(device), pmask_t)  # [Ba, P, H]
+        mean = (pano * pmask_t.unsqueeze(-1)).sum(1) / pmask_t.sum(1, keepdim=True)  # [Ba, H]
+        c = max(ncand)
+        width = 1 + c
+        bank.append(torch.cat([mean.unsqueeze(1), pano[:, :c]], 1).reshape(-1, pano.shape[-1]))  # [Ba*(1+C), H]
+        for r, k in enumerate(active):
+            off = n_slots + r * width
+            gmaps[k].visit(obs[k].viewpoint, t, obs[k].candidates, off, range(off + 1, off + 1 + ncand[r]))
+        n_slots += len(active) * width
+        a_maps = [gmaps[k] for k in active]
+        gb = collate_graph_maps(a_maps, [o.viewpoint for o in a_obs], [o.heading for o in a_obs],
+                                [o.elevation for o in a_obs]).to(device)
+        node_img = model.gather_nodes(torch.cat(bank), gb)
+        extra, extra_mask = step_tokens(a_obs) if step_tokens is not None else (None, None)
+        out = model.navigate(text.select(rows), node_img, gb, extra, extra_mask)
+        probs = torch.softmax(out.logits.detach(), -1)
+        for gm, o, p in zip(a_maps, a_obs, probs[:, 0].tolist()):
+            gm.record_stop(o.viewpoint, p)
+        result.decisions += len(active)
+
+        a_eps = [episodes[k] for k in active]
+        if train:
+            tgt, tgt_vps = _targets(mode, graphs, a_eps, a_obs, a_maps, gb.vpids)
+            tgt_t = torch.as_tensor(tgt, device=device)
+            loss = loss + F.cross_entropy(out.logits, tgt_t, ignore_index=IGNORE, reduction="sum")
+            result.targets += sum(1 for x in tgt if x != IGNORE)
+        if mode == "sample":
+            choice = torch.multinomial(probs, 1).squeeze(1).tolist()
+        elif mode == "argmax":
+            choice = out.logits.argmax(-1).tolist()
+
+        plans: dict[int, list[str]] = {}
+        stops: set[int] = set()
+        for r, k in enumerate(active):
+            ob, gm = obs[k], a_maps[r]
+            if mode == "teacher":
+                target_vp = tgt_vps[r]
+            else:
+                target_vp = gb.vpids[r][choice[r]]
+            at_goal = train and ob.viewpoint == a_eps[r].goal
+            if at_goal or target_vp is None or t == max_steps - 1 or not gm.unvisited_nodes():
+                stops.add(k)
+                if stop_at_best:
+                    best = gm.best_stop_node()
+                    if best is not None and best != ob.viewpoint:
+                        plans[k] = gm.path(ob.viewpoint, best)
+            else:
+                plans[k] = [target_vp] if mode == "teacher" else gm.path(ob.viewpoint, target_vp)
+        _execute(env, plans, stops)
+        obs = env.observations
+        for k in stops:
+            ended[k] = True
+        for k in range(b):
+            ended[k] = ended[k] or obs[k].done
+    result.loss = loss
+    result.trajectories = {ep.instr_id: list(env.trajectories[ep.instr_id]) for ep in episodes}
+    result.graph_maps = {ep.instr_id: gm for ep, gm in zip(episodes, gmaps)}
+    return result

@@ -1,0 +1,363 @@
+"""Stage 2: train the graph policy with L = lambda * BC + PID (ATD Sec. 3.2 "Loss"; DUET ``dagger``).
+
+Each iteration draws B training episodes and runs them twice with the same weights:
+
+* a teacher-forced rollout along the ground truth: BC = sum_t CE(pi, a*_t) / B;
+* an on-policy rollout sampling from the policy: PID = sum_t CE(pi, a~*_t) / B, the target being the
+  pseudo demonstrator's node (``pid_target`` over the agent's unvisited nodes; STOP at the goal).
+
+The total ``bc_weight * BC + pid_weight * PID`` is backpropagated once (both terms summed: NavGPT-2
+overwrote the BC term), gradients are clipped and AdamW steps. Every ``val_every`` iterations the
+policy decodes greedily on the validation splits, the real scorer scores it, and the best checkpoint
+by the last split's SPL (val_unseen) is kept.
+
+Run directory::
+
+    run.json            configs, dataset, features, widths (what the run was started with)
+    metrics.jsonl       one record per log/validation event
+    tb/                 TensorBoard events
+    checkpoints.json    {"last": "ckpt/iter_0000100", "best": "ckpt/best_0000100", best score, ...}
+    ckpt/iter_N/        resumable checkpoint (weights, optimizer, scheduler, RNG, episode order)
+    ckpt/best_N/        weights of the best validation
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..config import Config
+from ..data.features import FeatureFile
+from ..data.jsonio import read_json, write_json_atomic
+from ..data.root import DatasetRoot
+from ..env.graph_env import NavBatchEnv
+from ..errors import ConfigError, DataError
+from ..policy.instruction import InstructionCache, make_instruction_encoder
+from ..policy.model import GraphPolicy
+from ..policy.rollout import rollout
+from .checkpoint import (is_checkpoint, load_checkpoint, read_pointer, rng_state, seed_everything,
+                         set_rng_state, write_checkpoint, write_pointer)
+
+RUN_FILE = "run.json"
+METRICS_FILE = "metrics.jsonl"
+
+
+class EpisodeSampler:
+    """Episodes in a fresh permutation per epoch, ``rng = default_rng([seed, epoch])``; its whole
+    state is (epoch, position), so a resumed run draws the same batches."""
+
+    def __init__(self, n: int, seed: int, epoch: int = 0, pos: int = 0):
+        self.n, self.seed, self.epoch, self.pos = n, seed, epoch, pos
+        self._perm = self._permutation(epoch)
+
+    def _permutation(self, epoch: int) -> np.ndarray:
+        return np.random.default_rng([self.seed, epoch]).permutation(self.n)
+
+    def next(self, b: int) -> list[int]:
+        """The next ``min(b, n)`` distinct indices (an index already in the batch is skipped at an
+        epoch boundary: the env runs each instr_id once per batch)."""
+        out: list[int] = []
+        while len(out) < min(b, self.n):
+            if self.pos == self.n:
+                self.epoch, self.pos = self.epoch + 1, 0
+                self._perm = self._permutation(self.epoch)
+            i = int(self._perm[self.pos])
+            self.pos += 1
+            if i not in out:
+                out.append(i)
+        return out
+
+    def state(self) -> dict:
+        return {"epoch": self.epoch, "pos": self.pos}
+
+
+def lr_lambda(warmup: int, total: int, schedule: str):
+    """Multiplier of the peak lr at iteration i: linear warmup, then constant or cosine to 0.1."""
+    if schedule not in ("constant", "cosine"):
+        raise ConfigError(f"train.schedule: expected constant or cosine, got {schedule!r}")
+
+    def f(i: int) -> float:
+        if warmup > 0 and i < warmup:
+            return (i + 1) / warmup
+        if schedule == "constant":
+            return 1.0
+        frac = min(1.0, (i - warmup) / max(1, total - warmup))
+        return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac))
+    return f
+
+
+def open_features(root: DatasetRoot, name: str | None) -> FeatureFile:
+    """The feature file (``--features`` name or the root's only one), preloaded."""
+    ff = FeatureFile(root.feature_file(name))
+    ff.preload()
+    return ff
+
+
+class PolicyTrainer:
+    """Stage-2 trainer. ``run()`` trains to ``cfg.train.iterations``, resuming when asked.
+
+    Args:
+        cfg: the full config (sections ``policy`` and ``train`` are used).
+        root: dataset root; dataset: annotation set (SYN, R2R, ...).
+        out: run directory; features: feature file name (None: the root's only one).
+        encoder: optional instruction encoder (default: ``make_instruction_encoder(policy.text_encoder)``).
+        progress: show tqdm bars.
+    """
+
+    def __init__(self, cfg: Config, root: DatasetRoot | str | Path, dataset: str, out: str | Path,
+                 features: str | None = None, encoder=None, progress: bool = True):
+        self.cfg, self.pc, self.tc = cfg, cfg.policy, cfg.train
+        self.root = root if isinstance(root, DatasetRoot) else DatasetRoot(root)
+        self.dataset, self.out, self.progress = dataset, Path(out), progress
+        self._check_config()
+        if self.tc.threads > 0:
+            torch.set_num_threads(self.tc.threads)
+        self.features = open_features(self.root, features)
+        self.train_eps = self.root.episodes(dataset, "train")
+        if self.tc.train_max_episodes > 0:
+            self.train_eps = self.train_eps[: self.tc.train_max_episodes]
+        if not self.train_eps:
+            raise DataError(self.root.path / "annotations", f"{dataset}_train", "no training episodes")
+        if any(not ep.has_goal for ep in self.train_eps):
+            raise DataError(self.root.path / "annotations", f"{dataset}_train", "training episodes need goals")
+        self.val_eps = {}
+        for split in self.tc.val_splits:
+            eps = self.root.episodes(dataset, split)
+            self.val_eps[split] = eps[: self.tc.val_max_episodes] if self.tc.val_max_episodes > 0 else eps
+        encoder = encoder or make_instruction_encoder(self.pc.text_encoder, self.pc.text_max_len)
+        self.texts = InstructionCache(encoder)
+        seed_everything(self.tc.seed)
+        self.model = GraphPolicy(self.pc, self.features.dim, self.texts.dim)
+        decay = [p for n, p in self.model.named_parameters() if p.ndim >= 2 and "embed" not in n]
+        no_decay = [p for n, p in self.model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
+        self.optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": self.tc.weight_decay},
+                                            {"params": no_decay, "weight_decay": 0.0}], lr=self.tc.lr)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lr_lambda(self.tc.warmup_iters, self.tc.iterations, self.tc.schedule))
+        self.env = NavBatchEnv(self.root, self.features, max_steps=None)
+        self.sampler = EpisodeSampler(len(self.train_eps), self.tc.seed)
+        self.iteration = 0
+        self.best = {"score": -1.0, "iteration": None}
+        self.last_val: dict[str, dict] = {}
+
+    def _check_config(self) -> None:
+        tc, pc = self.tc, self.pc
+        for key, v in (("train.iterations", tc.iterations), ("train.batch_size", tc.batch_size),
+                       ("train.eval_batch_size", tc.eval_batch_size), ("train.ckpt_every", tc.ckpt_every),
+                       ("train.log_every", tc.log_every), ("policy.max_steps", pc.max_steps),
+                       ("policy.hidden_size", pc.hidden_size)):
+            if v < 1:
+                raise ConfigError(f"config key {key}: must be >= 1, got {v}")
+        if pc.hidden_size % pc.num_heads:
+            raise ConfigError(f"config key policy.hidden_size: {pc.hidden_size} is not a multiple of "
+                              f"policy.num_heads {pc.num_heads}")
+        if tc.bc_weight < 0 or tc.pid_weight < 0 or tc.bc_weight + tc.pid_weight == 0:
+            raise ConfigError("config keys train.bc_weight / train.pid_weight: need non-negative weights, not both 0")
+        if not tc.val_splits:
+            raise ConfigError("config key train.val_splits: at least one split is needed (best checkpoint)")
+
+    # ---- metadata --------------------------------------------------------------------------------
+    def meta(self) -> dict:
+        """What ``load_policy_agent`` needs to rebuild the model."""
+        return {"policy": dataclasses.asdict(self.pc), "feat_dim": self.features.dim, "text_dim": self.texts.dim,
+                "features": self.features.name, "feature_file": self.features.path.name, "dataset": self.dataset,
+                "iteration": self.iteration, "preset": self.cfg.preset, "digest": self.cfg.digest("policy", "train")}
+
+    def _run_record(self) -> dict:
+        return {"config": self.cfg.to_dict(), "digest": self.cfg.digest("policy", "train"), "dataset": self.dataset,
+                "root": str(self.root.path), "features": self.features.name, "feature_dim": self.features.dim}
+
+    # ---- one optimisation step -------------------------------------------------------------------
+    def losses(self, episodes) -> dict[str, torch.Tensor]:
+        """``{"bc", "pid", "total"}`` on a batch: both rollouts always run (same RNG use whatever the
+        weights), total = bc_weight * bc + pid_weight * pid."""
+        self.model.train()
+        b = len(episodes)
+        bc = rollout(self.model, self.env, episodes, self.texts, "teacher", self.pc.max_steps)
+        pid = rollout(self.model, self.env, episodes, self.texts, "sample", self.pc.max_steps)
+        out = {"bc": bc.loss / b, "pid": pid.loss / b}
+        out["total"] = self.tc.bc_weight * out["bc"] + self.tc.pid_weight * out["pid"]
+        out["decisions"] = torch.tensor(float(bc.decisions + pid.decisions))
+        return out
+
+    def train_step(self, episodes) -> dict[str, float]:
+        """One iteration: losses, backward, clip, AdamW, scheduler. Gradients stay in ``.grad``."""
+        self.optimizer.zero_grad(set_to_none=True)
+        ls = self.losses(episodes)
+        ls["total"].backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.tc.grad_clip)
+        lr = self.optimizer.param_groups[0]["lr"]
+        self.optimizer.step()
+        self.scheduler.step()
+        return {k: float(v.detach()) for k, v in ls.items()} | {"grad_norm": float(gnorm), "lr": lr}
+
+    # ---- validation ------------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict(self, episodes, desc: str = "val") -> dict[str, list]:
+        """Greedy trajectories ``{instr_id: [(vp, heading, elevation), ...]}`` (eval mode)."""
+        from ..policy.agent import decode_batch
+
+        self.model.eval()
+        out = {}
+        bs = self.tc.eval_batch_size
+        for s in tqdm(range(0, len(episodes), bs), desc=desc, leave=False, disable=not self.progress):
+            out.update(decode_batch(self.model, self.env, episodes[s: s + bs], self.texts, self.pc))
+        return out
+
+    def validate(self) -> dict[str, dict]:
+        """Score every validation split with the real scorer; returns ``{split: summary}``."""
+        from ..eval.scorer import score
+
+        saved = rng_state()  # validation must not change the training RNG stream
+        res = {}
+        for split, eps in self.val_eps.items():
+            if not eps:
+                continue
+            trajs = self.predict(eps, desc=f"val {split}")
+            summary, _ = score(self.root, self.dataset, split, {k: [s[0] for s in v] for k, v in trajs.items()},
+                               allow_partial=True, source=f"{self.dataset}_{split} predictions")
+            res[split] = summary
+        set_rng_state(saved)
+        return res
+
+    # ---- checkpoints -----------------------------------------------------------------------------
+    def _trainer_state(self) -> dict:
+        return {"iteration": self.iteration, "sampler": self.sampler.state(), "best": self.best,
+                "last_val": self.last_val}
+
+    def save(self, new_best: bool = False) -> None:
+        pointer = read_pointer(self.out)
+        name = f"ckpt/iter_{self.iteration:07d}"
+        write_checkpoint(self.out / name, self.model, self.meta(), self.optimizer, self.scheduler,
+                         self._trainer_state())
+        pointer["last"] = name
+        if new_best:
+            best = f"ckpt/best_{self.iteration:07d}"
+            write_checkpoint(self.out / best, self.model, self.meta())
+            pointer["best"] = best
+            pointer["best_score"] = self.best["score"]
+            pointer["best_iteration"] = self.iteration
+            pointer["best_metric"] = f"{self.tc.val_splits[-1]} SPL"
+        write_pointer(self.out, pointer)
+
+    def _resume(self) -> bool:
+        """Restore the last checkpoint of ``out``; False when there is none (fresh start)."""
+        last = read_pointer(self.out).get("last")
+        if not last or not is_checkpoint(self.out / last):
+            return False
+        st = load_checkpoint(self.out / last, self.model, self.optimizer, self.scheduler)
+        self.iteration = int(st["iteration"])
+        self.sampler = EpisodeSampler(len(self.train_eps), self.tc.seed, **st["sampler"])
+        self.best, self.last_val = st["best"], st.get("last_val", {})
+        return True
+
+    def _prepare_dir(self, resume: bool) -> None:
+        run_file = self.out / RUN_FILE
+        if run_file.is_file():
+            if not resume:
+                raise ConfigError(f"{self.out}: run directory already holds a run: pass --resume or choose another --out")
+            old = read_json(run_file)
+            new = self._run_record()
+            strip = lambda d: {**d, "train": {k: v for k, v in d["train"].items() if k != "iterations"}}  # noqa: E731
+            if strip(old["config"]) != strip(new["config"]) or old["dataset"] != self.dataset \
+                    or old["feature_dim"] != self.features.dim:
+                raise ConfigError(f"{run_file}: the run was started with another config/dataset/features; "
+                                  "resume with the same ones (only train.iterations may change)")
+        self.out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(run_file, self._run_record(), indent=1)
+
+    def _trim_metrics(self) -> None:
+        """Drop metric records past the restored iteration (written after the last checkpoint)."""
+        f = self.out / METRICS_FILE
+        if not f.is_file():
+            return
+        keep = []
+        for line in f.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by the kill
+            if rec.get("iteration", 0) <= self.iteration:
+                keep.append(line)
+        tmp = f.with_name(f.name + ".tmp")
+        tmp.write_text("".join(x + "\n" for x in keep))
+        os.replace(tmp, f)
+
+    # ---- main loop -------------------------------------------------------------------------------
+    def run(self, resume: bool = False) -> dict:
+        """Train; returns ``{"iteration", "best", "last_val"}``."""
+        from torch.utils.tensorboard import SummaryWriter
+
+        self._prepare_dir(resume)
+        if resume and self._resume():
+            self._trim_metrics()
+        elif (self.out / METRICS_FILE).exists():
+            (self.out / METRICS_FILE).unlink()
+        items = [(ep.instr_id, ep.instruction) for ep in self.train_eps]
+        items += [(ep.instr_id, ep.instruction) for eps in self.val_eps.values() for ep in eps]
+        self.texts.add(items, progress=self.progress)  # fixed order: identical tokens on resume
+        writer = SummaryWriter(str(self.out / "tb"), purge_step=self.iteration + 1)
+        metrics = open(self.out / METRICS_FILE, "a", encoding="utf-8")
+        tc = self.tc
+        bar = tqdm(total=tc.iterations, initial=self.iteration, desc="policy train", unit="it",
+                   disable=not self.progress, dynamic_ncols=True)
+        t0, done_eps, window = time.perf_counter(), 0, {}
+        try:
+            while self.iteration < tc.iterations:
+                batch = [self.train_eps[i] for i in self.sampler.next(tc.batch_size)]
+                stats = self.train_step(batch)
+                self.iteration += 1
+                done_eps += len(batch)
+                for k, v in stats.items():
+                    window.setdefault(k, []).append(v)
+                if self.iteration % tc.log_every == 0 or self.iteration == tc.iterations:
+                    elapsed = time.perf_counter() - t0
+                    rec = {"iteration": self.iteration, "split": "train",
+                           **{k: float(np.mean(v)) for k, v in window.items()},
+                           "episodes_per_s": done_eps / max(elapsed, 1e-9), "elapsed_s": elapsed}
+                    window = {}
+                    self._log(metrics, writer, rec)
+                    bar.set_postfix(self._postfix(rec))
+                val_now = (tc.val_every > 0 and self.iteration % tc.val_every == 0) or self.iteration == tc.iterations
+                new_best = False
+                if val_now:
+                    self.last_val = self.validate()
+                    for split, s in self.last_val.items():
+                        self._log(metrics, writer, {"iteration": self.iteration, "split": split, **s})
+                    key = tc.val_splits[-1]
+                    score_now = self.last_val.get(key, {}).get("SPL", -1.0)
+                    if score_now > self.best["score"]:
+                        self.best = {"score": score_now, "iteration": self.iteration}
+                        new_best = True
+                    bar.set_postfix(self._postfix({}))
+                if val_now or self.iteration % tc.ckpt_every == 0 or self.iteration == tc.iterations:
+                    self.save(new_best)
+                bar.update(1)
+        finally:
+            bar.close()
+            metrics.close()
+            writer.close()
+        return {"iteration": self.iteration, "best": self.best, "last_val": self.last_val}
+
+    def _postfix(self, rec: dict) -> dict:
+        out = {"loss": f"{rec['total']:.3f}"} if "total" in rec else {}
+        v = self.last_val.get(self.tc.val_splits[-1])
+        if v:
+            out |= {"SR": f"{v['SR']:.1f}", "SPL": f"{v['SPL']:.1f}"}
+        return out
+
+    @staticmethod
+    def _log(fh, writer, rec: dict) -> None:
+        fh.write(json.dumps(rec) + "\n")
+        fh.flush()
+        split = rec["split"]
+        for k, v in rec.items():
+            if k not in ("iteration", "split") and isinstance(v, (int, float)):
+                writer.add_scalar(f"{split}/{k}", v, rec["iteration"])
