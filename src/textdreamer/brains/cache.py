@@ -131,6 +131,7 @@ class EmbeddingCache:
             mask[b, :len(r)] = 1
         return hidden, mask
 
+    @torch.no_grad()
     def _compute(self, items: list[tuple[str, Query]]) -> None:
         """Encode (key, query) pairs not yet cached; store them (file for the writer, memory always)."""
         items = list(dict(items).items())

@@ -20,11 +20,11 @@ DEFAULT_TEXTS = ["walk past the kitchen and turn left into the bedroom",
                  "left: a bedroom with a bed; ahead: a hallway with stairs"] * 4
 
 
-def _t5_config(tokenizer, d_model: int = 32) -> T5Config:
+def _t5_config(tokenizer, d_model: int = 32, init_factor: float = 1.0) -> T5Config:
     return T5Config(vocab_size=len(tokenizer), d_model=d_model, d_ff=2 * d_model, d_kv=16, num_layers=2,
                     num_decoder_layers=2, num_heads=2, feed_forward_proj="gated-gelu", tie_word_embeddings=False,
                     pad_token_id=tokenizer.pad_token_id, eos_token_id=tokenizer.eos_token_id,
-                    decoder_start_token_id=tokenizer.pad_token_id)
+                    decoder_start_token_id=tokenizer.pad_token_id, initializer_factor=init_factor)
 
 
 def save_tiny_t5(out: str | Path, texts: list[str] = DEFAULT_TEXTS, seed: int = 0, d_model: int = 32) -> Path:

@@ -22,6 +22,7 @@ import dataclasses
 import hashlib
 import json
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -136,8 +137,10 @@ def train_brain(kind: str, root: DatasetRoot, dataset: str, lm_dir: str | Path, 
             raise ConfigError(f"{state_file}: --resume with a different brain or config than the checkpoint's")
         brain.load_trainable_state_dict(load_file(str(out / meta["weights"])))
         load_optimizer(opt, out / meta["optimizer"])
-        for _ in range(meta["step"]):
-            sched.step()
+        with warnings.catch_warnings():  # replay the schedule to the resumed step
+            warnings.simplefilter("ignore")
+            for _ in range(meta["step"]):
+                sched.step()
         log(f"brain train: resuming {kind} at step {meta['step']}")
     out.mkdir(parents=True, exist_ok=True)
     bs, step0 = cfg.batch_size, meta["step"]

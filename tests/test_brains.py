@@ -1,0 +1,221 @@
+"""The brains: trainable parts, frozen LM, encode/generate, stage-1 training, checkpoints, embedding cache."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from textdreamer.brains.backbone import load_backbone
+from textdreamer.brains.brain import ImaginationBrain, StateEstimationBrain, make_brain
+from textdreamer.brains.cache import EmbeddingCache, Query
+from textdreamer.brains.inputs import Observer, Sample
+from textdreamer.brains.labels import collect_labels
+from textdreamer.brains.pretrain import pretrain_lm
+from textdreamer.brains.testing import save_tiny_instructblip
+from textdreamer.cli import main
+from textdreamer.config import load_config
+from textdreamer.data.features import FeatureFile, root_keys, write_features
+from textdreamer.data.root import DatasetRoot
+from textdreamer.errors import ConfigError
+from textdreamer.train.brain_trainer import load_brain, train_brain
+from tinyroot import make_tiny_root
+
+TRAINABLE = ("query_tokens", "qformer.", "language_projection.", "view_proj.", "view_norm.")
+DIM = 16
+
+
+def _quiet(*_):
+    pass
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny models run fastest on one thread (and do not fight other jobs for the two cores)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory, one_thread):
+    """Tiny root with random view features, both label kinds, and a tiny T5 pretrained on its train text."""
+    base = tmp_path_factory.mktemp("brains")
+    root = DatasetRoot(make_tiny_root(base / "root"))
+    rng = np.random.default_rng(0)
+    write_features(root.features_dir() / "rand.hdf5", [(k, rng.standard_normal((36, DIM)).astype(np.float32))
+                                                        for k in root_keys(root)], {"name": "rand", "source": "test"})
+    for brain in ("state", "imagination"):
+        collect_labels(root, "R2R", brain, ["train", "val_unseen"])
+    lm = base / "lm"
+    pretrain_lm(root, "R2R", load_config("tiny", ["lm.steps=100", "lm.dropout=0.0"]).lm, lm, log=_quiet)
+    return root, lm
+
+
+def _cfg(*ov):
+    return load_config("tiny", list(ov)).brain
+
+
+def _batch(root, n=3):
+    obs = Observer(root, FeatureFile(root.feature_file()))
+    ep = root.episodes("R2R", "train")[0]
+    return obs, obs.batch([Sample(ep.instruction, ep.scan, vp, 0.3 * i, "left: a kitchen") for i, vp in enumerate(ep.path[:n])])
+
+
+def test_only_qformer_queries_projections_train(setup):
+    root, lm = setup
+    brain = make_brain("state", load_backbone(lm), _cfg(), DIM)
+    assert isinstance(brain, StateEstimationBrain)
+    names = {n for n, p in brain.named_parameters() if p.requires_grad}
+    assert names and all(n.startswith(TRAINABLE) for n in names)
+    assert all(not p.requires_grad for p in brain.lm.parameters())
+    brain.train()
+    assert not brain.lm.training and brain.qformer.training
+    assert set(brain.trainable_state_dict()) == {n for n, _ in brain.named_parameters() if not n.startswith("lm.")}
+
+
+def test_encode_generate_shapes(setup):
+    root, lm = setup
+    brain = make_brain("imagination", load_backbone(lm), _cfg(), DIM).eval()
+    assert isinstance(brain, ImaginationBrain)
+    _, inp = _batch(root)
+    hidden, mask = brain.encode(inp)
+    assert hidden.shape[:2] == mask.shape and hidden.shape[0] == 3 and hidden.shape[2] == 32
+    assert (mask[:, :4] == 1).all()  # the 4 query positions come first
+    assert hidden.shape[1] == 4 + brain._prompt_ids(inp)[0].shape[1]
+    texts = brain.generate(inp, max_new_tokens=4)
+    assert len(texts) == 3 and all(isinstance(t, str) for t in texts)
+    # The imagination prompt names the candidate directions; the state prompt does not.
+    assert "Candidates: left, ahead" in brain.prompt_parts("x", ["left", "ahead"])[2]
+
+
+def test_zero_visual_ignores_views(setup):
+    root, lm = setup
+    brain = make_brain("state", load_backbone(lm), _cfg("brain.zero_visual=true"), DIM).eval()
+    _, inp = _batch(root)
+    a = brain.encode(inp)[0]
+    inp.views = torch.randn_like(inp.views)
+    assert torch.equal(a, brain.encode(inp)[0])
+
+
+def test_loss_decreases(setup):
+    root, lm = setup
+    brain = make_brain("imagination", load_backbone(lm), _cfg(), DIM)
+    _, inp = _batch(root, 4)
+    opt = torch.optim.AdamW([p for p in brain.parameters() if p.requires_grad], lr=1e-2)
+    losses = []
+    for _ in range(30):
+        loss = brain(inp)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.8 * losses[0] and max(losses[-5:]) < min(losses[:5])
+
+
+def test_train_cli_lm_bit_identical_and_checkpoint(setup, tmp_path):
+    root, lm = setup
+    before = load_file(str(lm / "model.safetensors"))
+    out = tmp_path / "brain"
+    rc = main(["brain", "train", "--brain", "state", "--root", str(root.path), "--dataset", "R2R", "--lm", str(lm),
+               "--config", "tiny", "--out", str(out), "brain.steps=20"])
+    assert rc == 0
+    brain, meta = load_brain(out)
+    for k, v in brain.lm.state_dict().items():  # the LM did not move
+        key = k if k in before else None
+        if key is not None:
+            assert torch.equal(v, before[key]), k
+    assert load_file(str(lm / "model.safetensors")).keys() == before.keys()
+    saved = load_file(str(out / "best.safetensors"))
+    assert saved and all(k.startswith(TRAINABLE) for k in saved)
+    assert {p.suffix for p in out.iterdir()} <= {".json", ".safetensors", ".jsonl", ".lock"}
+    assert meta["step"] == 20 and meta["best"]["val_tokens"] > 0 and 0 <= meta["best"]["val_token_acc"] <= 1
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines if "val_loss" in r] == [10, 20]
+    with pytest.raises(ConfigError, match="--resume"):
+        train_brain("state", root, "R2R", lm, _cfg("brain.steps=20"), out, log=_quiet)
+
+
+def test_resume_matches_uninterrupted(setup, tmp_path):
+    root, lm = setup
+    full = train_brain("imagination", root, "R2R", lm, _cfg("brain.steps=20"), tmp_path / "full", log=_quiet)
+    # Interrupted at step 10: the first run is configured identically but stopped by a raised error.
+    import textdreamer.train.brain_trainer as bt
+    orig = bt._checkpoint
+
+    def stop_after(*a, **k):
+        meta = orig(*a, **k)
+        raise KeyboardInterrupt
+    bt._checkpoint = stop_after
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train_brain("imagination", root, "R2R", lm, _cfg("brain.steps=20"), tmp_path / "part", log=_quiet)
+    finally:
+        bt._checkpoint = orig
+    assert json.loads((tmp_path / "part" / "state.json").read_text())["step"] == 10
+    res = train_brain("imagination", root, "R2R", lm, _cfg("brain.steps=20"), tmp_path / "part", resume=True, log=_quiet)
+    a = load_file(str(tmp_path / "full" / full["weights"]))
+    b = load_file(str(tmp_path / "part" / res["weights"]))
+    assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+
+
+def test_instructblip_backbone_starts_from_its_qformer(setup, tmp_path):
+    root, _ = setup
+    d = save_tiny_instructblip(tmp_path / "ib")
+    bb = load_backbone(d)
+    brain = make_brain("state", bb, _cfg(), DIM)
+    assert brain.num_queries == 4 and brain.view_proj.out_features == 24
+    assert torch.equal(brain.query_tokens.detach(), bb.qformer_init.query_tokens)
+    q = bb.qformer_init.qformer["encoder.layer.0.attention.attention.query.weight"]
+    assert torch.equal(brain.qformer.encoder.layer[0].attention.attention.query.weight.detach(), q)
+    assert torch.equal(brain.language_projection.weight.detach(), bb.qformer_init.language_projection["weight"])
+    _, inp = _batch(root)
+    loss = brain(inp)
+    loss.backward()
+    assert torch.isfinite(loss) and brain.query_tokens.grad is not None
+
+
+def test_embedding_cache_hits_identical(setup, tmp_path):
+    root, lm = setup
+    train_brain("state", root, "R2R", lm, _cfg("brain.steps=10"), tmp_path / "b", log=_quiet)
+    brain, _ = load_brain(tmp_path / "b")
+    obs = Observer(root, FeatureFile(root.feature_file()))
+    ep = root.episodes("R2R", "train")[0]
+    qs = [Query(ep.instr_id, ep.instruction, ep.scan, vp, 0.1) for vp in ep.path]
+    path = tmp_path / "cache.h5"
+    with EmbeddingCache(path, brain, obs, mode="a") as cache:
+        first = cache.get(qs)
+        assert (cache.hits, cache.misses) == (0, len(qs))
+        again = cache.get(qs[:2] + [Query(ep.instr_id, ep.instruction, ep.scan, ep.path[0], 0.2)])  # same 30-deg bin
+        assert (cache.hits, cache.misses) == (3, len(qs))
+        assert torch.equal(again[0], first[0]) and torch.equal(again[2], first[0])
+        with pytest.raises(ConfigError, match="another process"):
+            EmbeddingCache(path, brain, obs, mode="a")
+        n = cache.fill(root.episodes("R2R", "train"), k_hops=1, progress=False)
+        assert n > 0 and len(cache) >= n and cache.fill(root.episodes("R2R", "train"), 1, progress=False) == 0
+    # The cached value is the (storage-rounded) encoder output of the same input.
+    direct = brain.encode(obs.batch([Sample(ep.instruction, ep.scan, ep.path[1], 0.1)]))[0][0]
+    assert torch.allclose(first[1], direct[: len(first[1])], atol=1e-2)
+    with EmbeddingCache(path, brain, obs, mode="r") as reader:
+        got = reader.get(qs)
+        assert reader.hits == len(qs) and reader.misses == 0
+        assert all(torch.equal(a, b) for a, b in zip(got, first))
+        hidden, mask = reader.get_batch(qs)
+        assert hidden.shape[0] == len(qs) and mask.sum(1).tolist() == [len(g) for g in got]
+
+
+def test_explain_prints_text_and_label(setup, tmp_path, capsys):
+    root, lm = setup
+    train_brain("imagination", root, "R2R", lm, _cfg("brain.steps=10"), tmp_path / "b", log=_quiet)
+    capsys.readouterr()
+    ep = root.episodes("R2R", "train")[0]
+    rc = main(["brain", "explain", "--brain", str(tmp_path / "b"), "--root", str(root.path), "--dataset", "R2R",
+               "--instr-id", ep.instr_id, "--step", "1"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "imagination brain:" in out and "label:       left:" in out
+    rc = main(["brain", "explain", "--brain", str(tmp_path / "b"), "--root", str(root.path), "--dataset", "R2R",
+               "--instr-id", "nope_0"])
+    assert rc == 2

@@ -1,0 +1,127 @@
+"""LM backbone: both checkpoint kinds load through one loader; the embedded LM pretrains on train text only."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from textdreamer.brains.backbone import load_backbone
+from textdreamer.brains.pretrain import noise_mask, pretrain_lm, span_corrupt, train_corpus
+from textdreamer.brains.testing import save_tiny_instructblip, save_tiny_t5
+from textdreamer.brains.tokenizer import sentinel, sentinel_ids, train_tokenizer
+from textdreamer.cli import main
+from textdreamer.config import load_config
+from textdreamer.data.root import DatasetRoot
+from textdreamer.errors import DataError
+
+
+def _frozen(lm) -> bool:
+    return not lm.training and not any(p.requires_grad for p in lm.parameters())
+
+
+def test_tokenizer_t5_layout(tmp_path):
+    tok = train_tokenizer(["walk past the red sofa", "turn left at the kitchen table"] * 10, vocab_size=120, extra_ids=8)
+    assert (tok.pad_token_id, tok.eos_token_id, tok.unk_token_id) == (0, 1, 2)
+    ids = sentinel_ids(tok, 8)
+    assert ids[0] == len(tok) - 1 and ids == sorted(ids, reverse=True)  # <extra_id_0> is the top id
+    assert tok("Walk")["input_ids"][-1] == tok.eos_token_id
+    tok.save_pretrained(str(tmp_path))
+    from transformers import AutoTokenizer
+    back = AutoTokenizer.from_pretrained(str(tmp_path))
+    assert back("Walk PAST the sofa")["input_ids"] == tok("walk past the sofa")["input_ids"]  # lower-cased
+    assert back.convert_tokens_to_ids(sentinel(3)) == ids[3]
+
+
+def test_span_corruption_roundtrip():
+    rng = np.random.default_rng(0)
+    ids = np.arange(100, 160)
+    mask = noise_mask(len(ids), 0.15, 3.0, rng)
+    assert mask.sum() == 9 and not mask.all()
+    sent = [1000 + k for k in range(10)]
+    inp, tgt = span_corrupt(ids, mask, sent, eos=1)
+    # Reconstruct: replace each sentinel in the input by its span from the target.
+    spans, cur = {}, None
+    for t in tgt[:-1]:
+        if t in sent:
+            cur = t
+            spans[cur] = []
+        else:
+            spans[cur].append(t)
+    rebuilt = [x for t in inp[:-1] for x in (spans[t] if t in sent else [t])]
+    assert rebuilt == ids.tolist() and inp[-1] == tgt[-1] == 1
+
+
+@pytest.mark.parametrize("kind", ["t5", "instructblip"])
+def test_both_checkpoint_kinds_load(tmp_path, kind):
+    d = (save_tiny_t5 if kind == "t5" else save_tiny_instructblip)(tmp_path / kind)
+    bb = load_backbone(d)
+    assert bb.kind == kind and _frozen(bb.lm)
+    assert bb.lm.config.d_model == 32 and len(bb.tokenizer) == bb.lm.config.vocab_size
+    if kind == "t5":
+        assert bb.qformer_init is None
+    else:
+        from safetensors import safe_open
+        with safe_open(str(d / "model.safetensors"), "pt") as f:
+            saved_q = f.get_tensor("query_tokens")
+            saved_lm = f.get_tensor("language_model.encoder.block.0.layer.0.SelfAttention.q.weight")
+        init = bb.qformer_init
+        assert torch.equal(init.query_tokens, saved_q) and init.query_tokens.shape == (1, 4, 32)
+        assert torch.equal(bb.lm.encoder.block[0].layer[0].SelfAttention.q.weight, saved_lm)
+        assert "language_projection" not in "".join(init.qformer) and set(init.language_projection) == {"weight", "bias"}
+        assert init.config.encoder_hidden_size == 24  # the checkpoint's vision width
+    # The frozen LM still generates.
+    ids = bb.tokenizer(["walk past the kitchen"], return_tensors="pt")
+    assert bb.lm.generate(**ids, max_new_tokens=3).shape[0] == 1
+
+
+def test_loader_errors(tmp_path):
+    with pytest.raises(DataError, match="config.json"):
+        load_backbone(tmp_path)
+    (tmp_path / "config.json").write_text(json.dumps({"model_type": "gpt2"}))
+    (tmp_path / "model.safetensors").write_bytes(b"")
+    with pytest.raises(DataError, match="model_type"):
+        load_backbone(tmp_path)
+
+
+def test_corpus_is_train_text_only(tiny_root):
+    root = DatasetRoot(tiny_root)
+    texts, info = train_corpus(root, "R2R")
+    other = {e.instruction for s in ("val_seen", "val_unseen", "test") for e in root.episodes("R2R", s)}
+    train = {e.instruction for e in root.episodes("R2R", "train")}
+    assert train <= set(texts) and not other & set(texts)
+    assert info["scans"] == sorted({e.scan for e in root.episodes("R2R", "train")})
+
+
+def test_corpus_excludes_unseen_scan_captions(tiny_root):
+    # Make scanB a val-only scan: its captions must not enter the corpus.
+    ann = tiny_root / "annotations" / "R2R_train.json"
+    recs = [r for r in json.loads(ann.read_text()) if r["scan"] == "scanA"]
+    ann.write_text(json.dumps(recs))
+    texts, info = train_corpus(DatasetRoot(tiny_root), "R2R")
+    assert info["scans"] == ["scanA"]
+    assert not any("sofa" in t or "office" in t or "railing" in t for t in texts)
+    assert any("kitchen" in t for t in texts)
+
+
+def test_pretrain_saves_a_loadable_checkpoint(tiny_root, tmp_path):
+    out = tmp_path / "lm"
+    rc = main(["lm", "pretrain", "--root", str(tiny_root), "--dataset", "R2R", "--config", "tiny", "--out", str(out),
+               "lm.steps=20"])
+    assert rc == 0
+    m = json.loads((out / "pretrain_metrics.json").read_text())
+    assert m["steps"] == 20 and np.isfinite(m["heldout_loss"]) and np.isfinite(m["unigram_baseline"])
+    log = [json.loads(line) for line in (out / "pretrain_log.jsonl").read_text().splitlines()]
+    assert len(log) == 20 and "heldout_loss" in log[-1]
+    bb = load_backbone(out)
+    assert bb.kind == "t5" and _frozen(bb.lm) and bb.lm.config.d_model == 32
+    assert bb.tokenizer.convert_tokens_to_ids("<extra_id_0>") == len(bb.tokenizer) - 1
+
+
+def test_pretrain_is_seeded(tiny_root, tmp_path):
+    root = DatasetRoot(tiny_root)
+    cfg = load_config("tiny", ["lm.steps=5", "lm.eval_every=5"]).lm
+    a = pretrain_lm(root, "R2R", cfg, tmp_path / "a", log=lambda *_: None)
+    b = pretrain_lm(root, "R2R", cfg, tmp_path / "b", log=lambda *_: None)
+    assert a["heldout_loss"] == b["heldout_loss"] and a["unigram_baseline"] == b["unigram_baseline"]
