@@ -14,7 +14,8 @@ by the last split's SPL (val_unseen) is kept.
 Run directory::
 
     run.json            configs, dataset, features, widths (what the run was started with)
-    metrics.jsonl       one record per log/validation event
+    metrics.jsonl       one record per event: {"event": "train", iteration, bc, pid, total, lr, ...}
+                        or {"event": "val", iteration, split, TL, NE, SR, OSR, SPL, ...}
     tb/                 TensorBoard events
     checkpoints.json    {"last": "ckpt/iter_0000100", "best": "ckpt/best_0000100", best score, ...}
     ckpt/iter_N/        resumable checkpoint (weights, optimizer, scheduler, RNG, episode order)
@@ -263,12 +264,12 @@ class PolicyTrainer:
         if run_file.is_file():
             if not resume:
                 raise ConfigError(f"{self.out}: run directory already holds a run: pass --resume or choose another --out")
-            old = read_json(run_file)
-            new = self._run_record()
-            strip = lambda d: {**d, "train": {k: v for k, v in d["train"].items() if k != "iterations"}}  # noqa: E731
-            if strip(old["config"]) != strip(new["config"]) or old["dataset"] != self.dataset \
-                    or old["feature_dim"] != self.features.dim:
-                raise ConfigError(f"{run_file}: the run was started with another config/dataset/features; "
+            old, new = read_json(run_file), self._run_record()
+            changed = [f"{sec}.{k}" for sec in ("policy", "train") for k in new["config"][sec]
+                       if k != "iterations" and old["config"].get(sec, {}).get(k) != new["config"][sec][k]]
+            changed += [k for k in ("dataset", "feature_dim") if old.get(k) != new[k]]
+            if changed:
+                raise ConfigError(f"{run_file}: the run was started with other settings ({', '.join(changed)}); "
                                   "resume with the same ones (only train.iterations may change)")
         self.out.mkdir(parents=True, exist_ok=True)
         write_json_atomic(run_file, self._run_record(), indent=1)
@@ -319,7 +320,7 @@ class PolicyTrainer:
                     window.setdefault(k, []).append(v)
                 if self.iteration % tc.log_every == 0 or self.iteration == tc.iterations:
                     elapsed = time.perf_counter() - t0
-                    rec = {"iteration": self.iteration, "split": "train",
+                    rec = {"event": "train", "iteration": self.iteration,
                            **{k: float(np.mean(v)) for k, v in window.items()},
                            "episodes_per_s": done_eps / max(elapsed, 1e-9), "elapsed_s": elapsed}
                     window = {}
@@ -330,7 +331,7 @@ class PolicyTrainer:
                 if val_now:
                     self.last_val = self.validate()
                     for split, s in self.last_val.items():
-                        self._log(metrics, writer, {"iteration": self.iteration, "split": split, **s})
+                        self._log(metrics, writer, {"event": "val", "iteration": self.iteration, "split": split, **s})
                     key = tc.val_splits[-1]
                     score_now = self.last_val.get(key, {}).get("SPL", -1.0)
                     if score_now > self.best["score"]:
@@ -357,7 +358,7 @@ class PolicyTrainer:
     def _log(fh, writer, rec: dict) -> None:
         fh.write(json.dumps(rec) + "\n")
         fh.flush()
-        split = rec["split"]
+        group = "train" if rec["event"] == "train" else f"val_{rec['split']}"
         for k, v in rec.items():
-            if k not in ("iteration", "split") and isinstance(v, (int, float)):
-                writer.add_scalar(f"{split}/{k}", v, rec["iteration"])
+            if k != "iteration" and isinstance(v, (int, float)) and not isinstance(v, bool):
+                writer.add_scalar(f"{group}/{k}", v, rec["iteration"])
