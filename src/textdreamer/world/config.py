@@ -25,7 +25,7 @@ class WorldConfig:
     floor_height_m: float = 3.0  # vertical distance between floors
     extra_door_prob: float = 0.35  # base chance of a door between two rooms sharing a wall (times a type prior)
     diagonal_edge_prob: float = 0.9  # chance of a diagonal edge across a 2x2 block of one room
-    door_fan_prob: float = 0.3  # chance of an extra door edge from a door viewpoint to a cell beside the facing one
+    door_fan_prob: float = 0.5  # chance of an extra door edge from a door viewpoint to a cell beside the facing one
     skip_edge_prob: float = 0.6  # chance of an edge between viewpoints two cells apart in one room
     excluded_vp_prob: float = 0.5  # chance a house has 1-3 non-included viewpoints (as real scans)
     # ---- objects and views
@@ -33,12 +33,14 @@ class WorldConfig:
     objects_per_room_max: int = 4  # objects per room, upper bound (before the per-cell bonus)
     objects_per_extra_cell: float = 0.5  # extra objects per room cell beyond the first
     door_cone_deg: float = 35.0  # half-angle of what a viewpoint at a door sees of the next room
+    see_through_doors_from_afar: bool = False  # viewpoints away from a door also glimpse the next room (narrow cone)
     max_view_m: float = 9.0  # objects farther than this are not visible
     min_box_px: int = 6  # a box narrower or lower than this (after clipping) is not visible
     # ---- paths and instructions
     train_paths_per_house: int = 30  # train paths per train house
     val_seen_paths_per_house: int = 4  # val_seen paths per train house (start/goal pairs not in train)
-    unseen_paths_per_house: int = 25  # paths per val_unseen / test house
+    val_unseen_paths_per_house: int = 25  # paths per val_unseen house
+    test_paths_per_house: int = 25  # paths per test house
     instructions_per_path: int = 3  # instructions per path (R2R: 3)
     min_hops: int = 4  # shortest-path length in edges, lower bound
     max_hops: int = 6  # shortest-path length in edges, upper bound

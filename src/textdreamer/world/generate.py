@@ -197,7 +197,7 @@ def _write_root(root: Path, cfg: WorldConfig, progress: bool) -> None:
     conn = root / "connectivity"
     conn.mkdir(parents=True)
     per_split = {"train": cfg.train_paths_per_house, "val_seen": cfg.val_seen_paths_per_house,
-                 "val_unseen": cfg.unseen_paths_per_house, "test": cfg.unseen_paths_per_house}
+                 "val_unseen": cfg.val_unseen_paths_per_house, "test": cfg.test_paths_per_house}
     next_id = 1  # path ids: unique over the dataset, in house order
     records: dict[str, list] = {s: [] for s in SPLITS}
     landmarks, rooms, bboxes, scans = {}, {}, {}, []

@@ -6,9 +6,9 @@ and elevation ``(ix // 12 - 1) * 30 deg``. An object is a camera-facing box of i
 height; a view sees it when its projected box, clipped to the image, is at least ``min_box_px`` wide
 and high, it lies in front of the camera and within ``max_view_m``.
 
-Partial observability: a viewpoint sees the objects of its own room and, through each door of its
-room, the objects of the room behind it inside a cone through the doorway (wide at the door's own
-viewpoint, narrow from across the room). Nothing two rooms away is ever visible.
+Partial observability: a viewpoint sees the objects of its own room and, standing at a door (an end
+of a door edge), the objects of the room behind it inside a cone through the doorway (optionally
+also from across the room, through a narrower cone). Nothing two rooms away is ever visible.
 """
 from __future__ import annotations
 
@@ -98,9 +98,11 @@ def place_objects(house: House, cfg: WorldConfig, rng: np.random.Generator) -> l
 def candidate_objects(house: House, vp: int, cfg: WorldConfig) -> list[tuple[WorldObject, bool]]:
     """Objects a viewpoint may see: its room's, and through each door of its room a cone of the next room.
 
-    The cone is centred on the door (the midpoint of a door edge); its half-angle is ``door_cone_deg``
-    at the door's own viewpoint and narrows as ``atan(DOOR_HALF_WIDTH_M / distance to the door)``
-    farther away (a doorway subtends less). Returns [(object, through_door)].
+    At a door's own viewpoint the cone is ``door_cone_deg`` around the door edge. With
+    ``see_through_doors_from_afar`` other viewpoints of the room see through the doorway too, in a cone
+    centred on the door (the midpoint of a door edge) of half-angle ``atan(DOOR_HALF_WIDTH_M /
+    distance to the door)`` (a far doorway subtends less). Only objects beyond the doorway count.
+    Returns [(object, through_door)].
     """
     v = house.viewpoints[vp]
     out = [(o, False) for o in house.room(v.room).objects]
@@ -120,9 +122,11 @@ def candidate_objects(house: House, vp: int, cfg: WorldConfig) -> list[tuple[Wor
             if a == vp:
                 half = math.radians(cfg.door_cone_deg)
                 axis = house.viewpoints[b].pos[:2] - v.pos[:2]
-            else:
+            elif cfg.see_through_doors_from_afar:
                 half = min(math.radians(cfg.door_cone_deg), math.atan2(DOOR_HALF_WIDTH_M, max(dist, 1e-6)))
                 axis = to_door
+            else:
+                continue
             axis = axis / max(float(np.linalg.norm(axis)), 1e-9)
             for o in house.room(other).objects:
                 off = o.pos[:2] - v.pos[:2]

@@ -8,4 +8,5 @@ rooms_per_floor_max: 9
 max_room_cells: 4
 train_paths_per_house: 30
 val_seen_paths_per_house: 4
-unseen_paths_per_house: 25
+val_unseen_paths_per_house: 25
+test_paths_per_house: 25

@@ -8,4 +8,5 @@ rooms_per_floor_max: 6
 max_room_cells: 4
 train_paths_per_house: 6
 val_seen_paths_per_house: 2
-unseen_paths_per_house: 6
+val_unseen_paths_per_house: 6
+test_paths_per_house: 6
