@@ -75,6 +75,24 @@ def _run_stage(stage: Stage, marker_dir: Path, bar: tqdm) -> None:
                                "extra": stage.extra})
 
 
+def _fresh_or_resume(run_dir: Path, digest: str) -> list[str]:
+    """``["--resume"]`` when run_dir holds an interrupted run of the same stage inputs; a run of other
+    inputs is moved aside to ``{run_dir}.old-{time}`` (kept, never deleted) and training starts fresh."""
+    tag = run_dir.with_name(run_dir.name + ".inputs")
+    if run_dir.exists() and tag.is_file() and tag.read_text().strip() == digest:
+        return ["--resume"] if (run_dir / "checkpoints.json").is_file() else []
+    if run_dir.exists():
+        run_dir.rename(run_dir.with_name(f"{run_dir.name}.old-{time.strftime('%Y%m%d-%H%M%S')}"))
+    tag.parent.mkdir(parents=True, exist_ok=True)
+    tag.write_text(digest)
+    return []
+
+
+def _train_policy(stage_inputs: dict, run_dir: Path, argv: list[str]) -> None:
+    digest = hashlib.sha256(json.dumps(stage_inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    _cli(argv + ["--out", str(run_dir)] + _fresh_or_resume(run_dir, digest))
+
+
 def _evaluate(root_dir: Path, dataset: str, agents: dict[str, str], out_dir: Path, seed: int) -> dict:
     """Run each agent on val_seen and val_unseen; {label: {split: summary}}."""
     from .agents.base import make_agent, run_agent
@@ -129,7 +147,14 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
     stages.append(Stage("featurize", {"root": str(root), "source": "captions", "after": [s.digest() for s in stages]},
                         [features],
                         lambda: _cli(["data", "featurize", "--root", str(root), "--source", "captions"])))
-    agents = {"random": "random", "greedy": "greedy", "shortest": "shortest"}
+    after = [s.digest() for s in stages]
+    baseline = out / "policy" / "baseline"
+    base_inputs = {"policy": cfg.to_dict()["policy"], "train": cfg.to_dict()["train"], "after": after}
+    stages.append(Stage("baseline policy", base_inputs, [baseline / "checkpoints.json"],
+                        lambda: _train_policy(base_inputs, baseline, [
+                            "policy", "train", "--root", str(root), "--dataset", dataset, "--features",
+                            str(features), "--config", preset, *overrides])))
+    agents = {"random": "random", "greedy": "greedy", "baseline": str(baseline), "shortest": "shortest"}
     report: dict = {}
 
     def evaluate():
