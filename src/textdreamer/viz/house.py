@@ -88,8 +88,10 @@ def plot_house(root: DatasetRoot, scan: str, out: str | Path, episode: Episode |
         vp_type = ["hallway"] * g.num_nodes
         n_floors = int(vp_floor.max()) + 1
     pos = g.positions
-    fig_w = 6.5 * n_floors
-    fig, axes = plt.subplots(1, n_floors, figsize=(fig_w, 7.2), squeeze=False)
+    extent = float(np.ptp(pos[:, :2], axis=0).max()) if g.num_nodes > 1 else 1.0
+    panel_w = min(10.0, max(6.0, 0.33 * extent))  # inches per floor: bigger houses get bigger panels
+    fig_w = panel_w * n_floors
+    fig, axes = plt.subplots(1, n_floors, figsize=(fig_w, 1.1 * panel_w + 0.6), squeeze=False)
     axes = axes[0]
     types_used = set()
     labels, obj_labels = [], []  # room names (fixed) and object labels (moved to avoid overlaps)
@@ -108,7 +110,7 @@ def plot_house(root: DatasetRoot, scan: str, out: str | Path, episode: Episode |
                 types_used.add(r["type"])
                 ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor=col, alpha=0.35, edgecolor="#555555", lw=0.8))
                 name = r["type"].replace(" ", "\n") if x1 - x0 < 3 else r["type"]
-                labels.append(ax.text(x0 + 0.08, y1 - 0.08, f"{name} ({rid})", fontsize=5.5, va="top", ha="left",
+                labels.append(ax.text(x0 + 0.08, y1 - 0.08, f"{name}\n({rid})", fontsize=5.5, va="top", ha="left",
                                       color="#222222", fontweight="bold", zorder=4))
                 for o in sorted(r["objects"].values(), key=lambda o: (o["position"][1], o["position"][0])):
                     ox, oy = o["position"][:2]
@@ -161,10 +163,11 @@ def plot_house(root: DatasetRoot, scan: str, out: str | Path, episode: Episode |
     wrapped = []
     for line in text_lines:
         wrapped.extend(textwrap.wrap(line, width=int(fig_w * 17), subsequent_indent="      "))
-    bottom = 0.06 + 0.022 * len(wrapped)
+    line_h = 0.15 / fig.get_figheight()  # 0.15 inch per text line, as a fraction of the figure height
+    bottom = 0.06 + line_h * len(wrapped)
     fig.subplots_adjust(left=0.06, right=0.98, top=0.9, bottom=min(0.5, bottom + 0.04), wspace=0.15)
     for k, line in enumerate(wrapped):
-        fig.text(0.02, bottom - 0.022 * (k + 1), line, fontsize=7, family="monospace", va="top")
+        fig.text(0.02, bottom - line_h * (k + 1), line, fontsize=7, family="monospace", va="top")
     _declutter(fig, labels, obj_labels)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

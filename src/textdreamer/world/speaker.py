@@ -243,7 +243,7 @@ class Speaker:
                         clauses.append(c)
                     elif n_in == 0 and rng.random() < 0.5:
                         c = self._pick(rng, EXIT).format(r=self._room(room0, rng))
-                        if rng.random() < 0.3:
+                        if rng.random() < 0.6:
                             c += f" into the {self._room(end_room, rng)}"
                         clauses.append(c)
                     else:
