@@ -4,7 +4,8 @@ Condensing a viewpoint (the imagination targets, and the observation text of the
 the horizon row (views 12-23) of its per-view captions,
 
 - room = the room word named by the most global captions (ties: the first one seen);
-- objects = the dense-caption phrases (article and "a blurry photo of" stripped, room words dropped)
+- objects = the dense-caption noun phrases (article, "a blurry photo of" and everything from the first
+  relation word on stripped: "a blue bed next to a chair" -> "blue bed"; room words dropped)
   ranked by summed DETR confidence, deduplicated by head noun, the top ``max_objects``; a viewpoint
   without dense captions falls back to its REVERIE object names ranked by box area, then to the
   "with ..." part of its global captions;
@@ -18,11 +19,18 @@ from collections import Counter
 from ..data.views import ViewText, object_name
 
 # Room words of SYN and of Matterport3D regions (longest first when matched).
-ROOM_WORDS = ("living room", "dining room", "family room", "laundry room", "utility room", "game room",
-              "tv room", "sitting room", "bedroom", "bathroom", "kitchen", "hallway", "hall", "corridor",
+ROOM_WORDS = ("living room", "living area", "dining room", "dining area", "family room", "laundry room",
+              "utility room", "game room", "tv room", "sitting room", "exercise room", "hotel room",
+              "walk-in closet", "entrance", "warehouse", "bedroom", "bathroom", "kitchen", "hallway", "hall", "corridor",
               "office", "study", "library", "closet", "garage", "gym", "stairs", "staircase", "stairway",
               "entryway", "foyer", "lobby", "porch", "balcony", "patio", "terrace", "den", "lounge", "attic",
-              "basement", "pantry", "nursery", "spa", "toilet", "restroom", "washroom", "bar")
+              "basement", "pantry", "nursery", "spa", "restroom", "washroom")
+CANONICAL_ROOM = {"lounge": "living room", "living area": "living room", "family room": "living room",
+                  "sitting room": "living room", "tv room": "living room", "foyer": "entryway", "entrance": "entryway",
+                  "lobby": "entryway", "hall": "hallway", "corridor": "hallway", "restroom": "bathroom",
+                  "washroom": "bathroom", "study": "office", "utility room": "laundry room",
+                  "dining area": "dining room", "exercise room": "gym", "walk-in closet": "closet",
+                  "hotel room": "bedroom"}
 ATTRIBUTES = {"red", "blue", "green", "yellow", "white", "black", "brown", "grey", "gray", "orange", "pink",
               "purple", "beige", "wooden", "wood", "glass", "metal", "leather", "marble", "small", "large",
               "big", "tall", "round", "long", "striped", "silver", "golden", "dark", "light"}
@@ -44,6 +52,15 @@ def clean_phrase(text: str) -> str:
     return _ARTICLE.sub("", t).strip()
 
 
+_RELATION = re.compile(r"\s+(next to|against|in front of|on top of|in|on|near|by|beside|behind|under|above|"
+                       r"with|at|sitting|standing|hanging|that|and|of)\s+.*$")
+
+
+def object_phrase(text: str) -> str:
+    """The noun phrase of a dense caption: 'a blue bed next to a striped armchair' -> 'blue bed'."""
+    return _RELATION.sub("", clean_phrase(text)).strip()
+
+
 def with_article(phrase: str) -> str:
     """'a sofa', 'an oven', 'stairs' (plurals take none)."""
     if phrase.endswith("s") and not phrase.endswith(("ss", "us", "is")):
@@ -58,6 +75,11 @@ def room_words_in(text: str) -> list[str]:
         w = m.group(1)
         out.append("stairs" if w in ("staircase", "stairway") else w)
     return out
+
+
+def canonical_room(word: str) -> str:
+    """One name per room type: 'lounge' -> 'living room', 'foyer' -> 'entryway' ('stairs' already canonical)."""
+    return CANONICAL_ROOM.get(word, word)
 
 
 def is_room_phrase(phrase: str) -> bool:
@@ -80,7 +102,7 @@ class Condenser:
         score: Counter = Counter()
         for ix in HORIZON_VIEWS:
             for d in self.views.dense_captions(scan, vp, ix):
-                p = clean_phrase(d["caption"])
+                p = object_phrase(d["caption"])
                 if p and not is_room_phrase(p):
                     score[p] += d["confidence"]
         if not score and self.views.root.bboxes_file.is_file() and f"{scan}_{vp}" in self.views.root.bboxes:
@@ -92,7 +114,7 @@ class Condenser:
             for ix in HORIZON_VIEWS:
                 cap = self.views.global_caption(scan, vp, ix).lower()
                 if " with " in cap:
-                    p = clean_phrase(cap.split(" with ", 1)[1])
+                    p = object_phrase(cap.split(" with ", 1)[1])
                     if p and not is_room_phrase(p):
                         score[p] += 1.0
         out, heads = [], set()
