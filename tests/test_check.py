@@ -109,3 +109,13 @@ def test_check_unknown_feature_name(tiny_root, capsys):
     assert main(["data", "check", "--root", str(tiny_root), "--features", "nope"]) == 2
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1 and "nope.hdf5: feature file not found" in err
+
+
+def test_check_real_data(real_root, capsys, monkeypatch, tmp_path):
+    monkeypatch.setenv("TEXTDREAMER_WORK", str(tmp_path))  # the real root's own files only
+    assert main(["data", "check", "--root", str(real_root)]) == 0
+    out = capsys.readouterr().out
+    assert "connectivity: 90 scans, 10567 viewpoints" in out
+    assert "R2R val_unseen: 11 scans, 749 viewpoints, 783 paths, 2349 instructions" in out
+    assert "R2R train: 61 scans, 5626 viewpoints, 4675 paths, 14039 instructions" in out
+    assert "objects: 10567 viewpoints, 8182 with objects" in out and out.rstrip().endswith("ok")
