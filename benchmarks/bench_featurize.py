@@ -35,12 +35,15 @@ def child(source: str) -> None:
     from textdreamer.data.features import FeatureFile, root_keys
 
     root = DatasetRoot(real_data_root())
+    if root.work.resolve() == root.path.resolve():
+        sys.exit(f"refusing to write features into the real data root {root.path}: set TEXTDREAMER_WORK")
     stats = featurize(root, source, encoder=MiniLMEncoder(), progress=True)
     wall = time.perf_counter() - t0
     with FeatureFile(stats.path) as ff:  # the written file is complete and well formed
         ff.validate(root_keys(root))
     print(json.dumps({"wall_s": round(wall, 2), "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
                       "torch_threads": torch.get_num_threads(), "file_mib": round(os.path.getsize(stats.path) / 2**20, 1),
+                      "encode_str_per_s": round(stats.distinct_strings / max(stats.encode_seconds, 1e-9), 1),
                       "load_avg_after": os.getloadavg(), **stats.to_dict()}))
 
 

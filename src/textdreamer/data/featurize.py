@@ -123,13 +123,12 @@ def featurize(root: DatasetRoot, source: str, out: str | Path | None = None, bat
                     rows.append(k * NUM_VIEWS + ix)
                     cols.append(c)
                     vals.append(w)
-        per_scan.append((scan, vps, np.asarray(rows, np.int64), np.asarray(cols, np.int64), np.asarray(vals, np.float64)))
+        per_scan.append((scan, vps, np.asarray(rows, np.int64), np.asarray(cols, np.int64), np.asarray(vals, np.float32)))
     if encoder is None:
         encoder = MiniLMEncoder()
     t1 = time.perf_counter()
     emb = encoder.encode(pool.strings, batch_size=batch_size, max_length=MAX_TOKENS, progress=progress,
                          desc=f"embedding {source}")  # [U, 384]
-    emb = emb.astype(np.float64)
     t2 = time.perf_counter()
     empty = 0
 
