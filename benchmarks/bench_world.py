@@ -1,11 +1,12 @@
 """Benchmark of ``textdreamer world generate``: time per preset, statistics, reference agents on SYN.
 
 Each preset (tiny, cpu, large) is generated in a fresh child process (``textdreamer world
-generate``; peak RSS from ``resource.getrusage`` of the children) into a temporary folder, then
-measured with ``world stats``. On the cpu world the three reference agents (shortest, random,
-greedy) run on val_seen and val_unseen through ``textdreamer eval --json``. Targets on 2 cores:
-cpu under 60 s, large under 10 minutes; shortest SR 100 on every split; greedy clearly above random
-and far from shortest. The load average is recorded (other jobs may share the cores).
+generate``; peak RSS from ``resource.getrusage`` of the children) into a temporary folder; both the
+generation time the CLI reports and the whole process time (Python and CLI start-up included) are
+recorded. The root is then measured with ``world stats``. On the cpu world the three reference
+agents (shortest, random, greedy) run on val_seen and val_unseen through ``textdreamer eval
+--json``. Targets on 2 cores: cpu under 60 s, large under 10 minutes; shortest SR 100 on every
+split; greedy clearly above random and far from shortest. The load average is recorded (other jobs may share the cores).
 
 Run: ``.venv/bin/python -m benchmarks.bench_world`` -> benchmarks/results/world.json
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import resource
 import shutil
 import subprocess
@@ -46,14 +48,16 @@ def main() -> None:
             root = tmp / preset
             load_before = os.getloadavg()
             t0 = time.perf_counter()
-            _run(["world", "generate", "--out", str(root), "--preset", preset, "--no-progress"])
+            line = _run(["world", "generate", "--out", str(root), "--preset", preset, "--no-progress"])
             wall = time.perf_counter() - t0
-            res = {"generate_wall_s": round(wall, 2), "load_avg_before": load_before, "load_avg_after": os.getloadavg(),
+            gen_s = float(re.search(r"in ([0-9.]+) s$", line.strip()).group(1))  # generation only, as the CLI reports it
+            res = {"generate_s": gen_s, "process_wall_s": round(wall, 2),
+                   "load_avg_before": load_before, "load_avg_after": os.getloadavg(),
                    "peak_rss_children_mib": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1),
                    "root_mib": _du_mib(root)}
             if preset in TARGET_S:
                 res["target_s"] = TARGET_S[preset]
-                res["within_target"] = wall < TARGET_S[preset]
+                res["within_target"] = wall < TARGET_S[preset]  # process time, CLI start-up included
             res["stats"] = json.loads(_run(["world", "stats", "--root", str(root)]))
             if preset == "cpu":
                 res["agents"] = {}
