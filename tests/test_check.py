@@ -63,6 +63,19 @@ def _bad_shape(root):
             f[k] = np.zeros((35 if k == "scanB_b1" else 36, 8), np.float16)
 
 
+def _junk_features(root):
+    (root / "features").mkdir()
+    (root / "features" / "rand.hdf5").write_text("not an HDF5 file")
+
+
+def _drop_captions_viewpoint(root):
+    f = root / CAPS / "scanA.json.gz"
+    caps = json.load(gzip.open(f))
+    del caps["a2"]
+    with gzip.open(f, "wt") as fh:
+        json.dump(caps, fh)
+
+
 def _bad_box(data):
     data["scanA_a0"][next(iter(data["scanA_a0"]))]["bbox2d"][0] = [1, 2, 3]
 
@@ -79,6 +92,7 @@ BAD = {
     "bbox of an unknown viewpoint": (lambda r: _edit_json(r / "objects/REVERIE_BBoxes.json", lambda d: d.update(scanA_zz={})),
                                      [], "REVERIE_BBoxes.json: scanA_zz: not an included viewpoint"),
     "truncated captions": (_truncate_captions, ["--captions"], "scanA.json.gz: line 1 column"),
+    "captions without a viewpoint": (_drop_captions_viewpoint, ["--captions"], "scanA.json.gz: a2: viewpoint has no captions"),
     "missing captions file": (lambda r: (r / CAPS / "scanB.json.gz").unlink(), [], "scanB.json.gz: scanB: captions file not found"),
     "scan without a graph": (lambda r: (r / "connectivity/scanB_connectivity.json").unlink(),
                              [], "scanB_connectivity.json: scanB: scan has no connectivity graph"),
@@ -91,6 +105,7 @@ BAD = {
     "non-edge step": (lambda r: _edit_json(r / "annotations/REVERIE_val_unseen.json", lambda d: d[0].update(path=["a0", "a4"])),
                       [], "REVERIE_val_unseen.json: path_id 4_"),
     "feature file missing a key": (lambda r: _features(r, skip={"scanB_b3"}), [], "rand.hdf5: scanB_b3: missing"),
+    "feature file not HDF5": (_junk_features, [], "rand.hdf5: not a readable HDF5 file"),
     "feature wrong shape": (_bad_shape, [], "rand.hdf5: scanB_b1: expected shape [36, 8], got [35, 8]"),
 }
 

@@ -213,3 +213,15 @@ def test_featurize_cli(tiny_root, minilm, capsys, tmp_path):
                  "--batch-size", "4"]) == 0
     assert str(out) in capsys.readouterr().out
     assert sorted(FeatureFile(out).keys()) == sorted(root_keys(DatasetRoot(tiny_root)))
+
+
+def test_featurize_bad_root(tiny_root, capsys):
+    f = tiny_root / "captions/langnav/r2r_blip_DETR_vis2text/scanB.json.gz"
+    caps = json.load(gzip.open(f))
+    caps["b2"]["7"] = {"dense_cap": []}
+    with gzip.open(f, "wt") as fh:
+        json.dump(caps, fh)
+    assert main(["data", "featurize", "--root", str(tiny_root), "--source", "captions"]) == 2
+    err = capsys.readouterr().err.strip().split("\r")[-1].strip()  # after the cleared progress bar
+    assert err == f"textdreamer: error: {f}: b2.7.global_cap: missing or not a string"
+    assert not (tiny_root / "features" / "captions.hdf5").exists()

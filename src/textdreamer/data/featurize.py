@@ -112,18 +112,20 @@ def featurize(root: DatasetRoot, source: str, out: str | Path | None = None, bat
     kinds: dict[str, set[int]] = {"primary": set(), "dense": set()}
     per_scan = []  # (scan, viewpoints, rows, cols, weights) with rows = k * 36 + ix
     t0 = time.perf_counter()
-    for scan in tqdm(root.scans, desc=f"reading {source}", unit="scan", disable=not progress):
-        vps = root.graph(scan).viewpoints
-        rows, cols, vals = [], [], []
-        for k, vp in enumerate(vps):
-            for ix in range(NUM_VIEWS):
-                for s, w, kind in _view_terms(vt, source, scan, vp, ix, dense_weight):
-                    c = pool(s)
-                    kinds[kind].add(c)
-                    rows.append(k * NUM_VIEWS + ix)
-                    cols.append(c)
-                    vals.append(w)
-        per_scan.append((scan, vps, np.asarray(rows, np.int64), np.asarray(cols, np.int64), np.asarray(vals, np.float32)))
+    with tqdm(root.scans, desc=f"reading {source}", unit="scan", disable=not progress, leave=False) as bar:
+        for scan in bar:  # the bar is cleared on a DataError, so the error stays one line
+            vps = root.graph(scan).viewpoints
+            rows, cols, vals = [], [], []
+            for k, vp in enumerate(vps):
+                for ix in range(NUM_VIEWS):
+                    for s, w, kind in _view_terms(vt, source, scan, vp, ix, dense_weight):
+                        c = pool(s)
+                        kinds[kind].add(c)
+                        rows.append(k * NUM_VIEWS + ix)
+                        cols.append(c)
+                        vals.append(w)
+            per_scan.append((scan, vps, np.asarray(rows, np.int64), np.asarray(cols, np.int64),
+                             np.asarray(vals, np.float32)))
     if encoder is None:
         encoder = MiniLMEncoder()
     t1 = time.perf_counter()

@@ -136,7 +136,7 @@ class ViewText:
 
     def objects(self, scan: str, vp: str, ix: int) -> list[tuple[str, float]]:
         """Objects visible in view ``ix``: ``[(name, box area in pixels)]`` (REVERIE boxes)."""
-        return self.viewpoint_objects(scan, vp)[ix]
+        return list(self.viewpoint_objects(scan, vp)[ix])
 
     def view(self, scan: str, vp: str, ix: int) -> ViewDescription:
         """Global caption, dense captions and objects of one view."""
