@@ -108,7 +108,8 @@ class GreedyAgent(Agent):
         if not 0 <= min_moves <= max_moves:
             raise ConfigError(f"agent greedy: need 0 <= min_moves <= max_moves, got {min_moves}, {max_moves}")
         self.root, self.seed = root, int(seed)
-        self.min_moves, self.max_moves, self.stop_area, self.decay = int(min_moves), int(max_moves), float(stop_area), float(decay)
+        self.min_moves, self.max_moves = int(min_moves), int(max_moves)
+        self.stop_area, self.decay = float(stop_area), float(decay)
         self.max_steps = self.max_moves
         self.views = ViewText(root)
         self._text: dict[tuple[str, str, int], set[str]] = {}

@@ -205,7 +205,8 @@ def _write_root(root: Path, cfg: WorldConfig, progress: bool) -> None:
         hd = build_house(cfg, seed, h, conn)
         scans.append(hd.house.scan)
         split = split_of_house(cfg, h)
-        counts = {"train": per_split["train"], "val_seen": per_split["val_seen"]} if split == "train" else {split: per_split[split]}
+        counts = ({"train": per_split["train"], "val_seen": per_split["val_seen"]} if split == "train"
+                  else {split: per_split[split]})
         first = {}
         for s, c in counts.items():
             first[s], next_id = next_id, next_id + c

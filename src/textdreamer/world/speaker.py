@@ -3,12 +3,13 @@
 A path of viewpoints ``p_0..p_{n-1}`` is cut into segments: one per room the path walks through
 (consecutive stairs rooms count as one flight), a room run is split again at a sharp turn, then
 segments are merged (the adjacent pair with the fewest moves first) down to ``min_segments`` or
-``min_segments + 1`` (drawn per instruction; never above ``max_segments``) or split up to ``min_segments``. Each segment is a sentence built from
-acts computed from geometry: the turn at its first move relative to the agent's heading (MatterSim
-heading, clockwise from +y: a positive difference is a right turn), leaving/entering rooms, stairs
-up/down, passing a landmark visible along the way (with its side), and for the last one stopping at
-the goal's landmark (the nearest object of the goal room visible from the goal). Phrasing varies
-(several templates per act, synonyms of rooms and objects).
+``min_segments + 1`` (drawn per instruction; never above ``max_segments``) or split up to
+``min_segments``. Each segment is a sentence built from acts computed from geometry: the turn at
+its first move relative to the agent's heading (MatterSim heading, clockwise from +y: a positive
+difference is a right turn), leaving/entering rooms, stairs up/down, passing a landmark visible
+along the way (with its side), and for the last one stopping at the goal's landmark (the nearest
+object of the goal room visible from the goal). Phrasing varies (several templates per act,
+synonyms of rooms and objects; a terse, normal or verbose speaker style per instruction).
 
 Alignment: segment k covers path steps ``[first, last]`` (the steps where the agent acts on it);
 spans are contiguous and cover ``0..n-1``; the last segment holds the final (stop) step.
