@@ -136,10 +136,11 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
             raise ConfigError(f"--dataset {dataset} needs --root (only SYN is generated)")
         dataset, root = "SYN", out / "world"
         world_preset = WORLD_PRESET[cfg.preset] if cfg.preset in WORLD_PRESET else cfg.preset
+        world_overrides = [o.split(".", 1)[1] for o in overrides if o.startswith("world.")]
         stages.append(Stage("world", {"world": cfg.to_dict()["world"], "preset": world_preset, "seed": seed},
                             [root / "connectivity" / "scans.txt"],
                             lambda: _cli(["world", "generate", "--out", str(root), "--preset", world_preset,
-                                          "--seed", str(seed), "--overwrite"])))
+                                          "--seed", str(seed), "--overwrite", *world_overrides])))
     else:
         dataset = dataset or "R2R"
     from .data.root import default_work_dir
