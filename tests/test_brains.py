@@ -215,7 +215,7 @@ def test_explain_prints_text_and_label(setup, tmp_path, capsys):
     rc = main(["brain", "explain", "--brain", str(tmp_path / "b"), "--root", str(root.path), "--dataset", "R2R",
                "--instr-id", ep.instr_id, "--step", "1"])
     out = capsys.readouterr().out
-    assert rc == 0 and "imagination brain:" in out and "label:       left:" in out
+    assert rc == 0 and "imagination brain:" in out and "label:       ahead:" in out
     rc = main(["brain", "explain", "--brain", str(tmp_path / "b"), "--root", str(root.path), "--dataset", "R2R",
                "--instr-id", "nope_0"])
     assert rc == 2

@@ -36,7 +36,7 @@ def test_directions_on_tiny_graph(tiny_root):
     assert direction_word(g, "a0", "a3", math.pi / 2) == "left"
     assert direction_word(g, "a1", "a0", math.pi / 2) == "behind"
     assert direction_word(g, "a1", "a4", math.pi) == "behind" and direction_word(g, "a1", "a4", math.pi / 2) == "left"
-    assert [w for _, w in candidates(g, "a1", math.pi / 2)] == ["left", "ahead", "behind"]
+    assert [w for _, w in candidates(g, "a1", math.pi / 2)] == ["ahead", "left", "behind"]
     gb = DatasetRoot(tiny_root).graph("scanB")
     assert direction_word(gb, "b1", "b2", 0.0) == "up" and direction_word(gb, "b2", "b1", 0.0) == "down"
     # The heading at a step is the direction of the last move; step 0 keeps the episode heading.
@@ -55,9 +55,9 @@ def test_records_along_paths(tiny_root):
     assert s["test"]["written"] == 0  # test has no paths
     first = next(r for r in recs if r["instr_id"] == "1_0" and r["step"] == 1)
     assert first["viewpoint"] == "a1" and first["heading"] == pytest.approx(math.pi / 2, abs=1e-5)
-    assert first["target"] == ("left: a bedroom with a blue bed and a lamp; ahead: a hallway with a red rug; "
+    assert first["target"] == ("ahead: a hallway with a red rug; left: a bedroom with a blue bed and a lamp; "
                                "behind: a kitchen with a white fridge and a wooden table")
-    assert first["candidates"] == [["a4", "left"], ["a2", "ahead"], ["a0", "behind"]]
+    assert first["candidates"] == [["a2", "ahead"], ["a4", "left"], ["a0", "behind"]]
     assert all(len(r["target"].split()) <= L.MAX_TARGET_WORDS for r in recs)
     stair = next(r for r in recs if r["instr_id"] == "2_0" and r["step"] == 2)
     assert stair["target"] == "up: an office with a black desk; down: a living room with a red sofa"
@@ -171,3 +171,16 @@ def test_labels_cli(syn_root, capsys):
     assert summary["val_seen"]["written"] > 0
     recs = read_labels(labels_path(syn_root, "state", "val_seen"))
     assert all(r["teacher"] == "aligner" and "; now: " in r["target"] for r in recs)
+
+
+def test_real_r2r_labels_both_brains(real_root, tmp_path):
+    root = DatasetRoot(real_root, work=tmp_path)
+    for brain in ("state", "imagination"):
+        s = collect_labels(root, "R2R", brain, ["val_seen"], limit=12)
+        assert s["val_seen"]["written"] == 12
+        recs = read_labels(labels_path(root, brain, "val_seen"), "R2R")
+        assert len(recs) == 12 and all(r["target"] for r in recs)
+        if brain == "state":
+            assert all(r["teacher"] == "aligner" and "; now: " in r["target"] for r in recs)
+        else:
+            assert all(len(r["target"].split()) <= L.MAX_TARGET_WORDS and r["candidates"] for r in recs)

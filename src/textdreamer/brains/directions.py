@@ -15,7 +15,7 @@ from ..data.connectivity import VIEW_ELEVATIONS, VIEW_HEADINGS, ScanGraph, angle
 
 HEADING_BIN_DEG = 30.0  # brain inputs use the heading snapped to this bin (the 36 views are 30 deg apart)
 STAIR_ELEVATION_DEG = 15.0  # |elevation| of an edge above which it is a stair step (up/down)
-DIRECTIONS = ("ahead", "right", "behind", "left", "up", "down")
+DIRECTIONS = ("ahead", "left", "right", "behind", "up", "down")  # the order candidates are listed in
 
 
 def wrap(angle: float) -> float:
@@ -57,13 +57,14 @@ def direction_word(graph: ScanGraph, a: str, b: str, heading: float) -> str:
 
 
 def candidates(graph: ScanGraph, vp: str, heading: float) -> list[tuple[str, str]]:
-    """[(neighbour viewpoint, direction word)] of vp's neighbours, ordered by relative heading
-    (from behind-left clockwise through ahead to behind-right); ties by viewpoint id."""
+    """[(neighbour viewpoint, direction word)] of vp's neighbours, ordered by direction word (``DIRECTIONS``
+    order), then by the absolute relative heading (closest to straight ahead first), then by id."""
     out = []
     for nb in graph.neighbor_ids(vp):
         h, _ = graph.heading_elevation(vp, nb)
-        out.append((wrap(h - heading), nb, direction_word(graph, vp, nb, heading)))
-    return [(nb, w) for _, nb, w in sorted(out)]
+        w = direction_word(graph, vp, nb, heading)
+        out.append((DIRECTIONS.index(w), abs(wrap(h - heading)), nb, w))
+    return [(nb, w) for _, _, nb, w in sorted(out)]
 
 
 def move_heading(graph: ScanGraph, path: list[str], step: int, start_heading: float) -> float:

@@ -57,8 +57,9 @@ class LabelItem:
 
 
 def path_items(dataset: str, split: str, episodes: Iterable[Episode], root: DatasetRoot) -> Iterator[LabelItem]:
-    """Every step of every ground-truth path (test episodes without a goal are skipped)."""
-    for ep in episodes:
+    """Every step of every ground-truth path (test episodes without a goal are skipped), scan by scan
+    (so each scan's captions are read once)."""
+    for ep in sorted(episodes, key=lambda e: e.scan):
         if not ep.has_goal:
             continue
         g = root.graph(ep.scan)
@@ -69,7 +70,7 @@ def path_items(dataset: str, split: str, episodes: Iterable[Episode], root: Data
 # ---- state targets ----------------------------------------------------------------------------------
 def _clause(text: str) -> str:
     """A sub-instruction as target text: whitespace collapsed, no end punctuation or leading and/then."""
-    return re.sub(r"^(and|then|and then)\s+", "", " ".join(text.strip().rstrip(".,;!").split()), flags=re.I)
+    return re.sub(r"^((and|then|next|finally|after that|now),?\s+)+", "", " ".join(text.strip().rstrip(".,;!").split()), flags=re.I)
 
 
 def state_target(segments: list[str], current: int, landmarks: LandmarkFinder) -> str:

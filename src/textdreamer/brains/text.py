@@ -36,7 +36,7 @@ ATTRIBUTES = {"red", "blue", "green", "yellow", "white", "black", "brown", "grey
               "big", "tall", "round", "long", "striped", "silver", "golden", "dark", "light"}
 HORIZON_VIEWS = range(12, 24)  # the elevation-0 row of the 36 views
 _ROOM_RE = re.compile(r"\b(" + "|".join(sorted(ROOM_WORDS, key=len, reverse=True)) + r")s?\b")
-_NOISE = re.compile(r"^(a|an|the)?\s*(blurry |black and white |close up |closeup )?(photo|picture|image|view) of\s+")
+_NOISE = re.compile(r"^(a|an|the)?\s*(blurry |black and white )?(close up|closeup|photo|picture|image|view)( photo)? of\s+")
 _ARTICLE = re.compile(r"^(a|an|the|two|three|some)\s+")
 
 

@@ -1,0 +1,193 @@
+"""Benchmark of stage 1 (the two brains) on SYN with the cpu presets, on the 2 CPU cores.
+
+Stages (each skipped when its output exists in the work dir, so a rerun only redoes what is missing):
+world (SYN ``--preset cpu``) -> ``data featurize --source captions`` -> ``lm pretrain --config cpu`` ->
+``labels collect`` (state: oracle; imagination: captions) -> ``brain train`` of both brains and of
+their blind twins (``brain.zero_visual=true``: the Q-Former's visual input zeroed).
+
+Reported per brain, on the val_unseen labels (the same seeded subset the trainer validates on):
+- val loss and teacher-forced token accuracy of the brain and of its blind twin;
+- the most-frequent-caption baseline: the most frequent train target predicted for every record
+  (token accuracy = share of target positions whose token equals the constant's token there);
+- generation: exact-match rate and mean token F1 of greedy text on 64 val records;
+plus wall time and steps per second of training, the LM's held-out loss vs its unigram baseline, the
+aligner's step accuracy on SYN val_unseen, and encode() throughput (prompts/s) without the cache,
+filling the cache, and from the cache (hits).
+
+Run: ``.venv/bin/python -m benchmarks.bench_brains [--work DIR] [--threads N]`` ->
+benchmarks/results/brains.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from collections import Counter
+from pathlib import Path
+
+OUT = Path(__file__).parent / "results" / "brains.json"
+BRAINS = ("state", "imagination")
+
+
+def _cli(*argv: str) -> float:
+    from textdreamer.cli import main
+    t0 = time.perf_counter()
+    rc = main(list(argv))
+    if rc != 0:
+        raise SystemExit(f"textdreamer {' '.join(argv)} failed with exit {rc}")
+    return round(time.perf_counter() - t0, 1)
+
+
+def _token_f1(a: str, b: str) -> float:
+    ca, cb = Counter(a.split()), Counter(b.split())
+    common = sum((ca & cb).values())
+    if not common:
+        return 0.0
+    p, r = common / sum(ca.values()), common / sum(cb.values())
+    return 2 * p * r / (p + r)
+
+
+def most_frequent_baseline(brain, train_targets: list[str], val_targets: list[str]) -> dict:
+    """Token accuracy of predicting the most frequent train target for every val record."""
+    const = Counter(train_targets).most_common(1)[0][0]
+    ids = brain._target_ids([const])[0].tolist()
+    correct = n = 0
+    for row in brain._target_ids(val_targets).tolist():
+        row = [t for t in row if t != -100]
+        correct += sum(1 for i, t in enumerate(row) if i < len(ids) and ids[i] == t)
+        n += len(row)
+    return {"text": const, "val_token_acc": round(correct / n, 5),
+            "exact_match": round(sum(t == const for t in val_targets) / len(val_targets), 5)}
+
+
+def evaluate_brain(brain_dir: Path, root, labels_file: Path, n_gen: int = 64) -> dict:
+    import numpy as np
+    import torch
+
+    from textdreamer.brains.inputs import Observer
+    from textdreamer.brains.labels import read_labels
+    from textdreamer.data.features import FeatureFile
+    from textdreamer.train.brain_trainer import _samples, load_brain, validate
+    brain, meta = load_brain(brain_dir)
+    obs = Observer(root, FeatureFile(meta["features"]))
+    recs = read_labels(labels_file, "SYN")
+    cfg = brain.cfg
+    val = [_samples(recs)[i] for i in sorted(np.random.default_rng(cfg.seed).permutation(len(recs))[:cfg.max_val_records])]
+    v = validate(brain, obs, val, cfg.batch_size)
+    gen = val[:n_gen]
+    texts = []
+    with torch.no_grad():
+        for i in range(0, len(gen), 16):
+            texts += brain.generate(obs.batch(gen[i:i + 16]))
+    v["gen_exact_match"] = round(float(np.mean([t == s.target for t, s in zip(texts, gen)])), 4)
+    v["gen_token_f1"] = round(float(np.mean([_token_f1(t, s.target) for t, s in zip(texts, gen)])), 4)
+    v["examples"] = [{"target": s.target, "generated": t} for s, t in list(zip(gen, texts))[:3]]
+    return v, brain, obs, val
+
+
+def encode_throughput(brain, obs, root, work: Path, n_episodes: int = 40) -> dict:
+    import torch
+
+    from textdreamer.brains.cache import EmbeddingCache, Query
+    from textdreamer.brains.directions import move_heading
+    eps = root.episodes("SYN", "val_unseen")[:n_episodes]
+    qs = []
+    for ep in eps:
+        g = root.graph(ep.scan)
+        qs += [Query(ep.instr_id, ep.instruction, ep.scan, vp, move_heading(g, ep.path, t, ep.heading))
+               for t, vp in enumerate(ep.path)]
+    bs = 32
+    from textdreamer.brains.inputs import Sample
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        for i in range(0, len(qs), bs):
+            brain.encode(obs.batch([Sample(q.instruction, q.scan, q.viewpoint, q.heading) for q in qs[i:i + bs]]))
+    direct = len(qs) / (time.perf_counter() - t0)
+    path = work / "cache" / f"{brain.kind}.h5"
+    if path.exists():
+        path.unlink()
+    with EmbeddingCache(path, brain, obs, mode="a", batch_size=bs) as cache:
+        t0 = time.perf_counter()
+        for i in range(0, len(qs), bs):
+            cache.get_batch(qs[i:i + bs])
+        fill = len(qs) / (time.perf_counter() - t0)
+    with EmbeddingCache(path, brain, obs, mode="r") as reader:
+        t0 = time.perf_counter()
+        for i in range(0, len(qs), bs):
+            reader.get_batch(qs[i:i + bs])
+        hit_cold = len(qs) / (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        for i in range(0, len(qs), bs):
+            reader.get_batch(qs[i:i + bs])
+        hit_warm = len(qs) / (time.perf_counter() - t0)
+        counts = {"hits": reader.hits, "misses": reader.misses}
+    return {"prompts": len(qs), "batch_size": bs, "encode_prompts_per_s": round(direct, 1),
+            "cache_fill_prompts_per_s": round(fill, 1), "cache_hit_file_prompts_per_s": round(hit_cold, 1),
+            "cache_hit_memory_prompts_per_s": round(hit_warm, 1), "reader_counts": counts,
+            "file_mib": round(path.stat().st_size / 2**20, 2)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", default="benchmarks/work/brains", help="work folder (world, LM, brains)")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    args = ap.parse_args()
+    import torch
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from textdreamer.brains.aligner import evaluate as evaluate_aligner
+    from textdreamer.brains.labels import labels_path, read_labels
+    from textdreamer.data.root import DatasetRoot
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    root_dir, lm_dir = work / "syn", work / "lm"
+    times = {}
+    load = {"start": os.getloadavg()}
+    if not (root_dir / "annotations").is_dir():
+        times["world"] = _cli("world", "generate", "--out", str(root_dir), "--preset", "cpu")
+    if not (root_dir / "features" / "captions.hdf5").is_file():
+        times["featurize"] = _cli("data", "featurize", "--root", str(root_dir), "--source", "captions")
+    if not (lm_dir / "pretrain_metrics.json").is_file():
+        times["lm_pretrain"] = _cli("lm", "pretrain", "--root", str(root_dir), "--dataset", "SYN", "--config", "cpu",
+                                    "--out", str(lm_dir))
+    root = DatasetRoot(root_dir)
+    for b in BRAINS:
+        if not labels_path(root, b, "val_unseen").is_file():
+            times[f"labels_{b}"] = _cli("labels", "collect", "--root", str(root_dir), "--dataset", "SYN", "--brain", b)
+    results = {}
+    for b in BRAINS:
+        for variant, extra in (("brain", []), ("blind", ["brain.zero_visual=true"])):
+            out = work / f"{b}_{variant}"
+            if not (out / "state.json").is_file() or json.loads((out / "state.json").read_text())["step"] < 1:
+                times[f"train_{b}_{variant}"] = _cli("brain", "train", "--brain", b, "--root", str(root_dir), "--dataset",
+                                                     "SYN", "--lm", str(lm_dir), "--config", "cpu", "--out", str(out), *extra)
+        st = json.loads((work / f"{b}_brain" / "state.json").read_text())
+        v, brain, obs, _ = evaluate_brain(work / f"{b}_brain", root, labels_path(root, b, "val_unseen"))
+        blind, *_ = evaluate_brain(work / f"{b}_blind", root, labels_path(root, b, "val_unseen"))
+        train_t = [r["target"] for r in read_labels(labels_path(root, b, "train"), "SYN")]
+        val_t = [r["target"] for r in read_labels(labels_path(root, b, "val_unseen"), "SYN")]
+        results[b] = {"brain": v, "blind": blind, "most_frequent": most_frequent_baseline(brain, train_t, val_t),
+                      "train_wall_s": st["wall_s"], "steps": st["step"], "steps_per_s": round(st["step"] / st["wall_s"], 3),
+                      "train_records": st["train_records"], "trainable_params": sum(
+                          p.numel() for p in brain.parameters() if p.requires_grad),
+                      "encode": encode_throughput(brain, obs, root, work)}
+        results[b]["beats_blind"] = v["val_loss"] < blind["val_loss"] and v["val_token_acc"] > blind["val_token_acc"]
+        results[b]["beats_most_frequent"] = v["val_token_acc"] > results[b]["most_frequent"]["val_token_acc"]
+    lm = json.loads((lm_dir / "pretrain_metrics.json").read_text())
+    report = {
+        "benchmark": "stage-1 brains on SYN (cpu presets)", "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+                                                                       "torch_threads": torch.get_num_threads()},
+        "load_avg": {**load, "end": os.getloadavg()}, "stage_wall_s_this_run": times,
+        "lm": {k: lm[k] for k in ("heldout_loss", "unigram_baseline", "steps", "train_texts", "parameters", "wall_s")},
+        "aligner_syn_val_unseen": evaluate_aligner(root, "SYN", "val_unseen"),
+        "brains": results,
+    }
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    OUT.write_text(json.dumps(report, indent=1))
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
