@@ -199,6 +199,9 @@ def test_embedding_cache_hits_identical(setup, tmp_path):
     # The cached value is the (storage-rounded) encoder output of the same input.
     direct = brain.encode(obs.batch([Sample(ep.instruction, ep.scan, ep.path[1], 0.1)]))[0][0]
     assert torch.allclose(first[1], direct[: len(first[1])], atol=1e-2)
+    rc = main(["brain", "cache", "--brain", str(tmp_path / "b"), "--root", str(root.path), "--dataset", "R2R",
+               "--split", "val_unseen", "--out", str(path)])
+    assert rc == 0
     with EmbeddingCache(path, brain, obs, mode="r") as reader:
         got = reader.get(qs)
         assert reader.hits == len(qs) and reader.misses == 0

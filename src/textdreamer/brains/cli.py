@@ -1,4 +1,4 @@
-"""Subcommands of the brains: ``lm pretrain``, ``labels collect``, ``brain train``, ``brain explain``."""
+"""Subcommands of the brains: ``lm pretrain``, ``labels collect``, ``brain train|explain|cache``."""
 from __future__ import annotations
 
 import json
@@ -72,6 +72,17 @@ def register(sub) -> None:
     e.add_argument("--step", type=int, default=0, help="step along the ground-truth path")
     e.add_argument("--features", default=None, help="feature file (default: the one the brain was trained on)")
     e.set_defaults(func=run_explain)
+    k = bsub.add_parser("cache", help="fill a brain's embedding cache ahead of policy training",
+                        description="Encode, for each episode, every viewpoint within --hops of its path at every "
+                                    "heading an agent can arrive with, into an HDF5 embedding cache (one writer).")
+    k.add_argument("--brain", required=True, help="trained brain directory (brain train --out)")
+    k.add_argument("--root", required=True, help="dataset root folder")
+    k.add_argument("--dataset", default="SYN", help="annotation set")
+    k.add_argument("--split", nargs="+", default=None, help="splits (default: all)")
+    k.add_argument("--hops", type=int, default=1, help="viewpoints within this many hops of each path")
+    k.add_argument("--out", required=True, help="HDF5 cache file (shared by brains: keys carry the brain digest)")
+    k.add_argument("--features", default=None, help="feature file (default: the one the brain was trained on)")
+    k.set_defaults(func=run_cache)
 
 
 def run_pretrain(args) -> int:
@@ -104,6 +115,22 @@ def run_train(args) -> int:
     meta = train_brain(args.brain, DatasetRoot(args.root), args.dataset, args.lm, cfg.brain, args.out,
                        features=args.features, resume=args.resume)
     print(json.dumps({"out": args.out, "step": meta["step"], "best": meta["best"]}))
+    return 0
+
+
+def run_cache(args) -> int:
+    from ..data.features import FeatureFile
+    from ..data.root import DatasetRoot
+    from ..train.brain_trainer import load_brain
+    from .cache import EmbeddingCache
+    from .inputs import Observer
+    root = DatasetRoot(args.root)
+    brain, meta = load_brain(args.brain)
+    obs = Observer(root, FeatureFile(args.features and root.feature_file(args.features) or meta["features"]))
+    splits = args.split or root.datasets().get(args.dataset, [])
+    with EmbeddingCache(args.out, brain, obs, mode="a") as cache:
+        n = sum(cache.fill(root.episodes(args.dataset, s), k_hops=args.hops) for s in splits)
+        print(json.dumps({"out": args.out, "brain": brain.digest, "computed": n, "entries": len(cache)}))
     return 0
 
 
