@@ -3,7 +3,8 @@
 Each source runs in a fresh child process (so peak RSS, from ``resource.getrusage``, is per source),
 writing the real feature files to the root's features dir (``runs/data/r2r/features/`` for the
 read-only real root; the policy trains on them). Reports wall time, phase times, distinct-string
-counts, peak RSS, torch threads and the load average seen (other jobs may share the 2 cores).
+counts, peak RSS, torch threads and the load average seen. Other jobs may share the 2 cores, so the
+process CPU time (user + sys) is reported too: cpu_s / 2 is about the wall time on 2 idle cores.
 Target: captions under 15 minutes on 2 cores.
 
 Run: ``.venv/bin/python -m benchmarks.bench_featurize`` -> benchmarks/results/featurize.json
@@ -41,7 +42,9 @@ def child(source: str) -> None:
     wall = time.perf_counter() - t0
     with FeatureFile(stats.path) as ff:  # the written file is complete and well formed
         ff.validate(root_keys(root))
-    print(json.dumps({"wall_s": round(wall, 2), "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    print(json.dumps({"wall_s": round(wall, 2), "cpu_s": round(ru.ru_utime + ru.ru_stime, 2),
+                      "peak_rss_mib": round(ru.ru_maxrss / 1024, 1),
                       "torch_threads": torch.get_num_threads(), "file_mib": round(os.path.getsize(stats.path) / 2**20, 1),
                       "encode_str_per_s": round(stats.distinct_strings / max(stats.encode_seconds, 1e-9), 1),
                       "load_avg_after": os.getloadavg(), **stats.to_dict()}))
@@ -62,7 +65,7 @@ def main() -> None:
         if source in TARGET_S:
             res["target_s"] = TARGET_S[source]
         results[source] = res
-        print(f"{source}: {res['wall_s']} s, peak RSS {res['peak_rss_mib']} MiB, "
+        print(f"{source}: {res['wall_s']} s wall, {res['cpu_s']} s CPU, peak RSS {res['peak_rss_mib']} MiB, "
               f"{res['distinct_strings']} distinct strings -> {res['path']}", flush=True)
     out = {"what": "textdreamer data featurize on the real data (90 scans, 10,567 viewpoints), fresh process per source",
            "cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
