@@ -27,6 +27,15 @@ def root_keys(root) -> list[str]:
     return [feature_key(scan, vp) for scan in root.scans for vp in root.graph(scan).viewpoints]
 
 
+def _plain(v):
+    """An HDF5 attribute as a plain Python value."""
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return v.item() if isinstance(v, np.generic) else v
+
+
 class FeatureFile:
     """Reader for one feature file; opens lazily, ``preload()`` loads every key into memory.
 
@@ -41,8 +50,7 @@ class FeatureFile:
         self._h5: h5py.File | None = None
         self._mem: dict[str, np.ndarray] | None = None
         f = self._file()
-        self.attrs = {k: (v.decode() if isinstance(v, bytes) else v.item() if hasattr(v, "item") else v)
-                      for k, v in f.attrs.items()}
+        self.attrs = {k: _plain(v) for k, v in f.attrs.items()}
         self.name = str(self.attrs.get("name", self.path.stem))
         if "dim" in self.attrs:
             self.dim = int(self.attrs["dim"])
