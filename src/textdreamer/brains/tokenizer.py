@@ -8,6 +8,7 @@ saved in the Hugging Face format (``tokenizer.json`` + ``tokenizer_config.json``
 """
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable
 
 from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers, processors, trainers
@@ -32,12 +33,26 @@ def train_tokenizer(texts: Iterable[str], vocab_size: int, extra_ids: int) -> Pr
     trainer = trainers.UnigramTrainer(vocab_size=vocab_size - extra_ids, special_tokens=list(SPECIALS),
                                       unk_token="<unk>", show_progress=False)
     tok.train_from_iterator(texts, trainer)
+    tok.model = _canonical(tok)
     sentinels = [sentinel(k) for k in range(extra_ids)]
     tok.add_special_tokens(sentinels[::-1])  # <extra_id_0> gets the highest id
     tok.post_processor = processors.TemplateProcessing(
         single=["$A", "</s>"], pair=["$A", "</s>", "$B", "</s>"], special_tokens=[("</s>", tok.token_to_id("</s>"))])
     return PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", eos_token="</s>", unk_token="<unk>",
                                    additional_special_tokens=sentinels)
+
+
+def _canonical(tok: Tokenizer) -> models.Unigram:
+    """The trained Unigram model in a canonical form: scores rounded to 1e-6 and pieces ordered
+    specials first, then by (score desc, piece). The trainer sums in hash-map order, which varies
+    from run to run in the last bits of the scores and in the order of ties; this makes the ids
+    (and so the LM) a function of the texts alone."""
+    model = json.loads(tok.to_str())["model"]
+    vocab = [(piece, round(score, 6)) for piece, score in model["vocab"]]
+    head = [v for v in vocab if v[0] in SPECIALS]
+    head.sort(key=lambda v: SPECIALS.index(v[0]))
+    rest = sorted((v for v in vocab if v[0] not in SPECIALS), key=lambda v: (-v[1], v[0]))
+    return models.Unigram(head + rest, unk_id=SPECIALS.index("<unk>"), byte_fallback=False)
 
 
 def sentinel_ids(tokenizer, n: int) -> list[int]:

@@ -59,19 +59,20 @@ class MultiHeadAttention(nn.Module):
     def forward(self, query: torch.Tensor, context: torch.Tensor | None = None, bias: torch.Tensor | None = None,
                 kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         keys, values = kv if kv is not None else self.project_kv(query if context is None else context)
-        attn = F.dropout(self.scores(query, keys, bias), self.dropout, self.training)
         b, q, _ = query.shape
-        out = (attn @ values).transpose(1, 2).reshape(b, q, self.heads * self.head_dim)
-        return self.out(out)
+        qh = self.q(query).view(b, q, self.heads, self.head_dim).transpose(1, 2)
+        # fused kernel; same maths as ``scores`` (differentiable in the bias too)
+        out = F.scaled_dot_product_attention(qh, keys, values, attn_mask=bias,
+                                             dropout_p=self.dropout if self.training else 0.0)
+        return self.out(out.transpose(1, 2).reshape(b, q, self.heads * self.head_dim))
 
 
 class FeedForward(nn.Module):
-    """Position-wise FFN: Linear(H, m*H) -> GELU -> dropout -> Linear(m*H, H)."""
+    """Position-wise FFN: Linear(H, m*H) -> GELU -> Linear(m*H, H)."""
 
-    def __init__(self, hidden: int, mult: int = 4, dropout: float = 0.0):
+    def __init__(self, hidden: int, mult: int = 4):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(hidden, mult * hidden), nn.GELU(), nn.Dropout(dropout),
-                                 nn.Linear(mult * hidden, hidden))
+        self.net = nn.Sequential(nn.Linear(hidden, mult * hidden), nn.GELU(), nn.Linear(mult * hidden, hidden))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x)
@@ -123,8 +124,28 @@ class GASA(nn.Module):
         return self.attn(nodes, bias=self.logit_bias(key_bias, graph_bias))
 
 
+class TransformerBlock(nn.Module):
+    """Pre-LN self-attention block: x = x + drop(Attn(LN(x))); x = x + drop(FFN(LN(x))).
+
+    ``forward(x [B, P, H], key_bias [B, 1, 1, P])`` -> [B, P, H]. Dropout sits on the residual
+    branches only (no attention-probability dropout: on CPU every dropout mask costs RNG time).
+    """
+
+    def __init__(self, hidden: int, heads: int, ffn_mult: int = 4, dropout: float = 0.0):
+        super().__init__()
+        self.norm_a = nn.LayerNorm(hidden)
+        self.attn = MultiHeadAttention(hidden, heads)
+        self.norm_f = nn.LayerNorm(hidden)
+        self.ffn = FeedForward(hidden, ffn_mult)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x, key_bias):
+        x = x + self.drop(self.attn(self.norm_a(x), bias=key_bias))
+        return x + self.drop(self.ffn(self.norm_f(x)))
+
+
 class CrossModalGraphLayer(nn.Module):
-    """One cross-modal graph layer (DUET ``GraphLXRTXLayer``, pre-LN):
+    """One cross-modal graph layer (DUET ``GraphLXRTXLayer``, pre-LN, dropout on residual branches):
 
         x = x + CrossAttn(LN(x), text)       # node -> instruction tokens
         x = x + GASA(LN(x), w * D + b)       # graph-aware self-attention over [STOP] + nodes
@@ -137,11 +158,11 @@ class CrossModalGraphLayer(nn.Module):
     def __init__(self, hidden: int, heads: int, ffn_mult: int = 4, dropout: float = 0.0):
         super().__init__()
         self.norm_x = nn.LayerNorm(hidden)
-        self.cross = MultiHeadAttention(hidden, heads, dropout)
+        self.cross = MultiHeadAttention(hidden, heads)
         self.norm_s = nn.LayerNorm(hidden)
-        self.gasa = GASA(hidden, heads, dropout)
+        self.gasa = GASA(hidden, heads)
         self.norm_f = nn.LayerNorm(hidden)
-        self.ffn = FeedForward(hidden, ffn_mult, dropout)
+        self.ffn = FeedForward(hidden, ffn_mult)
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x, text_kv, text_bias, node_bias, graph_bias=None):
@@ -153,8 +174,8 @@ class CrossModalGraphLayer(nn.Module):
 class PanoramaEncoder(nn.Module):
     """View tokens of one panorama (DUET ``ImageEmbeddings`` + ``pano_encoder``).
 
-    token = LN(LN(W_img f) + LN(W_ang a) + E_nav[type]) -> dropout -> pre-LN transformer (``layers``)
-    -> LN. ``forward(feats [B, P, D], angles [B, P, 4], nav_types [B, P] (1 candidate, 0 other),
+    token = LN(LN(W_img f) + LN(W_ang a) + E_nav[type]) -> dropout -> ``layers`` pre-LN
+    :class:`TransformerBlock` -> LN. ``forward(feats [B, P, D], angles [B, P, 4], nav_types [B, P] (1 candidate, 0 other),
     mask [B, P] bool)`` -> [B, P, H].
     """
 
@@ -167,17 +188,16 @@ class PanoramaEncoder(nn.Module):
         self.nav_type = nn.Embedding(2, hidden)
         self.norm_in = nn.LayerNorm(hidden)
         self.drop = nn.Dropout(dropout)
-        layer = nn.TransformerEncoderLayer(hidden, heads, ffn_mult * hidden, dropout, activation="gelu",
-                                           batch_first=True, norm_first=True)
-        self.encoder = nn.TransformerEncoder(layer, layers, norm=nn.LayerNorm(hidden),
-                                             enable_nested_tensor=False) if layers > 0 else None
+        self.blocks = nn.ModuleList(TransformerBlock(hidden, heads, ffn_mult, dropout) for _ in range(layers))
+        self.norm_out = nn.LayerNorm(hidden) if layers > 0 else nn.Identity()
 
     def forward(self, feats, angles, nav_types, mask):
         x = self.img(self.feat_drop(feats)) + self.ang(angles) + self.nav_type(nav_types)
         x = self.drop(self.norm_in(x))
-        if self.encoder is not None:
-            x = self.encoder(x, src_key_padding_mask=~mask)
-        return x
+        bias = additive_mask(mask, x.dtype)
+        for block in self.blocks:
+            x = block(x, bias)
+        return self.norm_out(x)
 
 
 class ActionHead(nn.Module):

@@ -19,6 +19,7 @@ env is used without a move limit (``max_steps=None``): the decision horizon is `
 """
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -35,6 +36,7 @@ from .model import GraphPolicy
 
 MODES = ("teacher", "sample", "argmax")
 IGNORE = -100  # cross-entropy ignore index (no target at this step)
+TEXT_ID = "_text_id"  # Episode.extra key: the instr_id whose cached instruction tokens a twin uses
 
 # extra per-step tokens for the policy's injection hook: f(active observations) -> (tokens [B, M, H_x], mask [B, M])
 StepTokens = Callable[[list], tuple[torch.Tensor, torch.Tensor]]
@@ -46,14 +48,16 @@ class RolloutResult:
 
     Attributes:
         loss: scalar tensor, the summed cross-entropy over all supervised decisions (0 in argmax mode).
-        targets: number of supervised decisions (ignored ones excluded).
+        losses: ``{mode: summed cross-entropy of that mode's items}``.
+        targets: ``{mode: number of supervised decisions}`` (ignored ones excluded).
         decisions: number of policy decisions made.
         trajectories: ``{instr_id: [(vp, heading, elevation), ...]}`` (every hop, as the env recorded it).
         graph_maps: ``{instr_id: GraphMap}`` at the end (for inspection and plots).
     """
 
     loss: torch.Tensor
-    targets: int = 0
+    losses: dict[str, torch.Tensor] = field(default_factory=dict)
+    targets: dict[str, int] = field(default_factory=dict)
     decisions: int = 0
     trajectories: dict[str, list[tuple[str, float, float]]] = field(default_factory=dict)
     graph_maps: dict[str, GraphMap] = field(default_factory=dict)
@@ -130,28 +134,35 @@ def _execute(env, plans: dict[int, list[str]], stops: set[int]) -> None:
         env.step([None] * b, wait=[k not in stops for k in range(b)])
 
 
-def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: InstructionCache, mode: str,
+def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: InstructionCache, mode: str | list[str],
             max_steps: int, stop_at_best: bool = False, step_tokens: StepTokens | None = None,
             device: str | torch.device = "cpu") -> RolloutResult:
     """Run ``episodes`` as one batch; see the module docstring for the modes.
 
-    Gradients flow through every step's panorama and graph forward into ``loss`` unless the caller
-    runs it under ``torch.no_grad()``. Sampling uses torch's global RNG (seeded by the trainer).
+    ``mode`` is one mode for the batch or one per episode: the trainer runs the teacher-forced and
+    the sampled copy of each episode in one batch (``episodes`` then holds each episode twice; the
+    env needs distinct instr_ids, see :func:`twin_episodes`). ``loss`` is the sum over all items;
+    ``losses[m]`` the sum over the items of mode m. Gradients flow through every step's panorama and
+    graph forward unless the caller runs it under ``torch.no_grad()``. Sampling uses torch's global
+    RNG (seeded by the trainer).
     """
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    train = mode != "argmax"
+    b = len(episodes)
+    modes = [mode] * b if isinstance(mode, str) else list(mode)
+    if len(modes) != b or any(m not in MODES for m in modes):
+        raise ValueError(f"mode must be one of {MODES} or one of them per episode, got {mode!r}")
+    train = [m != "argmax" for m in modes]
     graphs = env.root.graph
     obs = env.reset(episodes)
-    b = len(obs)
-    tok, tmask = texts.batch([ep.instr_id for ep in episodes], [ep.instruction for ep in episodes])
+    text_ids = [ep.extra.get(TEXT_ID, ep.instr_id) for ep in episodes]
+    tok, tmask = texts.batch(text_ids, [ep.instruction for ep in episodes])
     text = model.prepare_text(tok.to(device), tmask.to(device))
     gmaps = [GraphMap(graphs(ep.scan), ep.start) for ep in episodes]
     ended = [ob.done for ob in obs]
     bank: list[torch.Tensor] = []
     n_slots = 0
-    loss = torch.zeros((), device=device)
-    result = RolloutResult(loss=loss)
+    item_loss = torch.zeros(b, device=device)  # summed CE per item
+    result = RolloutResult(loss=item_loss.sum())
+    result.targets = {m: 0 for m in set(modes)}
     for t in range(max_steps):
         active = [k for k in range(b) if not ended[k]]
         if not active:
@@ -182,25 +193,38 @@ def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: Instruction
         result.decisions += len(active)
 
         a_eps = [episodes[k] for k in active]
-        if train:
-            tgt, tgt_vps = _targets(mode, graphs, a_eps, a_obs, a_maps, gb.vpids)
-            tgt_t = torch.as_tensor(tgt, device=device)
-            loss = loss + F.cross_entropy(out.logits, tgt_t, ignore_index=IGNORE, reduction="sum")
-            result.targets += sum(1 for x in tgt if x != IGNORE)
-        if mode == "sample":
-            choice = torch.multinomial(probs, 1).squeeze(1).tolist()
-        elif mode == "argmax":
-            choice = out.logits.argmax(-1).tolist()
+        a_modes = [modes[k] for k in active]
+        tgt, tgt_vps = [IGNORE] * len(active), [None] * len(active)
+        for m in ("teacher", "sample"):
+            sel = [r for r, am in enumerate(a_modes) if am == m]
+            if sel:
+                ti, tv = _targets(m, graphs, [a_eps[r] for r in sel], [a_obs[r] for r in sel],
+                                  [a_maps[r] for r in sel], [gb.vpids[r] for r in sel])
+                for r, i, v in zip(sel, ti, tv):
+                    tgt[r], tgt_vps[r] = i, v
+                result.targets[m] += sum(1 for i in ti if i != IGNORE)
+        if any(train[k] for k in active):
+            ce = F.cross_entropy(out.logits, torch.as_tensor(tgt, device=device), ignore_index=IGNORE,
+                                 reduction="none")  # [Ba], 0 where ignored
+            item_loss = item_loss.index_add(0, rows, ce)
+        choice = [0] * len(active)
+        sample_rows = [r for r, am in enumerate(a_modes) if am == "sample"]
+        if sample_rows:
+            drawn = torch.multinomial(probs[sample_rows], 1).squeeze(1).tolist()
+            for r, a in zip(sample_rows, drawn):
+                choice[r] = a
+        if "argmax" in a_modes:
+            best_a = out.logits.argmax(-1).tolist()
+            for r, am in enumerate(a_modes):
+                if am == "argmax":
+                    choice[r] = best_a[r]
 
         plans: dict[int, list[str]] = {}
         stops: set[int] = set()
         for r, k in enumerate(active):
             ob, gm = obs[k], a_maps[r]
-            if mode == "teacher":
-                target_vp = tgt_vps[r]
-            else:
-                target_vp = gb.vpids[r][choice[r]]
-            at_goal = train and ob.viewpoint == a_eps[r].goal
+            target_vp = tgt_vps[r] if a_modes[r] == "teacher" else gb.vpids[r][choice[r]]
+            at_goal = train[k] and ob.viewpoint == a_eps[r].goal
             if at_goal or target_vp is None or t == max_steps - 1 or not gm.unvisited_nodes():
                 stops.add(k)
                 if stop_at_best:
@@ -208,14 +232,22 @@ def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: Instruction
                     if best is not None and best != ob.viewpoint:
                         plans[k] = gm.path(ob.viewpoint, best)
             else:
-                plans[k] = [target_vp] if mode == "teacher" else gm.path(ob.viewpoint, target_vp)
+                plans[k] = [target_vp] if a_modes[r] == "teacher" else gm.path(ob.viewpoint, target_vp)
         _execute(env, plans, stops)
         obs = env.observations
         for k in stops:
             ended[k] = True
         for k in range(b):
             ended[k] = ended[k] or obs[k].done
-    result.loss = loss
+    result.loss = item_loss.sum()
+    result.losses = {m: item_loss[torch.as_tensor([k for k in range(b) if modes[k] == m])].sum() for m in set(modes)}
     result.trajectories = {ep.instr_id: list(env.trajectories[ep.instr_id]) for ep in episodes}
     result.graph_maps = {ep.instr_id: gm for ep, gm in zip(episodes, gmaps)}
     return result
+
+
+def twin_episodes(episodes: list[Episode], suffix: str) -> list[Episode]:
+    """Copies of ``episodes`` with instr_id ``{id}{suffix}`` (so one env batch can hold an episode
+    twice); the instruction cache still finds them under their own id."""
+    return [dataclasses.replace(ep, instr_id=ep.instr_id + suffix, extra={**ep.extra, TEXT_ID: ep.instr_id})
+            for ep in episodes]

@@ -1,6 +1,7 @@
 """Stage 2: train the graph policy with L = lambda * BC + PID (ATD Sec. 3.2 "Loss"; DUET ``dagger``).
 
-Each iteration draws B training episodes and runs them twice with the same weights:
+Each iteration draws B training episodes and runs them twice with the same weights (as one batched
+rollout of 2B items):
 
 * a teacher-forced rollout along the ground truth: BC = sum_t CE(pi, a*_t) / B;
 * an on-policy rollout sampling from the policy: PID = sum_t CE(pi, a~*_t) / B, the target being the
@@ -42,7 +43,7 @@ from ..env.graph_env import NavBatchEnv
 from ..errors import ConfigError, DataError
 from ..policy.instruction import InstructionCache, make_instruction_encoder
 from ..policy.model import GraphPolicy
-from ..policy.rollout import rollout
+from ..policy.rollout import rollout, twin_episodes
 from .checkpoint import (is_checkpoint, load_checkpoint, read_pointer, rng_state, seed_everything,
                          set_rng_state, write_checkpoint, write_pointer)
 
@@ -181,11 +182,11 @@ class PolicyTrainer:
         weights), total = bc_weight * bc + pid_weight * pid."""
         self.model.train()
         b = len(episodes)
-        bc = rollout(self.model, self.env, episodes, self.texts, "teacher", self.pc.max_steps)
-        pid = rollout(self.model, self.env, episodes, self.texts, "sample", self.pc.max_steps)
-        out = {"bc": bc.loss / b, "pid": pid.loss / b}
+        both = twin_episodes(episodes, "#bc") + twin_episodes(episodes, "#pid")
+        res = rollout(self.model, self.env, both, self.texts, ["teacher"] * b + ["sample"] * b, self.pc.max_steps)
+        out = {"bc": res.losses["teacher"] / b, "pid": res.losses["sample"] / b}
         out["total"] = self.tc.bc_weight * out["bc"] + self.tc.pid_weight * out["pid"]
-        out["decisions"] = torch.tensor(float(bc.decisions + pid.decisions))
+        out["decisions"] = torch.tensor(float(res.decisions))
         return out
 
     def train_step(self, episodes) -> dict[str, float]:

@@ -18,6 +18,16 @@ def register(sub) -> None:
     h.add_argument("--dataset", default="SYN", help="annotation set of --instr-id")
     h.add_argument("--split", default="val_unseen", help="split of --instr-id")
     h.set_defaults(func=run_plot_house)
+    e = psub.add_parser("episode", help="a trained policy's episode: house graph, ground truth, agent path",
+                        description="Decode one episode with a trained policy run and plot the house graph, the "
+                                    "ground-truth path, the agent's path with step numbers, and the instruction.")
+    e.add_argument("--run", required=True, help="policy run directory (its best checkpoint) or a checkpoint directory")
+    e.add_argument("--instr-id", required=True, help="the episode")
+    e.add_argument("--out", required=True, help="output PNG file")
+    e.add_argument("--root", default=None, help="dataset root (default: the run's, from run.json)")
+    e.add_argument("--dataset", default=None, help="annotation set (default: the run's)")
+    e.add_argument("--split", default="val_unseen", help="split of --instr-id")
+    e.set_defaults(func=run_plot_episode)
 
 
 def run_plot_house(args) -> int:
@@ -37,5 +47,23 @@ def run_plot_house(args) -> int:
     if scan is None:
         raise ConfigError("plot house: give --scan or --instr-id")
     out = plot_house(root, scan, args.out, episode)
+    print(f"wrote {out}")
+    return 0
+
+
+def run_plot_episode(args) -> int:
+    from pathlib import Path
+
+    from ..data.jsonio import read_json
+    from ..data.root import DatasetRoot
+    from .episode import plot_episode
+
+    run = Path(args.run)
+    run_file = next((d / "run.json" for d in (run, run.parent.parent) if (d / "run.json").is_file()), None)
+    info = read_json(run_file) if run_file is not None else {}
+    root, dataset = args.root or info.get("root"), args.dataset or info.get("dataset")
+    if root is None or dataset is None:
+        raise ConfigError(f"{run}: no run.json found: pass --root and --dataset")
+    out = plot_episode(DatasetRoot(root), dataset, args.split, run, args.instr_id, args.out)
     print(f"wrote {out}")
     return 0

@@ -1,0 +1,174 @@
+"""Plot one episode of a trained policy: the house graph, the ground-truth path, the agent's path
+with step numbers, the 3 m success circle around the goal, and the instruction with the scores.
+
+``plot_episode(root, dataset, split, run, instr_id, out)`` decodes the episode greedily with the
+run's policy (``textdreamer eval`` decoding: STOP-at-best as configured), scores it with the
+reference scorer and draws one panel per floor. Viewpoints the agent's graph map knew at the end
+are ringed (visited: filled ring; seen but unvisited: hollow), so backtracking over the partial graph
+is visible.
+"""
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Circle  # noqa: E402
+
+from ..data.annotations import Episode, annotation_file  # noqa: E402
+from ..data.jsonio import read_json  # noqa: E402
+from ..data.root import DatasetRoot  # noqa: E402
+from ..errors import DataError  # noqa: E402
+from .house import ROOM_COLOURS, _floor_of_heights  # noqa: E402
+
+GT_COLOUR = "#2ca02c"
+AGENT_COLOUR = "#1f5fbf"
+GOAL_COLOUR = "#d62728"
+
+
+def run_episode(root: DatasetRoot, run: str | Path, episode: Episode):
+    """(trajectory [(vp, heading, elevation), ...], final GraphMap) of the run's greedy policy."""
+    from ..env.graph_env import NavBatchEnv
+    from ..policy.agent import load_policy_agent
+    from ..policy.rollout import rollout
+
+    import torch
+
+    agent = load_policy_agent(run, root)
+    env = NavBatchEnv(root, agent.features, max_steps=None)
+    with torch.no_grad():
+        res = rollout(agent.model, env, [episode], agent.texts, "argmax", agent.cfg.max_steps,
+                      stop_at_best=agent.cfg.stop_at_best)
+    return res.trajectories[episode.instr_id], res.graph_maps[episode.instr_id]
+
+
+def _floors(root: DatasetRoot, scan: str, g) -> tuple[np.ndarray, list[str], int]:
+    rooms_file = root.path / "rooms.json"
+    info = read_json(rooms_file).get(scan) if rooms_file.is_file() else None
+    if info is not None:
+        return (np.array([info["viewpoints"][v]["floor"] for v in g.viewpoints]),
+                [info["viewpoints"][v]["type"] for v in g.viewpoints], int(info["floors"]))
+    fl = _floor_of_heights(g.positions[:, 2])
+    return fl, [""] * g.num_nodes, int(fl.max()) + 1
+
+
+def _step_labels(ax, pos, idx, floor, f, colour, offset, text_colour="white"):
+    """Number the steps of a path at its nodes; repeated visits of one node share a label."""
+    at: dict[int, list[int]] = {}
+    for k, i in enumerate(idx):
+        if floor[i] == f:
+            at.setdefault(i, []).append(k)
+    for i, ks in at.items():
+        ax.annotate(",".join(map(str, ks)), pos[i, :2], xytext=offset, textcoords="offset points", fontsize=6.5,
+                    ha="center", va="center", color=text_colour, fontweight="bold", zorder=9,
+                    bbox=dict(boxstyle="round,pad=0.18", fc=colour, ec="none", alpha=0.9))
+
+
+def plot_episode_figure(root: DatasetRoot, episode: Episode, trajectory, metrics: dict | None, out: str | Path,
+                        graph_map=None, title: str = "") -> Path:
+    """Draw the figure of one episode (ground truth + ``trajectory``) to ``out``."""
+    g = root.graph(episode.scan)
+    floor, vtype, n_floors = _floors(root, episode.scan, g)
+    pos = g.positions
+    gt = [g.idx(v) for v in episode.path]
+    agent = [g.idx(s[0]) for s in trajectory]
+    agent = [i for k, i in enumerate(agent) if k == 0 or i != agent[k - 1]]  # stays are not steps
+    span = np.ptp(pos[:, :2], axis=0) if g.num_nodes > 1 else np.ones(2)
+    panel_w = float(np.clip(0.45 * max(span), 5.0, 9.0))
+    fig_w = panel_w * n_floors
+    fig, axes = plt.subplots(1, n_floors, figsize=(fig_w, panel_w * 0.95 + 1.4), squeeze=False)
+    axes = axes[0]
+    known_visited = set(graph_map.visited_nodes()) if graph_map is not None else set()
+    known_seen = set(graph_map.unvisited_nodes()) if graph_map is not None else set()
+    for f, ax in enumerate(axes):
+        ax.set_aspect("equal")
+        ax.tick_params(labelsize=6)
+        ax.set_xlabel("x (m)", fontsize=7)
+        ax.set_ylabel("y (m)", fontsize=7)
+        ax.set_title(f"{episode.scan} floor {f}" if n_floors > 1 else episode.scan, fontsize=8)
+        on = np.nonzero(floor == f)[0]
+        for i in on:
+            for j in g.neighbors[i]:
+                if j > i and floor[j] == f:
+                    ax.plot(pos[[i, j], 0], pos[[i, j], 1], color="#bbbbbb", lw=0.6, zorder=1)
+        cols = [ROOM_COLOURS.get(vtype[i], "#cccccc") for i in on]
+        ax.scatter(pos[on, 0], pos[on, 1], s=16, c=cols, edgecolors="#666666", linewidths=0.4, zorder=2)
+        for i in on:  # the agent's graph map at the end
+            vp = g.viewpoints[i]
+            if vp in known_visited or vp in known_seen:
+                ax.scatter([pos[i, 0]], [pos[i, 1]], s=70, facecolors="none", edgecolors=AGENT_COLOUR,
+                           linewidths=1.0 if vp in known_visited else 0.5,
+                           linestyles="-" if vp in known_visited else "--", zorder=3)
+        goal = gt[-1]
+        if floor[goal] == f:
+            ax.add_patch(Circle(pos[goal, :2], 3.0, fill=False, ls=":", lw=1.0, ec=GOAL_COLOUR, zorder=2))
+        for path, colour, lw, alpha in ((gt, GT_COLOUR, 5.0, 0.45), (agent, AGENT_COLOUR, 1.6, 1.0)):
+            for a, b in zip(path[:-1], path[1:]):
+                if floor[a] == f and floor[b] == f:
+                    if colour == AGENT_COLOUR:
+                        ax.annotate("", xy=pos[b, :2], xytext=pos[a, :2], zorder=6,
+                                    arrowprops=dict(arrowstyle="-|>", color=colour, lw=lw, shrinkA=4, shrinkB=4))
+                    else:
+                        ax.plot(pos[[a, b], 0], pos[[a, b], 1], color=colour, lw=lw, alpha=alpha,
+                                solid_capstyle="round", zorder=4)
+        if floor[gt[0]] == f:
+            ax.scatter([pos[gt[0], 0]], [pos[gt[0], 1]], s=150, marker="*", c=GT_COLOUR, edgecolors="k", zorder=7)
+            h = episode.heading
+            ax.annotate("", xy=(pos[gt[0], 0] + 0.8 * np.sin(h), pos[gt[0], 1] + 0.8 * np.cos(h)), xytext=pos[gt[0], :2],
+                        zorder=7, arrowprops=dict(arrowstyle="-|>", color="k", lw=1.0))
+        if floor[goal] == f:
+            ax.scatter([pos[goal, 0]], [pos[goal, 1]], s=90, marker="o", c=GOAL_COLOUR, edgecolors="k", zorder=7)
+        end = agent[-1]
+        if floor[end] == f:
+            ax.scatter([pos[end, 0]], [pos[end, 1]], s=110, marker="X", c=AGENT_COLOUR, edgecolors="k", zorder=8)
+        _step_labels(ax, pos, gt, floor, f, GT_COLOUR, (-9, 9))
+        _step_labels(ax, pos, agent, floor, f, AGENT_COLOUR, (9, -9))
+        ax.margins(0.08)
+    legend = [Line2D([], [], color=GT_COLOUR, lw=5, alpha=0.45, label="ground truth (step numbers top-left)"),
+              Line2D([], [], color=AGENT_COLOUR, lw=1.6, marker=">", label="agent (step numbers bottom-right)"),
+              Line2D([], [], ls="", marker="*", ms=10, mfc=GT_COLOUR, mec="k", label="start (arrow: heading)"),
+              Line2D([], [], ls="", marker="o", ms=7, mfc=GOAL_COLOUR, mec="k", label="goal (dotted: 3 m)"),
+              Line2D([], [], ls="", marker="X", ms=8, mfc=AGENT_COLOUR, mec="k", label="agent stops"),
+              Line2D([], [], ls="", marker="o", ms=8, mfc="none", mec=AGENT_COLOUR, label="agent's graph map")]
+    fig.legend(handles=legend, loc="upper center", ncol=3, fontsize=7, frameon=False, bbox_to_anchor=(0.5, 0.995))
+    head = f"{episode.instr_id}" + (f"  ({title})" if title else "")
+    if metrics:
+        head += "   " + "  ".join(f"{k} {metrics[k]:.2f}" if k in ("NE", "TL") else f"{k} {100 * metrics[k]:.0f}"
+                                  for k in ("SR", "SPL", "NE", "TL", "nDTW") if k in metrics)
+    lines = textwrap.wrap(head, width=int(fig_w * 15)) + textwrap.wrap(episode.instruction, width=int(fig_w * 15))
+    line_h = 0.17 / fig.get_figheight()
+    bottom = 0.05 + line_h * len(lines)
+    fig.subplots_adjust(left=0.08, right=0.98, top=0.88, bottom=min(0.45, bottom + 0.05), wspace=0.18)
+    for k, line in enumerate(lines):
+        fig.text(0.02, bottom - line_h * (k + 1), line, fontsize=7.5, va="top",
+                 fontweight="bold" if k == 0 else "normal")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=160)
+    plt.close(fig)
+    return out
+
+
+def find_episode(root: DatasetRoot, dataset: str, split: str, instr_id: str) -> Episode:
+    ep = next((e for e in root.episodes(dataset, split) if e.instr_id == instr_id), None)
+    if ep is None:
+        raise DataError(annotation_file(root.path, dataset, split), instr_id, "no such instr_id")
+    return ep
+
+
+def plot_episode(root: DatasetRoot, dataset: str, split: str, run: str | Path, instr_id: str, out: str | Path) -> Path:
+    """Decode ``instr_id`` with the run's policy, score it, and write the figure."""
+    from ..eval.scorer import score
+
+    episode = find_episode(root, dataset, split, instr_id)
+    traj, gmap = run_episode(root, run, episode)
+    metrics = None
+    if episode.has_goal:
+        _, per = score(root, dataset, split, {instr_id: [s[0] for s in traj]}, allow_partial=True)
+        metrics = per[instr_id]
+    return plot_episode_figure(root, episode, traj, metrics, out, graph_map=gmap, title=f"{dataset} {split}, {Path(run).name}")
