@@ -17,6 +17,8 @@ from ..data.features import FeatureFile
 from ..data.root import DatasetRoot
 from ..errors import ConfigError, DataError
 from ..train.checkpoint import is_checkpoint, load_weights, read_meta, read_pointer
+from .atd import make_injection
+from .brain_source import BrainSource
 from .config import PolicyConfig
 from .instruction import InstructionCache, make_instruction_encoder
 from .model import GraphPolicy
@@ -24,10 +26,12 @@ from .rollout import rollout
 
 
 def decode_batch(model: GraphPolicy, env, episodes: Sequence[Episode], texts: InstructionCache,
-                 cfg: PolicyConfig) -> dict[str, Trajectory]:
-    """Greedy (argmax) trajectories of one batch, STOP-at-best as ``cfg.stop_at_best``."""
+                 cfg: PolicyConfig, brains=None) -> dict[str, Trajectory]:
+    """Greedy (argmax) trajectories of one batch, STOP-at-best as ``cfg.stop_at_best``; ``brains``: the
+    :class:`~textdreamer.policy.brain_source.BrainSource` of an ATD policy."""
     with torch.no_grad():
-        res = rollout(model, env, list(episodes), texts, "argmax", cfg.max_steps, stop_at_best=cfg.stop_at_best)
+        res = rollout(model, env, list(episodes), texts, "argmax", cfg.max_steps, stop_at_best=cfg.stop_at_best,
+                      step_tokens=brains)
     return res.trajectories
 
 
@@ -51,11 +55,12 @@ class PolicyAgent(Agent):
     max_steps = None
 
     def __init__(self, model: GraphPolicy, cfg: PolicyConfig, features: FeatureFile, texts: InstructionCache,
-                 name: str = "policy"):
+                 name: str = "policy", brains=None):
         self.model, self.cfg, self.features, self.texts, self.name = model.eval(), cfg, features, texts, name
+        self.brains = brains
 
     def rollout(self, env, episodes: Sequence[Episode]) -> dict[str, Trajectory]:
-        return decode_batch(self.model, env, episodes, self.texts, self.cfg)
+        return decode_batch(self.model, env, episodes, self.texts, self.cfg, self.brains)
 
 
 def load_policy_agent(path: str | Path, root: DatasetRoot | str | Path, seed: int = 0,
@@ -79,10 +84,11 @@ def load_policy_agent(path: str | Path, root: DatasetRoot | str | Path, seed: in
         raise ConfigError(f"{ff.path}: features have dimension {ff.dim} but the checkpoint {ckpt} was trained "
                           f"on dimension {meta['feat_dim']} ({meta.get('features')})")
     ff.preload()
-    enc = encoder or make_instruction_encoder(cfg.text_encoder, cfg.text_max_len)
+    enc = encoder or make_instruction_encoder(cfg.text_encoder, cfg.text_max_len, cfg)
     if enc.dim != int(meta["text_dim"]):
         raise ConfigError(f"{ckpt}: instruction encoder width {enc.dim} != checkpoint text_dim {meta['text_dim']}")
+    brains = BrainSource(cfg, root, ff) if cfg.brains != "none" else None
     torch.manual_seed(seed)
-    model = GraphPolicy(cfg, ff.dim, enc.dim)
+    model = GraphPolicy(cfg, ff.dim, enc.dim, injection=make_injection(cfg, brains.dim if brains else None))
     load_weights(ckpt, model)
-    return PolicyAgent(model, cfg, ff, InstructionCache(enc), name=f"policy {Path(path).name}")
+    return PolicyAgent(model, cfg, ff, InstructionCache(enc), name=f"policy {Path(path).name}", brains=brains)

@@ -16,12 +16,21 @@ class PolicyConfig:
     ffn_mult: int = 4  # FFN inner width = ffn_mult * hidden_size
     dropout: float = 0.1  # dropout on embeddings, attention outputs and FFNs
     feat_dropout: float = 0.0  # dropout on the raw view features (DUET: 0.4)
-    text_encoder: str = "minilm"  # instruction encoder: "minilm" (frozen all-MiniLM-L6-v2 token states)
+    text_encoder: str = "minilm"  # instruction encoder: "minilm" (frozen all-MiniLM-L6-v2 token states) or "lm" (the brains' frozen T5 encoder, as the paper)
+    lm: str = ""  # LM checkpoint directory of text_encoder=lm (default: the LM the brains were trained on)
     text_max_len: int = 80  # instruction tokens kept ([CLS]/[SEP] included)
     max_step_embed: int = 100  # size of the step-id embedding table (ids 0..max_step_embed-1)
     gasa: bool = True  # add the partial-graph distance bias w*D + b to the node self-attention logits
     gasa_shared: bool = True  # one scalar (w, b) shared by all heads and layers (DUET); else one per layer and head
     max_steps: int = 15  # decisions per episode; the last one is always STOP (DUET max_action_len)
+    brains: str = "none"  # ATD injection (Table 4): none (baseline) | state | imagination | both (SGCA + MCA)
+    state_brain: str = ""  # trained state brain directory (brain train --out) for brains=state|both
+    imagination_brain: str = ""  # trained imagination brain directory for brains=imagination|both
+    brain_cache: str = ""  # HDF5 embedding cache shared by the brains (default: cache.h5 in each brain directory)
+    brain_serve: str = "cache"  # brain states from the embedding "cache" or "recompute"d every step (NavGPT-2 style)
+    sgca_layers: int = 1  # stacked SGCA layers, 1-4 (Table 5)
+    sgca_variant: str = "left_to_right"  # SGCA structure (supp. Table 2): left_to_right | right_to_left | parallel
+    sgca_tau: float = 0.1  # initial SGCA temperature (learnable)
     stop_at_best: bool = True  # at episode end move to the visited node with the highest STOP prob (DUET)
 
 

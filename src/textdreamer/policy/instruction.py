@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from ..errors import ConfigError
 
-ENCODERS = ("minilm",)
+ENCODERS = ("minilm", "lm")
 
 
 @runtime_checkable
@@ -46,10 +46,45 @@ class MiniLMInstructionEncoder:
         return self._enc.encode_tokens(list(texts), self.max_len)
 
 
-def make_instruction_encoder(name: str, max_len: int) -> InstructionEncoder:
-    """The encoder named by ``policy.text_encoder``."""
+class LMInstructionEncoder:
+    """The frozen T5 encoder of an LM checkpoint (the brains' backbone), D_txt = d_model (paper Sec. 3.2)."""
+
+    def __init__(self, lm_dir: str, max_len: int = 80):
+        from ..brains.backbone import load_backbone
+
+        backbone = load_backbone(lm_dir)
+        self.tokenizer, self.max_len = backbone.tokenizer, max_len
+        self.encoder = backbone.lm.get_encoder().eval()
+        self.dim = backbone.d_model
+
+    @torch.no_grad()
+    def encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        enc = self.tokenizer(list(texts), padding=True, truncation=True, max_length=self.max_len, return_tensors="pt")
+        hidden = self.encoder(input_ids=enc["input_ids"], attention_mask=enc["attention_mask"]).last_hidden_state
+        return hidden.float(), enc["attention_mask"].bool()
+
+
+def lm_of_brains(cfg) -> str:
+    """``policy.lm``, else the LM recorded by the first brain of ``cfg`` (its state.json)."""
+    import json
+    from pathlib import Path
+    if cfg.lm:
+        return cfg.lm
+    for path in (cfg.state_brain, cfg.imagination_brain):
+        if path and (Path(path) / "state.json").is_file():
+            return json.loads((Path(path) / "state.json").read_text())["lm"]
+    raise ConfigError("policy.text_encoder=lm needs policy.lm (an LM checkpoint directory) or a trained brain "
+                      "(policy.state_brain / policy.imagination_brain)")
+
+
+def make_instruction_encoder(name: str, max_len: int, cfg=None) -> InstructionEncoder:
+    """The encoder named by ``policy.text_encoder`` (``cfg``: the PolicyConfig, for ``lm``)."""
     if name == "minilm":
         return MiniLMInstructionEncoder(max_len=max_len)
+    if name == "lm":
+        if cfg is None:
+            raise ConfigError("policy.text_encoder=lm needs the policy config (policy.lm)")
+        return LMInstructionEncoder(lm_of_brains(cfg), max_len=max_len)
     raise ConfigError(f"policy.text_encoder: unknown instruction encoder {name!r} (choose from {', '.join(ENCODERS)})")
 
 

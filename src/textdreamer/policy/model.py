@@ -136,14 +136,15 @@ class GraphPolicy(nn.Module):
             text: the batch's :class:`TextContext` (same B rows as ``graph``).
             node_img: [B, N, H] node image embeddings (``gather_nodes``).
             graph: the batch's :class:`GraphBatch` (S = 1 + N).
-            extra_tokens: optional [B, M, H_extra] per-step tokens for ``injection`` (ATD: SGCA output).
-            extra_mask: [B, M] bool for ``extra_tokens`` (default all True).
+            extra_tokens: optional per-step tokens for ``injection``: a tensor [B, M, H_extra], or what the
+                injection takes (ATD: :class:`~textdreamer.policy.atd.BrainTokens`, the brains' states).
+            extra_mask: [B, M] bool for a tensor ``extra_tokens`` (default all True).
         Returns:
             :class:`NavOutput` with logits [B, S] (-inf on visited nodes and padding) and states [B, S, H].
         """
         x = self.node_embeddings(node_img, graph)
         if self.injection is not None and extra_tokens is not None:
-            if extra_mask is None:
+            if extra_mask is None and isinstance(extra_tokens, torch.Tensor):
                 extra_mask = torch.ones(extra_tokens.shape[:2], dtype=torch.bool, device=extra_tokens.device)
             x = self.injection(x, extra_tokens, extra_mask)
         node_bias = additive_mask(graph.mask, x.dtype)

@@ -186,6 +186,8 @@ def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: Instruction
                                 [o.elevation for o in a_obs]).to(device)
         node_img = model.gather_nodes(torch.cat(bank), gb)
         extra, extra_mask = step_tokens(a_obs) if step_tokens is not None else (None, None)
+        if extra is not None:
+            extra = extra.to(device)
         out = model.navigate(text.select(rows), node_img, gb, extra, extra_mask)
         probs = torch.softmax(out.logits.detach(), -1)
         for gm, o, p in zip(a_maps, a_obs, probs[:, 0].tolist()):

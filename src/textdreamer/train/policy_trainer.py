@@ -41,6 +41,8 @@ from ..data.jsonio import read_json, write_json_atomic
 from ..data.root import DatasetRoot
 from ..env.graph_env import NavBatchEnv
 from ..errors import ConfigError, DataError
+from ..policy.atd import make_injection
+from ..policy.brain_source import BrainSource
 from ..policy.instruction import InstructionCache, make_instruction_encoder
 from ..policy.model import GraphPolicy
 from ..policy.rollout import rollout, twin_episodes
@@ -133,10 +135,12 @@ class PolicyTrainer:
         for split in self.tc.val_splits:
             eps = self.root.episodes(dataset, split)
             self.val_eps[split] = eps[: self.tc.val_max_episodes] if self.tc.val_max_episodes > 0 else eps
-        encoder = encoder or make_instruction_encoder(self.pc.text_encoder, self.pc.text_max_len)
+        encoder = encoder or make_instruction_encoder(self.pc.text_encoder, self.pc.text_max_len, self.pc)
         self.texts = InstructionCache(encoder)
+        self.brains = BrainSource(self.pc, self.root, self.features) if self.pc.brains != "none" else None
         seed_everything(self.tc.seed)
-        self.model = GraphPolicy(self.pc, self.features.dim, self.texts.dim)
+        self.model = GraphPolicy(self.pc, self.features.dim, self.texts.dim,
+                                 injection=make_injection(self.pc, self.brains.dim if self.brains else None))
         decay = [p for n, p in self.model.named_parameters() if p.ndim >= 2 and "embed" not in n]
         no_decay = [p for n, p in self.model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
         self.optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": self.tc.weight_decay},
@@ -170,6 +174,7 @@ class PolicyTrainer:
         """What ``load_policy_agent`` needs to rebuild the model."""
         return {"policy": dataclasses.asdict(self.pc), "feat_dim": self.features.dim, "text_dim": self.texts.dim,
                 "features": self.features.name, "feature_file": self.features.path.name, "dataset": self.dataset,
+                "brain_dim": self.brains.dim if self.brains else None,
                 "iteration": self.iteration, "preset": self.cfg.preset, "digest": self.cfg.digest("policy", "train")}
 
     def _run_record(self) -> dict:
@@ -183,7 +188,8 @@ class PolicyTrainer:
         self.model.train()
         b = len(episodes)
         both = twin_episodes(episodes, "#bc") + twin_episodes(episodes, "#pid")
-        res = rollout(self.model, self.env, both, self.texts, ["teacher"] * b + ["sample"] * b, self.pc.max_steps)
+        res = rollout(self.model, self.env, both, self.texts, ["teacher"] * b + ["sample"] * b, self.pc.max_steps,
+                      step_tokens=self.brains)
         out = {"bc": res.losses["teacher"] / b, "pid": res.losses["sample"] / b}
         out["total"] = self.tc.bc_weight * out["bc"] + self.tc.pid_weight * out["pid"]
         out["decisions"] = torch.tensor(float(res.decisions))
@@ -210,7 +216,7 @@ class PolicyTrainer:
         out = {}
         bs = self.tc.eval_batch_size
         for s in tqdm(range(0, len(episodes), bs), desc=desc, leave=False, disable=not self.progress):
-            out.update(decode_batch(self.model, self.env, episodes[s: s + bs], self.texts, self.pc))
+            out.update(decode_batch(self.model, self.env, episodes[s: s + bs], self.texts, self.pc, self.brains))
         return out
 
     def validate(self) -> dict[str, dict]:
@@ -324,6 +330,8 @@ class PolicyTrainer:
                     rec = {"event": "train", "iteration": self.iteration,
                            **{k: float(np.mean(v)) for k, v in window.items()},
                            "episodes_per_s": done_eps / max(elapsed, 1e-9), "elapsed_s": elapsed}
+                    if self.brains is not None and self.brains.caches:
+                        rec |= {f"cache_hit_rate_{k}": v["hit_rate"] for k, v in self.brains.stats().items()}
                     window = {}
                     self._log(metrics, writer, rec)
                     bar.set_postfix(self._postfix(rec))
@@ -346,6 +354,8 @@ class PolicyTrainer:
             bar.close()
             metrics.close()
             writer.close()
+            if self.brains is not None:
+                self.brains.close()
         return {"iteration": self.iteration, "best": self.best, "last_val": self.last_val}
 
     def _postfix(self, rec: dict) -> dict:

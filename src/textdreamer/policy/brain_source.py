@@ -1,0 +1,120 @@
+"""The frozen brains as a per-step token source for the policy (stage 2).
+
+:class:`BrainSource` is the rollout's ``step_tokens`` callback: for the active observations of a step
+it returns :class:`~textdreamer.policy.atd.BrainTokens` (State E_t and/or Imagine E_t). The brains
+are loaded from their training directories (``brain train --out``), frozen, in eval mode, and never
+receive gradients: their states are served
+
+* ``cache`` (default): from the HDF5 :class:`~textdreamer.brains.cache.EmbeddingCache` (a reader; a
+  key missing from the file is encoded once and kept in memory), or
+* ``recompute``: by running ``brain.encode`` at every step, as NavGPT-2 runs its LLM (for the
+  step-cost benchmark).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from ..data.features import FeatureFile
+from ..data.root import DatasetRoot
+from ..errors import ConfigError
+from .atd import BrainTokens
+from .rollout import TEXT_ID
+
+SERVE_MODES = ("cache", "recompute")
+
+
+def brain_dirs(cfg) -> dict[str, str]:
+    """{kind: brain directory} of the brains ``policy.brains`` uses (``cfg`` a PolicyConfig)."""
+    kinds = {"none": (), "state": ("state",), "imagination": ("imagination",), "both": ("state", "imagination")}
+    if cfg.brains not in kinds:
+        raise ConfigError(f"config key policy.brains: expected one of {', '.join(kinds)}, got {cfg.brains!r}")
+    out = {}
+    for kind in kinds[cfg.brains]:
+        path = getattr(cfg, f"{kind}_brain")
+        if not path:
+            raise ConfigError(f"config key policy.{kind}_brain: policy.brains={cfg.brains} needs the trained "
+                              f"{kind} brain's directory (brain train --out)")
+        if not (Path(path) / "state.json").is_file():
+            raise ConfigError(f"config key policy.{kind}_brain: {path} is not a trained brain directory (no state.json)")
+        out[kind] = path
+    return out
+
+
+class BrainSource:
+    """Brain states for the policy. ``__call__(observations)`` -> (BrainTokens, None).
+
+    Args:
+        cfg: PolicyConfig (``brains``, ``state_brain``, ``imagination_brain``, ``brain_cache``, ``brain_serve``).
+        root: the dataset root the episodes run on; features: its (preloaded) view features, the
+            brains' visual input (their width must be the brains' training width).
+    """
+
+    def __init__(self, cfg, root: DatasetRoot, features: FeatureFile):
+        from ..brains.cache import EmbeddingCache
+        from ..brains.inputs import Observer
+        from ..train.brain_trainer import load_brain
+
+        if cfg.brain_serve not in SERVE_MODES:
+            raise ConfigError(f"config key policy.brain_serve: expected cache or recompute, got {cfg.brain_serve!r}")
+        self.serve = cfg.brain_serve
+        self.brains, self.caches = {}, {}
+        self.observer = Observer(root, features)
+        for kind, path in brain_dirs(cfg).items():
+            brain, meta = load_brain(path)
+            if int(meta["feature_dim"]) != features.dim:
+                raise ConfigError(f"{features.path}: features have dimension {features.dim} but the {kind} brain "
+                                  f"{path} was trained on dimension {meta['feature_dim']}")
+            for p in brain.parameters():
+                p.requires_grad_(False)
+            self.brains[kind] = brain.eval()
+            if self.serve == "cache":
+                cache_file = cfg.brain_cache or str(Path(path) / "cache.h5")
+                self.caches[kind] = EmbeddingCache(cache_file, brain, self.observer, mode="r")
+        dims = {b.lm.config.d_model for b in self.brains.values()}
+        if len(dims) > 1:
+            raise ConfigError("policy.state_brain and policy.imagination_brain sit on LMs of different widths")
+        self.dim = dims.pop() if dims else 0
+
+    def queries(self, observations) -> list:
+        from ..brains.cache import Query
+        return [Query(o.episode.extra.get(TEXT_ID, o.instr_id), o.instruction, o.scan, o.viewpoint, o.heading)
+                for o in observations]
+
+    @torch.no_grad()
+    def _states(self, kind: str, queries: list) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.serve == "cache":
+            hidden, mask = self.caches[kind].get_batch(queries)
+            return hidden, mask.bool()
+        from ..brains.inputs import Sample
+        inp = self.observer.batch([Sample(q.instruction, q.scan, q.viewpoint, q.heading) for q in queries])
+        hidden, mask = self.brains[kind].encode(inp)
+        return hidden.float(), mask.bool()
+
+    def __call__(self, observations) -> tuple[BrainTokens, None]:
+        qs = self.queries(observations)
+        out = BrainTokens()
+        if "state" in self.brains:
+            out.state, out.state_mask = self._states("state", qs)
+        if "imagination" in self.brains:
+            out.imagine, out.imagine_mask = self._states("imagination", qs)
+        return out, None
+
+    def generate(self, observations) -> dict[str, list[str]]:
+        """The brains' generated texts for ``observations`` ({kind: B strings}; explain and plots)."""
+        from ..brains.inputs import Sample
+        inp = self.observer.batch([Sample(o.instruction, o.scan, o.viewpoint, o.heading) for o in observations])
+        return {kind: brain.generate(inp) for kind, brain in self.brains.items()}
+
+    def stats(self) -> dict:
+        """Cache hits and misses per brain since the start (hit rate in [0, 1])."""
+        out = {}
+        for kind, c in self.caches.items():
+            n = c.hits + c.misses
+            out[kind] = {"hits": c.hits, "misses": c.misses, "hit_rate": c.hits / n if n else None}
+        return out
+
+    def close(self) -> None:
+        for c in self.caches.values():
+            c.close()

@@ -1,0 +1,150 @@
+"""Stage 2 with the brains: ATD injection (SGCA + MCA), brains switch, LM instruction encoder, brain
+states served from the cache, gradients reach policy/SGCA/MCA and never the brains, eval of an ATD run."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from textdreamer.brains.labels import collect_labels
+from textdreamer.brains.pretrain import pretrain_lm
+from textdreamer.cli import main
+from textdreamer.config import load_config
+from textdreamer.data.features import root_keys, write_features
+from textdreamer.data.root import DatasetRoot
+from textdreamer.errors import ConfigError
+from textdreamer.policy.atd import ATDInjection, BrainTokens
+from textdreamer.train.policy_trainer import PolicyTrainer
+from tinyroot import make_tiny_root
+
+DIM = 16
+
+
+@pytest.fixture(scope="module")
+def brains(tmp_path_factory):
+    """Tiny root with random features, a tiny LM, both brains trained a few steps, and a filled cache."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    base = tmp_path_factory.mktemp("atd")
+    root = DatasetRoot(make_tiny_root(base / "root"))
+    rng = np.random.default_rng(0)
+    write_features(root.features_dir() / "rand.hdf5", [(k, rng.standard_normal((36, DIM)).astype(np.float32))
+                                                        for k in root_keys(root)], {"name": "rand", "source": "test"})
+    for kind in ("state", "imagination"):
+        collect_labels(root, "R2R", kind, ["train", "val_unseen"])
+    lm = base / "lm"
+    pretrain_lm(root, "R2R", load_config("tiny", ["lm.steps=30"]).lm, lm, log=lambda *_: None)
+    dirs = {}
+    for kind in ("state", "imagination"):
+        dirs[kind] = base / f"brain_{kind}"
+        assert main(["brain", "train", "--brain", kind, "--root", str(root.path), "--dataset", "R2R", "--lm", str(lm),
+                     "--config", "tiny", "--out", str(dirs[kind]), "brain.steps=4", "brain.eval_every=4"]) == 0
+    cache = base / "cache.h5"
+    for kind in ("state", "imagination"):
+        assert main(["brain", "cache", "--brain", str(dirs[kind]), "--root", str(root.path), "--dataset", "R2R",
+                     "--out", str(cache)]) == 0
+    yield root, lm, dirs, cache
+    torch.set_num_threads(n)
+
+
+def _cfg(brains, *extra):
+    root, lm, dirs, cache = brains
+    return load_config("tiny", ["policy.brains=both", f"policy.state_brain={dirs['state']}",
+                                f"policy.imagination_brain={dirs['imagination']}", f"policy.brain_cache={cache}",
+                                "train.iterations=2", *extra])
+
+
+def test_injection_modes_shapes_and_sgca_attention():
+    torch.manual_seed(0)
+    b, s, h, d = 3, 5, 16, 8
+    tokens = BrainTokens(torch.randn(b, 4, d), torch.tensor([[1, 1, 1, 0]] * b).bool(),
+                         torch.randn(b, 6, d), torch.ones(b, 6, dtype=torch.bool))
+    nodes = torch.randn(b, s, h)
+    for mode in ("state", "imagination", "both"):
+        inj = ATDInjection(mode, d, h, 2, sgca_layers=2)
+        inj.record = True
+        out = inj(nodes, tokens)
+        assert out.shape == (b, s, h) and torch.isfinite(out).all()
+        if mode == "both":
+            assert len(inj.last_attentions) == 2 and inj.last_attentions[0].shape == (b, 4, 6)
+            assert torch.allclose(inj.last_attentions[0].sum(-1), torch.ones(b, 4))
+    # the state-only injection ignores the imagination and vice versa
+    inj = ATDInjection("state", d, h, 2)
+    other = BrainTokens(tokens.state, tokens.state_mask, torch.randn(b, 6, d), tokens.imagine_mask)
+    assert torch.equal(inj(nodes, tokens), inj(nodes, other))
+    # a padded state token does not change the output
+    inj = ATDInjection("state", d, h, 2).eval()
+    moved = tokens.state.clone()
+    moved[:, 3] += 100.0
+    assert torch.allclose(inj(nodes, tokens), inj(nodes, BrainTokens(moved, tokens.state_mask)), atol=1e-6)
+
+
+def test_stage2_gradients_reach_policy_sgca_mca_never_brains(brains, tmp_path):
+    root = brains[0]
+    trainer = PolicyTrainer(_cfg(brains, "policy.text_encoder=lm"), root, "R2R", tmp_path / "run", progress=False)
+    inj = trainer.model.injection
+    assert isinstance(inj, ATDInjection) and inj.sgca is not None
+    before = {k: {n: p.detach().clone() for n, p in b.named_parameters()} for k, b in trainer.brains.brains.items()}
+    eps = trainer.train_eps[:2]
+    trainer.texts.add([(e.instr_id, e.instruction) for e in eps])
+    trainer.optimizer.zero_grad()
+    trainer.losses(eps)["total"].backward()
+    named = dict(trainer.model.named_parameters())
+    for prefix in ("injection.sgca.", "injection.mca.", "injection.state_in.", "injection.imagine_in.",
+                   "layers.0.", "panorama."):
+        grads = [p.grad for n, p in named.items() if n.startswith(prefix)]
+        assert grads and any(g is not None and g.abs().sum() > 0 for g in grads), prefix
+    assert named["injection.sgca.layers.0.log_tau"].grad is not None  # tau is learned
+    for kind, brain in trainer.brains.brains.items():
+        assert not brain.training
+        for n, p in brain.named_parameters():
+            assert not p.requires_grad and p.grad is None, (kind, n)
+    trainer.optimizer.step()
+    for kind, brain in trainer.brains.brains.items():
+        for n, p in brain.named_parameters():
+            assert torch.equal(p, before[kind][n]), (kind, n)
+    assert not any(n.startswith("brain") for n in named)  # the brains are not part of the policy
+    assert trainer.texts.dim == trainer.brains.dim  # the instruction went through the LM encoder
+    trainer.brains.close()
+
+
+def test_atd_run_hits_cache_and_evaluates(brains, tmp_path, capsys):
+    root = brains[0]
+    run = tmp_path / "run"
+    PolicyTrainer(_cfg(brains, "train.log_every=1"), root, "R2R", run, progress=False).run()
+    recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    train = [r for r in recs if r["event"] == "train"]
+    assert train and 0 < train[-1]["cache_hit_rate_state"] <= 1 and 0 < train[-1]["cache_hit_rate_imagination"] <= 1
+    ckpt_weights = load_file(str(run / "ckpt" / "iter_0000002" / "model.safetensors"))
+    assert any(k.startswith("injection.sgca.") for k in ckpt_weights)
+    assert not any("qformer" in k for k in ckpt_weights)
+    capsys.readouterr()
+    rc = main(["eval", "--root", str(root.path), "--dataset", "R2R", "--split", "val_unseen", "--agent", str(run),
+               "--json", "--out", str(tmp_path / "preds.json")])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["episodes"] == len(root.episodes("R2R", "val_unseen"))
+
+
+def test_recompute_serving_matches_cache(brains, tmp_path):
+    root = brains[0]
+    a = PolicyTrainer(_cfg(brains), root, "R2R", tmp_path / "a", progress=False)
+    b = PolicyTrainer(_cfg(brains, "policy.brain_serve=recompute"), root, "R2R", tmp_path / "b", progress=False)
+    env_obs = a.env.reset(a.train_eps[:3])
+    ta, _ = a.brains(env_obs)
+    tb, _ = b.brains(env_obs)
+    assert torch.equal(ta.state_mask, tb.state_mask)
+    assert torch.allclose(ta.state, tb.state, atol=2e-2)  # the cache stores float16
+    a.brains.close()
+    b.brains.close()
+
+
+@pytest.mark.parametrize("override,match", [("policy.brains=left", "policy.brains"),
+                                            ("policy.state_brain=", "policy.state_brain"),
+                                            ("policy.brain_serve=sometimes", "policy.brain_serve")])
+def test_bad_brain_config(brains, tmp_path, override, match):
+    with pytest.raises(ConfigError, match=match):
+        PolicyTrainer(_cfg(brains, override), brains[0], "R2R", tmp_path / "run", progress=False)
