@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "textdreamer.policy.cli",    # policy train
     "textdreamer.brains.cli",    # lm pretrain, labels collect, brain train, brain explain
     "textdreamer.pipeline",      # run
+    "textdreamer.ablate",        # ablate
 )
 
 

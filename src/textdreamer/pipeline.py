@@ -93,7 +93,8 @@ def _train_policy(stage_inputs: dict, run_dir: Path, argv: list[str]) -> None:
     _cli(argv + ["--out", str(run_dir)] + _fresh_or_resume(run_dir, digest))
 
 
-def _evaluate(root_dir: Path, dataset: str, agents: dict[str, str], out_dir: Path, seed: int) -> dict:
+def _evaluate(root_dir: Path, dataset: str, agents: dict[str, str], out_dir: Path, seed: int,
+              progress: bool = True) -> dict:
     """Run each agent on val_seen and val_unseen; {label: {split: summary}}."""
     from .agents.base import make_agent, run_agent
     from .data.root import DatasetRoot
@@ -106,7 +107,7 @@ def _evaluate(root_dir: Path, dataset: str, agents: dict[str, str], out_dir: Pat
         agent = make_agent(agent_name, root, seed=seed)
         for split in SPLITS:
             episodes = root.episodes(dataset, split)
-            trajs = run_agent(agent, root, episodes, desc=f"eval {label} {split}")
+            trajs = run_agent(agent, root, episodes, desc=f"eval {label} {split}", progress=progress)
             write_leaderboard(out_dir / f"{label}_{split}.json", trajs)
             summary, _ = score(root, dataset, split, {i: [s[0] for s in t] for i, t in trajs.items()})
             table.setdefault(label, {})[split] = summary

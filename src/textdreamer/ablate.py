@@ -1,0 +1,261 @@
+"""``textdreamer ablate``: the paper's ablation tables, every row trained and scored over several seeds.
+
+Tables (rows differ only by the policy keys the table names; everything else is one shared config):
+
+    brains     paper Table 4        policy.brains = none | state | imagination | both
+    layers     paper Table 5        policy.brains=both, policy.sgca_layers = 1 | 2 | 3 | 4
+    structure  supplementary Tab. 2 policy.brains=both, policy.sgca_variant = left_to_right | right_to_left | parallel
+
+All rows share the features, iterations, seeds (``train.seed`` = 0..N-1) and one instruction encoder
+(``policy.text_encoder=lm`` by default when a brain is given, so the none row reads the instruction
+the same way as the ATD rows). Runs go to ``DIR/{table}/{row}/seed{s}``; a finished run is skipped, an
+interrupted one resumes, a run of other inputs is moved aside (``pipeline._fresh_or_resume``). Each
+run's best checkpoint is decoded greedily on val_seen and val_unseen and scored with the reference
+scorer (``pipeline._evaluate``); scores are cached per checkpoint in ``DIR/{table}/{row}/eval``.
+``DIR/{table}/report.md`` / ``report.json``: mean ± 95% Student-t half-width per row, split and metric.
+"""
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from .config import load_config
+from .data.jsonio import read_json, write_json_atomic
+from .errors import ConfigError
+from .pipeline import SPLITS, TABLE_METRICS, _evaluate, _fresh_or_resume
+
+BRAIN_KEYS = {"state": ("state_brain",), "imagination": ("imagination_brain",),
+              "both": ("state_brain", "imagination_brain"), "none": ()}
+
+
+@dataclass(frozen=True)
+class Table:
+    """One ablation table: its row names, the overrides of each row, and the keys the rows own."""
+
+    title: str
+    column: str  # header of the row-name column
+    rows: dict[str, tuple[str, ...]]
+    keys: tuple[str, ...]
+
+
+TABLES = {
+    "brains": Table("Table 4: effect of the state and imagination brains", "brains",
+                    {b: (f"policy.brains={b}",) for b in ("none", "state", "imagination", "both")},
+                    ("policy.brains",)),
+    "layers": Table("Table 5: number of SGCA layers", "SGCA layers",
+                    {str(k): ("policy.brains=both", f"policy.sgca_layers={k}") for k in (1, 2, 3, 4)},
+                    ("policy.brains", "policy.sgca_layers")),
+    "structure": Table("Supplementary Table 2: SGCA structure", "SGCA structure",
+                       {v: ("policy.brains=both", f"policy.sgca_variant={v}")
+                        for v in ("left_to_right", "right_to_left", "parallel")},
+                       ("policy.brains", "policy.sgca_variant")),
+}
+
+
+def mean_ci(values, confidence: float = 0.95) -> tuple[float, float | None]:
+    """Mean and Student-t confidence half-width (n-1 dof) of ``values``; half-width None for one value."""
+    from scipy.stats import t
+
+    vals = [float(v) for v in values]
+    n = len(vals)
+    if n == 0:
+        raise ValueError("mean_ci of no values")
+    mean = sum(vals) / n
+    if n == 1:
+        return mean, None
+    sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1))
+    return mean, float(t.ppf(0.5 + confidence / 2, n - 1)) * sd / math.sqrt(n)
+
+
+def _sets(overrides, key: str) -> bool:
+    """Whether an override sets ``section.key`` (written in full or as the bare key)."""
+    return any(ov.split("=", 1)[0] in (key, key.split(".", 1)[1]) for ov in overrides)
+
+
+def plan_rows(table: str, rows: str | None, seeds: int, preset: str, overrides: tuple[str, ...]) -> tuple:
+    """Validate the arguments; ``(Table, {row: Config}, shared overrides)`` before anything runs."""
+    if table not in TABLES:
+        raise ConfigError(f"--table {table!r}: unknown table (choose from {', '.join(TABLES)})")
+    tab = TABLES[table]
+    names = [r.strip() for r in rows.split(",") if r.strip()] if rows else list(tab.rows)
+    bad = [r for r in names if r not in tab.rows]
+    if bad or not names:
+        raise ConfigError(f"--rows {rows!r}: unknown row {bad[0] if bad else '(none)'!r} of table {table} "
+                          f"(rows: {', '.join(tab.rows)})")
+    if seeds < 1:
+        raise ConfigError(f"--seeds {seeds}: need at least 1 seed")
+    for key in (*tab.keys, "train.seed"):
+        if _sets(overrides, key):
+            raise ConfigError(f"override of {key}: the ablation sets it per row/seed (--table {table}, --seeds)")
+    shared = list(overrides)
+    base = load_config(preset, shared)
+    if not _sets(overrides, "policy.text_encoder") and (base.policy.state_brain or base.policy.imagination_brain):
+        shared.append("policy.text_encoder=lm")  # one encoder for every row, the brains' LM
+    cfgs = {}
+    for name in dict.fromkeys(names):
+        cfg = load_config(preset, [*shared, *tab.rows[name]])
+        for key in BRAIN_KEYS.get(cfg.policy.brains, ()):
+            path = getattr(cfg.policy, key)
+            if not path:
+                raise ConfigError(f"row {name} of --table {table} (policy.brains={cfg.policy.brains}) "
+                                  f"needs policy.{key}=DIR (a trained brain)")
+            if not Path(path).is_dir():
+                raise ConfigError(f"policy.{key}={path}: not a brain directory")
+        cfgs[name] = cfg
+    return tab, cfgs, shared
+
+
+def _last_iteration(run_dir: Path) -> int | None:
+    """Iteration of the run's last resumable checkpoint (None: no checkpoint yet)."""
+    from .train.checkpoint import read_pointer
+
+    last = read_pointer(run_dir).get("last")
+    state = run_dir / last / "state.json" if last else None
+    return int(read_json(state)["trainer"]["iteration"]) if state and state.is_file() else None
+
+
+def _train(cfg, root: Path, dataset: str, features: str | None, run_dir: Path, digest: str) -> str:
+    """Train (or resume, or skip) one run of inputs ``digest``; returns "skipped", "resumed" or "trained"."""
+    _fresh_or_resume(run_dir, digest)  # moves a run of other inputs aside
+    done = _last_iteration(run_dir)
+    if done == cfg.train.iterations:
+        return "skipped"
+    from .train.policy_trainer import PolicyTrainer
+
+    # resume=True also starts fresh when the run has no checkpoint yet (killed before the first)
+    PolicyTrainer(cfg, root, dataset, run_dir, features=features, progress=False).run(resume=True)
+    return "trained" if done is None else "resumed"
+
+
+def _scores(root: Path, dataset: str, run_dir: Path, eval_dir: Path, seed: int, digest: str) -> tuple[dict, bool]:
+    """``({split: summary}, from_cache)`` of the run's best checkpoint, cached in ``eval_dir/seed{s}.json``."""
+    from .train.checkpoint import read_pointer
+
+    pointer = read_pointer(run_dir)
+    key = {"inputs": digest, "best": pointer.get("best"), "best_iteration": pointer.get("best_iteration"),
+           "last": pointer.get("last"), "seed": seed}
+    cache = eval_dir / f"seed{seed}.json"
+    if cache.is_file():
+        old = read_json(cache)
+        if old.get("key") == key:
+            return old["summary"], True
+    label = f"seed{seed}"
+    summary = _evaluate(root, dataset, {label: str(run_dir)}, eval_dir, seed, progress=False)[label]
+    write_json_atomic(cache, {"key": key, "summary": summary}, indent=1)
+    return summary, False
+
+
+def aggregate(per_seed: dict[int, dict]) -> dict:
+    """``{split: {metric: {"mean", "ci95", "values"}}}`` over the seeds' ``{split: summary}``."""
+    out: dict = {}
+    for split in SPLITS:
+        for m in TABLE_METRICS:
+            values = [per_seed[s][split][m] for s in sorted(per_seed)]
+            mean, half = mean_ci(values)
+            out.setdefault(split, {})[m] = {"mean": mean, "ci95": half, "values": values}
+    return out
+
+
+def format_table(title: str, column: str, rows: dict[str, dict], n: int) -> str:
+    """Markdown: rows = ablation rows, columns = split x metric, cells ``mean ± half-width``."""
+    def cell(c):
+        return f"{c['mean']:.2f} ± {c['ci95']:.2f}" if c["ci95"] is not None else f"{c['mean']:.2f} (n=1)"
+
+    head = f"| {column} | " + " | ".join(f"{s} {m}" for s in SPLITS for m in TABLE_METRICS) + " |"
+    note = (f"mean ± 95% confidence half-width (Student t, {n - 1} dof) over {n} seeds" if n > 1
+            else "one seed (n=1): means only")
+    lines = [f"# {title}", "", f"TL and NE in metres; OSR, SR, SPL in percent; {note}.", "", head,
+             "|" + "---|" * (1 + len(SPLITS) * len(TABLE_METRICS))]
+    for name, agg in rows.items():
+        lines.append(f"| {name} | " + " | ".join(cell(agg[s][m]) for s in SPLITS for m in TABLE_METRICS) + " |")
+    return "\n".join(lines) + "\n"
+
+
+@contextlib.contextmanager
+def _quiet_hf():
+    """Silence transformers' per-load progress bars (the LM encoder is reloaded by every run)."""
+    if importlib.util.find_spec("transformers") is None:
+        yield
+        return
+    from transformers.utils import logging as hf_logging
+
+    was = hf_logging.is_progress_bar_enabled()
+    hf_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if was:
+            hf_logging.enable_progress_bar()
+
+
+def run_ablation(table: str, root: Path, dataset: str, preset: str, seeds: int, out: Path,
+                 rows: str | None = None, overrides: tuple[str, ...] = (), features: str | None = None,
+                 progress: bool = True) -> dict:
+    """Train and score every (row, seed) run; write ``out/{table}/report.{md,json}``; return the report."""
+    tab, cfgs, shared = plan_rows(table, rows, seeds, preset, tuple(overrides))
+    tdir = out / table
+    report_rows: dict[str, dict] = {}
+    with _quiet_hf(), tqdm(total=len(cfgs) * seeds, desc=f"ablate {table}", unit="run", disable=not progress) as bar:
+        for name, row_cfg in cfgs.items():
+            per_seed, runs = {}, {}
+            for s in range(seeds):
+                bar.set_postfix_str(f"{name} seed{s}")
+                cfg = load_config(preset, [*shared, *tab.rows[name], f"train.seed={s}"])
+                run_dir = tdir / name / f"seed{s}"
+                digest = f"{cfg.digest('policy', 'train')}:{dataset}:{root.resolve()}:{features or ''}"
+                t0 = time.perf_counter()
+                status = _train(cfg, root, dataset, features, run_dir, digest)
+                t1 = time.perf_counter()
+                per_seed[s], cached = _scores(root, dataset, run_dir, tdir / name / "eval", s, digest)
+                t2 = time.perf_counter()
+                runs[str(s)] = {"run": str(run_dir), "status": status, "train_s": round(t1 - t0, 2),
+                                "eval_s": round(t2 - t1, 2), **per_seed[s]}
+                bar.write(f"[{name} seed{s}] {status} ({t1 - t0:.1f} s), "
+                          + ("scores cached" if cached else f"scored ({t2 - t1:.1f} s)"))
+                bar.update(1)
+            report_rows[name] = {"overrides": list(tab.rows[name]), "policy_brains": row_cfg.policy.brains,
+                                 "n": seeds, "metrics": aggregate(per_seed), "seeds": runs}
+    preset_name = next(iter(cfgs.values())).preset
+    title = f"{tab.title} ({dataset}, preset {preset_name}, {seeds} seed{'s' if seeds > 1 else ''})"
+    md = format_table(title, tab.column, {k: v["metrics"] for k, v in report_rows.items()}, seeds)
+    result = {"title": title, "table": table, "dataset": dataset, "root": str(root), "preset": preset,
+              "features": features, "seeds": seeds, "shared_overrides": shared, "rows": report_rows}
+    write_json_atomic(tdir / "report.json", result, indent=1)
+    (tdir / "report.md").write_text(md)
+    return result
+
+
+def register(sub) -> None:
+    """Add ``ablate`` to the top-level subparsers."""
+    p = sub.add_parser("ablate", help="ablation tables (brains, SGCA layers, SGCA structure) over seeds",
+                       description="Train and score the rows of an ablation table over N seeds; "
+                                   "report mean ± 95%% CI of TL NE OSR SR SPL on val_seen and val_unseen.")
+    p.add_argument("--table", required=True, help=f"one of {', '.join(TABLES)}")
+    p.add_argument("--root", required=True, help="dataset root folder")
+    p.add_argument("--dataset", default="R2R", help="annotation set (R2R, SYN, ...)")
+    p.add_argument("--features", default=None, help="feature file name (default: the root's only one)")
+    p.add_argument("--config", default="cpu", help="preset (tiny, cpu, paper) or a YAML file")
+    p.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per row (train.seed)")
+    p.add_argument("--rows", default=None, help="comma-separated subset of the table's rows (default: all)")
+    p.add_argument("--out", required=True, help="output folder (runs under OUT/TABLE/ROW/seedS)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides applied to every row")
+    p.set_defaults(func=_main)
+
+
+def _main(args) -> int:
+    for ov in args.overrides:
+        if "=" not in ov:
+            raise ConfigError(f"unexpected argument {ov!r}: overrides are key=value")
+    run_ablation(args.table, Path(args.root), args.dataset, args.config, args.seeds, Path(args.out), args.rows,
+                 tuple(args.overrides), args.features, progress=not args.quiet)
+    out = Path(args.out) / args.table
+    print((out / "report.md").read_text())
+    print(f"report: {out / 'report.md'} and {out / 'report.json'}")
+    return 0

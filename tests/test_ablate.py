@@ -1,0 +1,152 @@
+"""``textdreamer ablate``: rows x seeds trained and scored, mean ± Student-t CI, rerun skips, bad input."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+
+from textdreamer.ablate import aggregate, format_table, mean_ci
+from textdreamer.brains.labels import collect_labels
+from textdreamer.brains.pretrain import pretrain_lm
+from textdreamer.cli import main
+from textdreamer.config import load_config
+from textdreamer.data.features import root_keys, write_features
+from textdreamer.data.root import DatasetRoot
+from tinyroot import make_tiny_root
+
+DIM = 16
+
+
+@pytest.fixture(scope="module")
+def brains(tmp_path_factory):
+    """Tiny root with random features, a tiny LM and both brains trained 4 steps (as tests/test_atd.py)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    base = tmp_path_factory.mktemp("ablate")
+    root = DatasetRoot(make_tiny_root(base / "root"))
+    rng = np.random.default_rng(0)
+    write_features(root.features_dir() / "rand.hdf5", [(k, rng.standard_normal((36, DIM)).astype(np.float32))
+                                                        for k in root_keys(root)], {"name": "rand", "source": "test"})
+    for kind in ("state", "imagination"):
+        collect_labels(root, "R2R", kind, ["train", "val_unseen"])
+    lm = base / "lm"
+    pretrain_lm(root, "R2R", load_config("tiny", ["lm.steps=10"]).lm, lm, log=lambda *_: None)
+    dirs = {}
+    for kind in ("state", "imagination"):
+        dirs[kind] = base / f"brain_{kind}"
+        assert main(["brain", "train", "--brain", kind, "--root", str(root.path), "--dataset", "R2R", "--lm", str(lm),
+                     "--config", "tiny", "--out", str(dirs[kind]), "brain.steps=4", "brain.eval_every=4"]) == 0
+    yield root, dirs
+    torch.set_num_threads(n)
+
+
+def _argv(brains, out, *extra):
+    root, dirs = brains
+    return ["ablate", "--root", str(root.path), "--dataset", "R2R", "--config", "tiny", "--out", str(out), "--quiet",
+            *extra, f"policy.state_brain={dirs['state']}", f"policy.imagination_brain={dirs['imagination']}"]
+
+
+@pytest.mark.parametrize("values", [[1.0, 2.0], [3.0, 5.0, 4.5, 10.0], [0.0, 0.0, 0.0]])
+def test_mean_ci_matches_scipy_t(values):
+    mean, half = mean_ci(values)
+    lo, hi = stats.t.interval(0.95, len(values) - 1, loc=np.mean(values), scale=stats.sem(values)) \
+        if np.std(values) > 0 else (np.mean(values), np.mean(values))
+    assert mean == pytest.approx(np.mean(values))
+    assert half == pytest.approx((hi - lo) / 2)
+    assert mean_ci([7.5]) == (7.5, None)
+
+
+def test_one_seed_table_shows_mean_and_n1():
+    summary = {s: {m: 1.5 for m in ("TL", "NE", "OSR", "SR", "SPL")} for s in ("val_seen", "val_unseen")}
+    md = format_table("t", "brains", {"none": aggregate({0: summary})}, 1)
+    assert "| none | 1.50 (n=1) |" in md and "±" not in md
+
+
+def test_structure_table_two_seeds_and_rerun_skips(brains, tmp_path, capsys):
+    out = tmp_path / "abl"
+    argv = _argv(brains, out, "--table", "structure", "--rows", "left_to_right,parallel", "--seeds", "2",
+                 "train.iterations=2", "train.threads=1")
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    rep = json.loads((out / "structure" / "report.json").read_text())
+    md = (out / "structure" / "report.md").read_text()
+    assert md in printed and list(rep["rows"]) == ["left_to_right", "parallel"]
+    assert "policy.text_encoder=lm" in rep["shared_overrides"]  # one encoder for every row
+    for row, r in rep["rows"].items():
+        line = next(x for x in md.splitlines() if x.startswith(f"| {row} |"))
+        assert line.count("±") == 10  # 2 splits x 5 metrics
+        assert set(r["seeds"]) == {"0", "1"}
+        for s, run in r["seeds"].items():
+            assert run["status"] == "trained"
+            ckpt = json.loads((out / "structure" / row / f"seed{s}" / "checkpoints.json").read_text())
+            assert ckpt["best"]
+            meta = json.loads((out / "structure" / row / f"seed{s}" / "run.json").read_text())["config"]
+            assert meta["train"]["seed"] == int(s) and meta["policy"]["sgca_variant"] == row
+            assert meta["policy"]["text_encoder"] == "lm" and meta["policy"]["brains"] == "both"
+        for split in ("val_seen", "val_unseen"):
+            for m in ("TL", "NE", "OSR", "SR", "SPL"):
+                cell = r["metrics"][split][m]
+                vals = [r["seeds"][s][split][m] for s in ("0", "1")]
+                assert cell["values"] == vals
+                assert (cell["mean"], cell["ci95"]) == pytest.approx(mean_ci(vals))
+                assert f"{cell['mean']:.2f} ± {cell['ci95']:.2f}" in line
+    stamp = {p: p.stat().st_mtime_ns for p in out.rglob("*.json")}
+    assert main(argv) == 0  # rerun: nothing trained, nothing re-scored
+    rep2 = json.loads((out / "structure" / "report.json").read_text())
+    assert all(run["status"] == "skipped" for r in rep2["rows"].values() for run in r["seeds"].values())
+    assert {k: v["metrics"] for k, v in rep2["rows"].items()} == {k: v["metrics"] for k, v in rep["rows"].items()}
+    assert all(p.stat().st_mtime_ns == t for p, t in stamp.items() if "report" not in p.name)
+
+
+@pytest.mark.parametrize("extra,match", [
+    (["--table", "speed"], "unknown table"),
+    (["--table", "layers", "--rows", "1,7"], "unknown row '7'"),
+    (["--table", "structure", "--seeds", "0"], "at least 1 seed"),
+    (["--table", "layers", "policy.sgca_layers=2"], "policy.sgca_layers"),
+    (["--table", "brains", "train.seed=3"], "train.seed"),
+])
+def test_bad_input_exits_2(tmp_path, capsys, extra, match):
+    argv = ["ablate", "--root", str(tmp_path / "none"), "--out", str(tmp_path / "o"), "--config", "tiny", *extra]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("table,rows,match", [("brains", "none,state", "policy.state_brain"),
+                                              ("brains", "imagination", "policy.imagination_brain"),
+                                              ("structure", None, "policy.state_brain")])
+def test_brain_rows_need_brains(tmp_path, capsys, table, rows, match):
+    argv = ["ablate", "--table", table, "--root", str(tmp_path), "--out", str(tmp_path / "o"), "--config", "tiny"]
+    assert main(argv + (["--rows", rows] if rows else [])) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err
+
+
+def test_interrupted_run_resumes(brains, tmp_path, monkeypatch, capsys):
+    from textdreamer.train.policy_trainer import PolicyTrainer
+
+    out = tmp_path / "abl"
+    argv = _argv(brains, out, "--table", "layers", "--rows", "2", "--seeds", "1", "train.iterations=2",
+                 "train.ckpt_every=1", "train.threads=1")
+    step, calls = PolicyTrainer.train_step, []
+
+    def killed_at_second(self, episodes):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return step(self, episodes)
+
+    monkeypatch.setattr(PolicyTrainer, "train_step", killed_at_second)
+    assert main(argv) == 130
+    run = out / "layers" / "2" / "seed0"
+    assert json.loads((run / "checkpoints.json").read_text())["last"] == "ckpt/iter_0000001"
+    monkeypatch.setattr(PolicyTrainer, "train_step", step)
+    assert main(argv) == 0
+    rep = json.loads((out / "layers" / "report.json").read_text())
+    assert rep["rows"]["2"]["seeds"]["0"]["status"] == "resumed"
+    assert json.loads((run / "checkpoints.json").read_text())["last"] == "ckpt/iter_0000002"
+    assert "| 2 | " in capsys.readouterr().out and "(n=1)" in (out / "layers" / "report.md").read_text()
