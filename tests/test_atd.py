@@ -4,23 +4,16 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
 
-from textdreamer.brains.labels import collect_labels
-from textdreamer.brains.pretrain import pretrain_lm
+from atdfixture import atd_overrides, build_brains
 from textdreamer.cli import main
 from textdreamer.config import load_config
-from textdreamer.data.features import root_keys, write_features
-from textdreamer.data.root import DatasetRoot
 from textdreamer.errors import ConfigError
 from textdreamer.policy.atd import ATDInjection, BrainTokens
 from textdreamer.train.policy_trainer import PolicyTrainer
-from tinyroot import make_tiny_root
-
-DIM = 16
 
 
 @pytest.fixture(scope="module")
@@ -28,33 +21,12 @@ def brains(tmp_path_factory):
     """Tiny root with random features, a tiny LM, both brains trained a few steps, and a filled cache."""
     n = torch.get_num_threads()
     torch.set_num_threads(1)
-    base = tmp_path_factory.mktemp("atd")
-    root = DatasetRoot(make_tiny_root(base / "root"))
-    rng = np.random.default_rng(0)
-    write_features(root.features_dir() / "rand.hdf5", [(k, rng.standard_normal((36, DIM)).astype(np.float32))
-                                                        for k in root_keys(root)], {"name": "rand", "source": "test"})
-    for kind in ("state", "imagination"):
-        collect_labels(root, "R2R", kind, ["train", "val_unseen"])
-    lm = base / "lm"
-    pretrain_lm(root, "R2R", load_config("tiny", ["lm.steps=30"]).lm, lm, log=lambda *_: None)
-    dirs = {}
-    for kind in ("state", "imagination"):
-        dirs[kind] = base / f"brain_{kind}"
-        assert main(["brain", "train", "--brain", kind, "--root", str(root.path), "--dataset", "R2R", "--lm", str(lm),
-                     "--config", "tiny", "--out", str(dirs[kind]), "brain.steps=4", "brain.eval_every=4"]) == 0
-    cache = base / "cache.h5"
-    for kind in ("state", "imagination"):
-        assert main(["brain", "cache", "--brain", str(dirs[kind]), "--root", str(root.path), "--dataset", "R2R",
-                     "--out", str(cache)]) == 0
-    yield root, lm, dirs, cache
+    yield build_brains(tmp_path_factory.mktemp("atd"))
     torch.set_num_threads(n)
 
 
 def _cfg(brains, *extra):
-    root, lm, dirs, cache = brains
-    return load_config("tiny", ["policy.brains=both", f"policy.state_brain={dirs['state']}",
-                                f"policy.imagination_brain={dirs['imagination']}", f"policy.brain_cache={cache}",
-                                "train.iterations=2", *extra])
+    return load_config("tiny", [*atd_overrides(brains), "train.iterations=2", *extra])
 
 
 def test_injection_modes_shapes_and_sgca_attention():

@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "textdreamer.world.cli",     # world generate
     "textdreamer.viz.cli",       # plot house, plot episode
     "textdreamer.policy.cli",    # policy train
+    "textdreamer.policy.explain_cli",  # explain
     "textdreamer.brains.cli",    # lm pretrain, labels collect, brain train, brain explain
     "textdreamer.pipeline",      # run
     "textdreamer.ablate",        # ablate

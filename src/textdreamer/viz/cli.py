@@ -1,4 +1,4 @@
-"""``textdreamer plot ...``: figures of houses and episodes (matplotlib, Agg)."""
+"""``textdreamer plot ...``: figures of houses, episodes, SGCA attention and training curves (matplotlib, Agg)."""
 from __future__ import annotations
 
 from ..errors import ConfigError, DataError
@@ -20,7 +20,8 @@ def register(sub) -> None:
     h.set_defaults(func=run_plot_house)
     e = psub.add_parser("episode", help="a trained policy's episode: house graph, ground truth, agent path",
                         description="Decode one episode with a trained policy run and plot the house graph, the "
-                                    "ground-truth path, the agent's path with step numbers, and the instruction.")
+                                    "ground-truth path, the agent's path with step numbers, and the instruction; for an ATD "
+                                    "run also a panel of the brains' state and imagination texts per decision.")
     e.add_argument("--run", required=True, help="policy run directory (its best checkpoint) or a checkpoint directory")
     e.add_argument("--instr-id", required=True, help="the episode")
     e.add_argument("--out", required=True, help="output PNG file")
@@ -28,6 +29,25 @@ def register(sub) -> None:
     e.add_argument("--dataset", default=None, help="annotation set (default: the run's)")
     e.add_argument("--split", default="val_unseen", help="split of --instr-id")
     e.set_defaults(func=run_plot_episode)
+    a = psub.add_parser("attention", help="SGCA attention of an ATD policy at one step (paper Fig. 3)",
+                        description="Decode one episode with an ATD run (policy.brains=both) and plot its SGCA "
+                                    "attention at one decision step: one matrix per layer, rows = state tokens, "
+                                    "columns = imagination tokens (Q-Former queries q0.. then the prompt tokens).")
+    a.add_argument("--run", required=True, help="ATD policy run directory or a checkpoint directory")
+    a.add_argument("--root", required=True, help="dataset root folder")
+    a.add_argument("--dataset", default="R2R", help="annotation set of --instr-id")
+    a.add_argument("--split", default="val_unseen", help="split of --instr-id")
+    a.add_argument("--instr-id", required=True, help="the episode")
+    a.add_argument("--step", type=int, default=0, help="decision step (0-based)")
+    a.add_argument("--out", required=True, help="output PNG file")
+    a.set_defaults(func=run_plot_attention)
+    c = psub.add_parser("curves", help="SR and SPL over iterations of several runs (paper Fig. 4)",
+                        description="Plot SR and SPL of the val events in each run's metrics.jsonl over iterations.")
+    c.add_argument("--run", action="append", required=True, help="policy run directory (repeat for several runs)")
+    c.add_argument("--label", action="append", default=None, help="legend label per --run (default: run names)")
+    c.add_argument("--split", default="val_unseen", help="validation split")
+    c.add_argument("--out", required=True, help="output PNG file")
+    c.set_defaults(func=run_plot_curves)
 
 
 def run_plot_house(args) -> int:
@@ -66,4 +86,19 @@ def run_plot_episode(args) -> int:
         raise ConfigError(f"{run}: no run.json found: pass --root and --dataset")
     out = plot_episode(DatasetRoot(root), dataset, args.split, run, args.instr_id, args.out)
     print(f"wrote {out}")
+    return 0
+
+
+def run_plot_attention(args) -> int:
+    from .figures import attention_maps, plot_attention
+
+    maps = attention_maps(args.run, args.root, args.dataset, args.split, args.instr_id, args.step)
+    print(f"wrote {plot_attention(maps, args.out)}")
+    return 0
+
+
+def run_plot_curves(args) -> int:
+    from .figures import plot_curves
+
+    print(f"wrote {plot_curves(args.run, args.split, args.out, args.label)}")
     return 0

@@ -5,7 +5,9 @@ with step numbers, the 3 m success circle around the goal, and the instruction w
 run's policy (``textdreamer eval`` decoding: STOP-at-best as configured), scores it with the
 reference scorer and draws one panel per floor. Viewpoints the agent's graph map knew at the end
 are ringed (visited: filled ring; seen but unvisited: hollow), so backtracking over the partial graph
-is visible.
+is visible. For an ATD run (and for ``textdreamer explain --plot``) a text panel on the right lists
+each decision: its step number on the map, the chosen node or STOP, P(STOP), and the brains' state and
+imagination texts. A goal-less episode (a custom instruction) has no ground truth drawn.
 """
 from __future__ import annotations
 
@@ -31,20 +33,43 @@ AGENT_COLOUR = "#1f5fbf"
 GOAL_COLOUR = "#d62728"
 
 
-def run_episode(root: DatasetRoot, run: str | Path, episode: Episode):
-    """(trajectory [(vp, heading, elevation), ...], final GraphMap) of the run's greedy policy."""
-    from ..env.graph_env import NavBatchEnv
-    from ..policy.agent import load_policy_agent
-    from ..policy.rollout import rollout
+TEXT_PANEL_W = 6.5  # inches of the per-step text panel
+TEXT_FONT = 6.0  # points (monospace) of the text panel
 
-    import torch
+
+def run_episode(root: DatasetRoot, run: str | Path, episode: Episode):
+    """The :class:`~textdreamer.policy.explain.Trace` of the run's greedy policy on ``episode`` (its brains
+    serve the policy and, for an ATD run, their texts are generated per step)."""
+    from ..policy.agent import load_policy_agent
+    from ..policy.explain import trace_episode
 
     agent = load_policy_agent(run, root)
-    env = NavBatchEnv(root, agent.features, max_steps=None)
-    with torch.no_grad():
-        res = rollout(agent.model, env, [episode], agent.texts, "argmax", agent.cfg.max_steps,
-                      stop_at_best=agent.cfg.stop_at_best)
-    return res.trajectories[episode.instr_id], res.graph_maps[episode.instr_id]
+    try:
+        return trace_episode(agent, root, episode)
+    finally:
+        if agent.brains is not None:
+            agent.brains.close()
+
+
+def _short(vp: str | None, n: int = 10) -> str:
+    return "STOP" if vp is None else vp if len(vp) <= n else vp[:n - 1] + "~"
+
+
+def step_text_lines(steps, width: int) -> list[tuple[str, bool]]:
+    """(line, is_header) of the text panel; each decision is numbered as its viewpoint on the map."""
+    out = []
+    for s in steps:
+        head = f"{s.path_index}: {_short(s.viewpoint)} -> {_short(s.choice)}   P(STOP) {s.stop_prob:.2f}"
+        if s.hops > 1:
+            head += f"  ({s.hops} hops)"
+        out.append((head, True))
+        if s.imagination is not None:
+            out.append(("  candidates: " + (", ".join(f"{w} {_short(vp)}" for vp, w in s.candidates) or "none"), False))
+        for name, text in (("state", s.state), ("imagination", s.imagination)):
+            if text is not None:
+                wrapped = textwrap.wrap(f"{name}: {text}", width=width, subsequent_indent="   ") or [f"{name}:"]
+                out.extend(("  " + line, False) for line in wrapped)
+    return out
 
 
 def _floors(root: DatasetRoot, scan: str, g) -> tuple[np.ndarray, list[str], int]:
@@ -70,19 +95,32 @@ def _step_labels(ax, pos, idx, floor, f, colour, offset, text_colour="white"):
 
 
 def plot_episode_figure(root: DatasetRoot, episode: Episode, trajectory, metrics: dict | None, out: str | Path,
-                        graph_map=None, title: str = "") -> Path:
-    """Draw the figure of one episode (ground truth + ``trajectory``) to ``out``."""
+                        graph_map=None, title: str = "", steps=None) -> Path:
+    """Draw the figure of one episode (ground truth + ``trajectory``) to ``out``; ``steps``: the
+    :class:`~textdreamer.policy.explain.ExplainStep` list of a trace, drawn as a text panel on the right."""
     g = root.graph(episode.scan)
     floor, vtype, n_floors = _floors(root, episode.scan, g)
     pos = g.positions
-    gt = [g.idx(v) for v in episode.path]
+    gt = [g.idx(v) for v in (episode.path if episode.has_goal else episode.path[:1])]
     agent = [g.idx(s[0]) for s in trajectory]
     agent = [i for k, i in enumerate(agent) if k == 0 or i != agent[k - 1]]  # stays are not steps
     span = np.ptp(pos[:, :2], axis=0) if g.num_nodes > 1 else np.ones(2)
     panel_w = float(np.clip(0.45 * max(span), 5.0, 9.0))
     fig_w = panel_w * n_floors
-    fig, axes = plt.subplots(1, n_floors, figsize=(fig_w, panel_w * 0.95 + 1.4), squeeze=False)
-    axes = axes[0]
+    fig_h = panel_w * 0.95 + 1.4
+    text_lines = []
+    if steps is not None:
+        text_lines = step_text_lines(steps, int(0.78 * TEXT_PANEL_W * 72 / (0.6 * TEXT_FONT)))
+        fig_h = max(fig_h, 2.2 + len(text_lines) * TEXT_FONT * 1.3 / 72)
+        fig = plt.figure(figsize=(fig_w + TEXT_PANEL_W, fig_h))
+        grid = fig.add_gridspec(1, n_floors + 1, width_ratios=[panel_w] * n_floors + [TEXT_PANEL_W])
+        axes = [fig.add_subplot(grid[0, f]) for f in range(n_floors)]
+        text_ax = fig.add_subplot(grid[0, n_floors])
+        text_ax.axis("off")
+        fig_w += TEXT_PANEL_W
+    else:
+        fig, axes = plt.subplots(1, n_floors, figsize=(fig_w, fig_h), squeeze=False)
+        axes = axes[0]
     known_visited = set(graph_map.visited_nodes()) if graph_map is not None else set()
     known_seen = set(graph_map.unvisited_nodes()) if graph_map is not None else set()
     for f, ax in enumerate(axes):
@@ -105,7 +143,7 @@ def plot_episode_figure(root: DatasetRoot, episode: Episode, trajectory, metrics
                            linewidths=1.0 if vp in known_visited else 0.5,
                            linestyles="-" if vp in known_visited else "--", zorder=3)
         goal = gt[-1]
-        if floor[goal] == f:
+        if episode.has_goal and floor[goal] == f:
             ax.add_patch(Circle(pos[goal, :2], 3.0, fill=False, ls=":", lw=1.0, ec=GOAL_COLOUR, zorder=2))
         for path, colour, lw, alpha in ((gt, GT_COLOUR, 5.0, 0.45), (agent, AGENT_COLOUR, 1.6, 1.0)):
             for a, b in zip(path[:-1], path[1:]):
@@ -121,12 +159,13 @@ def plot_episode_figure(root: DatasetRoot, episode: Episode, trajectory, metrics
             h = episode.heading
             ax.annotate("", xy=(pos[gt[0], 0] + 0.8 * np.sin(h), pos[gt[0], 1] + 0.8 * np.cos(h)), xytext=pos[gt[0], :2],
                         zorder=7, arrowprops=dict(arrowstyle="-|>", color="k", lw=1.0))
-        if floor[goal] == f:
+        if episode.has_goal and floor[goal] == f:
             ax.scatter([pos[goal, 0]], [pos[goal, 1]], s=90, marker="o", c=GOAL_COLOUR, edgecolors="k", zorder=7)
         end = agent[-1]
         if floor[end] == f:
             ax.scatter([pos[end, 0]], [pos[end, 1]], s=110, marker="X", c=AGENT_COLOUR, edgecolors="k", zorder=8)
-        _step_labels(ax, pos, gt, floor, f, GT_COLOUR, (-9, 9))
+        if episode.has_goal:
+            _step_labels(ax, pos, gt, floor, f, GT_COLOUR, (-9, 9))
         _step_labels(ax, pos, agent, floor, f, AGENT_COLOUR, (9, -9))
         ax.margins(0.08)
     legend = [Line2D([], [], color=GT_COLOUR, lw=5, alpha=0.45, label="ground truth (step numbers top-left)"),
@@ -135,6 +174,8 @@ def plot_episode_figure(root: DatasetRoot, episode: Episode, trajectory, metrics
               Line2D([], [], ls="", marker="o", ms=7, mfc=GOAL_COLOUR, mec="k", label="goal (dotted: 3 m)"),
               Line2D([], [], ls="", marker="X", ms=8, mfc=AGENT_COLOUR, mec="k", label="agent stops"),
               Line2D([], [], ls="", marker="o", ms=8, mfc="none", mec=AGENT_COLOUR, label="agent's graph map")]
+    if not episode.has_goal:  # a custom instruction: no ground truth, no goal
+        legend = [legend[1], legend[2], legend[4], legend[5]]
     fig.legend(handles=legend, loc="upper center", ncol=3, fontsize=7, frameon=False, bbox_to_anchor=(0.5, 0.995))
     head = f"{episode.instr_id}" + (f"  ({title})" if title else "")
     if metrics:
@@ -147,6 +188,13 @@ def plot_episode_figure(root: DatasetRoot, episode: Episode, trajectory, metrics
     for k, line in enumerate(lines):
         fig.text(0.02, bottom - line_h * (k + 1), line, fontsize=7.5, va="top",
                  fontweight="bold" if k == 0 else "normal")
+    if steps is not None:
+        text_ax.set_title("decisions (number = agent step on the map)", fontsize=8, loc="left")
+        line_ax = TEXT_FONT * 1.3 / 72 / (fig.get_figheight() * text_ax.get_position().height)
+        for k, (line, header) in enumerate(text_lines or [("no decisions", True)]):
+            text_ax.text(0.0, 1.0 - line_ax * k, line, transform=text_ax.transAxes, fontsize=TEXT_FONT, va="top",
+                         family="monospace", fontweight="bold" if header else "normal",
+                         color=AGENT_COLOUR if header else "#222222")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=160)
@@ -166,9 +214,18 @@ def plot_episode(root: DatasetRoot, dataset: str, split: str, run: str | Path, i
     from ..eval.scorer import score
 
     episode = find_episode(root, dataset, split, instr_id)
-    traj, gmap = run_episode(root, run, episode)
+    trace = run_episode(root, run, episode)
     metrics = None
     if episode.has_goal:
-        _, per = score(root, dataset, split, {instr_id: [s[0] for s in traj]}, allow_partial=True)
+        _, per = score(root, dataset, split, {instr_id: [s[0] for s in trace.trajectory]}, allow_partial=True)
         metrics = per[instr_id]
-    return plot_episode_figure(root, episode, traj, metrics, out, graph_map=gmap, title=f"{dataset} {split}, {Path(run).name}")
+    return plot_trace(root, trace, out, metrics, title=f"{dataset} {split}, {Path(run).name}",
+                      texts=trace.brains != "none")
+
+
+def plot_trace(root: DatasetRoot, trace, out: str | Path, metrics: dict | None = None, title: str = "",
+               texts: bool = True) -> Path:
+    """The episode figure of a :class:`~textdreamer.policy.explain.Trace`, with its per-step text panel
+    unless ``texts`` is False."""
+    return plot_episode_figure(root, trace.episode, trace.trajectory, metrics, out, graph_map=trace.graph_map,
+                               title=title, steps=trace.steps if texts else None)

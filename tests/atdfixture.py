@@ -1,0 +1,50 @@
+"""Tiny trained brains for stage-2 tests (shared by test_atd, test_explain, test_figures).
+
+:func:`build_brains` writes, under ``base``: a tiny root with random features, a tiny LM, both brains
+trained a few steps and an embedding cache filled for R2R. :func:`atd_overrides` gives the
+``policy.*`` overrides of an ATD (brains=both) policy on them.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from textdreamer.brains.labels import collect_labels
+from textdreamer.brains.pretrain import pretrain_lm
+from textdreamer.cli import main
+from textdreamer.config import load_config
+from textdreamer.data.features import root_keys, write_features
+from textdreamer.data.root import DatasetRoot
+from tinyroot import make_tiny_root
+
+DIM = 16
+
+
+def build_brains(base: Path) -> tuple[DatasetRoot, Path, dict[str, Path], Path]:
+    """(root, lm dir, {kind: brain dir}, cache file); run it with torch at one thread."""
+    root = DatasetRoot(make_tiny_root(base / "root"))
+    rng = np.random.default_rng(0)
+    write_features(root.features_dir() / "rand.hdf5", [(k, rng.standard_normal((36, DIM)).astype(np.float32))
+                                                        for k in root_keys(root)], {"name": "rand", "source": "test"})
+    for kind in ("state", "imagination"):
+        collect_labels(root, "R2R", kind, ["train", "val_unseen"])
+    lm = base / "lm"
+    pretrain_lm(root, "R2R", load_config("tiny", ["lm.steps=30"]).lm, lm, log=lambda *_: None)
+    dirs = {}
+    for kind in ("state", "imagination"):
+        dirs[kind] = base / f"brain_{kind}"
+        assert main(["brain", "train", "--brain", kind, "--root", str(root.path), "--dataset", "R2R", "--lm", str(lm),
+                     "--config", "tiny", "--out", str(dirs[kind]), "brain.steps=4", "brain.eval_every=4"]) == 0
+    cache = base / "cache.h5"
+    for kind in ("state", "imagination"):
+        assert main(["brain", "cache", "--brain", str(dirs[kind]), "--root", str(root.path), "--dataset", "R2R",
+                     "--out", str(cache)]) == 0
+    return root, lm, dirs, cache
+
+
+def atd_overrides(brains, mode: str = "both") -> list[str]:
+    """``policy.*`` overrides of an ATD policy on ``build_brains``' output."""
+    _, _, dirs, cache = brains
+    return [f"policy.brains={mode}", f"policy.state_brain={dirs['state']}",
+            f"policy.imagination_brain={dirs['imagination']}", f"policy.brain_cache={cache}"]
