@@ -28,8 +28,10 @@ def _sections() -> dict[str, type]:
     # Each stage owns its section dataclass next to its code.
     from .brains.config import BrainConfig, LMConfig
     from .policy.config import PolicyConfig, TrainConfig
+    from .run_config import RunConfig
     from .world.config import WorldConfig
-    return {"world": WorldConfig, "lm": LMConfig, "brain": BrainConfig, "policy": PolicyConfig, "train": TrainConfig}
+    return {"world": WorldConfig, "lm": LMConfig, "brain": BrainConfig, "policy": PolicyConfig, "train": TrainConfig,
+            "run": RunConfig}
 
 
 @dataclass

@@ -24,6 +24,7 @@ from .data.jsonio import write_json_atomic
 from .errors import ConfigError
 
 WORLD_PRESET = {"tiny": "tiny", "cpu": "cpu", "paper": "large"}
+BRAIN_KINDS = ("state", "imagination")
 TABLE_METRICS = ("TL", "NE", "OSR", "SR", "SPL")
 SPLITS = ("val_seen", "val_unseen")
 
@@ -50,6 +51,40 @@ def _cli(argv: list[str]) -> None:
     rc = main(argv)
     if rc:
         raise ConfigError(f"stage command failed (exit {rc}): textdreamer {' '.join(argv)}")
+
+
+def _cli_parallel(jobs: dict[str, list[str]], log_dir: Path, width: int) -> None:
+    """Run subcommands side by side (``width`` at a time) as child processes on one thread each;
+    their output goes to ``log_dir/{name}.log``. Any failure aborts with the log's last line."""
+    import os
+    import subprocess
+    import sys
+
+    if width <= 1 or len(jobs) == 1:
+        for argv in jobs.values():
+            _cli(argv)
+        return
+    log_dir.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false"}
+    pending, running = list(jobs.items()), []
+    while pending or running:
+        while pending and len(running) < width:
+            name, argv = pending.pop(0)
+            log = open(log_dir / f"{name}.log", "w")
+            proc = subprocess.Popen([sys.executable, "-m", "textdreamer.cli", *argv], stdout=log,
+                                    stderr=subprocess.STDOUT, env=env)
+            running.append((name, argv, proc, log))
+        name, argv, proc, log = running.pop(0)
+        rc = proc.wait()
+        log.close()
+        if rc:
+            for _, _, other, olog in running:
+                other.terminate()
+                other.wait()
+                olog.close()
+            lines = (log_dir / f"{name}.log").read_text(errors="replace").strip().splitlines()
+            raise ConfigError(f"stage job {name} failed (exit {rc}; log {log_dir / f'{name}.log'}): "
+                              f"{lines[-1] if lines else ''}")
 
 
 def _run_stage(stage: Stage, marker_dir: Path, bar: tqdm) -> None:
@@ -80,7 +115,8 @@ def _fresh_or_resume(run_dir: Path, digest: str) -> list[str]:
     inputs is moved aside to ``{run_dir}.old-{time}`` (kept, never deleted) and training starts fresh."""
     tag = run_dir.with_name(run_dir.name + ".inputs")
     if run_dir.exists() and tag.is_file() and tag.read_text().strip() == digest:
-        return ["--resume"] if (run_dir / "checkpoints.json").is_file() else []
+        resumable = (run_dir / "checkpoints.json").is_file() or (run_dir / "state.json").is_file()
+        return ["--resume"] if resumable else []
     if run_dir.exists():
         run_dir.rename(run_dir.with_name(f"{run_dir.name}.old-{time.strftime('%Y%m%d-%H%M%S')}"))
     tag.parent.mkdir(parents=True, exist_ok=True)
@@ -88,9 +124,10 @@ def _fresh_or_resume(run_dir: Path, digest: str) -> list[str]:
     return []
 
 
-def _train_policy(stage_inputs: dict, run_dir: Path, argv: list[str]) -> None:
+def _training_argv(stage_inputs: dict, run_dir: Path, argv: list[str]) -> list[str]:
+    """``argv --out run_dir`` plus ``--resume`` for an interrupted run of the same inputs."""
     digest = hashlib.sha256(json.dumps(stage_inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
-    _cli(argv + ["--out", str(run_dir)] + _fresh_or_resume(run_dir, digest))
+    return argv + ["--out", str(run_dir)] + _fresh_or_resume(run_dir, digest)
 
 
 def _evaluate(root_dir: Path, dataset: str, agents: dict[str, str], out_dir: Path, seed: int,
@@ -114,13 +151,26 @@ def _evaluate(root_dir: Path, dataset: str, agents: dict[str, str], out_dir: Pat
     return table
 
 
-def format_report(table: dict, stages: list[Stage], title: str) -> str:
+def format_report(table: dict, stages: list[Stage], title: str, result: dict | None = None) -> str:
     head = "| agent | " + " | ".join(f"{s} {m}" for s in SPLITS for m in TABLE_METRICS) + " |"
     lines = [f"# {title}", "", "TL and NE in metres; OSR, SR, SPL in percent.", "", head,
              "|" + "---|" * (1 + len(SPLITS) * len(TABLE_METRICS))]
     for label, per_split in table.items():
         cells = [f"{per_split[s][m]:.2f}" for s in SPLITS for m in TABLE_METRICS]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    result = result or {}
+    if result.get("lm") or result.get("brains"):
+        lines += ["", "## Stage 1", ""]
+        if result.get("lm"):
+            lm = result["lm"]
+            lines.append(f"- embedded LM: held-out span-corruption loss {lm['heldout_loss']:.3f} nats "
+                         f"(unigram baseline {lm['unigram_baseline']:.3f}) after {lm['steps']} steps")
+        for kind, b in (result.get("brains") or {}).items():
+            if b and b.get("val_loss") is not None:
+                lines.append(f"- {kind} brain: val_unseen loss {b['val_loss']:.3f}, token accuracy "
+                             f"{100 * b['val_token_acc']:.1f}% after {b['step']} steps")
+    if result.get("figures"):
+        lines += ["", "## Figures", ""] + [f"- {f}" for f in result["figures"]]
     lines += ["", "## Stages", "", "| stage | wall time (s) | status |", "|---|---|---|"]
     lines += [f"| {s.name} | {s.seconds:.1f} | {'skipped (up to date)' if s.skipped else 'ran'} |" for s in stages]
     return "\n".join(lines) + "\n"
@@ -129,9 +179,18 @@ def format_report(table: dict, stages: list[Stage], title: str) -> str:
 def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, dataset: str | None = None,
                  seed: int = 0, overrides: tuple[str, ...] = ()) -> dict:
     """Build and run the stages; write the report; return the report dict."""
+    from .brains.labels import labels_path
+    from .data.root import DatasetRoot, default_work_dir
+
     cfg = load_config(preset, overrides)
+    rc = cfg.run
     out.mkdir(parents=True, exist_ok=True)
     stages: list[Stage] = []
+    user = [o for o in overrides if not o.startswith(("run.", "world."))]  # passed on to every stage command
+
+    def after() -> list[str]:
+        return [st.digest() for st in stages]
+
     if root is None:
         if dataset not in (None, "SYN"):
             raise ConfigError(f"--dataset {dataset} needs --root (only SYN is generated)")
@@ -144,28 +203,78 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
                                           "--seed", str(seed), "--overwrite", *world_overrides])))
     else:
         dataset = dataset or "R2R"
-    from .data.root import default_work_dir
-    features = (default_work_dir(root) if root.exists() else root) / "features" / "captions.hdf5"
-    stages.append(Stage("featurize", {"root": str(root), "source": "captions", "after": [s.digest() for s in stages]},
-                        [features],
+    work = default_work_dir(root) if root.exists() else root
+    features = work / "features" / "captions.hdf5"
+    stages.append(Stage("featurize", {"root": str(root), "source": "captions", "after": after()}, [features],
                         lambda: _cli(["data", "featurize", "--root", str(root), "--source", "captions"])))
-    after = [s.digest() for s in stages]
-    baseline = out / "policy" / "baseline"
-    base_inputs = {"policy": cfg.to_dict()["policy"], "train": cfg.to_dict()["train"], "after": after}
-    stages.append(Stage("baseline policy", base_inputs, [baseline / "checkpoints.json"],
-                        lambda: _train_policy(base_inputs, baseline, [
-                            "policy", "train", "--root", str(root), "--dataset", dataset, "--features",
-                            str(features), "--config", preset, *overrides])))
-    agents = {"random": "random", "greedy": "greedy", "baseline": str(baseline), "shortest": "shortest"}
+
+    # ---- stage 1: the embedded LM, labels, both brains, their embedding cache -------------------
+    lm_dir = out / "lm"
+    lm_steps = [f"lm.steps={rc.lm_steps}"] if rc.lm_steps else []
+    stages.append(Stage("lm pretrain", {"lm": cfg.to_dict()["lm"], "steps": lm_steps, "after": after()},
+                        [lm_dir / "pretrain_metrics.json"],
+                        lambda: _cli(["lm", "pretrain", "--root", str(root), "--dataset", dataset, "--config", preset,
+                                      "--out", str(lm_dir), *user, *lm_steps])))
+    label_files = [labels_path(DatasetRoot(root), k, "train") if root.exists() else work / "labels" / f"{k}_train.jsonl"
+                   for k in BRAIN_KINDS]
+
+    def collect():
+        for kind in BRAIN_KINDS:
+            _cli(["labels", "collect", "--root", str(root), "--dataset", dataset, "--brain", kind])
+    stages.append(Stage("labels", {"dataset": dataset, "after": after()}, [work / "labels"], collect))
+    brain_dirs = {k: out / "brains" / k for k in BRAIN_KINDS}
+    brain_steps = [f"brain.steps={rc.brain_steps}"] if rc.brain_steps else []
+    brain_inputs = {"brain": cfg.to_dict()["brain"], "steps": brain_steps, "after": after()}
+
+    def train_brains():
+        _cli_parallel({f"brain_{k}": _training_argv({**brain_inputs, "kind": k}, d, [
+            "brain", "train", "--brain", k, "--root", str(root), "--dataset", dataset, "--lm", str(lm_dir),
+            "--features", str(features), "--config", preset, *user, *brain_steps]) for k, d in brain_dirs.items()},
+            out / "logs", rc.jobs)
+    stages.append(Stage("brains", brain_inputs, [d / "state.json" for d in brain_dirs.values()], train_brains))
+    cache = out / "brains" / "cache.h5"
+
+    def fill_cache():
+        if cache.exists():
+            cache.unlink()  # entries are keyed by brain digest: start clean for the new brains
+        for k, d in brain_dirs.items():
+            _cli(["brain", "cache", "--brain", str(d), "--root", str(root), "--dataset", dataset,
+                  "--hops", str(rc.cache_hops), "--out", str(cache), "--split", *rc.cache_splits]
+                 + (["--path-headings"] if rc.cache_path_headings else []))
+    stages.append(Stage("brain cache", {"hops": rc.cache_hops, "path": rc.cache_path_headings,
+                                        "splits": rc.cache_splits, "after": after()}, [cache], fill_cache))
+
+    # ---- stage 2: baseline and ATD policies (same encoder, features, iterations, seed) -------------
+    policy_dirs = {"baseline": out / "policy" / "baseline", "ATD": out / "policy" / "atd"}
+    iters = [f"train.iterations={rc.policy_iterations}"] if rc.policy_iterations else []
+    common = ["policy", "train", "--root", str(root), "--dataset", dataset, "--features", str(features),
+              "--config", preset, "--quiet", *user, *iters, f"train.seed={seed}"]
+    atd = [f"policy.brains=both", f"policy.state_brain={brain_dirs['state']}",
+           f"policy.imagination_brain={brain_dirs['imagination']}", f"policy.brain_cache={cache}"]
+    policy_inputs = {"policy": cfg.to_dict()["policy"], "train": cfg.to_dict()["train"], "iters": iters,
+                     "after": after()}
+
+    def train_policies():
+        _cli_parallel({"policy_baseline": _training_argv(policy_inputs, policy_dirs["baseline"], common),
+                       "policy_atd": _training_argv({**policy_inputs, "atd": atd}, policy_dirs["ATD"], common + atd)},
+                      out / "logs", rc.jobs)
+    stages.append(Stage("policies", policy_inputs, [d / "checkpoints.json" for d in policy_dirs.values()],
+                        train_policies))
+
+    agents = {"random": "random", "greedy": "greedy", "baseline": str(policy_dirs["baseline"]),
+              "ATD": str(policy_dirs["ATD"]), "shortest": "shortest"}
     report: dict = {}
 
     def evaluate():
         report["table"] = _evaluate(root, dataset, agents, out / "eval", seed)
         eval_stage.extra = {"table": report["table"]}
 
-    eval_stage = Stage("evaluate", {"agents": agents, "seed": seed, "after": [s.digest() for s in stages]},
-                       [out / "eval"], evaluate)
+    eval_stage = Stage("evaluate", {"agents": agents, "seed": seed, "after": after()}, [out / "eval"], evaluate)
     stages.append(eval_stage)
+    if rc.figures:
+        fig_dir = out / "figures"
+        stages.append(Stage("figures", {"after": after()}, [fig_dir],
+                            lambda: _figures(fig_dir, root, dataset, policy_dirs, report)))
     bar = tqdm(stages, desc="textdreamer run", unit="stage")
     for stage in bar:
         bar.set_postfix_str(stage.name)
@@ -173,10 +282,47 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
     table = report.get("table") or eval_stage.extra["table"]
     title = f"textdreamer run: {dataset} (preset {cfg.preset}, seed {seed})"
     result = {"title": title, "dataset": dataset, "root": str(root), "preset": cfg.preset, "seed": seed,
-              "table": table, "stages": {s.name: {"seconds": round(s.seconds, 2), "skipped": s.skipped} for s in stages}}
+              "table": table, "stages": {s.name: {"seconds": round(s.seconds, 2), "skipped": s.skipped} for s in stages},
+              "brains": {k: _brain_summary(d) for k, d in brain_dirs.items()},
+              "lm": _json_or_none(lm_dir / "pretrain_metrics.json", ("heldout_loss", "unigram_baseline", "steps")),
+              "figures": sorted(str(p) for p in (out / "figures").glob("*.png"))}
     write_json_atomic(out / "report.json", result, indent=2)
-    (out / "report.md").write_text(format_report(table, stages, title))
+    (out / "report.md").write_text(format_report(table, stages, title, result))
     return result
+
+
+def _json_or_none(path: Path, keys: tuple[str, ...]) -> dict | None:
+    if not path.is_file():
+        return None
+    d = json.loads(path.read_text())
+    return {k: d.get(k) for k in keys}
+
+
+def _brain_summary(brain_dir: Path) -> dict | None:
+    """Best validation of a trained brain (loss and token accuracy on val_unseen labels)."""
+    st = _json_or_none(brain_dir / "state.json", ("step", "best", "wall_s"))
+    if st is None or not st.get("best"):
+        return st
+    best = st["best"]
+    return {"step": st["step"], "val_loss": best.get("val_loss"), "val_token_acc": best.get("val_token_acc"),
+            "wall_s": st.get("wall_s")}
+
+
+def _figures(fig_dir: Path, root: Path, dataset: str, policy_dirs: dict[str, Path], report: dict) -> None:
+    """Fig. 4 (SR/SPL over iterations, baseline vs ATD), Fig. 3 (SGCA attention at a step of the first
+    val_unseen episode) and that episode's trajectory with the per-step state and imagination text."""
+    from .data.root import DatasetRoot
+    from .viz.episode import plot_episode
+    from .viz.figures import attention_maps, plot_attention, plot_curves
+
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    plot_curves([policy_dirs[k] for k in policy_dirs], "val_unseen", fig_dir / "curves_val_unseen.png",
+                labels=list(policy_dirs))
+    droot = DatasetRoot(root)
+    episode = droot.episodes(dataset, "val_unseen")[0]
+    plot_attention(attention_maps(policy_dirs["ATD"], droot, dataset, "val_unseen", episode.instr_id, 0),
+                   fig_dir / "sgca_attention.png")
+    plot_episode(droot, dataset, "val_unseen", policy_dirs["ATD"], episode.instr_id, fig_dir / "episode_atd.png")
 
 
 def register(sub) -> None:

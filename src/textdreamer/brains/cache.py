@@ -152,14 +152,30 @@ class EmbeddingCache:
             self._h5.flush()
         self.brain.train(was)
 
-    def fill(self, episodes: Iterable[Episode], k_hops: int = 1, progress: bool = True) -> int:
+    def fill(self, episodes: Iterable[Episode], k_hops: int = 1, path_headings: bool = False,
+             progress: bool = True) -> int:
         """Encode ahead, for each episode, every viewpoint within ``k_hops`` of its path at every heading
-        an agent can have there (arrival directions from its neighbours, plus the start heading).
+        an agent can have there (arrival directions from its neighbours, plus the start heading); with
+        ``path_headings`` only the ground-truth path's own (viewpoint, heading) pairs, the states a
+        teacher-forced rollout asks for (others are then encoded on demand).
         Returns the number of entries computed (present ones are skipped)."""
         from tqdm import tqdm
+
+        from .directions import move_heading
         todo: dict[str, Query] = {}
+
+        def want(ep, vp, h):
+            q = Query(ep.instr_id, ep.instruction, ep.scan, vp, snap_heading(h))
+            key = q.path(self.brain.digest)
+            if key not in todo and self._lookup(key) is None:
+                todo[key] = q
+
         for ep in episodes:
             g = self.obs.root.graph(ep.scan)
+            if path_headings:
+                for t, vp in enumerate(ep.path):
+                    want(ep, vp, move_heading(g, ep.path, t, ep.heading))
+                continue
             path_ix = [g.idx(v) for v in ep.path if v in g]
             near = np.where((g.hops[path_ix] <= k_hops).any(0))[0] if path_ix else []
             for j in near:
@@ -169,10 +185,7 @@ class EmbeddingCache:
                 if vp == ep.start:
                     heads[heading_bin(ep.heading)] = ep.heading
                 for h in heads.values():
-                    q = Query(ep.instr_id, ep.instruction, ep.scan, vp, snap_heading(h))
-                    key = q.path(self.brain.digest)
-                    if key not in todo and self._lookup(key) is None:
-                        todo[key] = q
+                    want(ep, vp, h)
         items = list(todo.items())
         step = self.batch_size * 8
         for i in tqdm(range(0, len(items), step), desc="cache fill", unit="chunk", disable=not progress or not items):

@@ -80,6 +80,9 @@ def register(sub) -> None:
     k.add_argument("--dataset", default="SYN", help="annotation set")
     k.add_argument("--split", nargs="+", default=None, help="splits (default: all)")
     k.add_argument("--hops", type=int, default=1, help="viewpoints within this many hops of each path")
+    k.add_argument("--path-headings", action="store_true",
+                   help="only each path's own (viewpoint, heading) pairs, as a teacher-forced rollout meets them "
+                        "(the rest is encoded on demand during training)")
     k.add_argument("--out", required=True, help="HDF5 cache file (shared by brains: keys carry the brain digest)")
     k.add_argument("--features", default=None, help="feature file (default: the one the brain was trained on)")
     k.set_defaults(func=run_cache)
@@ -129,7 +132,8 @@ def run_cache(args) -> int:
     obs = Observer(root, FeatureFile(args.features and root.feature_file(args.features) or meta["features"]))
     splits = args.split or root.datasets().get(args.dataset, [])
     with EmbeddingCache(args.out, brain, obs, mode="a") as cache:
-        n = sum(cache.fill(root.episodes(args.dataset, s), k_hops=args.hops) for s in splits)
+        n = sum(cache.fill(root.episodes(args.dataset, s), k_hops=args.hops, path_headings=args.path_headings)
+                for s in splits)
         print(json.dumps({"out": args.out, "brain": brain.digest, "computed": n, "entries": len(cache)}))
     return 0
 

@@ -1,0 +1,7 @@
+# Tests: every stage in seconds.
+jobs: 1
+lm_steps: 0
+brain_steps: 0
+policy_iterations: 0
+cache_hops: 1
+cache_path_headings: true

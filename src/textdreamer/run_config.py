@@ -1,0 +1,19 @@
+"""``textdreamer run`` config (section ``run``): the pipeline's budget on top of the other sections.
+
+The sections ``lm``, ``brain``, ``policy`` and ``train`` of the same preset size each stage; ``run``
+only says how the pipeline chains them: how many stages run side by side and which step counts it
+cuts so that ``make run`` (preset ``cpu``) stays within minutes on 2 cores. 0 keeps the preset's value.
+"""
+from dataclasses import dataclass, field
+
+
+@dataclass
+class RunConfig:
+    jobs: int = 2  # independent stages run side by side as processes (the two brains; baseline and ATD)
+    lm_steps: int = 0  # lm.steps of the LM pretrain stage (0: the lm preset's)
+    brain_steps: int = 0  # brain.steps of each brain (0: the brain preset's)
+    policy_iterations: int = 0  # train.iterations of the baseline and ATD policies (0: the train preset's)
+    cache_hops: int = 1  # brain states are cached ahead for viewpoints within this many hops of each path
+    cache_path_headings: bool = False  # cache ahead only the paths' own (viewpoint, heading) pairs (the rest on demand)
+    cache_splits: list[str] = field(default_factory=lambda: ["train", "val_seen", "val_unseen"])  # splits cached ahead
+    figures: bool = True  # write the curves, SGCA attention and episode PNGs
