@@ -14,7 +14,7 @@ plus wall time and steps per second of training, the LM's held-out loss vs its u
 aligner's step accuracy on SYN val_unseen, and encode() throughput (prompts/s) without the cache,
 filling the cache, and from the cache (hits).
 
-Run: ``.venv/bin/python -m benchmarks.bench_brains [--work DIR] [--threads N]`` ->
+Run: ``.venv/bin/python -m benchmarks.bench_brains [--work DIR] [--threads N] [--brain-steps N] [--jobs 2]`` ->
 benchmarks/results/brains.json
 """
 from __future__ import annotations
@@ -133,6 +133,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", default="benchmarks/work/brains", help="work folder (world, LM, brains)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    ap.add_argument("--brain-steps", type=int, default=0, help="brain.steps of every brain (0: the cpu preset's)")
+    ap.add_argument("--jobs", type=int, default=2, help="brain trainings run side by side")
     args = ap.parse_args()
     import torch
     if args.threads:
@@ -157,12 +159,20 @@ def main() -> None:
         if not labels_path(root, b, "val_unseen").is_file():
             times[f"labels_{b}"] = _cli("labels", "collect", "--root", str(root_dir), "--dataset", "SYN", "--brain", b)
     results = {}
+    steps = [f"brain.steps={args.brain_steps}"] if args.brain_steps else []
+    jobs = {}
     for b in BRAINS:
         for variant, extra in (("brain", []), ("blind", ["brain.zero_visual=true"])):
             out = work / f"{b}_{variant}"
             if not (out / "state.json").is_file() or json.loads((out / "state.json").read_text())["step"] < 1:
-                times[f"train_{b}_{variant}"] = _cli("brain", "train", "--brain", b, "--root", str(root_dir), "--dataset",
-                                                     "SYN", "--lm", str(lm_dir), "--config", "cpu", "--out", str(out), *extra)
+                jobs[f"train_{b}_{variant}"] = ["brain", "train", "--brain", b, "--root", str(root_dir), "--dataset",
+                                                "SYN", "--lm", str(lm_dir), "--config", "cpu", "--out", str(out),
+                                                *steps, *extra]
+    if jobs:  # side by side, one thread each (logs under WORK/logs)
+        from textdreamer.pipeline import _cli_parallel
+        t0 = time.perf_counter()
+        _cli_parallel(jobs, work / "logs", args.jobs)
+        times["train_brains_side_by_side"] = round(time.perf_counter() - t0, 1)
         st = json.loads((work / f"{b}_brain" / "state.json").read_text())
         v, brain, obs, _ = evaluate_brain(work / f"{b}_brain", root, labels_path(root, b, "val_unseen"))
         blind, *_ = evaluate_brain(work / f"{b}_blind", root, labels_path(root, b, "val_unseen"))
