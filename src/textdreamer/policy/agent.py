@@ -26,12 +26,12 @@ from .rollout import rollout
 
 
 def decode_batch(model: GraphPolicy, env, episodes: Sequence[Episode], texts: InstructionCache,
-                 cfg: PolicyConfig, brains=None) -> dict[str, Trajectory]:
+                 cfg: PolicyConfig, brains=None, device: str | torch.device = "cpu") -> dict[str, Trajectory]:
     """Greedy (argmax) trajectories of one batch, STOP-at-best as ``cfg.stop_at_best``; ``brains``: the
-    :class:`~textdreamer.policy.brain_source.BrainSource` of an ATD policy."""
+    :class:`~textdreamer.policy.brain_source.BrainSource` of an ATD policy; ``device``: the model's."""
     with torch.no_grad():
         res = rollout(model, env, list(episodes), texts, "argmax", cfg.max_steps, stop_at_best=cfg.stop_at_best,
-                      step_tokens=brains)
+                      step_tokens=brains, device=device)
     return res.trajectories
 
 

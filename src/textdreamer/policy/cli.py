@@ -25,14 +25,20 @@ def register(sub) -> None:
 def run_train(args) -> int:
     from ..config import load_config
     from ..errors import ConfigError
+    from ..train import distributed
     from ..train.policy_trainer import PolicyTrainer
 
     for ov in args.overrides:
         if "=" not in ov:
             raise ConfigError(f"unexpected argument {ov!r}: overrides are key=value")
     cfg = load_config(args.config, args.overrides)
-    trainer = PolicyTrainer(cfg, args.root, args.dataset, args.out, features=args.features, progress=not args.quiet)
-    res = trainer.run(resume=args.resume)
-    print(json.dumps({"out": str(args.out), "iteration": res["iteration"], "best": res["best"],
-                      "val": {k: {m: round(v[m], 2) for m in ("SR", "SPL", "NE")} for k, v in res["last_val"].items()}}))
+    try:  # under torchrun the trainer joins the process group (see textdreamer.train.distributed)
+        trainer = PolicyTrainer(cfg, args.root, args.dataset, args.out, features=args.features, progress=not args.quiet)
+        res = trainer.run(resume=args.resume)
+    finally:
+        distributed.cleanup()
+    if trainer.rank == 0:  # one summary line, from rank 0
+        print(json.dumps({"out": str(args.out), "iteration": res["iteration"], "best": res["best"],
+                          "val": {k: {m: round(v[m], 2) for m in ("SR", "SPL", "NE")}
+                                  for k, v in res["last_val"].items()}}))
     return 0

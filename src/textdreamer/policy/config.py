@@ -54,3 +54,4 @@ class TrainConfig:
     log_every: int = 10  # iterations between metrics.jsonl / TensorBoard training records
     train_max_episodes: int = 0  # use only the first n training episodes (0: all; for overfitting tests)
     threads: int = 0  # torch intra-op threads (0: leave torch's default)
+    device: str = "auto"  # "auto" (CUDA when available) | "cpu" | "cuda" (cuda:LOCAL_RANK under torchrun; bf16 autocast)

@@ -12,6 +12,11 @@ overwrote the BC term), gradients are clipped and AdamW steps. Every ``val_every
 policy decodes greedily on the validation splits, the real scorer scores it, and the best checkpoint
 by the last split's SPL (val_unseen) is kept.
 
+Under ``torchrun --nproc_per_node=N`` (:mod:`textdreamer.train.distributed`) every rank draws the same
+global batch and runs its ``batch[r::N]``; gradients are summed over ranks (each rank's loss weighted
+by its share), validation is sharded the same way and scored once on rank 0, and rank 0 alone writes
+the run directory. ``train.device``: CPU, or CUDA with bf16 autocast around the rollouts.
+
 Run directory::
 
     run.json            configs, dataset, features, widths (what the run was started with)
@@ -46,6 +51,7 @@ from ..policy.brain_source import BrainSource
 from ..policy.instruction import InstructionCache, make_instruction_encoder
 from ..policy.model import GraphPolicy
 from ..policy.rollout import rollout, twin_episodes
+from . import distributed
 from .checkpoint import (is_checkpoint, load_checkpoint, read_pointer, rng_state, seed_everything,
                          set_rng_state, write_checkpoint, write_pointer)
 
@@ -121,6 +127,9 @@ class PolicyTrainer:
         self.root = root if isinstance(root, DatasetRoot) else DatasetRoot(root)
         self.dataset, self.out, self.progress = dataset, Path(out), progress
         self._check_config()
+        self.device = distributed.setup(self.tc.device)  # joins the process group under torchrun
+        self.rank, self.world = distributed.rank(), distributed.world_size()
+        self.progress = self.progress and self.rank == 0
         if self.tc.threads > 0:
             torch.set_num_threads(self.tc.threads)
         self.features = open_features(self.root, features)
@@ -131,6 +140,9 @@ class PolicyTrainer:
             raise DataError(self.root.path / "annotations", f"{dataset}_train", "no training episodes")
         if any(not ep.has_goal for ep in self.train_eps):
             raise DataError(self.root.path / "annotations", f"{dataset}_train", "training episodes need goals")
+        if min(self.tc.batch_size, len(self.train_eps)) < self.world:
+            raise ConfigError(f"config key train.batch_size: {self.tc.batch_size} episodes per batch "
+                              f"({len(self.train_eps)} training episodes) cannot be split over {self.world} processes")
         self.val_eps = {}
         for split in self.tc.val_splits:
             eps = self.root.episodes(dataset, split)
@@ -141,6 +153,11 @@ class PolicyTrainer:
         seed_everything(self.tc.seed)
         self.model = GraphPolicy(self.pc, self.features.dim, self.texts.dim,
                                  injection=make_injection(self.pc, self.brains.dim if self.brains else None))
+        self.model.to(self.device)
+        if self.world > 1:
+            distributed.broadcast_module(self.model)  # rank 0's initial weights everywhere
+            if self.rank > 0:
+                seed_everything(distributed.rank_seed(self.tc.seed))  # own sampling/dropout stream
         decay = [p for n, p in self.model.named_parameters() if p.ndim >= 2 and "embed" not in n]
         no_decay = [p for n, p in self.model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
         self.optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": self.tc.weight_decay},
@@ -188,23 +205,35 @@ class PolicyTrainer:
         self.model.train()
         b = len(episodes)
         both = twin_episodes(episodes, "#bc") + twin_episodes(episodes, "#pid")
-        res = rollout(self.model, self.env, both, self.texts, ["teacher"] * b + ["sample"] * b, self.pc.max_steps,
-                      step_tokens=self.brains)
+        with distributed.autocast(self.device):  # bf16 on CUDA, nothing on CPU
+            res = rollout(self.model, self.env, both, self.texts, ["teacher"] * b + ["sample"] * b,
+                          self.pc.max_steps, step_tokens=self.brains, device=self.device)
         out = {"bc": res.losses["teacher"] / b, "pid": res.losses["sample"] / b}
         out["total"] = self.tc.bc_weight * out["bc"] + self.tc.pid_weight * out["pid"]
         out["decisions"] = torch.tensor(float(res.decisions))
         return out
 
     def train_step(self, episodes) -> dict[str, float]:
-        """One iteration: losses, backward, clip, AdamW, scheduler. Gradients stay in ``.grad``."""
+        """One iteration: losses, backward, clip, AdamW, scheduler. Gradients stay in ``.grad``.
+
+        Under torchrun ``episodes`` is the global batch: rank r runs ``episodes[r::N]``, weights its
+        loss by its share of the batch and the gradients are summed over ranks before clipping, so
+        every rank takes the same step, that of the whole batch's loss (logged losses: batch means).
+        """
         self.optimizer.zero_grad(set_to_none=True)
-        ls = self.losses(episodes)
-        ls["total"].backward()
+        local = distributed.shard(episodes)
+        ls = self.losses(local)
+        share = len(local) / len(episodes)
+        (ls["total"] * share if self.world > 1 else ls["total"]).backward()
+        distributed.all_reduce_grads(self.model.parameters())
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.tc.grad_clip)
         lr = self.optimizer.param_groups[0]["lr"]
         self.optimizer.step()
         self.scheduler.step()
-        return {k: float(v.detach()) for k, v in ls.items()} | {"grad_norm": float(gnorm), "lr": lr}
+        stats = {k: float(v.detach()) for k, v in ls.items()}
+        if self.world > 1:
+            stats = distributed.sum_floats({k: v if k == "decisions" else v * share for k, v in stats.items()})
+        return stats | {"grad_norm": float(gnorm), "lr": lr}
 
     # ---- validation ------------------------------------------------------------------------------
     @torch.no_grad()
@@ -216,11 +245,16 @@ class PolicyTrainer:
         out = {}
         bs = self.tc.eval_batch_size
         for s in tqdm(range(0, len(episodes), bs), desc=desc, leave=False, disable=not self.progress):
-            out.update(decode_batch(self.model, self.env, episodes[s: s + bs], self.texts, self.pc, self.brains))
+            with distributed.autocast(self.device):
+                out.update(decode_batch(self.model, self.env, episodes[s: s + bs], self.texts, self.pc, self.brains,
+                                        device=self.device))
         return out
 
     def validate(self) -> dict[str, dict]:
-        """Score every validation split with the real scorer; returns ``{split: summary}``."""
+        """Score every validation split with the real scorer; returns ``{split: summary}``.
+
+        Under torchrun each rank decodes ``episodes[r::N]``; rank 0 gathers the trajectories, puts
+        them back in the split's order, scores them once and broadcasts the summary to all ranks."""
         from ..eval.scorer import score
 
         saved = rng_state()  # validation must not change the training RNG stream
@@ -228,10 +262,14 @@ class PolicyTrainer:
         for split, eps in self.val_eps.items():
             if not eps:
                 continue
-            trajs = self.predict(eps, desc=f"val {split}")
-            summary, _ = score(self.root, self.dataset, split, {k: [s[0] for s in v] for k, v in trajs.items()},
-                               allow_partial=True, source=f"{self.dataset}_{split} predictions")
-            res[split] = summary
+            parts = distributed.gather_objects(self.predict(distributed.shard(eps), desc=f"val {split}"))
+            summary = None
+            if self.rank == 0:
+                trajs = {k: v for part in parts for k, v in part.items()}
+                trajs = {ep.instr_id: trajs[ep.instr_id] for ep in eps if ep.instr_id in trajs}
+                summary, _ = score(self.root, self.dataset, split, {k: [s[0] for s in v] for k, v in trajs.items()},
+                                   allow_partial=True, source=f"{self.dataset}_{split} predictions")
+            res[split] = distributed.broadcast_object(summary)
         set_rng_state(saved)
         return res
 
@@ -241,10 +279,17 @@ class PolicyTrainer:
                 "last_val": self.last_val}
 
     def save(self, new_best: bool = False) -> None:
+        """Rank 0 writes the checkpoint (with the RNG states of the other ranks under torchrun)."""
+        state = self._trainer_state()
+        if self.world > 1:
+            rngs = distributed.gather_objects(rng_state())
+            if self.rank > 0:
+                distributed.barrier()  # returns once rank 0 has written the checkpoint
+                return
+            state["rank_rng"] = rngs[1:]
         pointer = read_pointer(self.out)
         name = f"ckpt/iter_{self.iteration:07d}"
-        write_checkpoint(self.out / name, self.model, self.meta(), self.optimizer, self.scheduler,
-                         self._trainer_state())
+        write_checkpoint(self.out / name, self.model, self.meta(), self.optimizer, self.scheduler, state)
         pointer["last"] = name
         if new_best:
             best = f"ckpt/best_{self.iteration:07d}"
@@ -254,6 +299,7 @@ class PolicyTrainer:
             pointer["best_iteration"] = self.iteration
             pointer["best_metric"] = f"{self.tc.val_splits[-1]} SPL"
         write_pointer(self.out, pointer)
+        distributed.barrier()
 
     def _resume(self) -> bool:
         """Restore the last checkpoint of ``out``; False when there is none (fresh start)."""
@@ -264,6 +310,12 @@ class PolicyTrainer:
         self.iteration = int(st["iteration"])
         self.sampler = EpisodeSampler(len(self.train_eps), self.tc.seed, **st["sampler"])
         self.best, self.last_val = st["best"], st.get("last_val", {})
+        if self.rank > 0:  # every rank loaded rank 0's RNG state: back to this rank's own stream
+            saved = st.get("rank_rng") or []
+            if len(saved) == self.world - 1:
+                set_rng_state(saved[self.rank - 1])
+            else:  # another world size: a fresh stream per rank and iteration
+                seed_everything(distributed.rank_seed(self.tc.seed, self.iteration))
         return True
 
     def _prepare_dir(self, resume: bool) -> None:
@@ -273,18 +325,20 @@ class PolicyTrainer:
                 raise ConfigError(f"{self.out}: run directory already holds a run: pass --resume or choose another --out")
             old, new = read_json(run_file), self._run_record()
             changed = [f"{sec}.{k}" for sec in ("policy", "train") for k in new["config"][sec]
-                       if k != "iterations" and old["config"].get(sec, {}).get(k) != new["config"][sec][k]]
+                       if k not in ("iterations", "device") and old["config"].get(sec, {}).get(k) != new["config"][sec][k]]
             changed += [k for k in ("dataset", "feature_dim") if old.get(k) != new[k]]
             if changed:
                 raise ConfigError(f"{run_file}: the run was started with other settings ({', '.join(changed)}); "
-                                  "resume with the same ones (only train.iterations may change)")
-        self.out.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(run_file, self._run_record(), indent=1)
+                                  "resume with the same ones (only train.iterations and train.device may change)")
+        distributed.barrier()  # every rank has checked the directory before rank 0 writes to it
+        if self.rank == 0:
+            self.out.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(run_file, self._run_record(), indent=1)
 
     def _trim_metrics(self) -> None:
         """Drop metric records past the restored iteration (written after the last checkpoint)."""
         f = self.out / METRICS_FILE
-        if not f.is_file():
+        if self.rank > 0 or not f.is_file():
             return
         keep = []
         for line in f.read_text().splitlines():
@@ -306,13 +360,14 @@ class PolicyTrainer:
         self._prepare_dir(resume)
         if resume and self._resume():
             self._trim_metrics()
-        elif (self.out / METRICS_FILE).exists():
+        elif self.rank == 0 and (self.out / METRICS_FILE).exists():
             (self.out / METRICS_FILE).unlink()
         items = [(ep.instr_id, ep.instruction) for ep in self.train_eps]
         items += [(ep.instr_id, ep.instruction) for eps in self.val_eps.values() for ep in eps]
         self.texts.add(items, progress=self.progress)  # fixed order: identical tokens on resume
-        writer = SummaryWriter(str(self.out / "tb"), purge_step=self.iteration + 1)
-        metrics = open(self.out / METRICS_FILE, "a", encoding="utf-8")
+        main = self.rank == 0  # only rank 0 writes metrics and TensorBoard events
+        writer = SummaryWriter(str(self.out / "tb"), purge_step=self.iteration + 1) if main else None
+        metrics = open(self.out / METRICS_FILE, "a", encoding="utf-8") if main else None
         tc = self.tc
         bar = tqdm(total=tc.iterations, initial=self.iteration, desc="policy train", unit="it",
                    disable=not self.progress, dynamic_ncols=True)
@@ -352,8 +407,9 @@ class PolicyTrainer:
                 bar.update(1)
         finally:
             bar.close()
-            metrics.close()
-            writer.close()
+            if main:
+                metrics.close()
+                writer.close()
             if self.brains is not None:
                 self.brains.close()
         return {"iteration": self.iteration, "best": self.best, "last_val": self.last_val}
@@ -367,6 +423,8 @@ class PolicyTrainer:
 
     @staticmethod
     def _log(fh, writer, rec: dict) -> None:
+        if fh is None:  # not rank 0
+            return
         fh.write(json.dumps(rec) + "\n")
         fh.flush()
         group = "train" if rec["event"] == "train" else f"val_{rec['split']}"

@@ -12,3 +12,4 @@ eval_batch_size: 64
 ckpt_every: 200
 log_every: 25
 threads: 1
+device: cpu

@@ -9,3 +9,4 @@ eval_batch_size: 16
 ckpt_every: 10
 log_every: 5
 threads: 1
+device: cpu
