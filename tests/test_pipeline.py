@@ -9,7 +9,7 @@ import pytest
 from textdreamer.cli import main
 
 AGENTS = ("random", "greedy", "baseline", "ATD", "shortest")
-STAGES = ("world", "featurize", "lm pretrain", "labels", "brains", "brain cache", "policies", "evaluate", "figures")
+STAGES = ("world", "featurize", "lm pretrain", "labels", "brains + cache", "policies", "evaluate", "figures")
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +30,7 @@ def test_tiny_pipeline_report_and_figures(tiny_run):
             assert {"TL", "NE", "OSR", "SR", "SPL"} <= set(table[agent][split])
     assert report["lm"]["heldout_loss"] > 0 and report["brains"]["state"]["step"] > 0
     md = (tiny_run / "report.md").read_text()
-    assert all(f"| {a} |" in md for a in AGENTS) and "| brain cache |" in md
+    assert all(f"| {a} |" in md for a in AGENTS) and "| brains + cache |" in md
     for name in ("curves_val_unseen.png", "sgca_attention.png", "episode_atd.png"):
         png = tiny_run / "figures" / name
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name

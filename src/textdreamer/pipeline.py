@@ -53,37 +53,48 @@ def _cli(argv: list[str]) -> None:
         raise ConfigError(f"stage command failed (exit {rc}): textdreamer {' '.join(argv)}")
 
 
-def _cli_parallel(jobs: dict[str, list[str]], log_dir: Path, width: int) -> None:
-    """Run subcommands side by side (``width`` at a time) as child processes on one thread each;
-    their output goes to ``log_dir/{name}.log``. Any failure aborts with the log's last line."""
+def _cli_parallel(jobs: dict[str, list[list[str]]], log_dir: Path, width: int) -> None:
+    """Run jobs side by side (``width`` at a time); a job is a list of subcommands run one after the
+    other, each as a child process on one thread with its output in ``log_dir/{job}.log``. A failure
+    stops the other jobs and aborts with the failed log's last line."""
     import os
     import subprocess
     import sys
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
 
     if width <= 1 or len(jobs) == 1:
-        for argv in jobs.values():
-            _cli(argv)
+        for argvs in jobs.values():
+            for argv in argvs:
+                _cli(argv)
         return
     log_dir.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false"}
-    pending, running = list(jobs.items()), []
-    while pending or running:
-        while pending and len(running) < width:
-            name, argv = pending.pop(0)
-            log = open(log_dir / f"{name}.log", "w")
-            proc = subprocess.Popen([sys.executable, "-m", "textdreamer.cli", *argv], stdout=log,
-                                    stderr=subprocess.STDOUT, env=env)
-            running.append((name, argv, proc, log))
-        name, argv, proc, log = running.pop(0)
-        rc = proc.wait()
-        log.close()
-        if rc:
-            for _, _, other, olog in running:
-                other.terminate()
-                other.wait()
-                olog.close()
+    failed = threading.Event()
+    procs: list[subprocess.Popen] = []
+
+    def run_job(name: str, argvs: list[list[str]]) -> str | None:
+        with open(log_dir / f"{name}.log", "w") as log:
+            for argv in argvs:
+                if failed.is_set():
+                    return None
+                proc = subprocess.Popen([sys.executable, "-m", "textdreamer.cli", *argv], stdout=log,
+                                        stderr=subprocess.STDOUT, env=env)
+                procs.append(proc)
+                if proc.wait():
+                    failed.set()
+                    for other in procs:
+                        if other.poll() is None:
+                            other.terminate()
+                    return f"exit {proc.returncode}"
+        return None
+
+    with ThreadPoolExecutor(max_workers=width) as pool:
+        results = {name: pool.submit(run_job, name, argvs) for name, argvs in jobs.items()}
+    for name, fut in results.items():
+        if fut.result():
             lines = (log_dir / f"{name}.log").read_text(errors="replace").strip().splitlines()
-            raise ConfigError(f"stage job {name} failed (exit {rc}; log {log_dir / f'{name}.log'}): "
+            raise ConfigError(f"stage job {name} failed ({fut.result()}; log {log_dir / f'{name}.log'}): "
                               f"{lines[-1] if lines else ''}")
 
 
@@ -179,8 +190,7 @@ def format_report(table: dict, stages: list[Stage], title: str, result: dict | N
 def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, dataset: str | None = None,
                  seed: int = 0, overrides: tuple[str, ...] = ()) -> dict:
     """Build and run the stages; write the report; return the report dict."""
-    from .brains.labels import labels_path
-    from .data.root import DatasetRoot, default_work_dir
+    from .data.root import default_work_dir
 
     cfg = load_config(preset, overrides)
     rc = cfg.run
@@ -215,48 +225,44 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
                         [lm_dir / "pretrain_metrics.json"],
                         lambda: _cli(["lm", "pretrain", "--root", str(root), "--dataset", dataset, "--config", preset,
                                       "--out", str(lm_dir), *user, *lm_steps])))
-    label_files = [labels_path(DatasetRoot(root), k, "train") if root.exists() else work / "labels" / f"{k}_train.jsonl"
-                   for k in BRAIN_KINDS]
-
     def collect():
         for kind in BRAIN_KINDS:
             _cli(["labels", "collect", "--root", str(root), "--dataset", dataset, "--brain", kind])
     stages.append(Stage("labels", {"dataset": dataset, "after": after()}, [work / "labels"], collect))
     brain_dirs = {k: out / "brains" / k for k in BRAIN_KINDS}
     brain_steps = [f"brain.steps={rc.brain_steps}"] if rc.brain_steps else []
-    brain_inputs = {"brain": cfg.to_dict()["brain"], "steps": brain_steps, "after": after()}
+    cache_args = ["--hops", str(rc.cache_hops), "--split", *rc.cache_splits] + (
+        ["--path-headings"] if rc.cache_path_headings else [])
+    brain_inputs = {"brain": cfg.to_dict()["brain"], "steps": brain_steps, "cache": cache_args, "after": after()}
 
-    def train_brains():
-        _cli_parallel({f"brain_{k}": _training_argv({**brain_inputs, "kind": k}, d, [
-            "brain", "train", "--brain", k, "--root", str(root), "--dataset", dataset, "--lm", str(lm_dir),
-            "--features", str(features), "--config", preset, *user, *brain_steps]) for k, d in brain_dirs.items()},
-            out / "logs", rc.jobs)
-    stages.append(Stage("brains", brain_inputs, [d / "state.json" for d in brain_dirs.values()], train_brains))
-    cache = out / "brains" / "cache.h5"
-
-    def fill_cache():
-        if cache.exists():
-            cache.unlink()  # entries are keyed by brain digest: start clean for the new brains
+    def brains_and_caches():
+        jobs = {}
         for k, d in brain_dirs.items():
-            _cli(["brain", "cache", "--brain", str(d), "--root", str(root), "--dataset", dataset,
-                  "--hops", str(rc.cache_hops), "--out", str(cache), "--split", *rc.cache_splits]
-                 + (["--path-headings"] if rc.cache_path_headings else []))
-    stages.append(Stage("brain cache", {"hops": rc.cache_hops, "path": rc.cache_path_headings,
-                                        "splits": rc.cache_splits, "after": after()}, [cache], fill_cache))
+            if (d / "cache.h5").exists():
+                (d / "cache.h5").unlink()  # keyed by brain digest: start clean for the new weights
+            jobs[f"brain_{k}"] = [
+                _training_argv({**brain_inputs, "kind": k}, d, [
+                    "brain", "train", "--brain", k, "--root", str(root), "--dataset", dataset, "--lm", str(lm_dir),
+                    "--features", str(features), "--config", preset, *user, *brain_steps]),
+                ["brain", "cache", "--brain", str(d), "--root", str(root), "--dataset", dataset, *cache_args,
+                 "--out", str(d / "cache.h5")]]
+        _cli_parallel(jobs, out / "logs", rc.jobs)
+    stages.append(Stage("brains + cache", brain_inputs,
+                        [p for d in brain_dirs.values() for p in (d / "state.json", d / "cache.h5")], brains_and_caches))
 
     # ---- stage 2: baseline and ATD policies (same encoder, features, iterations, seed) -------------
     policy_dirs = {"baseline": out / "policy" / "baseline", "ATD": out / "policy" / "atd"}
     iters = [f"train.iterations={rc.policy_iterations}"] if rc.policy_iterations else []
     common = ["policy", "train", "--root", str(root), "--dataset", dataset, "--features", str(features),
               "--config", preset, "--quiet", *user, *iters, f"train.seed={seed}"]
-    atd = [f"policy.brains=both", f"policy.state_brain={brain_dirs['state']}",
-           f"policy.imagination_brain={brain_dirs['imagination']}", f"policy.brain_cache={cache}"]
+    atd = ["policy.brains=both", f"policy.state_brain={brain_dirs['state']}",
+           f"policy.imagination_brain={brain_dirs['imagination']}"]  # each brain's own cache.h5
     policy_inputs = {"policy": cfg.to_dict()["policy"], "train": cfg.to_dict()["train"], "iters": iters,
                      "after": after()}
 
     def train_policies():
-        _cli_parallel({"policy_baseline": _training_argv(policy_inputs, policy_dirs["baseline"], common),
-                       "policy_atd": _training_argv({**policy_inputs, "atd": atd}, policy_dirs["ATD"], common + atd)},
+        _cli_parallel({"policy_baseline": [_training_argv(policy_inputs, policy_dirs["baseline"], common)],
+                       "policy_atd": [_training_argv({**policy_inputs, "atd": atd}, policy_dirs["ATD"], common + atd)]},
                       out / "logs", rc.jobs)
     stages.append(Stage("policies", policy_inputs, [d / "checkpoints.json" for d in policy_dirs.values()],
                         train_policies))

@@ -1,5 +1,5 @@
-# Tests: every stage in seconds.
-jobs: 1
+# Tests: every stage in seconds (two jobs side by side, as make run).
+jobs: 2
 lm_steps: 0
 brain_steps: 0
 policy_iterations: 0
