@@ -8,37 +8,17 @@ import pytest
 import torch
 from scipy import stats
 
+from atdfixture import build_brains
 from textdreamer.ablate import aggregate, format_table, mean_ci
-from textdreamer.brains.labels import collect_labels
-from textdreamer.brains.pretrain import pretrain_lm
 from textdreamer.cli import main
-from textdreamer.config import load_config
-from textdreamer.data.features import root_keys, write_features
-from textdreamer.data.root import DatasetRoot
-from tinyroot import make_tiny_root
-
-DIM = 16
 
 
 @pytest.fixture(scope="module")
 def brains(tmp_path_factory):
-    """Tiny root with random features, a tiny LM and both brains trained 4 steps (as tests/test_atd.py)."""
+    """Tiny root, tiny LM and both brains (tests/atdfixture.py, as tests/test_atd.py)."""
     n = torch.get_num_threads()
     torch.set_num_threads(1)
-    base = tmp_path_factory.mktemp("ablate")
-    root = DatasetRoot(make_tiny_root(base / "root"))
-    rng = np.random.default_rng(0)
-    write_features(root.features_dir() / "rand.hdf5", [(k, rng.standard_normal((36, DIM)).astype(np.float32))
-                                                        for k in root_keys(root)], {"name": "rand", "source": "test"})
-    for kind in ("state", "imagination"):
-        collect_labels(root, "R2R", kind, ["train", "val_unseen"])
-    lm = base / "lm"
-    pretrain_lm(root, "R2R", load_config("tiny", ["lm.steps=10"]).lm, lm, log=lambda *_: None)
-    dirs = {}
-    for kind in ("state", "imagination"):
-        dirs[kind] = base / f"brain_{kind}"
-        assert main(["brain", "train", "--brain", kind, "--root", str(root.path), "--dataset", "R2R", "--lm", str(lm),
-                     "--config", "tiny", "--out", str(dirs[kind]), "brain.steps=4", "brain.eval_every=4"]) == 0
+    root, _, dirs, _ = build_brains(tmp_path_factory.mktemp("ablate"))
     yield root, dirs
     torch.set_num_threads(n)
 

@@ -99,6 +99,12 @@ def test_atd_run_hits_cache_and_evaluates(brains, tmp_path, capsys):
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["episodes"] == len(root.episodes("R2R", "val_unseen"))
+    # zero-shot cross-dataset: the R2R-trained ATD on REVERIE (success = target object visible)
+    rc = main(["eval", "--root", str(root.path), "--dataset", "REVERIE", "--split", "val_unseen", "--agent", str(run),
+               "--json", "--out", str(tmp_path / "rev.json")])
+    assert rc == 0
+    rev = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rev["episodes"] == len(root.episodes("REVERIE", "val_unseen")) and 0 <= rev["SR"] <= 100
 
 
 def test_recompute_serving_matches_cache(brains, tmp_path):
