@@ -16,6 +16,7 @@ class LMConfig:
     seq_len: int = 96  # packed pretraining sequence length before corruption (tokens)
     noise_density: float = 0.15  # fraction of tokens masked by span corruption
     mean_span: float = 3.0  # mean length of a masked span
+    full_target_frac: float = 0.5  # share of training sequences whose target is the whole text (denoising reconstruction)
     heldout_frac: float = 0.05  # slice of the train text kept out of training for the held-out loss
     steps: int = 1500  # optimizer steps
     batch_size: int = 32  # sequences per step

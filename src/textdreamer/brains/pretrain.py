@@ -7,10 +7,14 @@ No val/test instruction is read, and no caption of a scan outside the train spli
 Objective (Raffel et al. 2020, T5 Sec. 3.1.4): texts are tokenized, joined with ``</s>`` and packed
 into sequences of ``seq_len`` tokens; ``noise_density`` of each sequence is masked in spans of mean
 length ``mean_span``. Input: the unmasked tokens with each span replaced by a sentinel; target: each
-sentinel followed by its span, then ``</s>``. Held-out: a seeded slice of the train texts
+sentinel followed by its span, then ``</s>``. A fraction ``full_target_frac`` of the training
+sequences instead has the whole uncorrupted sequence as target (denoising reconstruction, as BART):
+span corruption alone never teaches the decoder to write free text (its outputs are sentinel
+patterns), and the brains, which only steer the frozen LM through soft prompts, need a decoder that
+writes sentences. Held-out: a seeded slice of the train texts
 (``heldout_frac``) never used for training; its loss is compared with the unigram baseline (the
 cross-entropy of the held-out target tokens under the add-one-smoothed unigram frequencies of the
-training targets).
+training targets); both are measured on span-corruption targets only.
 """
 from __future__ import annotations
 
@@ -105,9 +109,17 @@ def pack(texts: list[str], tokenizer, seq_len: int) -> list[np.ndarray]:
 
 
 def corrupt_batch(chunks: list[np.ndarray], cfg: LMConfig, sentinels: list[int], eos: int, pad: int,
-                  rng: np.random.Generator) -> dict[str, torch.Tensor]:
-    """Batch of span-corrupted chunks: input_ids/attention_mask [B, Li], labels [B, Lt] (-100 padding)."""
-    pairs = [span_corrupt(c, noise_mask(len(c), cfg.noise_density, cfg.mean_span, rng), sentinels, eos) for c in chunks]
+                  rng: np.random.Generator, full_target_frac: float = 0.0) -> dict[str, torch.Tensor]:
+    """Batch of span-corrupted chunks: input_ids/attention_mask [B, Li], labels [B, Lt] (-100 padding).
+
+    With probability ``full_target_frac`` a chunk's target is the whole uncorrupted chunk (denoising
+    reconstruction) instead of the sentinel spans."""
+    pairs = []
+    for c in chunks:
+        x, y = span_corrupt(c, noise_mask(len(c), cfg.noise_density, cfg.mean_span, rng), sentinels, eos)
+        if full_target_frac > 0 and rng.random() < full_target_frac:
+            y = c.tolist() + [eos]
+        pairs.append((x, y))
     li, lt = max(len(p[0]) for p in pairs), max(len(p[1]) for p in pairs)
     inp = torch.full((len(pairs), li), pad, dtype=torch.long)
     lab = torch.full((len(pairs), lt), -100, dtype=torch.long)
@@ -201,7 +213,7 @@ def pretrain_lm(root: DatasetRoot, dataset: str, cfg: LMConfig, out: str | Path,
                 perm, pos = rng.permutation(len(train_chunks)), 0
             idx = perm[pos:pos + bs]
             pos += bs
-            batch = corrupt_batch([train_chunks[i] for i in idx], cfg, sent, eos, pad, rng)
+            batch = corrupt_batch([train_chunks[i] for i in idx], cfg, sent, eos, pad, rng, cfg.full_target_frac)
             loss = model(**batch).loss
             opt.zero_grad(set_to_none=True)
             loss.backward()
