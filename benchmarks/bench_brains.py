@@ -14,7 +14,7 @@ plus wall time and steps per second of training, the LM's held-out loss vs its u
 aligner's step accuracy on SYN val_unseen, and encode() throughput (prompts/s) without the cache,
 filling the cache, and from the cache (hits).
 
-Run: ``.venv/bin/python -m benchmarks.bench_brains [--work DIR] [--threads N] [--brain-steps N] [--jobs 2]`` ->
+Run: ``.venv/bin/python -m benchmarks.bench_brains [--work DIR] [--threads N] [--lm-steps N] [--brain-steps N] [--jobs 2]`` ->
 benchmarks/results/brains.json
 """
 from __future__ import annotations
@@ -134,6 +134,7 @@ def main() -> None:
     ap.add_argument("--work", default="benchmarks/work/brains", help="work folder (world, LM, brains)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     ap.add_argument("--brain-steps", type=int, default=0, help="brain.steps of every brain (0: the cpu preset's)")
+    ap.add_argument("--lm-steps", type=int, default=0, help="lm.steps of the LM pretrain (0: the cpu preset's)")
     ap.add_argument("--jobs", type=int, default=2, help="brain trainings run side by side")
     args = ap.parse_args()
     import torch
@@ -153,7 +154,7 @@ def main() -> None:
         times["featurize"] = _cli("data", "featurize", "--root", str(root_dir), "--source", "captions")
     if not (lm_dir / "pretrain_metrics.json").is_file():
         times["lm_pretrain"] = _cli("lm", "pretrain", "--root", str(root_dir), "--dataset", "SYN", "--config", "cpu",
-                                    "--out", str(lm_dir))
+                                    "--out", str(lm_dir), *([f"lm.steps={args.lm_steps}"] if args.lm_steps else []))
     root = DatasetRoot(root_dir)
     for b in BRAINS:
         if not labels_path(root, b, "val_unseen").is_file():
