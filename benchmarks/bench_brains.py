@@ -166,9 +166,9 @@ def main() -> None:
         for variant, extra in (("brain", []), ("blind", ["brain.zero_visual=true"])):
             out = work / f"{b}_{variant}"
             if not (out / "state.json").is_file() or json.loads((out / "state.json").read_text())["step"] < 1:
-                jobs[f"train_{b}_{variant}"] = ["brain", "train", "--brain", b, "--root", str(root_dir), "--dataset",
-                                                "SYN", "--lm", str(lm_dir), "--config", "cpu", "--out", str(out),
-                                                *steps, *extra]
+                jobs[f"train_{b}_{variant}"] = [["brain", "train", "--brain", b, "--root", str(root_dir), "--dataset",
+                                                 "SYN", "--lm", str(lm_dir), "--config", "cpu", "--out", str(out),
+                                                 *steps, *extra]]
     if jobs:  # side by side, one thread each (logs under WORK/logs)
         from textdreamer.pipeline import _cli_parallel
         t0 = time.perf_counter()

@@ -131,12 +131,14 @@ def test_full_target_fraction_reconstructs_the_whole_text():
     from textdreamer.brains.pretrain import corrupt_batch
     cfg = load_config("tiny").lm
     chunks = [np.arange(10, 30), np.arange(40, 52)]
+    cfg.full_target_len = 16
     rng = np.random.default_rng(0)
     sent, eos, pad = [99, 98, 97, 96, 95, 94], 1, 0
     full = corrupt_batch(chunks, cfg, sent, eos, pad, rng, full_target_frac=1.0)
     for b, c in enumerate(chunks):
         y = full["labels"][b][full["labels"][b] != -100].tolist()
-        assert y == c.tolist() + [eos]  # the whole chunk, no sentinels
-        assert any(t in sent for t in full["input_ids"][b].tolist())  # the input is still corrupted
+        assert y == c[:16].tolist() + [eos]  # the chunk (first full_target_len tokens), no sentinels
+        x = [t for t in full["input_ids"][b].tolist() if t != pad]
+        assert not any(t in sent for t in x) and len(x) < len(y) and set(x) <= set(y)  # tokens deleted, no sentinels
     spans = corrupt_batch(chunks, cfg, sent, eos, pad, np.random.default_rng(0))
     assert all(spans["labels"][b][0].item() == sent[0] for b in range(2))  # span targets start with a sentinel

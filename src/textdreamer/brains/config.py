@@ -16,7 +16,8 @@ class LMConfig:
     seq_len: int = 96  # packed pretraining sequence length before corruption (tokens)
     noise_density: float = 0.15  # fraction of tokens masked by span corruption
     mean_span: float = 3.0  # mean length of a masked span
-    full_target_frac: float = 0.5  # share of training sequences whose target is the whole text (denoising reconstruction)
+    full_target_frac: float = 0.5  # share of training sequences whose target is the uncorrupted text (denoising reconstruction)
+    full_target_len: int = 48  # tokens of the uncorrupted text in such a target (the decoder's cost grows with it)
     heldout_frac: float = 0.05  # slice of the train text kept out of training for the held-out loss
     steps: int = 1500  # optimizer steps
     batch_size: int = 32  # sequences per step

@@ -8,7 +8,8 @@ Objective (Raffel et al. 2020, T5 Sec. 3.1.4): texts are tokenized, joined with 
 into sequences of ``seq_len`` tokens; ``noise_density`` of each sequence is masked in spans of mean
 length ``mean_span``. Input: the unmasked tokens with each span replaced by a sentinel; target: each
 sentinel followed by its span, then ``</s>``. A fraction ``full_target_frac`` of the training
-sequences instead has the whole uncorrupted sequence as target (denoising reconstruction, as BART):
+sequences instead is cut to ``full_target_len`` tokens, loses ``noise_density`` of its tokens in the
+input (no sentinels) and has the whole cut sequence as target (BART's token deletion):
 span corruption alone never teaches the decoder to write free text (its outputs are sentinel
 patterns), and the brains, which only steer the frozen LM through soft prompts, need a decoder that
 writes sentences. Held-out: a seeded slice of the train texts
@@ -112,14 +113,17 @@ def corrupt_batch(chunks: list[np.ndarray], cfg: LMConfig, sentinels: list[int],
                   rng: np.random.Generator, full_target_frac: float = 0.0) -> dict[str, torch.Tensor]:
     """Batch of span-corrupted chunks: input_ids/attention_mask [B, Li], labels [B, Lt] (-100 padding).
 
-    With probability ``full_target_frac`` a chunk's target is the whole uncorrupted chunk (denoising
-    reconstruction) instead of the sentinel spans."""
+    With probability ``full_target_frac`` a chunk is cut to ``cfg.full_target_len`` tokens instead,
+    its input has ``noise_density`` of the tokens deleted (no sentinels) and its target is the whole
+    cut chunk (denoising reconstruction, BART's token deletion)."""
     pairs = []
     for c in chunks:
-        x, y = span_corrupt(c, noise_mask(len(c), cfg.noise_density, cfg.mean_span, rng), sentinels, eos)
         if full_target_frac > 0 and rng.random() < full_target_frac:
-            y = c.tolist() + [eos]
-        pairs.append((x, y))
+            c = c[:cfg.full_target_len]
+            kept = c[rng.random(len(c)) >= cfg.noise_density]  # token deletion: no sentinel in the input
+            pairs.append((kept.tolist() + [eos], c.tolist() + [eos]))
+        else:
+            pairs.append(span_corrupt(c, noise_mask(len(c), cfg.noise_density, cfg.mean_span, rng), sentinels, eos))
     li, lt = max(len(p[0]) for p in pairs), max(len(p[1]) for p in pairs)
     inp = torch.full((len(pairs), li), pad, dtype=torch.long)
     lab = torch.full((len(pairs), lt), -100, dtype=torch.long)
