@@ -4,8 +4,8 @@ agents (issues #4 and #6). Trains nothing: it aggregates finished runs.
 Default mode. Inputs: a SYN root (``--root``) and ``--runs DIR`` holding ``syn_baseline/seed{S}`` and
 ``syn_atd/seed{S}``, policy run directories of ``textdreamer policy train --config cpu train.seed=S``
 (ATD: plus ``policy.brains=both`` and the brain directories). A run counts when it has finished:
-``checkpoints.json`` exists and the last ``train`` record of ``metrics.jsonl`` is at the
-``train.iterations`` of its ``run.json``; unfinished runs are listed with their progress and left out.
+``checkpoints.json`` points at the final checkpoint and the last ``train`` record of ``metrics.jsonl``
+is at the ``train.iterations`` of its ``run.json``; unfinished runs are listed with their progress and left out.
 Each finished run's best checkpoint is decoded greedily on val_seen and val_unseen and scored with the
 reference scorer (``pipeline._evaluate``; scores cached per best checkpoint under ``--runs/eval``,
 ``ablate._scores``). The reference agents random (seeds 0, 1, 2), greedy and shortest run on the same splits.
@@ -82,6 +82,8 @@ def run_status(run_dir: Path) -> dict:
     if last is None or st["iteration"] != st["iterations"]:
         return st | {"why": f"last train record at iteration {st['iteration']} of {st['iterations']}"}
     pointer = read_json(run_dir / "checkpoints.json")
+    if pointer.get("last") != f"ckpt/iter_{st['iterations']:07d}":  # final validation + checkpoint still running
+        return st | {"why": f"last checkpoint {pointer.get('last')}, not the final one yet"}
     if not pointer.get("best"):
         return st | {"why": "no best checkpoint in checkpoints.json"}
     return st | {"finished": True, "seed": int(run["config"]["train"]["seed"]), "digest": run["digest"],
