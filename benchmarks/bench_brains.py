@@ -174,6 +174,7 @@ def main() -> None:
         t0 = time.perf_counter()
         _cli_parallel(jobs, work / "logs", args.jobs)
         times["train_brains_side_by_side"] = round(time.perf_counter() - t0, 1)
+    for b in BRAINS:
         st = json.loads((work / f"{b}_brain" / "state.json").read_text())
         v, brain, obs, _ = evaluate_brain(work / f"{b}_brain", root, labels_path(root, b, "val_unseen"))
         blind, *_ = evaluate_brain(work / f"{b}_blind", root, labels_path(root, b, "val_unseen"))
