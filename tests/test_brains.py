@@ -222,3 +222,17 @@ def test_explain_prints_text_and_label(setup, tmp_path, capsys):
     rc = main(["brain", "explain", "--brain", str(tmp_path / "b"), "--root", str(root.path), "--dataset", "R2R",
                "--instr-id", "nope_0"])
     assert rc == 2
+
+
+def test_embedding_cache_memory_is_bounded(setup, tmp_path):
+    root, lm = setup
+    train_brain("state", root, "R2R", lm, _cfg("brain.steps=2", "brain.eval_every=2"), tmp_path / "b", log=_quiet)
+    brain, _ = load_brain(tmp_path / "b")
+    obs = Observer(root, FeatureFile(root.feature_file()))
+    ep = root.episodes("R2R", "train")[0]
+    qs = [Query(ep.instr_id, ep.instruction, ep.scan, vp, 0.1) for vp in ep.path]
+    with EmbeddingCache(tmp_path / "c.h5", brain, obs, mode="r", mem_limit=2) as reader:  # no file: memory only
+        first = reader.get(qs)
+        assert len(reader.mem) == 2 and first[0].dtype == torch.float32
+        again = reader.get(qs)  # evicted entries are encoded again: the same values
+        assert all(torch.equal(a, b) for a, b in zip(first, again))

@@ -15,12 +15,15 @@ Sharing between processes (read-mostly): one writer, any number of readers.
 - ``mode="r"`` (readers, e.g. data-loader workers or parallel evaluation): open the file read-only
   under a shared lock; misses go to a per-process in-memory layer and are never written. While a
   writer holds the file, a reader runs on its in-memory layer alone (and says so once).
-Hits and misses are counted (``hits``, ``misses``).
+Hits and misses are counted (``hits``, ``misses``). The in-memory layer keeps at most ``mem_limit``
+entries (least recently used out first, stored float16 as in the file), so a long training run's
+memory stays bounded (an entry of [120, 128] is 30 KB).
 """
 from __future__ import annotations
 
 import fcntl
 import sys
+from collections import OrderedDict
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,7 +58,7 @@ class EmbeddingCache:
     """HDF5-backed cache of ``brain.encode`` outputs keyed by (brain digest, instr_id, viewpoint, heading bin)."""
 
     def __init__(self, path: str | Path, brain: Brain, observer: Observer, mode: str = "r",
-                 dtype: str = "float16", batch_size: int = 32):
+                 dtype: str = "float16", batch_size: int = 32, mem_limit: int = 40_000):
         if mode not in ("r", "a"):
             raise ValueError("mode must be 'r' (reader) or 'a' (the one writer)")
         if not brain.digest:
@@ -63,7 +66,8 @@ class EmbeddingCache:
         self.path, self.brain, self.obs, self.mode = Path(path), brain, observer, mode
         self.dtype, self.batch_size = np.dtype(dtype), batch_size
         self.hits = self.misses = 0
-        self.mem: dict[str, torch.Tensor] = {}
+        self.mem: OrderedDict[str, torch.Tensor] = OrderedDict()  # key -> [m, d] in the storage dtype
+        self.mem_limit = mem_limit
         self._h5: h5py.File | None = None
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = open(f"{self.path}.lock", "a+")
@@ -103,10 +107,20 @@ class EmbeddingCache:
             return 0
         return sum(len(g) for g in self._h5[self.brain.digest].values())
 
+    def _remember(self, key: str, value: torch.Tensor) -> torch.Tensor:
+        self.mem[key] = value
+        self.mem.move_to_end(key)
+        while len(self.mem) > self.mem_limit:
+            self.mem.popitem(last=False)
+        return value
+
     def _lookup(self, key: str) -> torch.Tensor | None:
+        """The stored entry (storage dtype) or None; the file is read once per key while it stays in memory."""
         got = self.mem.get(key)
-        if got is None and self._h5 is not None and key in self._h5:
-            got = self.mem[key] = torch.from_numpy(self._h5[key][()].astype(np.float32))
+        if got is not None:
+            self.mem.move_to_end(key)
+        elif self._h5 is not None and key in self._h5:
+            got = self._remember(key, torch.from_numpy(self._h5[key][()]))
         return got
 
     @torch.no_grad()
@@ -117,8 +131,8 @@ class EmbeddingCache:
         todo = [i for i, o in enumerate(out) if o is None]
         self.hits += len(queries) - len(todo)
         self.misses += len(todo)
-        self._compute([(keys[i], queries[i]) for i in todo])
-        return [o if o is not None else self.mem[keys[i]] for i, o in enumerate(out)]
+        computed = self._compute([(keys[i], queries[i]) for i in todo])
+        return [(o if o is not None else computed[keys[i]]).float() for i, o in enumerate(out)]
 
     def get_batch(self, queries: list[Query]) -> tuple[torch.Tensor, torch.Tensor]:
         """Padded encoder states: hidden [B, m, d_lm], mask [B, m]."""
@@ -132,9 +146,11 @@ class EmbeddingCache:
         return hidden, mask
 
     @torch.no_grad()
-    def _compute(self, items: list[tuple[str, Query]]) -> None:
-        """Encode (key, query) pairs not yet cached; store them (file for the writer, memory always)."""
+    def _compute(self, items: list[tuple[str, Query]]) -> dict[str, torch.Tensor]:
+        """Encode (key, query) pairs not yet cached; store them (file for the writer, memory always).
+        Returns {key: entry} of what was computed."""
         items = list(dict(items).items())
+        done: dict[str, torch.Tensor] = {}
         was = self.brain.training
         self.brain.eval()
         for i in range(0, len(items), self.batch_size):
@@ -147,10 +163,11 @@ class EmbeddingCache:
                     if key in self._h5:
                         del self._h5[key]
                     self._h5.create_dataset(key, data=arr)
-                self.mem[key] = torch.from_numpy(arr.astype(np.float32))
+                done[key] = self._remember(key, torch.from_numpy(arr))
         if self.mode == "a":
             self._h5.flush()
         self.brain.train(was)
+        return done
 
     def fill(self, episodes: Iterable[Episode], k_hops: int = 1, path_headings: bool = False,
              progress: bool = True) -> int:
