@@ -74,7 +74,8 @@ def test_trace_matches_greedy_eval_decoding(runs):
                        agent.brains)[ep.instr_id]
     assert trace.trajectory == ref  # explain decodes exactly as eval does
     assert len(trace.steps) == len(trace.graph_map.visit_order) <= agent.cfg.max_steps
-    assert all(s.state and s.imagination for s in trace.steps)
+    texts = agent.brains.generate(trace.observations)  # the brains' own text for the recorded observations
+    assert [s.state for s in trace.steps] == texts["state"] and [s.imagination for s in trace.steps] == texts["imagination"]
     assert all(len(s.attentions) == agent.cfg.sgca_layers for s in trace.steps)
     assert [s.choice for s in trace.steps[:-1]] == [s.viewpoint for s in trace.steps[1:]]
     assert trace.steps[-1].choice is None

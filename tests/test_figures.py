@@ -99,8 +99,8 @@ def test_episode_plot_of_an_atd_run_has_the_texts(runs, tmp_path):
     lines = step_text_lines(trace.steps, width=60)
     heads = [line for line, header in lines if header]
     assert len(heads) == len(trace.steps) and heads[-1].split("->")[1].split()[0] == "STOP"
-    assert sum(line.startswith("  state: ") for line, _ in lines) == len(trace.steps)
-    assert sum(line.startswith("  imagination: ") for line, _ in lines) == len(trace.steps)
+    assert sum(line.startswith("  state:") for line, _ in lines) == len(trace.steps)
+    assert sum(line.startswith("  imagination:") for line, _ in lines) == len(trace.steps)
     assert all(len(line) <= 62 for line, header in lines if not header)
     assert run_episode(root, base, root.episodes("R2R", "val_unseen")[0]).steps[0].state is None
     for run in (atd, base):

@@ -26,6 +26,9 @@ from ..data.root import DatasetRoot
 from ..errors import ConfigError, DataError
 
 
+EMPTY = "(empty)"  # shown for a brain text that generated nothing
+
+
 @dataclass
 class ExplainStep:
     """One decision of the agent.
@@ -179,9 +182,9 @@ def format_trace(trace: Trace, run: str | Path = "") -> list[str]:
             cands = ", ".join(f"{w}: {vp}" for vp, w in s.candidates) or "none"
             lines.append(f"  candidates: {cands}")
             if s.state is not None:
-                lines.append(f"  state: {s.state}")
+                lines.append(f"  state: {s.state or EMPTY}")
             if s.imagination is not None:
-                lines.append(f"  imagination: {s.imagination}")
+                lines.append(f"  imagination: {s.imagination or EMPTY}")
     moved = trace.end != (trace.steps[-1].viewpoint if trace.steps else ep.start)
     lines.append(f"end: {trace.end} after {len(trace.steps)} decisions"
                  + (" (STOP-at-best: back to the visited node with the highest P(STOP))" if moved else ""))

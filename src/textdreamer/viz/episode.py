@@ -57,6 +57,7 @@ def _short(vp: str | None, n: int = 10) -> str:
 
 def step_text_lines(steps, width: int) -> list[tuple[str, bool]]:
     """(line, is_header) of the text panel; each decision is numbered as its viewpoint on the map."""
+    from ..policy.explain import EMPTY
     out = []
     for s in steps:
         head = f"{s.path_index}: {_short(s.viewpoint)} -> {_short(s.choice)}   P(STOP) {s.stop_prob:.2f}"
@@ -67,7 +68,7 @@ def step_text_lines(steps, width: int) -> list[tuple[str, bool]]:
             out.append(("  candidates: " + (", ".join(f"{w} {_short(vp)}" for vp, w in s.candidates) or "none"), False))
         for name, text in (("state", s.state), ("imagination", s.imagination)):
             if text is not None:
-                wrapped = textwrap.wrap(f"{name}: {text}", width=width, subsequent_indent="   ") or [f"{name}:"]
+                wrapped = textwrap.wrap(f"{name}: {text or EMPTY}", width=width, subsequent_indent="   ")
                 out.extend(("  " + line, False) for line in wrapped)
     return out
 
