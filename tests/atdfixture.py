@@ -48,3 +48,15 @@ def atd_overrides(brains, mode: str = "both") -> list[str]:
     _, _, dirs, cache = brains
     return [f"policy.brains={mode}", f"policy.state_brain={dirs['state']}",
             f"policy.imagination_brain={dirs['imagination']}", f"policy.brain_cache={cache}"]
+
+
+def atd_and_baseline_runs(base: Path, *atd_extra: str) -> tuple[DatasetRoot, Path, Path]:
+    """(root, ATD run, baseline run) on :func:`build_brains`' output, each trained 2 iterations."""
+    brains = build_brains(base)
+    root = brains[0]
+    out = {}
+    for name, extra in (("atd", [*atd_overrides(brains), *atd_extra]), ("base", [])):
+        out[name] = base / name
+        assert main(["policy", "train", "--root", str(root.path), "--dataset", "R2R", "--config", "tiny", "--quiet",
+                     "--out", str(out[name]), "train.iterations=2", *extra]) == 0
+    return root, out["atd"], out["base"]

@@ -6,7 +6,7 @@ import re
 import pytest
 import torch
 
-from atdfixture import atd_overrides, build_brains
+from atdfixture import atd_and_baseline_runs
 from textdreamer.cli import main
 from textdreamer.data.root import DatasetRoot
 from textdreamer.env.graph_env import NavBatchEnv
@@ -24,15 +24,7 @@ def runs(tmp_path_factory):
     """(root, ATD run, baseline run): tiny brains and two policies trained 2 iterations."""
     n = torch.get_num_threads()
     torch.set_num_threads(1)
-    base = tmp_path_factory.mktemp("explain")
-    brains = build_brains(base)
-    root = brains[0]
-    out = {}
-    for name, extra in (("atd", atd_overrides(brains)), ("base", [])):
-        out[name] = base / name
-        assert main(["policy", "train", "--root", str(root.path), "--dataset", "R2R", "--config", "tiny", "--quiet",
-                     "--out", str(out[name]), "train.iterations=2", *extra]) == 0
-    yield root, out["atd"], out["base"]
+    yield atd_and_baseline_runs(tmp_path_factory.mktemp("explain"))
     torch.set_num_threads(n)
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from atdfixture import atd_overrides, build_brains
+from atdfixture import atd_and_baseline_runs
 from textdreamer.cli import main
 from textdreamer.errors import ConfigError, DataError
 from textdreamer.viz.episode import run_episode, step_text_lines
@@ -21,15 +21,7 @@ def runs(tmp_path_factory):
     """(root, ATD run with 2 SGCA layers, baseline run), each trained 2 iterations on tiny brains."""
     n = torch.get_num_threads()
     torch.set_num_threads(1)
-    base = tmp_path_factory.mktemp("figures")
-    brains = build_brains(base)
-    root = brains[0]
-    out = {}
-    for name, extra in (("atd", [*atd_overrides(brains), "policy.sgca_layers=2"]), ("base", [])):
-        out[name] = base / name
-        assert main(["policy", "train", "--root", str(root.path), "--dataset", "R2R", "--config", "tiny", "--quiet",
-                     "--out", str(out[name]), "train.iterations=2", *extra]) == 0
-    yield root, out["atd"], out["base"]
+    yield atd_and_baseline_runs(tmp_path_factory.mktemp("figures"), "policy.sgca_layers=2")
     torch.set_num_threads(n)
 
 
