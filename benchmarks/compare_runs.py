@@ -15,23 +15,11 @@ import json
 from pathlib import Path
 
 from textdreamer.ablate import mean_ci
+from textdreamer.train.run_log import val_records
 
 OUT = Path(__file__).parent / "results" / "compare_runs.json"
 METRICS = ("TL", "NE", "OSR", "SR", "SPL")
 SPLITS = ("val_seen", "val_unseen")
-
-
-def val_records(run: Path) -> dict[int, dict[str, dict]]:
-    """{iteration: {split: record}} of a run's validations (the last record wins on a repeat)."""
-    out: dict[int, dict[str, dict]] = {}
-    for line in (run / "metrics.jsonl").read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if rec.get("event") == "val":
-            out.setdefault(rec["iteration"], {})[rec["split"]] = rec
-    return out
 
 
 def main() -> None:

@@ -6,9 +6,12 @@ trained a few steps and an embedding cache filled for R2R. :func:`atd_overrides`
 """
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from textdreamer.brains.labels import collect_labels
 from textdreamer.brains.pretrain import pretrain_lm
@@ -19,6 +22,17 @@ from textdreamer.data.root import DatasetRoot
 from tinyroot import make_tiny_root
 
 DIM = 16
+
+
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Tiny models run fastest on one thread (and leave the other core to other jobs); restored after."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 def build_brains(base: Path) -> tuple[DatasetRoot, Path, dict[str, Path], Path]:

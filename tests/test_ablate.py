@@ -5,10 +5,9 @@ import json
 
 import numpy as np
 import pytest
-import torch
 from scipy import stats
 
-from atdfixture import build_brains
+from atdfixture import build_brains, one_torch_thread
 from textdreamer.ablate import aggregate, format_table, mean_ci
 from textdreamer.cli import main
 
@@ -16,11 +15,9 @@ from textdreamer.cli import main
 @pytest.fixture(scope="module")
 def brains(tmp_path_factory):
     """Tiny root, tiny LM and both brains (tests/atdfixture.py, as tests/test_atd.py)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    root, _, dirs, _ = build_brains(tmp_path_factory.mktemp("ablate"))
-    yield root, dirs
-    torch.set_num_threads(n)
+    with one_torch_thread():
+        root, _, dirs, _ = build_brains(tmp_path_factory.mktemp("ablate"))
+        yield root, dirs
 
 
 def _argv(brains, out, *extra):

@@ -8,7 +8,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from atdfixture import atd_overrides, build_brains
+from atdfixture import atd_overrides, build_brains, one_torch_thread
 from textdreamer.cli import main
 from textdreamer.config import load_config
 from textdreamer.errors import ConfigError
@@ -19,10 +19,8 @@ from textdreamer.train.policy_trainer import PolicyTrainer
 @pytest.fixture(scope="module")
 def brains(tmp_path_factory):
     """Tiny root with random features, a tiny LM, both brains trained a few steps, and a filled cache."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield build_brains(tmp_path_factory.mktemp("atd"))
-    torch.set_num_threads(n)
+    with one_torch_thread():
+        yield build_brains(tmp_path_factory.mktemp("atd"))
 
 
 def _cfg(brains, *extra):

@@ -4,9 +4,8 @@ from __future__ import annotations
 import re
 
 import pytest
-import torch
 
-from atdfixture import atd_and_baseline_runs
+from atdfixture import atd_and_baseline_runs, one_torch_thread
 from textdreamer.cli import main
 from textdreamer.data.root import DatasetRoot
 from textdreamer.env.graph_env import NavBatchEnv
@@ -22,10 +21,8 @@ STEP = re.compile(r"^step (\d+): at (\S+) \(heading \d+ deg\): "
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """(root, ATD run, baseline run): tiny brains and two policies trained 2 iterations."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield atd_and_baseline_runs(tmp_path_factory.mktemp("explain"))
-    torch.set_num_threads(n)
+    with one_torch_thread():
+        yield atd_and_baseline_runs(tmp_path_factory.mktemp("explain"))
 
 
 def _explain(root, run, *extra):

@@ -5,9 +5,8 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
-from atdfixture import atd_and_baseline_runs
+from atdfixture import atd_and_baseline_runs, one_torch_thread
 from textdreamer.cli import main
 from textdreamer.errors import ConfigError, DataError
 from textdreamer.viz.episode import run_episode, step_text_lines
@@ -19,10 +18,8 @@ PNG = b"\x89PNG\r\n\x1a\n"
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """(root, ATD run with 2 SGCA layers, baseline run), each trained 2 iterations on tiny brains."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield atd_and_baseline_runs(tmp_path_factory.mktemp("figures"), "policy.sgca_layers=2")
-    torch.set_num_threads(n)
+    with one_torch_thread():
+        yield atd_and_baseline_runs(tmp_path_factory.mktemp("figures"), "policy.sgca_layers=2")
 
 
 def test_attention_maps_per_layer_rows_normalised_and_labelled(runs, tmp_path):

@@ -54,9 +54,9 @@ from ..policy.rollout import rollout, twin_episodes
 from . import distributed
 from .checkpoint import (is_checkpoint, load_checkpoint, read_pointer, rng_state, seed_everything,
                          set_rng_state, write_checkpoint, write_pointer)
+from .run_log import METRICS_FILE
 
 RUN_FILE = "run.json"
-METRICS_FILE = "metrics.jsonl"
 
 
 class EpisodeSampler:

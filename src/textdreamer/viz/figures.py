@@ -10,7 +10,6 @@
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +22,6 @@ import numpy as np  # noqa: E402
 from ..data.root import DatasetRoot  # noqa: E402
 from ..errors import ConfigError, DataError  # noqa: E402
 
-METRICS_FILE = "metrics.jsonl"
 
 
 @dataclass
@@ -127,22 +125,14 @@ def plot_attention(maps: AttentionMaps, out: str | Path) -> Path:
 def val_curves(run: str | Path, split: str) -> dict[str, list[float]]:
     """{iteration, SR, SPL: lists} of the run's ``val`` events on ``split`` (in iteration order; a
     validation repeated at one iteration, e.g. after a resume, keeps its last record)."""
+    from ..train.run_log import METRICS_FILE, val_records
+
     path = Path(run) / METRICS_FILE
-    if not path.is_file():
-        raise DataError(path, None, "no such file (not a policy run directory)")
-    by_iter: dict[int, dict] = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise DataError(path, f"line {n}", f"not JSON ({e.msg})") from None
-        if rec.get("event") == "val" and rec.get("split") == split:
-            missing = [k for k in ("iteration", "SR", "SPL") if k not in rec]
-            if missing:
-                raise DataError(path, f"line {n}", f"val record without {', '.join(missing)}")
-            by_iter[int(rec["iteration"])] = rec
+    by_iter = {it: recs[split] for it, recs in val_records(run).items() if split in recs}
+    for rec in by_iter.values():
+        missing = [k for k in ("SR", "SPL") if k not in rec]
+        if missing:
+            raise DataError(path, f"line {rec['_line']}", f"val record without {', '.join(missing)}")
     if not by_iter:
         raise DataError(path, split, "no val events for this split")
     its = sorted(by_iter)
