@@ -48,3 +48,44 @@ def test_rerun_skips_finished_stages(tiny_run, capsys):
     assert all(s["skipped"] for s in report["stages"].values())
     assert report["table"] == json.loads(before)["table"]
     assert "[policies] up to date, skipped" in capsys.readouterr().out
+
+
+# R2R on the hand-made root: scanA paths whose end lies 2 m from another's start, so that the zero-shot
+# stage's R4R val_unseen has joins (tests/tinyroot.py: a3 a4 a5 above a0 a1 a2, 2 m apart).
+R2R_VAL_UNSEEN = [
+    {"path_id": 20, "scan": "scanA", "path": ["a0", "a1", "a2"], "heading": 1.57, "distance": 4.0,
+     "instructions": ["Walk through the kitchen into the hallway and stop."]},
+    {"path_id": 21, "scan": "scanA", "path": ["a5", "a4", "a3"], "heading": 4.71, "distance": 4.0,
+     "instructions": ["Leave the bathroom, cross the bedroom and stop by the lamp."]},
+    {"path_id": 22, "scan": "scanB", "path": ["b3", "b2", "b1"], "heading": 3.14, "distance": 4.47,
+     "instructions": ["Go down the stairs and stop by the sofa."]},
+]
+
+
+@pytest.fixture(scope="module")
+def r2r_run(tmp_path_factory):
+    from tinyroot import make_tiny_root
+    root = make_tiny_root(tmp_path_factory.mktemp("r2r") / "root")
+    (root / "annotations" / "R2R_val_unseen.json").write_text(json.dumps(R2R_VAL_UNSEEN))
+    out = root.parent / "run"
+    assert main(["run", "--root", str(root), "--dataset", "R2R", "--preset", "tiny", "--out", str(out)]) == 0
+    return out
+
+
+def test_r2r_pipeline_zero_shot_and_step_cost(r2r_run):
+    report = json.loads((r2r_run / "report.json").read_text())
+    assert tuple(report["stages"]) == (*STAGES[1:7], "zero-shot", "figures")
+    zs = report["zero_shot"]
+    assert tuple(zs) == ("REVERIE", "R4R") and tuple(zs["R4R"]) == ("random", "baseline", "ATD", "shortest")
+    # the shortest agent walks to the goal: REVERIE success (object visible there) and R4R SR are 100
+    assert zs["REVERIE"]["shortest"]["SR"] == 100.0 and zs["R4R"]["shortest"]["SR"] == 100.0
+    r4r = json.loads((r2r_run.parent / "root" / "annotations" / "R4R_val_unseen.json").read_text())
+    assert zs["R4R"]["ATD"]["episodes"] == sum(len(r["instructions"]) for r in r4r) > 0
+    assert {"nDTW", "sDTW", "CLS"} <= set(zs["R4R"]["ATD"])
+    for ds in ("REVERIE", "R4R"):
+        assert (r2r_run / "zero_shot" / ds / "ATD_val_unseen.json").is_file()
+    cost = report["step_cost"]
+    assert cost["baseline"]["s_per_iter"] > 0 and cost["ATD"]["s_per_iter"] > 0
+    assert cost["ratio"] == pytest.approx(cost["ATD"]["s_per_iter"] / cost["baseline"]["s_per_iter"])
+    md = (r2r_run / "report.md").read_text()
+    assert "## Zero-shot on val_unseen (trained on R2R)" in md and "| ATD |" in md and "## Stage 2 step cost" in md

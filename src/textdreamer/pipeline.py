@@ -142,8 +142,8 @@ def _training_argv(stage_inputs: dict, run_dir: Path, argv: list[str]) -> list[s
 
 
 def _evaluate(root_dir: Path, dataset: str, agents: dict[str, str], out_dir: Path, seed: int,
-              progress: bool = True) -> dict:
-    """Run each agent on val_seen and val_unseen; {label: {split: summary}}."""
+              progress: bool = True, splits: tuple[str, ...] = SPLITS) -> dict:
+    """Run each agent on ``splits`` (default val_seen and val_unseen); {label: {split: summary}}."""
     from .agents.base import make_agent, run_agent
     from .data.root import DatasetRoot
     from .eval.leaderboard import write_leaderboard
@@ -153,9 +153,9 @@ def _evaluate(root_dir: Path, dataset: str, agents: dict[str, str], out_dir: Pat
     table: dict[str, dict[str, dict]] = {}
     for label, agent_name in agents.items():
         agent = make_agent(agent_name, root, seed=seed)
-        for split in SPLITS:
+        for split in splits:
             episodes = root.episodes(dataset, split)
-            trajs = run_agent(agent, root, episodes, desc=f"eval {label} {split}", progress=progress)
+            trajs = run_agent(agent, root, episodes, desc=f"eval {label} {dataset} {split}", progress=progress)
             write_leaderboard(out_dir / f"{label}_{split}.json", trajs)
             summary, _ = score(root, dataset, split, {i: [s[0] for s in t] for i, t in trajs.items()})
             table.setdefault(label, {})[split] = summary
@@ -180,6 +180,21 @@ def format_report(table: dict, stages: list[Stage], title: str, result: dict | N
             if b and b.get("val_loss") is not None:
                 lines.append(f"- {kind} brain: val_unseen loss {b['val_loss']:.3f}, token accuracy "
                              f"{100 * b['val_token_acc']:.1f}% after {b['step']} steps")
+    if result.get("zero_shot"):
+        cols = {"REVERIE": ("OSR", "SR", "SPL"), "R4R": ("SR", "SPL", "nDTW", "sDTW", "CLS")}
+        zs = result["zero_shot"]
+        head = [(ds, m) for ds in zs for m in cols.get(ds, TABLE_METRICS)]
+        lines += ["", "## Zero-shot on val_unseen (trained on R2R)", "",
+                  "| agent | " + " | ".join(f"{ds} {m}" for ds, m in head) + " |", "|" + "---|" * (1 + len(head))]
+        for label in next(iter(zs.values())):
+            lines.append(f"| {label} | " + " | ".join(f"{zs[ds][label][m]:.2f}" for ds, m in head) + " |")
+    cost = result.get("step_cost") or {}
+    if cost.get("ratio") is not None:
+        hits = ", ".join(f"{k.removeprefix('cache_hit_rate_')} {v:.2f}" for k, v in cost["ATD"].items()
+                         if k.startswith("cache_hit_rate") and v is not None)
+        lines += ["", "## Stage 2 step cost", "",
+                  f"- seconds per training iteration (validation excluded): baseline {cost['baseline']['s_per_iter']:.3f}, "
+                  f"ATD {cost['ATD']['s_per_iter']:.3f} ({cost['ratio']:.2f}x)" + (f"; ATD cache hit rate {hits}" if hits else "")]
     if result.get("figures"):
         lines += ["", "## Figures", ""] + [f"- {f}" for f in result["figures"]]
     lines += ["", "## Stages", "", "| stage | wall time (s) | status |", "|---|---|---|"]
@@ -215,8 +230,12 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
         dataset = dataset or "R2R"
     work = default_work_dir(root) if root.exists() else root
     features = work / "features" / "captions.hdf5"
+
+    def featurize():  # the root's work folder is shared by every run on it: reuse a finished feature file
+        if not features.is_file():  # (data featurize writes it atomically: present means complete)
+            _cli(["data", "featurize", "--root", str(root), "--source", "captions"])
     stages.append(Stage("featurize", {"root": str(root), "source": "captions", "after": after()}, [features],
-                        lambda: _cli(["data", "featurize", "--root", str(root), "--source", "captions"])))
+                        featurize))
 
     # ---- stage 1: the embedded LM, labels, both brains, their embedding cache -------------------
     lm_dir = out / "lm"
@@ -277,6 +296,16 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
 
     eval_stage = Stage("evaluate", {"agents": agents, "seed": seed, "after": after()}, [out / "eval"], evaluate)
     stages.append(eval_stage)
+    zs_stage = None
+    if dataset == "R2R" and rc.zero_shot:
+        zs_agents = {k: v for k, v in agents.items() if k != "greedy"}
+
+        def zero_shot():
+            report["zero_shot"] = zero_shot_table(root, zs_agents, out / "zero_shot", seed, rc.zero_shot, rc.r4r_paths)
+            zs_stage.extra = {"zero_shot": report["zero_shot"]}
+        zs_stage = Stage("zero-shot", {"agents": zs_agents, "datasets": rc.zero_shot, "r4r_paths": rc.r4r_paths,
+                                       "seed": seed, "after": after()}, [out / "zero_shot"], zero_shot)
+        stages.append(zs_stage)
     if rc.figures:
         fig_dir = out / "figures"
         stages.append(Stage("figures", {"after": after()}, [fig_dir],
@@ -286,15 +315,52 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
         bar.set_postfix_str(stage.name)
         _run_stage(stage, out / ".stages", bar)
     table = report.get("table") or eval_stage.extra["table"]
+    zero_shot = (report.get("zero_shot") or zs_stage.extra.get("zero_shot")) if zs_stage else None
     title = f"textdreamer run: {dataset} (preset {cfg.preset}, seed {seed})"
     result = {"title": title, "dataset": dataset, "root": str(root), "preset": cfg.preset, "seed": seed,
-              "table": table, "stages": {s.name: {"seconds": round(s.seconds, 2), "skipped": s.skipped} for s in stages},
+              "table": table, "zero_shot": zero_shot, "step_cost": step_cost(policy_dirs), "stages": {s.name: {"seconds": round(s.seconds, 2), "skipped": s.skipped} for s in stages},
               "brains": {k: _brain_summary(d) for k, d in brain_dirs.items()},
               "lm": _json_or_none(lm_dir / "pretrain_metrics.json", ("heldout_loss", "unigram_baseline", "steps")),
               "figures": sorted(str(p) for p in (out / "figures").glob("*.png"))}
     write_json_atomic(out / "report.json", result, indent=2)
     (out / "report.md").write_text(format_report(table, stages, title, result))
     return result
+
+
+def zero_shot_table(root: Path, agents: dict[str, str], out_dir: Path, seed: int, datasets: list[str],
+                    r4r_paths: int) -> dict:
+    """Supplementary Table 1: the R2R-trained agents on other datasets' val_unseen, zero-shot.
+
+    REVERIE (success: the target object visible from the final viewpoint) and R4R (joined R2R paths,
+    generated here by ``data make-r4r`` with at most ``r4r_paths`` paths, seeded; scored with nDTW, sDTW,
+    CLS as well). Returns {dataset: {label: summary}}; leaderboard files under ``out_dir/{dataset}/``.
+    """
+    known = ("REVERIE", "R4R")
+    out: dict[str, dict] = {}
+    for ds in datasets:
+        if ds not in known:
+            raise ConfigError(f"config key run.zero_shot: {ds!r} is not one of {', '.join(known)}")
+        if ds == "R4R":
+            _cli(["data", "make-r4r", "--root", str(root), "--splits", "val_unseen", "--seed", str(seed),
+                  *(["--max-per-split", str(r4r_paths)] if r4r_paths else [])])
+        table = _evaluate(root, ds, agents, out_dir / ds, seed, splits=("val_unseen",))
+        out[ds] = {label: per_split["val_unseen"] for label, per_split in table.items()}
+    return out
+
+
+def step_cost(policy_dirs: dict[str, Path]) -> dict:
+    """Seconds per training iteration of each policy (mean ``step_s`` of its train records: the
+    iterations alone, no validation), the ATD/baseline ratio, and ATD's last cache hit rates."""
+    from .train.run_log import read_events
+    out: dict = {}
+    for label, d in policy_dirs.items():
+        recs = [r for r in read_events(d) if r.get("event") == "train" and "step_s" in r]
+        if recs:
+            out[label] = {"s_per_iter": sum(r["step_s"] for r in recs) / len(recs),
+                          **{k: v for k, v in recs[-1].items() if k.startswith("cache_hit_rate")}}
+    if "baseline" in out and "ATD" in out:
+        out["ratio"] = out["ATD"]["s_per_iter"] / out["baseline"]["s_per_iter"]
+    return out
 
 
 def _json_or_none(path: Path, keys: tuple[str, ...]) -> dict | None:

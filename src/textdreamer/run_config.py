@@ -17,3 +17,5 @@ class RunConfig:
     cache_path_headings: bool = False  # cache ahead only the paths' own (viewpoint, heading) pairs (the rest on demand)
     cache_splits: list[str] = field(default_factory=lambda: ["train", "val_seen", "val_unseen"])  # splits cached ahead
     figures: bool = True  # write the curves, SGCA attention and episode PNGs
+    zero_shot: list[str] = field(default_factory=lambda: ["REVERIE", "R4R"])  # R2R runs: evaluated zero-shot on these val_unseen
+    r4r_paths: int = 300  # R4R val_unseen paths generated for the zero-shot row (0: all joins, ~60k)

@@ -119,8 +119,10 @@ class EmbeddingCache:
         got = self.mem.get(key)
         if got is not None:
             self.mem.move_to_end(key)
-        elif self._h5 is not None and key in self._h5:
-            got = self._remember(key, torch.from_numpy(self._h5[key][()]))
+        elif self._h5 is not None:
+            ds = self._h5.get(key)  # one traversal of the file's groups (``in`` then ``[]`` is two)
+            if ds is not None:
+                got = self._remember(key, torch.from_numpy(ds[()]))
         return got
 
     @torch.no_grad()
@@ -152,7 +154,8 @@ class EmbeddingCache:
         items = list(dict(items).items())
         done: dict[str, torch.Tensor] = {}
         was = self.brain.training
-        self.brain.eval()
+        if was:  # Module.train/eval walks every submodule: skip it when the brain is already frozen in eval
+            self.brain.eval()
         for i in range(0, len(items), self.batch_size):
             chunk = items[i:i + self.batch_size]
             inp = self.obs.batch([Sample(q.instruction, q.scan, q.viewpoint, q.heading) for _, q in chunk])
@@ -166,7 +169,8 @@ class EmbeddingCache:
                 done[key] = self._remember(key, torch.from_numpy(arr))
         if self.mode == "a":
             self._h5.flush()
-        self.brain.train(was)
+        if was:
+            self.brain.train()
         return done
 
     def fill(self, episodes: Iterable[Episode], k_hops: int = 1, path_headings: bool = False,

@@ -20,8 +20,10 @@ the run directory. ``train.device``: CPU, or CUDA with bf16 autocast around the 
 Run directory::
 
     run.json            configs, dataset, features, widths (what the run was started with)
-    metrics.jsonl       one record per event: {"event": "train", iteration, bc, pid, total, lr, ...}
-                        or {"event": "val", iteration, split, TL, NE, SR, OSR, SPL, ...}
+    metrics.jsonl       one record per event: {"event": "train", iteration, bc, pid, total, lr, step_s (mean
+                        seconds of one train_step over the window), train_s (their sum since the process
+                        started), elapsed_s (wall time incl. validation), ...}
+                        or {"event": "val", iteration, split, TL, NE, SR, OSR, SPL, ..., val_s}
     tb/                 TensorBoard events
     checkpoints.json    {"last": "ckpt/iter_0000100", "best": "ckpt/best_0000100", best score, ...}
     ckpt/iter_N/        resumable checkpoint (weights, optimizer, scheduler, RNG, episode order)
@@ -371,11 +373,14 @@ class PolicyTrainer:
         tc = self.tc
         bar = tqdm(total=tc.iterations, initial=self.iteration, desc="policy train", unit="it",
                    disable=not self.progress, dynamic_ncols=True)
-        t0, done_eps, window = time.perf_counter(), 0, {}
+        t0, done_eps, window, train_s = time.perf_counter(), 0, {}, 0.0
         try:
             while self.iteration < tc.iterations:
                 batch = [self.train_eps[i] for i in self.sampler.next(tc.batch_size)]
+                t_step = time.perf_counter()
                 stats = self.train_step(batch)
+                stats["step_s"] = time.perf_counter() - t_step  # the iteration alone (no validation, checkpoints)
+                train_s += stats["step_s"]
                 self.iteration += 1
                 done_eps += len(batch)
                 for k, v in stats.items():
@@ -384,7 +389,8 @@ class PolicyTrainer:
                     elapsed = time.perf_counter() - t0
                     rec = {"event": "train", "iteration": self.iteration,
                            **{k: float(np.mean(v)) for k, v in window.items()},
-                           "episodes_per_s": done_eps / max(elapsed, 1e-9), "elapsed_s": elapsed}
+                           "episodes_per_s": done_eps / max(elapsed, 1e-9), "elapsed_s": elapsed,
+                           "train_s": train_s}
                     if self.brains is not None and self.brains.caches:
                         rec |= {f"cache_hit_rate_{k}": v["hit_rate"] for k, v in self.brains.stats().items()}
                     window = {}
@@ -393,9 +399,12 @@ class PolicyTrainer:
                 val_now = (tc.val_every > 0 and self.iteration % tc.val_every == 0) or self.iteration == tc.iterations
                 new_best = False
                 if val_now:
+                    t_val = time.perf_counter()
                     self.last_val = self.validate()
+                    val_s = time.perf_counter() - t_val  # all validation splits together
                     for split, s in self.last_val.items():
-                        self._log(metrics, writer, {"event": "val", "iteration": self.iteration, "split": split, **s})
+                        self._log(metrics, writer, {"event": "val", "iteration": self.iteration, "split": split, **s,
+                                                    "val_s": val_s})
                     key = tc.val_splits[-1]
                     score_now = self.last_val.get(key, {}).get("SPL", -1.0)
                     if score_now > self.best["score"]:
