@@ -193,7 +193,7 @@ def format_report(table: dict, stages: list[Stage], title: str, result: dict | N
         hits = ", ".join(f"{k.removeprefix('cache_hit_rate_')} {v:.2f}" for k, v in cost["ATD"].items()
                          if k.startswith("cache_hit_rate") and v is not None)
         lines += ["", "## Stage 2 step cost", "",
-                  f"- seconds per training iteration (validation excluded): baseline {cost['baseline']['s_per_iter']:.3f}, "
+                  f"- seconds per training iteration (validation excluded{', while both trained' if cost.get('window') else ''}): baseline {cost['baseline']['s_per_iter']:.3f}, "
                   f"ATD {cost['ATD']['s_per_iter']:.3f} ({cost['ratio']:.2f}x)" + (f"; ATD cache hit rate {hits}" if hits else "")]
     if result.get("figures"):
         lines += ["", "## Figures", ""] + [f"- {f}" for f in result["figures"]]
@@ -350,14 +350,25 @@ def zero_shot_table(root: Path, agents: dict[str, str], out_dir: Path, seed: int
 
 def step_cost(policy_dirs: dict[str, Path]) -> dict:
     """Seconds per training iteration of each policy (mean ``step_s`` of its train records: the
-    iterations alone, no validation), the ATD/baseline ratio, and ATD's last cache hit rates."""
+    iterations alone, no validation), the ATD/baseline ratio, and ATD's last cache hit rates.
+
+    Run side by side, the two policies share the machine only while both train: the means are taken
+    over the records logged while both were running (``window`` in Unix seconds), so that neither is
+    timed on a machine the other has left; without an overlap, over all records."""
     from .train.run_log import read_events
-    out: dict = {}
-    for label, d in policy_dirs.items():
-        recs = [r for r in read_events(d) if r.get("event") == "train" and "step_s" in r]
-        if recs:
-            out[label] = {"s_per_iter": sum(r["step_s"] for r in recs) / len(recs),
-                          **{k: v for k, v in recs[-1].items() if k.startswith("cache_hit_rate")}}
+    recs = {label: [r for r in read_events(d) if r.get("event") == "train" and "step_s" in r]
+            for label, d in policy_dirs.items()}
+    recs = {k: v for k, v in recs.items() if v}
+    window = None
+    if len(recs) > 1 and all("time" in r for v in recs.values() for r in v):
+        lo, hi = max(v[0]["time"] for v in recs.values()), min(v[-1]["time"] for v in recs.values())
+        if all(sum(lo <= r["time"] <= hi for r in v) for v in recs.values()):
+            window = [lo, hi]
+            recs = {k: [r for r in v if lo <= r["time"] <= hi] for k, v in recs.items()}
+    out: dict = {"window": window}
+    for label, rs in recs.items():
+        out[label] = {"s_per_iter": sum(r["step_s"] for r in rs) / len(rs), "records": len(rs),
+                      **{k: v for k, v in rs[-1].items() if k.startswith("cache_hit_rate")}}
     if "baseline" in out and "ATD" in out:
         out["ratio"] = out["ATD"]["s_per_iter"] / out["baseline"]["s_per_iter"]
     return out

@@ -22,7 +22,7 @@ Run directory::
     run.json            configs, dataset, features, widths (what the run was started with)
     metrics.jsonl       one record per event: {"event": "train", iteration, bc, pid, total, lr, step_s (mean
                         seconds of one train_step over the window), train_s (their sum since the process
-                        started), elapsed_s (wall time incl. validation), ...}
+                        started), elapsed_s (wall time incl. validation), time (Unix seconds), ...}
                         or {"event": "val", iteration, split, TL, NE, SR, OSR, SPL, ..., val_s}
     tb/                 TensorBoard events
     checkpoints.json    {"last": "ckpt/iter_0000100", "best": "ckpt/best_0000100", best score, ...}
@@ -390,7 +390,7 @@ class PolicyTrainer:
                     rec = {"event": "train", "iteration": self.iteration,
                            **{k: float(np.mean(v)) for k, v in window.items()},
                            "episodes_per_s": done_eps / max(elapsed, 1e-9), "elapsed_s": elapsed,
-                           "train_s": train_s}
+                           "train_s": train_s, "time": time.time()}
                     if self.brains is not None and self.brains.caches:
                         rec |= {f"cache_hit_rate_{k}": v["hit_rate"] for k, v in self.brains.stats().items()}
                     window = {}
