@@ -14,8 +14,9 @@ plus wall time and steps per second of training, the LM's held-out loss vs its u
 aligner's step accuracy on SYN val_unseen, and encode() throughput (prompts/s) without the cache,
 filling the cache, and from the cache (hits).
 
-Run: ``.venv/bin/python -m benchmarks.bench_brains [--work DIR] [--threads N] [--lm-steps N] [--brain-steps N] [--jobs 2]`` ->
-benchmarks/results/brains.json
+Run: ``.venv/bin/python -m benchmarks.bench_brains [--work DIR] [--threads N] [--lm-steps N] [--brain-steps N] [--jobs 2]
+[--brains state imagination] [--out FILE]`` -> benchmarks/results/brains.json (``--brains``: only these brains
+and their twins are trained and reported; a work dir may reuse another's world and LM through symlinks)
 """
 from __future__ import annotations
 
@@ -136,6 +137,8 @@ def main() -> None:
     ap.add_argument("--brain-steps", type=int, default=0, help="brain.steps of every brain (0: the cpu preset's)")
     ap.add_argument("--lm-steps", type=int, default=0, help="lm.steps of the LM pretrain (0: the cpu preset's)")
     ap.add_argument("--jobs", type=int, default=2, help="brain trainings run side by side")
+    ap.add_argument("--brains", nargs="+", choices=BRAINS, default=list(BRAINS), help="brains to train and report")
+    ap.add_argument("--out", default=str(OUT), help="result JSON")
     args = ap.parse_args()
     import torch
     if args.threads:
@@ -162,7 +165,7 @@ def main() -> None:
     results = {}
     steps = [f"brain.steps={args.brain_steps}"] if args.brain_steps else []
     jobs = {}
-    for b in BRAINS:
+    for b in args.brains:
         for variant, extra in (("brain", []), ("blind", ["brain.zero_visual=true"])):
             out = work / f"{b}_{variant}"
             if not (out / "state.json").is_file() or json.loads((out / "state.json").read_text())["step"] < 1:
@@ -174,7 +177,7 @@ def main() -> None:
         t0 = time.perf_counter()
         _cli_parallel(jobs, work / "logs", args.jobs)
         times["train_brains_side_by_side"] = round(time.perf_counter() - t0, 1)
-    for b in BRAINS:
+    for b in args.brains:
         st = json.loads((work / f"{b}_brain" / "state.json").read_text())
         v, brain, obs, _ = evaluate_brain(work / f"{b}_brain", root, labels_path(root, b, "val_unseen"))
         blind, *_ = evaluate_brain(work / f"{b}_blind", root, labels_path(root, b, "val_unseen"))
@@ -189,15 +192,16 @@ def main() -> None:
         results[b]["beats_most_frequent"] = v["val_token_acc"] > results[b]["most_frequent"]["val_token_acc"]
     lm = json.loads((lm_dir / "pretrain_metrics.json").read_text())
     report = {
-        "benchmark": "stage-1 brains on SYN (cpu presets)", "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+        "benchmark": "stage-1 brains on SYN (cpu presets)", "brain_steps": args.brain_steps or "cpu preset", "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                                                                        "torch_threads": torch.get_num_threads()},
         "load_avg": {**load, "end": os.getloadavg()}, "stage_wall_s_this_run": times,
         "lm": {k: lm[k] for k in ("heldout_loss", "unigram_baseline", "steps", "train_texts", "parameters", "wall_s")},
         "aligner_syn_val_unseen": evaluate_aligner(root, "SYN", "val_unseen"),
         "brains": results,
     }
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps(report, indent=1))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=1))
     print(json.dumps(report, indent=1))
 
 

@@ -21,7 +21,9 @@ instructions are encoded before timing). Reported: seconds per iteration (mean, 
 iteration), episodes/s, peak RSS (``ru_maxrss`` of the child) of the baseline and, given
 ``--state-brain`` / ``--imagination-brain`` (and optionally ``--brain-cache``), of ATD serving the
 brains from the embedding cache (``policy.brain_serve=cache``, with its hit rate) and recomputing
-them every step (``policy.brain_serve=recompute``); ratios to the baseline (target: ATD cache <= 1.3x).
+them every step (``policy.brain_serve=recompute``; ``--no-recompute`` skips it), and with ``--brain-tokens P``
+of ATD serving from the cache with each brain's states mean-pooled to P tokens (``policy.brain_tokens``);
+ratios to the baseline (target: ATD cache <= 1.3x).
 
 Run: ``.venv/bin/python -m benchmarks.bench_policy [--root DIR] [--runs DIR] [--out FILE]``
 -> benchmarks/results/policy.json;
@@ -66,7 +68,7 @@ def run_status(run_dir: Path) -> dict:
         return st | {"why": "no run.json"}
     run = read_json(run_dir / "run.json")
     st["iterations"] = int(run["config"]["train"]["iterations"])
-    last = None
+    last, step_s = None, []
     if (run_dir / "metrics.jsonl").is_file():
         for line in (run_dir / "metrics.jsonl").read_text().splitlines():
             try:
@@ -75,6 +77,8 @@ def run_status(run_dir: Path) -> dict:
                 continue  # a line being written
             if rec.get("event") == "train":
                 last = rec
+                if "step_s" in rec:
+                    step_s.append(rec["step_s"])
     if last is not None:
         st["iteration"] = int(last["iteration"])
     if not (run_dir / "checkpoints.json").is_file():
@@ -88,7 +92,9 @@ def run_status(run_dir: Path) -> dict:
         return st | {"why": "no best checkpoint in checkpoints.json"}
     return st | {"finished": True, "seed": int(run["config"]["train"]["seed"]), "digest": run["digest"],
                  "policy_brains": run["config"]["policy"]["brains"], "train_wall_s": round(last["elapsed_s"], 1),
-                 "episodes_per_s": round(last["episodes_per_s"], 3), "best_iteration": pointer.get("best_iteration"),
+                 "episodes_per_s": round(last["episodes_per_s"], 3),
+                 "s_per_iter": round(sum(step_s) / len(step_s), 4) if step_s else None,  # train_step alone
+                 "best_iteration": pointer.get("best_iteration"),
                  "best_metric": pointer.get("best_metric"), "best_score": pointer.get("best_score")}
 
 
@@ -109,7 +115,7 @@ def evaluate_group(root: Path, runs: Path, folder: str) -> dict:
         t0 = time.perf_counter()
         summary, cached = _scores(root, DATASET, run_dir, runs / "eval" / folder, st["seed"], st["digest"])
         per_seed[st["seed"]] = summary
-        seeds[str(st["seed"])] = {**{k: st[k] for k in ("run", "policy_brains", "train_wall_s", "episodes_per_s",
+        seeds[str(st["seed"])] = {**{k: st[k] for k in ("run", "policy_brains", "train_wall_s", "episodes_per_s", "s_per_iter",
                                                         "best_iteration", "best_metric", "best_score")},
                                   "eval_s": round(time.perf_counter() - t0, 1), "eval_cached": cached,
                                   **_split_table(summary)}
@@ -150,6 +156,17 @@ def compare(groups: dict, refs: dict) -> dict:
         out["atd_minus_baseline_val_unseen_SR"] = {"diff": round(ma - mb, 3), "baseline": [mb, hb], "ATD": [ma, ha],
                                                    "intervals_overlap": overlap,
                                                    "n": [groups["baseline"]["n"], groups["ATD"]["n"]]}
+        # Seed s of ATD and of the baseline draw the same batches in the same order: the per-seed
+        # difference is paired, and its interval is reported beside the two groups' intervals.
+        sb, sa = groups["baseline"]["seeds"], groups["ATD"]["seeds"]
+        common = sorted(set(sb) & set(sa), key=int)
+        if len(common) > 1:
+            from textdreamer.ablate import mean_ci
+            diffs = [sa[k]["val_unseen"]["SR"] - sb[k]["val_unseen"]["SR"] for k in common]
+            md, hd = mean_ci(diffs)
+            out["paired_val_unseen_SR_difference"] = {"seeds": [int(k) for k in common], "diffs": diffs,
+                                                      "mean": round(md, 3), "ci95": round(hd, 3),
+                                                      "excludes_zero": bool(md - hd > 0 or md + hd < 0)}
     if base:
         mb, hb = _interval(base, "val_unseen", "SR")
         greedy = refs["greedy"]["val_unseen"]["SR"]
@@ -187,7 +204,10 @@ def variants(args) -> dict[str, list[str]]:
         if args.brain_cache:
             atd.append(f"policy.brain_cache={args.brain_cache}")
         out["ATD_cache"] = atd + ["policy.brain_serve=cache"]
-        out["ATD_recompute"] = atd + ["policy.brain_serve=recompute"]
+        if args.brain_tokens:
+            out[f"ATD_cache_pooled{args.brain_tokens}"] = out["ATD_cache"] + [f"policy.brain_tokens={args.brain_tokens}"]
+        if not args.no_recompute:
+            out["ATD_recompute"] = atd + ["policy.brain_serve=recompute"]
     return out
 
 
@@ -266,6 +286,9 @@ def main() -> None:
     ap.add_argument("--state-brain", default=None, help="--throughput: trained state brain directory")
     ap.add_argument("--imagination-brain", default=None, help="--throughput: trained imagination brain directory")
     ap.add_argument("--brain-cache", default=None, help="--throughput: embedding cache file (default: each brain's cache.h5)")
+    ap.add_argument("--brain-tokens", type=int, default=0,
+                    help="--throughput: also time ATD with each brain's states pooled to this many tokens")
+    ap.add_argument("--no-recompute", action="store_true", help="--throughput: skip the recompute variant")
     ap.add_argument("--warmup", type=int, default=WARMUP, help="--throughput: untimed iterations first")
     ap.add_argument("--iters", type=int, default=TIMED, help="--throughput: timed iterations")
     ap.add_argument("--out", default=None, help="result JSON (default: benchmarks/results/policy[_throughput].json)")

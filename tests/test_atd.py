@@ -124,3 +124,23 @@ def test_recompute_serving_matches_cache(brains, tmp_path):
 def test_bad_brain_config(brains, tmp_path, override, match):
     with pytest.raises(ConfigError, match=match):
         PolicyTrainer(_cfg(brains, override), brains[0], "R2R", tmp_path / "run", progress=False)
+
+
+def test_pooled_brain_tokens_are_segment_means():
+    from textdreamer.policy.atd import pool_tokens
+    x = torch.arange(2 * 5 * 1, dtype=torch.float32).reshape(2, 5, 1)
+    mask = torch.tensor([[1, 1, 1, 1, 1], [1, 1, 0, 0, 0]]).bool()
+    pooled, pmask = pool_tokens(x, mask, 3)
+    # row 0: 5 tokens -> segments {0,1} {2,3} {4}; row 1: 2 tokens -> {5} {6} and one empty segment
+    assert pooled[0, :, 0].tolist() == [0.5, 2.5, 4.0] and pmask[0].tolist() == [True, True, True]
+    assert pooled[1, :2, 0].tolist() == [5.0, 6.0] and pmask[1].tolist() == [True, True, False]
+    # the injection with pooling: SGCA attends P pooled state segments over P imagination segments
+    torch.manual_seed(0)
+    tokens = BrainTokens(torch.randn(3, 9, 8), torch.ones(3, 9, dtype=torch.bool),
+                         torch.randn(3, 7, 8), torch.ones(3, 7, dtype=torch.bool))
+    inj = ATDInjection("both", 8, 16, 2, brain_tokens=4)
+    inj.record = True
+    assert inj(torch.randn(3, 5, 16), tokens).shape == (3, 5, 16)
+    assert inj.last_attentions[0].shape == (3, 4, 4)
+    with pytest.raises(ValueError, match="brain_tokens"):
+        ATDInjection("both", 8, 16, 2, brain_tokens=-1)

@@ -31,6 +31,7 @@ class PolicyConfig:
     sgca_layers: int = 1  # stacked SGCA layers, 1-4 (Table 5)
     sgca_variant: str = "left_to_right"  # SGCA structure (supp. Table 2): left_to_right | right_to_left | parallel
     sgca_tau: float = 0.1  # initial SGCA temperature (learnable)
+    brain_tokens: int = 0  # 0: every prompt state of a brain enters SGCA/MCA; P > 0: mean-pooled into P segments
     stop_at_best: bool = True  # at episode end move to the visited node with the highest STOP prob (DUET)
 
 
