@@ -15,7 +15,7 @@ aligner's step accuracy on SYN val_unseen, and encode() throughput (prompts/s) w
 filling the cache, and from the cache (hits).
 
 Run: ``.venv/bin/python -m benchmarks.bench_brains [--work DIR] [--threads N] [--lm-steps N] [--brain-steps N] [--jobs 2]
-[--brains state imagination] [--out FILE]`` -> benchmarks/results/brains.json (``--brains``: only these brains
+[--brains state imagination] [--out FILE] [brain.key=value ...]`` -> benchmarks/results/brains.json (``--brains``: only these brains
 and their twins are trained and reported; a work dir may reuse another's world and LM through symlinks)
 """
 from __future__ import annotations
@@ -76,7 +76,7 @@ def evaluate_brain(brain_dir: Path, root, labels_file: Path, n_gen: int = 64) ->
     recs = read_labels(labels_file, "SYN")
     cfg = brain.cfg
     val = [_samples(recs)[i] for i in sorted(np.random.default_rng(cfg.seed).permutation(len(recs))[:cfg.max_val_records])]
-    v = validate(brain, obs, val, cfg.batch_size)
+    v = validate(brain, obs, val, cfg.batch_size) | token_accuracy_by_kind(brain, obs, val, cfg.batch_size)
     gen = val[:n_gen]
     texts = []
     with torch.no_grad():
@@ -86,6 +86,37 @@ def evaluate_brain(brain_dir: Path, root, labels_file: Path, n_gen: int = 64) ->
     v["gen_token_f1"] = round(float(np.mean([_token_f1(t, s.target) for t, s in zip(texts, gen)])), 4)
     v["examples"] = [{"target": s.target, "generated": t} for s, t in list(zip(gen, texts))[:3]]
     return v, brain, obs, val
+
+
+FUNCTION_WORDS = {":", ";", ",", ".", "a", "an", "the", "with", "and", "of", "</s>", ""}
+
+
+def token_accuracy_by_kind(brain, obs, samples: list, batch_size: int = 16) -> dict:
+    """Teacher-forced token accuracy split into *structure* tokens (the direction words the prompt
+    lists, punctuation, articles, "with"/"and": what the instruction and the prompt already give away)
+    and *content* tokens (rooms, objects, attributes: what only the observation can tell)."""
+    import torch
+
+    from textdreamer.brains.directions import DIRECTIONS
+    structure_words = FUNCTION_WORDS | set(DIRECTIONS)
+    tok = brain.tokenizer
+    hits = {"structure": [0, 0], "content": [0, 0]}
+    with torch.no_grad():
+        for i in range(0, len(samples), batch_size):
+            inp = obs.batch(samples[i:i + batch_size])
+            embeds, mask = brain.lm_inputs(inp)
+            labels = brain._target_ids(inp.targets)
+            pred = brain.lm(inputs_embeds=embeds, attention_mask=mask, labels=labels).logits.argmax(-1)
+            for row_l, row_p in zip(labels.tolist(), pred.tolist()):
+                for t, p in zip(row_l, row_p):
+                    if t == -100:
+                        continue
+                    piece = tok.convert_ids_to_tokens(t).replace("\u2581", "").lower()
+                    kind = "structure" if piece in structure_words else "content"
+                    hits[kind][0] += int(t == p)
+                    hits[kind][1] += 1
+    return {f"{k}_token_acc": round(c / max(n, 1), 5) for k, (c, n) in hits.items()} | {
+        f"{k}_tokens": n for k, (c, n) in hits.items()}
 
 
 def encode_throughput(brain, obs, root, work: Path, n_episodes: int = 40) -> dict:
@@ -139,6 +170,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2, help="brain trainings run side by side")
     ap.add_argument("--brains", nargs="+", choices=BRAINS, default=list(BRAINS), help="brains to train and report")
     ap.add_argument("--out", default=str(OUT), help="result JSON")
+    ap.add_argument("overrides", nargs="*", metavar="brain.key=value", help="config overrides of every brain trained")
     args = ap.parse_args()
     import torch
     if args.threads:
@@ -171,7 +203,7 @@ def main() -> None:
             if not (out / "state.json").is_file() or json.loads((out / "state.json").read_text())["step"] < 1:
                 jobs[f"train_{b}_{variant}"] = [["brain", "train", "--brain", b, "--root", str(root_dir), "--dataset",
                                                  "SYN", "--lm", str(lm_dir), "--config", "cpu", "--out", str(out),
-                                                 *steps, *extra]]
+                                                 *steps, *args.overrides, *extra]]
     if jobs:  # side by side, one thread each (logs under WORK/logs)
         from textdreamer.pipeline import _cli_parallel
         t0 = time.perf_counter()
@@ -192,7 +224,7 @@ def main() -> None:
         results[b]["beats_most_frequent"] = v["val_token_acc"] > results[b]["most_frequent"]["val_token_acc"]
     lm = json.loads((lm_dir / "pretrain_metrics.json").read_text())
     report = {
-        "benchmark": "stage-1 brains on SYN (cpu presets)", "brain_steps": args.brain_steps or "cpu preset", "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+        "benchmark": "stage-1 brains on SYN (cpu presets)", "brain_steps": args.brain_steps or "cpu preset", "overrides": args.overrides, "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                                                                        "torch_threads": torch.get_num_threads()},
         "load_avg": {**load, "end": os.getloadavg()}, "stage_wall_s_this_run": times,
         "lm": {k: lm[k] for k in ("heldout_loss", "unigram_baseline", "steps", "train_texts", "parameters", "wall_s")},

@@ -23,7 +23,7 @@ from textdreamer.errors import ConfigError
 from textdreamer.train.brain_trainer import load_brain, train_brain
 from tinyroot import make_tiny_root
 
-TRAINABLE = ("query_tokens", "qformer.", "language_projection.", "view_proj.", "view_norm.")
+TRAINABLE = ("query_tokens", "qformer.", "language_projection.", "view_proj.", "view_norm.", "view_dir_embed.")
 DIM = 16
 
 
@@ -99,6 +99,27 @@ def test_zero_visual_ignores_views(setup):
     a = brain.encode(inp)[0]
     inp.views = torch.randn_like(inp.views)
     assert torch.equal(a, brain.encode(inp)[0])
+
+
+def test_candidate_view_markers(setup):
+    root, lm = setup
+    obs, inp = _batch(root)
+    ep = root.episodes("R2R", "train")[0]
+    g = root.graph(ep.scan)
+    # each candidate's view carries 1 + the index of its direction word; every other view 0
+    from textdreamer.brains.directions import DIRECTIONS, candidates, snap_heading
+    cands = candidates(g, ep.path[0], snap_heading(0.0))
+    want = {g.candidate_view(ep.path[0], nb): 1 + DIRECTIONS.index(w) for nb, w in cands}
+    assert {i: int(v) for i, v in enumerate(inp.view_dirs[0]) if v} == want and len(want) > 0
+    brain = make_brain("imagination", load_backbone(lm), _cfg("brain.candidate_views=true"), DIM).eval()
+    assert brain.view_dir_embed is not None and make_brain("imagination", load_backbone(lm), _cfg(), DIM).view_dir_embed is None
+    a = brain.encode(inp)[0]
+    inp.view_dirs = torch.zeros_like(inp.view_dirs)
+    assert not torch.allclose(a, brain.encode(inp)[0])  # the markers reach the encoder states
+    blind = make_brain("imagination", load_backbone(lm), _cfg("brain.candidate_views=true", "brain.zero_visual=true"), DIM).eval()
+    b = blind.encode(inp)[0]
+    inp.view_dirs = obs.batch([Sample(ep.instruction, ep.scan, ep.path[0], 0.0)]).view_dirs.expand(3, -1).clone()
+    assert torch.equal(b, blind.encode(inp)[0])  # the blind twin sees no markers either
 
 
 def test_loss_decreases(setup):

@@ -23,6 +23,7 @@ from transformers import InstructBlipQFormerConfig, InstructBlipQFormerModel
 
 from .backbone import Backbone, freeze
 from .config import BrainConfig
+from .directions import DIRECTIONS
 
 BRAIN_KINDS = ("state", "imagination")
 
@@ -37,6 +38,8 @@ class BrainInput:
         angles: [B, 36, 4] angle features of the views relative to the agent's heading.
         candidates: per sample, the direction words of the candidate neighbours (imagination prompt).
         targets: B target strings (training and validation only).
+        view_dirs: [B, 36] long: 1 + the ``DIRECTIONS`` index of the candidate a view points at, 0 for
+            the other views (``brain.candidate_views``).
     """
 
     instructions: list[str]
@@ -44,6 +47,7 @@ class BrainInput:
     angles: torch.Tensor
     candidates: list[list[str]] | None = None
     targets: list[str] | None = None
+    view_dirs: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return len(self.instructions)
@@ -79,6 +83,8 @@ class Brain(nn.Module):
         self.num_queries = n
         self.view_proj = nn.Linear(feature_dim + 4, qcfg.encoder_hidden_size)
         self.view_norm = nn.LayerNorm(qcfg.encoder_hidden_size)
+        # candidate marker (like the policy's nav-type embedding): which view looks at which candidate
+        self.view_dir_embed = nn.Embedding(len(DIRECTIONS) + 1, qcfg.encoder_hidden_size) if cfg.candidate_views else None
         self.query_tokens = nn.Parameter(torch.randn(1, n, qcfg.hidden_size) * qcfg.initializer_range)
         self.qformer = InstructBlipQFormerModel(qcfg)
         self.language_projection = nn.Linear(qcfg.hidden_size, self.lm.config.d_model)
@@ -159,9 +165,14 @@ class Brain(nn.Module):
     def queries(self, inp: BrainInput) -> torch.Tensor:
         """Q-Former query outputs projected to the LM width: [B, n, d_lm] (Eqs. 1, 3)."""
         vis = torch.cat([inp.views, inp.angles], -1).to(self.device, torch.float32)  # [B, 36, D + 4]
-        if self.cfg.zero_visual:
-            vis = torch.zeros_like(vis)
-        enc = self.view_norm(self.view_proj(vis))  # [B, 36, E]
+        enc = self.view_proj(vis)  # [B, 36, E]
+        if self.view_dir_embed is not None:
+            if inp.view_dirs is None:
+                raise ValueError("brain.candidate_views needs BrainInput.view_dirs (inputs.Observer.batch)")
+            enc = enc + self.view_dir_embed(inp.view_dirs.to(self.device))
+        if self.cfg.zero_visual:  # the blind twin: no view tokens at all (features, angles, markers)
+            enc = self.view_proj(torch.zeros_like(vis))
+        enc = self.view_norm(enc)
         q_ids, q_mask = self._qformer_ids(inp)
         b = len(inp)
         query = self.query_tokens.expand(b, -1, -1)

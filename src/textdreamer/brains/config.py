@@ -42,6 +42,7 @@ class BrainConfig:
     max_prompt_tokens: int = 112  # LM prompt tokens (system prompt + instruction + candidates)
     max_target_tokens: int = 64  # target text tokens (longer labels are cut)
     zero_visual: bool = False  # ablation: zero the Q-Former's visual input (the blind baseline)
+    candidate_views: bool = False  # add a learned embedding of its direction word to the view toward each candidate
     lr: float = 3e-4  # AdamW learning rate (paper: 1e-5)
     weight_decay: float = 0.05  # AdamW weight decay (paper: 0.05)
     batch_size: int = 16  # records per step (paper: 1)

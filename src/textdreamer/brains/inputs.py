@@ -14,7 +14,7 @@ import torch
 from ..data.features import FeatureFile
 from ..data.root import DatasetRoot
 from .brain import BrainInput
-from .directions import candidates, snap_heading, view_angles
+from .directions import DIRECTIONS, candidates, snap_heading, view_angles
 
 
 @dataclass
@@ -43,12 +43,22 @@ class Observer:
         """Direction words of the candidates at the snapped heading (the imagination prompt)."""
         return [w for _, w in candidates(self.root.graph(scan), vp, snap_heading(heading))]
 
+    def view_dirs(self, scan: str, vp: str, heading: float) -> np.ndarray:
+        """[36] 1 + DIRECTIONS index of the candidate each view points at (0: no candidate)."""
+        g = self.root.graph(scan)
+        out = np.zeros(36, dtype=np.int64)
+        for nb, word in candidates(g, vp, snap_heading(heading)):
+            out[g.candidate_view(vp, nb)] = 1 + DIRECTIONS.index(word)
+        return out
+
     def batch(self, samples: list[Sample]) -> BrainInput:
-        """BrainInput of B samples: views [B, 36, D], angles [B, 36, 4]."""
+        """BrainInput of B samples: views [B, 36, D], angles [B, 36, 4], view_dirs [B, 36]."""
         views = np.stack([self.features.get(s.scan, s.viewpoint) for s in samples])
         angles = np.stack([view_angles(snap_heading(s.heading)) for s in samples])
         targets = [s.target for s in samples] if all(s.target is not None for s in samples) else None
         return BrainInput(instructions=[s.instruction for s in samples], views=torch.from_numpy(views),
                           angles=torch.from_numpy(angles),
                           candidates=[self.directions(s.scan, s.viewpoint, s.heading) for s in samples],
-                          targets=targets)
+                          targets=targets,
+                          view_dirs=torch.from_numpy(np.stack([self.view_dirs(s.scan, s.viewpoint, s.heading)
+                                                               for s in samples])))
