@@ -257,8 +257,8 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
     def brains_and_caches():
         jobs = {}
         for k, d in brain_dirs.items():
-            if (d / "cache.h5").exists():
-                (d / "cache.h5").unlink()  # keyed by brain digest: start clean for the new weights
+            # no cache is deleted: its keys carry the brain digest, so a resumed brain reuses its entries and
+            # `brain cache` skips them; a brain of other inputs starts in a fresh directory (the old one is kept)
             jobs[f"brain_{k}"] = [
                 _training_argv({**brain_inputs, "kind": k}, d, [
                     "brain", "train", "--brain", k, "--root", str(root), "--dataset", dataset, "--lm", str(lm_dir),
