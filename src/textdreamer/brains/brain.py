@@ -165,13 +165,14 @@ class Brain(nn.Module):
     def queries(self, inp: BrainInput) -> torch.Tensor:
         """Q-Former query outputs projected to the LM width: [B, n, d_lm] (Eqs. 1, 3)."""
         vis = torch.cat([inp.views, inp.angles], -1).to(self.device, torch.float32)  # [B, 36, D + 4]
-        enc = self.view_proj(vis)  # [B, 36, E]
-        if self.view_dir_embed is not None:
-            if inp.view_dirs is None:
-                raise ValueError("brain.candidate_views needs BrainInput.view_dirs (inputs.Observer.batch)")
-            enc = enc + self.view_dir_embed(inp.view_dirs.to(self.device))
         if self.cfg.zero_visual:  # the blind twin: no view tokens at all (features, angles, markers)
-            enc = self.view_proj(torch.zeros_like(vis))
+            enc = self.view_proj(torch.zeros_like(vis))  # [B, 36, E]
+        else:
+            enc = self.view_proj(vis)
+            if self.view_dir_embed is not None:
+                if inp.view_dirs is None:
+                    raise ValueError("brain.candidate_views needs BrainInput.view_dirs (inputs.Observer.batch)")
+                enc = enc + self.view_dir_embed(inp.view_dirs.to(self.device))
         enc = self.view_norm(enc)
         q_ids, q_mask = self._qformer_ids(inp)
         b = len(inp)

@@ -41,24 +41,30 @@ class Observer:
 
     def directions(self, scan: str, vp: str, heading: float) -> list[str]:
         """Direction words of the candidates at the snapped heading (the imagination prompt)."""
-        return [w for _, w in candidates(self.root.graph(scan), vp, snap_heading(heading))]
+        return self._candidates(scan, vp, heading)[0]
 
     def view_dirs(self, scan: str, vp: str, heading: float) -> np.ndarray:
         """[36] 1 + DIRECTIONS index of the candidate each view points at (0: no candidate)."""
+        return self._candidates(scan, vp, heading)[1]
+
+    def _candidates(self, scan: str, vp: str, heading: float) -> tuple[list[str], np.ndarray]:
+        """(direction words of the candidates, [36] view markers), from one walk over the candidates."""
         g = self.root.graph(scan)
-        out = np.zeros(36, dtype=np.int64)
+        marks = np.zeros(36, dtype=np.int64)
+        words = []
         for nb, word in candidates(g, vp, snap_heading(heading)):
-            out[g.candidate_view(vp, nb)] = 1 + DIRECTIONS.index(word)
-        return out
+            marks[g.candidate_view(vp, nb)] = 1 + DIRECTIONS.index(word)
+            words.append(word)
+        return words, marks
 
     def batch(self, samples: list[Sample]) -> BrainInput:
         """BrainInput of B samples: views [B, 36, D], angles [B, 36, 4], view_dirs [B, 36]."""
         views = np.stack([self.features.get(s.scan, s.viewpoint) for s in samples])
         angles = np.stack([view_angles(snap_heading(s.heading)) for s in samples])
         targets = [s.target for s in samples] if all(s.target is not None for s in samples) else None
+        cands = [self._candidates(s.scan, s.viewpoint, s.heading) for s in samples]
         return BrainInput(instructions=[s.instruction for s in samples], views=torch.from_numpy(views),
                           angles=torch.from_numpy(angles),
-                          candidates=[self.directions(s.scan, s.viewpoint, s.heading) for s in samples],
+                          candidates=[words for words, _ in cands],
                           targets=targets,
-                          view_dirs=torch.from_numpy(np.stack([self.view_dirs(s.scan, s.viewpoint, s.heading)
-                                                               for s in samples])))
+                          view_dirs=torch.from_numpy(np.stack([marks for _, marks in cands])))
