@@ -23,7 +23,8 @@ from textdreamer.errors import ConfigError
 from textdreamer.train.brain_trainer import load_brain, train_brain
 from tinyroot import make_tiny_root
 
-TRAINABLE = ("query_tokens", "qformer.", "language_projection.", "view_proj.", "view_norm.", "view_dir_embed.")
+TRAINABLE = ("query_tokens", "qformer.", "language_projection.", "view_proj.", "view_norm.", "view_dir_embed.",
+             "visual_gate")
 DIM = 16
 
 
@@ -120,6 +121,28 @@ def test_candidate_view_markers(setup):
     b = blind.encode(inp)[0]
     inp.view_dirs = obs.batch([Sample(ep.instruction, ep.scan, ep.path[0], 0.0)]).view_dirs.expand(3, -1).clone()
     assert torch.equal(b, blind.encode(inp)[0])  # the blind twin sees no markers either
+
+
+def test_visual_gate_starts_blind_and_opens(setup):
+    """brain.visual_gate: at g = 0 the views do not matter (the blind twin); one step opens the gate."""
+    root, lm = setup
+    brain = make_brain("imagination", load_backbone(lm), _cfg("brain.visual_gate=true", "brain.qformer_dropout=0.0"), DIM)
+    assert brain.visual_gate is not None and brain.visual_gate.requires_grad and float(brain.visual_gate.detach()) == 0.0
+    _, inp = _batch(root)
+    brain.eval()
+    a = brain.encode(inp)[0]
+    views = inp.views
+    inp.views = torch.randn_like(views)
+    assert torch.equal(a, brain.encode(inp)[0])
+    inp.views = views
+    brain.train()
+    brain(inp).backward()
+    assert brain.visual_gate.grad is not None and float(brain.visual_gate.grad.abs()) > 0
+    torch.optim.SGD([brain.visual_gate], lr=1.0).step()
+    brain.eval()
+    b = brain.encode(inp)[0]
+    inp.views = torch.randn_like(views)
+    assert not torch.allclose(b, brain.encode(inp)[0])  # the open gate lets the views in
 
 
 def test_loss_decreases(setup):

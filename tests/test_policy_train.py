@@ -219,3 +219,16 @@ def test_bad_inputs_exit_2(trained_run, tiny_root, tmp_path, capsys):
     bare = make_tiny_root(tmp_path / "bare")
     assert main(["eval", "--root", str(bare), "--dataset", "R2R", "--split", "val_seen", "--agent", str(run)]) == 2
     assert "rand.hdf5: feature file not found" in one_line_error(capsys)
+
+
+@pytest.mark.parametrize("override, key", [
+    ("policy.brain_tokens=-1", "policy.brain_tokens"), ("policy.sgca_layers=5", "policy.sgca_layers"),
+    ("policy.brains=all", "policy.brains"), ("policy.sgca_variant=up", "policy.sgca_variant"),
+    ("policy.num_heads=3", "policy.num_heads"), ("run.zero_shot=[R2R]", "run.zero_shot"),
+    ("run.jobs=0", "run.jobs")])
+def test_impossible_values_are_rejected_before_any_stage_runs(override, key, tmp_path, capsys):
+    """A bad value stops ``run`` (and every other command) with one line naming the key, writing nothing."""
+    out = tmp_path / "run"
+    assert main(["run", "--preset", "tiny", "--out", str(out), override]) == 2
+    assert f"config key {key}:" in one_line_error(capsys)
+    assert not out.exists()

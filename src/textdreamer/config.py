@@ -146,4 +146,7 @@ def load_config(preset: str = "cpu", overrides: list[str] | tuple[str, ...] = ()
         except yaml.YAMLError:
             parsed = val
         _apply(sections[sec], {name: parsed}, f"override {sec}")
+    for section in sections.values():
+        if hasattr(section, "validate"):
+            section.validate()
     return Config(preset=path.stem, sections=sections)

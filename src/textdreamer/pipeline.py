@@ -22,6 +22,7 @@ from tqdm import tqdm
 from .config import load_config
 from .data.jsonio import write_json_atomic
 from .errors import ConfigError
+from .run_config import ZERO_SHOT_DATASETS
 
 WORLD_PRESET = {"tiny": "tiny", "cpu": "cpu", "paper": "large"}
 BRAIN_KINDS = ("state", "imagination")
@@ -335,11 +336,10 @@ def zero_shot_table(root: Path, agents: dict[str, str], out_dir: Path, seed: int
     generated here by ``data make-r4r`` with at most ``r4r_paths`` paths, seeded; scored with nDTW, sDTW,
     CLS as well). Returns {dataset: {label: summary}}; leaderboard files under ``out_dir/{dataset}/``.
     """
-    known = ("REVERIE", "R4R")
     out: dict[str, dict] = {}
     for ds in datasets:
-        if ds not in known:
-            raise ConfigError(f"config key run.zero_shot: {ds!r} is not one of {', '.join(known)}")
+        if ds not in ZERO_SHOT_DATASETS:
+            raise ConfigError(f"config key run.zero_shot: {ds!r} is not one of {', '.join(ZERO_SHOT_DATASETS)}")
         if ds == "R4R":
             _cli(["data", "make-r4r", "--root", str(root), "--splits", "val_unseen", "--seed", str(seed),
                   *(["--max-per-split", str(r4r_paths)] if r4r_paths else [])])

@@ -6,6 +6,10 @@ cuts so that ``make run`` (preset ``cpu``) stays within minutes on 2 cores. 0 ke
 """
 from dataclasses import dataclass, field
 
+from .errors import ConfigError
+
+ZERO_SHOT_DATASETS = ("REVERIE", "R4R")
+
 
 @dataclass
 class RunConfig:
@@ -19,3 +23,15 @@ class RunConfig:
     figures: bool = True  # write the curves, SGCA attention and episode PNGs
     zero_shot: list[str] = field(default_factory=lambda: ["REVERIE", "R4R"])  # R2R runs: evaluated zero-shot on these val_unseen
     r4r_paths: int = 300  # R4R val_unseen paths generated for the zero-shot row (0: all joins, ~60k)
+
+    def validate(self) -> "RunConfig":
+        """Raise ConfigError (one line naming the key) on an impossible setting; return self."""
+        for ds in self.zero_shot:
+            if ds not in ZERO_SHOT_DATASETS:
+                raise ConfigError(f"config key run.zero_shot: {ds!r} is not one of {', '.join(ZERO_SHOT_DATASETS)}")
+        if self.jobs < 1:
+            raise ConfigError(f"config key run.jobs: must be >= 1, got {self.jobs}")
+        for key in ("lm_steps", "brain_steps", "policy_iterations", "cache_hops", "r4r_paths"):
+            if getattr(self, key) < 0:
+                raise ConfigError(f"config key run.{key}: must be >= 0, got {getattr(self, key)}")
+        return self

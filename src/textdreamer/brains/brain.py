@@ -4,6 +4,7 @@ Both brains are one :class:`Brain`; :class:`StateEstimationBrain` (left) and :cl
 (right) differ only in their prompt. Per sample (InstructBLIP style, joined by hand):
 
     view tokens   V = LayerNorm(W_v [f_i ; a_i])                 [B, 36, E]   f_i: view feature [D], a_i: angle [4]
+                  (``brain.visual_gate``: V = tanh(g) V, one learnable scalar g = 0 at the start, Flamingo style)
     queries       Q' = QFormer(Q, instruction tokens, cross-attn V)[:, :n]   [B, n, d1]      (Eq. 1 / 3)
     LM input      X = [W_p Q' ; Embed(prompt tokens)]               [B, n + L, d_lm]
     text          R_t / I_t = T5(X) (generate), loss = CE(T5(X), target)  (Eqs. 2, 4, 5)
@@ -85,6 +86,8 @@ class Brain(nn.Module):
         self.view_norm = nn.LayerNorm(qcfg.encoder_hidden_size)
         # candidate marker (like the policy's nav-type embedding): which view looks at which candidate
         self.view_dir_embed = nn.Embedding(len(DIRECTIONS) + 1, qcfg.encoder_hidden_size) if cfg.candidate_views else None
+        # gate on the view tokens (brain.visual_gate): tanh(0) = 0, so training starts from the blind twin
+        self.visual_gate = nn.Parameter(torch.zeros(())) if cfg.visual_gate else None
         self.query_tokens = nn.Parameter(torch.randn(1, n, qcfg.hidden_size) * qcfg.initializer_range)
         self.qformer = InstructBlipQFormerModel(qcfg)
         self.language_projection = nn.Linear(qcfg.hidden_size, self.lm.config.d_model)
@@ -174,6 +177,8 @@ class Brain(nn.Module):
                     raise ValueError("brain.candidate_views needs BrainInput.view_dirs (inputs.Observer.batch)")
                 enc = enc + self.view_dir_embed(inp.view_dirs.to(self.device))
         enc = self.view_norm(enc)
+        if self.visual_gate is not None:
+            enc = torch.tanh(self.visual_gate) * enc
         q_ids, q_mask = self._qformer_ids(inp)
         b = len(inp)
         query = self.query_tokens.expand(b, -1, -1)

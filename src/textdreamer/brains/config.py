@@ -43,6 +43,7 @@ class BrainConfig:
     max_target_tokens: int = 64  # target text tokens (longer labels are cut)
     zero_visual: bool = False  # ablation: zero the Q-Former's visual input (the blind baseline)
     candidate_views: bool = False  # add a learned embedding of its direction word to the view toward each candidate
+    visual_gate: bool = False  # scale the view tokens by tanh(g), g learnable from 0: the brain starts as its blind twin
     lr: float = 3e-4  # AdamW learning rate (paper: 1e-5)
     weight_decay: float = 0.05  # AdamW weight decay (paper: 0.05)
     batch_size: int = 16  # records per step (paper: 1)

@@ -20,9 +20,9 @@ from ..data.features import FeatureFile
 from ..data.root import DatasetRoot
 from ..errors import ConfigError
 from .atd import BrainTokens
+from .config import SERVE_MODES
 from .rollout import TEXT_ID
 
-SERVE_MODES = ("cache", "recompute")
 
 
 def brain_dirs(cfg) -> dict[str, str]:

@@ -6,6 +6,13 @@ layers, batch 8, lr 1e-5, 200k iterations, ml_weight 0.2, max_action_len 15).
 """
 from dataclasses import dataclass, field
 
+from ..errors import ConfigError
+
+BRAIN_MODES = ("none", "state", "imagination", "both")
+SERVE_MODES = ("cache", "recompute")
+SGCA_VARIANTS = ("left_to_right", "right_to_left", "parallel")
+TEXT_ENCODERS = ("minilm", "lm")
+
 
 @dataclass
 class PolicyConfig:
@@ -33,6 +40,26 @@ class PolicyConfig:
     sgca_tau: float = 0.1  # initial SGCA temperature (learnable)
     brain_tokens: int = 0  # 0: every prompt state of a brain enters SGCA/MCA; P > 0: mean-pooled into P segments
     stop_at_best: bool = True  # at episode end move to the visited node with the highest STOP prob (DUET)
+
+    def validate(self) -> "PolicyConfig":
+        """Raise ConfigError (one line naming the key) on an impossible setting; return self."""
+        for key, choices in (("brains", BRAIN_MODES), ("brain_serve", SERVE_MODES), ("sgca_variant", SGCA_VARIANTS),
+                             ("text_encoder", TEXT_ENCODERS)):
+            if getattr(self, key) not in choices:
+                raise ConfigError(f"config key policy.{key}: expected one of {', '.join(choices)}, "
+                                  f"got {getattr(self, key)!r}")
+        if not 1 <= self.sgca_layers <= 4:
+            raise ConfigError(f"config key policy.sgca_layers: expected 1-4 (Table 5), got {self.sgca_layers}")
+        for key, least in (("hidden_size", 1), ("num_heads", 1), ("pano_layers", 0), ("graph_layers", 1),
+                           ("ffn_mult", 1), ("max_steps", 1), ("brain_tokens", 0), ("text_max_len", 2)):
+            if getattr(self, key) < least:
+                raise ConfigError(f"config key policy.{key}: must be >= {least}, got {getattr(self, key)}")
+        if self.hidden_size % self.num_heads:
+            raise ConfigError(f"config key policy.num_heads: {self.num_heads} does not divide "
+                              f"policy.hidden_size = {self.hidden_size}")
+        if self.sgca_tau <= 0:
+            raise ConfigError(f"config key policy.sgca_tau: must be > 0, got {self.sgca_tau}")
+        return self
 
 
 @dataclass

@@ -14,8 +14,7 @@ import torch
 from tqdm import tqdm
 
 from ..errors import ConfigError
-
-ENCODERS = ("minilm", "lm")
+from .config import TEXT_ENCODERS as ENCODERS
 
 
 @runtime_checkable

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-VARIANTS = ("left_to_right", "right_to_left", "parallel")
+from .config import SGCA_VARIANTS as VARIANTS
 
 
 class CosineCrossAttentionLayer(nn.Module):
