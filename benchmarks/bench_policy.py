@@ -12,7 +12,9 @@ reference scorer (``pipeline._evaluate``; scores cached per best checkpoint unde
 Reported per group: mean ± 95% Student-t half-width (``ablate.mean_ci``) of TL NE OSR SR SPL per split
 and the per-seed values; per run: training wall time (``elapsed_s`` of the last train record, validations
 included), episodes/s, best checkpoint iteration; the ATD - baseline val_unseen SR difference and
-whether the two intervals overlap; ``beats_greedy``: baseline val_unseen SR CI lower bound > greedy SR.
+whether the two intervals overlap, and its paired per-seed difference; when ``--runs`` also holds
+``syn_atd_blind/seed{S}`` (ATD with both brains' blind twins, ``brain.zero_visual``), that control row is
+scored too, with the paired ATD - blind-brains and blind-brains - baseline differences; ``beats_greedy``: baseline val_unseen SR CI lower bound > greedy SR.
 
 ``--throughput`` mode (issue #6 step cost). For the cpu preset on ``--root``, one thread, in a fresh
 child process per variant: a ``PolicyTrainer`` (``train.threads=1``, ``train.device=cpu``) runs
@@ -47,6 +49,8 @@ from pathlib import Path
 RESULTS = Path(__file__).parent / "results"
 DATASET = "SYN"
 GROUPS = {"baseline": "syn_baseline", "ATD": "syn_atd"}
+# control rows, scored when their folder exists: ATD with the blind twins of both brains (brain.zero_visual)
+OPTIONAL_GROUPS = {"ATD_blind_brains": "syn_atd_blind"}
 RANDOM_SEEDS = (0, 1, 2)
 WARMUP, TIMED = 3, 20
 TARGET_RATIO = 1.3
@@ -146,6 +150,21 @@ def _interval(metrics: dict, split: str, m: str) -> tuple[float, float | None]:
     return c["mean"], c["ci95"]
 
 
+def paired_difference(groups: dict, a: str, b: str) -> dict | None:
+    """Per-seed val_unseen SR difference a - b over the seeds both groups finished, mean ± 95% half-width.
+
+    Seed s of every group draws the same batches in the same order, so the difference is paired."""
+    from textdreamer.ablate import mean_ci
+    sa, sb = groups[a]["seeds"], groups[b]["seeds"]
+    common = sorted(set(sa) & set(sb), key=int)
+    if len(common) < 2:
+        return None
+    diffs = [round(sa[k]["val_unseen"]["SR"] - sb[k]["val_unseen"]["SR"], 3) for k in common]
+    md, hd = mean_ci(diffs)
+    return {"seeds": [int(k) for k in common], "diffs": diffs, "mean": round(md, 3), "ci95": round(hd, 3),
+            "excludes_zero": bool(md - hd > 0 or md + hd < 0)}
+
+
 def compare(groups: dict, refs: dict) -> dict:
     """ATD - baseline val_unseen SR (and whether the 95% intervals overlap); baseline vs greedy."""
     out = {}
@@ -156,17 +175,13 @@ def compare(groups: dict, refs: dict) -> dict:
         out["atd_minus_baseline_val_unseen_SR"] = {"diff": round(ma - mb, 3), "baseline": [mb, hb], "ATD": [ma, ha],
                                                    "intervals_overlap": overlap,
                                                    "n": [groups["baseline"]["n"], groups["ATD"]["n"]]}
-        # Seed s of ATD and of the baseline draw the same batches in the same order: the per-seed
-        # difference is paired, and its interval is reported beside the two groups' intervals.
-        sb, sa = groups["baseline"]["seeds"], groups["ATD"]["seeds"]
-        common = sorted(set(sb) & set(sa), key=int)
-        if len(common) > 1:
-            from textdreamer.ablate import mean_ci
-            diffs = [sa[k]["val_unseen"]["SR"] - sb[k]["val_unseen"]["SR"] for k in common]
-            md, hd = mean_ci(diffs)
-            out["paired_val_unseen_SR_difference"] = {"seeds": [int(k) for k in common], "diffs": diffs,
-                                                      "mean": round(md, 3), "ci95": round(hd, 3),
-                                                      "excludes_zero": bool(md - hd > 0 or md + hd < 0)}
+        paired = paired_difference(groups, "ATD", "baseline")
+        if paired:
+            out["paired_val_unseen_SR_difference"] = paired
+    if groups.get("ATD_blind_brains", {}).get("metrics") and atd:
+        # same batches, policy and injection; only the brains' view of the panorama differs
+        out["ATD_minus_ATD_blind_brains_paired_SR"] = paired_difference(groups, "ATD", "ATD_blind_brains")
+        out["ATD_blind_brains_minus_baseline_paired_SR"] = paired_difference(groups, "ATD_blind_brains", "baseline")
     if base:
         mb, hb = _interval(base, "val_unseen", "SR")
         greedy = refs["greedy"]["val_unseen"]["SR"]
@@ -182,6 +197,7 @@ def bench_runs(args) -> dict:
     DatasetRoot(root)  # fail early on a bad root
     t0 = time.perf_counter()
     groups = {g: evaluate_group(root, runs, folder) for g, folder in GROUPS.items()}
+    groups |= {g: evaluate_group(root, runs, folder) for g, folder in OPTIONAL_GROUPS.items() if (runs / folder).is_dir()}
     t1 = time.perf_counter()
     refs = evaluate_references(root, runs / "eval" / "references")
     t2 = time.perf_counter()
