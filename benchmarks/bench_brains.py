@@ -9,6 +9,8 @@ Reported per brain, on the val_unseen labels (the same seeded subset the trainer
 - val loss and teacher-forced token accuracy of the brain and of its blind twin;
 - the most-frequent-caption baseline: the most frequent train target predicted for every record
   (token accuracy = share of target positions whose token equals the constant's token there);
+- brain - blind twin on the same records: loss and token-accuracy differences with a paired bootstrap
+  95% interval over records (``paired_vs_blind``; token accuracy in points);
 - generation: exact-match rate and mean token F1 of greedy text on 64 val records;
 plus wall time and steps per second of training, the LM's held-out loss vs its unigram baseline, the
 aligner's step accuracy on SYN val_unseen, and encode() throughput (prompts/s) without the cache,
@@ -101,12 +103,18 @@ def token_accuracy_by_kind(brain, obs, samples: list, batch_size: int = 16) -> d
     structure_words = FUNCTION_WORDS | set(DIRECTIONS)
     tok = brain.tokenizer
     hits = {"structure": [0, 0], "content": [0, 0]}
+    per_record = []  # (summed target-token CE, correct tokens, target tokens) per sample, for paired_vs_blind
     with torch.no_grad():
         for i in range(0, len(samples), batch_size):
             inp = obs.batch(samples[i:i + batch_size])
             embeds, mask = brain.lm_inputs(inp)
             labels = brain._target_ids(inp.targets)
-            pred = brain.lm(inputs_embeds=embeds, attention_mask=mask, labels=labels).logits.argmax(-1)
+            logits = brain.lm(inputs_embeds=embeds, attention_mask=mask, labels=labels).logits
+            pred = logits.argmax(-1)
+            ce = torch.nn.functional.cross_entropy(logits.transpose(1, 2), labels, ignore_index=-100, reduction="none")
+            valid = labels != -100
+            per_record += [(float(c[v].sum()), int((p_[v] == l_[v]).sum()), int(v.sum()))
+                           for c, v, p_, l_ in zip(ce, valid, pred, labels)]
             for row_l, row_p in zip(labels.tolist(), pred.tolist()):
                 for t, p in zip(row_l, row_p):
                     if t == -100:
@@ -116,7 +124,29 @@ def token_accuracy_by_kind(brain, obs, samples: list, batch_size: int = 16) -> d
                     hits[kind][0] += int(t == p)
                     hits[kind][1] += 1
     return {f"{k}_token_acc": round(c / max(n, 1), 5) for k, (c, n) in hits.items()} | {
-        f"{k}_tokens": n for k, (c, n) in hits.items()}
+        f"{k}_tokens": n for k, (c, n) in hits.items()} | {"per_record": per_record}
+
+
+def paired_vs_blind(brain_recs: list, blind_recs: list, resamples: int = 2000, seed: int = 0) -> dict:
+    """Brain - blind twin on the same val records: token-level loss and accuracy differences with a
+    paired bootstrap over records (95% percentile interval). Records are (CE sum, correct, tokens)."""
+    import numpy as np
+    a, b = np.asarray(brain_recs, float), np.asarray(blind_recs, float)
+    if a.shape != b.shape or not np.array_equal(a[:, 2], b[:, 2]):
+        raise ValueError("brain and blind twin were not scored on the same records")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(a), size=(resamples, len(a)))
+
+    def stat(x, col):  # token-weighted mean over the resampled records
+        return x[idx, col].sum(1) / x[idx, 2].sum(1)
+    out = {"records": len(a), "resamples": resamples}
+    for name, col, scale in (("loss", 0, 1.0), ("token_acc", 1, 100.0)):
+        diff = (a[:, col].sum() - b[:, col].sum()) / a[:, 2].sum() * scale
+        boot = (stat(a, col) - stat(b, col)) * scale
+        lo, hi = np.percentile(boot, [2.5, 97.5])
+        out[f"{name}_diff"] = {"value": round(float(diff), 4), "ci95": [round(float(lo), 4), round(float(hi), 4)],
+                               "excludes_zero": bool(lo > 0 or hi < 0)}
+    return out
 
 
 def encode_throughput(brain, obs, root, work: Path, n_episodes: int = 40) -> dict:
@@ -220,6 +250,7 @@ def main() -> None:
                       "train_records": st["train_records"], "trainable_params": sum(
                           p.numel() for p in brain.parameters() if p.requires_grad),
                       "encode": encode_throughput(brain, obs, root, work)}
+        results[b]["paired_vs_blind"] = paired_vs_blind(v.pop("per_record"), blind.pop("per_record"))
         results[b]["beats_blind"] = v["val_loss"] < blind["val_loss"] and v["val_token_acc"] > blind["val_token_acc"]
         results[b]["beats_most_frequent"] = v["val_token_acc"] > results[b]["most_frequent"]["val_token_acc"]
     lm = json.loads((lm_dir / "pretrain_metrics.json").read_text())
