@@ -50,6 +50,36 @@ def test_rerun_skips_finished_stages(tiny_run, capsys):
     assert "[policies] up to date, skipped" in capsys.readouterr().out
 
 
+def test_rerun_after_a_new_config_key_at_its_off_default_skips(tiny_run, capsys):
+    """Markers written before a config key existed still count when the key is at its off default;
+    a key set away from it (or any changed value) reruns the stage."""
+    from textdreamer.pipeline import Stage, _compatible
+    marker = tiny_run / ".stages" / "brains + cache.json"
+    done = json.loads(marker.read_text())
+    assert done["inputs"]["brain"]["visual_gate"] is False
+    old = json.loads(json.dumps(done))
+    del old["inputs"]["brain"]["visual_gate"]  # as written by a version without brain.visual_gate
+    old["digest"] = Stage("brains + cache", old["inputs"], [], lambda: None).digest()
+    marker.write_text(json.dumps(old))
+    # the later markers were written by that version too: their "after" lists hold its digests
+    renamed = {done["digest"]: old["digest"]}
+    for name in ("policies", "evaluate", "figures"):
+        m = tiny_run / ".stages" / f"{name}.json"
+        d = json.loads(m.read_text())
+        d["inputs"]["after"] = [renamed.get(x, x) for x in d["inputs"]["after"]]
+        renamed[d["digest"]] = d["digest"] = Stage(name, d["inputs"], [], lambda: None).digest()
+        m.write_text(json.dumps(d))
+    assert len(set(renamed.values()) - set(renamed)) == 4  # every later digest differs from today's
+    capsys.readouterr()
+    assert main(["run", "--preset", "tiny", "--out", str(tiny_run)]) == 0
+    report = json.loads((tiny_run / "report.json").read_text())
+    assert all(s["skipped"] for s in report["stages"].values()), report["stages"]
+    assert "[brains + cache] up to date, skipped" in capsys.readouterr().out
+    assert _compatible({"a": 1}, {"a": 1, "new": False}) and _compatible({"a": [1]}, {"a": [1], "new": []})
+    assert not _compatible({"a": 1}, {"a": 1, "new": True}) and not _compatible({"a": 1}, {"a": 2})
+    assert not _compatible({"a": 1, "gone": 0}, {"a": 1})
+
+
 # R2R on the hand-made root: scanA paths whose end lies 2 m from another's start, so that the zero-shot
 # stage's R4R val_unseen has joins (tests/tinyroot.py: a3 a4 a5 above a0 a1 a2, 2 m apart).
 R2R_VAL_UNSEEN = [

@@ -42,6 +42,9 @@ class Stage:
     skipped: bool = False
     extra: dict = field(default_factory=dict)
 
+    def __post_init__(self):
+        self.built_digest = self.digest()  # what the later stages' "after" lists hold
+
     def digest(self) -> str:
         return hashlib.sha256(json.dumps(self.inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -99,14 +102,50 @@ def _cli_parallel(jobs: dict[str, list[list[str]]], log_dir: Path, width: int) -
                               f"{lines[-1] if lines else ''}")
 
 
-def _run_stage(stage: Stage, marker_dir: Path, bar: tqdm) -> None:
+def _is_off(value) -> bool:
+    return value is None or value is False or value == 0 or value == "" or value == []
+
+
+def _compatible(done, now) -> bool:
+    """True when the stage inputs ``now`` equal the stored ``done`` but for keys ``done`` lacks whose
+    value is off (False, 0, "", [], None): a config key added since, at a default that keeps the old
+    behaviour. Anything else (a changed value, a removed key, a new key switched on) is a difference."""
+    if isinstance(done, dict) and isinstance(now, dict):
+        if done.keys() - now.keys() or any(not _is_off(now[k]) for k in now.keys() - done.keys()):
+            return False
+        return all(_compatible(done[k], now[k]) for k in done)
+    return done == now
+
+
+def _run_stage(stage: Stage, marker_dir: Path, bar: tqdm, later: list[Stage]) -> None:
+    """Skip the stage when its marker says it finished with the same (or compatible) inputs; else run it.
+
+    A stage skipped as compatible keeps its stored digest. Whenever a stage's final digest differs from
+    the one it was built with (compatible, or an earlier stage's digest changed in its ``after``), the
+    ``after`` lists of the ``later`` stages are rewritten to it, so they (and the training directories'
+    resume tags) match their markers as before."""
+    try:
+        _skip_or_run(stage, marker_dir, bar)
+    finally:
+        final = stage.digest()
+        if final != stage.built_digest:
+            for st in later:
+                if stage.built_digest in st.inputs.get("after", []):
+                    st.inputs["after"] = [final if d == stage.built_digest else d for d in st.inputs["after"]]
+
+
+def _skip_or_run(stage: Stage, marker_dir: Path, bar: tqdm) -> None:
     marker = marker_dir / f"{stage.name}.json"
     if marker.is_file() and all(p.exists() for p in stage.outputs):
         try:
             done = json.loads(marker.read_text())
         except json.JSONDecodeError:
             done = {}
-        if done.get("digest") == stage.digest():
+        now = json.loads(json.dumps(stage.inputs, default=str))
+        if done.get("digest") == stage.digest() or (
+                "inputs" in done and done.get("digest") and _compatible(done["inputs"], now)):
+            if done["digest"] != stage.digest():
+                stage.inputs = done["inputs"]  # its digest stays the stored one (the later stages get it)
             stage.skipped, stage.seconds = True, float(done.get("seconds", 0.0))
             stage.extra = done.get("extra", {})
             bar.write(f"[{stage.name}] up to date, skipped")
@@ -312,9 +351,9 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
         stages.append(Stage("figures", {"after": after()}, [fig_dir],
                             lambda: _figures(fig_dir, root, dataset, policy_dirs, report)))
     bar = tqdm(stages, desc="textdreamer run", unit="stage")
-    for stage in bar:
+    for i, stage in enumerate(bar):
         bar.set_postfix_str(stage.name)
-        _run_stage(stage, out / ".stages", bar)
+        _run_stage(stage, out / ".stages", bar, stages[i + 1:])
     table = report.get("table") or eval_stage.extra["table"]
     zero_shot = (report.get("zero_shot") or zs_stage.extra.get("zero_shot")) if zs_stage else None
     title = f"textdreamer run: {dataset} (preset {cfg.preset}, seed {seed})"
