@@ -280,3 +280,11 @@ def test_embedding_cache_memory_is_bounded(setup, tmp_path):
         assert len(reader.mem) == 2 and first[0].dtype == torch.float32
         again = reader.get(qs)  # evicted entries are encoded again: the same values
         assert all(torch.equal(a, b) for a, b in zip(first, again))
+        assert len(reader.slots.pages) == 1 and len(reader.slots.free_slots) == reader.slots.page - 2  # slots reused
+        # hits and misses in one call with a limit below the batch: no returned entry is overwritten
+        reader.mem_limit = 1
+        mixed = reader.get(qs[-1:] + qs[:2] + qs[-1:])
+        assert all(torch.equal(a, b) for a, b in zip(mixed, [first[-1], *first[:2], first[-1]]))
+    with EmbeddingCache(tmp_path / "w.h5", brain, obs, mode="a") as writer:  # the writer keeps nothing it wrote
+        wrote = writer.get(qs)
+        assert len(writer.mem) == 0 and all(torch.equal(a, b) for a, b in zip(wrote, first))

@@ -17,7 +17,10 @@ Sharing between processes (read-mostly): one writer, any number of readers.
   writer holds the file, a reader runs on its in-memory layer alone (and says so once).
 Hits and misses are counted (``hits``, ``misses``). The in-memory layer keeps at most ``mem_limit``
 entries (least recently used out first, stored float16 as in the file), so a long training run's
-memory stays bounded (an entry of [120, 128] is 30 KB).
+memory stays bounded (an entry of [120, 128] is 30 KB). Its entries live in slots of a few large
+pages (:class:`SlotStore`), not in one small allocation each: tens of thousands of 30 KB tensors,
+evicted and replaced all run long, fragmented the C heap to about 3x their size (a hops-1 fill of the
+SYN cpu train split reached 9.7 GB). The writer keeps nothing it has written (a later hit reads it once).
 """
 from __future__ import annotations
 
@@ -37,6 +40,34 @@ from ..errors import ConfigError
 from .brain import Brain
 from .directions import heading_bin, snap_heading
 from .inputs import Observer, Sample
+
+
+class SlotStore:
+    """Fixed-size slots [rows, dim] for the in-memory layer, allocated in pages of ``page`` slots.
+
+    ``put(value)`` copies a [m <= rows, dim] tensor into a free slot and returns (slot, view); ``free``
+    gives a slot back. Pages are big single allocations, so entries coming and going do not fragment
+    the heap."""
+
+    def __init__(self, rows: int, dim: int, dtype: torch.dtype, page: int = 256):
+        self.rows, self.dim, self.dtype, self.page = rows, dim, dtype, page
+        self.pages: list[torch.Tensor] = []
+        self.free_slots: list[int] = []
+
+    def put(self, value: torch.Tensor) -> tuple[int, torch.Tensor]:
+        if value.shape[0] > self.rows or value.shape[1] != self.dim:
+            raise ValueError(f"entry {tuple(value.shape)} does not fit a [{self.rows}, {self.dim}] slot")
+        if not self.free_slots:
+            base = len(self.pages) * self.page
+            self.pages.append(torch.empty(self.page, self.rows, self.dim, dtype=self.dtype))
+            self.free_slots = list(range(base + self.page - 1, base - 1, -1))
+        slot = self.free_slots.pop()
+        view = self.pages[slot // self.page][slot % self.page, :value.shape[0]]
+        view.copy_(value)
+        return slot, view
+
+    def free(self, slot: int) -> None:
+        self.free_slots.append(slot)
 
 
 @dataclass(frozen=True)
@@ -66,8 +97,10 @@ class EmbeddingCache:
         self.path, self.brain, self.obs, self.mode = Path(path), brain, observer, mode
         self.dtype, self.batch_size = np.dtype(dtype), batch_size
         self.hits = self.misses = 0
-        self.mem: OrderedDict[str, torch.Tensor] = OrderedDict()  # key -> [m, d] in the storage dtype
+        self.mem: OrderedDict[str, tuple[int, torch.Tensor]] = OrderedDict()  # key -> (slot, [m, d] view)
         self.mem_limit = mem_limit
+        self.slots = SlotStore(brain.num_queries + brain.cfg.max_prompt_tokens, brain.lm.config.d_model,
+                               getattr(torch, self.dtype.name))
         self._h5: h5py.File | None = None
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = open(f"{self.path}.lock", "a+")
@@ -108,22 +141,36 @@ class EmbeddingCache:
         return sum(len(g) for g in self._h5[self.brain.digest].values())
 
     def _remember(self, key: str, value: torch.Tensor) -> torch.Tensor:
-        self.mem[key] = value
-        self.mem.move_to_end(key)
-        while len(self.mem) > self.mem_limit:
-            self.mem.popitem(last=False)
-        return value
+        """Keep ``value`` (storage dtype) in the memory layer; returns the kept copy."""
+        if self.mem_limit <= 0 or value.shape[0] > self.slots.rows:  # (an entry longer than a slot: not kept)
+            return value
+        old = self.mem.pop(key, None)
+        if old is not None:
+            self.slots.free(old[0])
+        while len(self.mem) >= self.mem_limit:
+            self.slots.free(self.mem.popitem(last=False)[1][0])
+        slot, view = self.slots.put(value)
+        self.mem[key] = (slot, view)
+        return view
 
     def _lookup(self, key: str) -> torch.Tensor | None:
-        """The stored entry (storage dtype) or None; the file is read once per key while it stays in memory."""
+        """A float32 copy of the stored entry, or None; the file is read once per key while it stays in
+        memory. (A copy: the entry's slot may be reused by the next entry remembered.)"""
         got = self.mem.get(key)
         if got is not None:
             self.mem.move_to_end(key)
-        elif self._h5 is not None:
+            return got[1].to(torch.float32, copy=True)
+        if self._h5 is not None:
             ds = self._h5.get(key)  # one traversal of the file's groups (``in`` then ``[]`` is two)
             if ds is not None:
-                got = self._remember(key, torch.from_numpy(ds[()]))
-        return got
+                value = torch.from_numpy(ds[()])
+                self._remember(key, value)
+                return value.float()
+        return None
+
+    def _present(self, key: str) -> bool:
+        """Whether the key is cached (memory or file), without reading the entry."""
+        return key in self.mem or (self._h5 is not None and self._h5.get(key) is not None)
 
     @torch.no_grad()
     def get(self, queries: list[Query]) -> list[torch.Tensor]:
@@ -134,7 +181,7 @@ class EmbeddingCache:
         self.hits += len(queries) - len(todo)
         self.misses += len(todo)
         computed = self._compute([(keys[i], queries[i]) for i in todo])
-        return [(o if o is not None else computed[keys[i]]).float() for i, o in enumerate(out)]
+        return [o if o is not None else computed[keys[i]].float() for i, o in enumerate(out)]
 
     def get_batch(self, queries: list[Query]) -> tuple[torch.Tensor, torch.Tensor]:
         """Padded encoder states: hidden [B, m, d_lm], mask [B, m]."""
@@ -149,8 +196,8 @@ class EmbeddingCache:
 
     @torch.no_grad()
     def _compute(self, items: list[tuple[str, Query]]) -> dict[str, torch.Tensor]:
-        """Encode (key, query) pairs not yet cached; store them (file for the writer, memory always).
-        Returns {key: entry} of what was computed."""
+        """Encode (key, query) pairs not yet cached; store them (the writer in the file, a reader in its
+        memory layer). Returns {key: entry} of what was computed, in the storage dtype."""
         items = list(dict(items).items())
         done: dict[str, torch.Tensor] = {}
         was = self.brain.training
@@ -162,11 +209,13 @@ class EmbeddingCache:
             hidden, mask = self.brain.encode(inp)
             for (key, _), h, m in zip(chunk, hidden, mask):
                 arr = h[m.bool()].cpu().numpy().astype(self.dtype)
-                if self.mode == "a":
+                done[key] = torch.from_numpy(arr)  # its own memory: what this call returns
+                if self.mode == "a":  # written to the file, not kept: a later hit reads it once
                     if key in self._h5:
                         del self._h5[key]
                     self._h5.create_dataset(key, data=arr)
-                done[key] = self._remember(key, torch.from_numpy(arr))
+                else:
+                    self._remember(key, done[key])
         if self.mode == "a":
             self._h5.flush()
         if was:
@@ -188,7 +237,7 @@ class EmbeddingCache:
         def want(ep, vp, h):
             q = Query(ep.instr_id, ep.instruction, ep.scan, vp, snap_heading(h))
             key = q.path(self.brain.digest)
-            if key not in todo and self._lookup(key) is None:
+            if key not in todo and not self._present(key):
                 todo[key] = q
 
         for ep in episodes:
