@@ -225,10 +225,16 @@ def test_bad_inputs_exit_2(trained_run, tiny_root, tmp_path, capsys):
     ("policy.brain_tokens=-1", "policy.brain_tokens"), ("policy.sgca_layers=5", "policy.sgca_layers"),
     ("policy.brains=all", "policy.brains"), ("policy.sgca_variant=up", "policy.sgca_variant"),
     ("policy.num_heads=3", "policy.num_heads"), ("run.zero_shot=[R2R]", "run.zero_shot"),
-    ("run.jobs=0", "run.jobs")])
+    ("run.jobs=0", "run.jobs"), ("policy.state_brain=/nowhere", "policy.state_brain")])
 def test_impossible_values_are_rejected_before_any_stage_runs(override, key, tmp_path, capsys):
     """A bad value stops ``run`` (and every other command) with one line naming the key, writing nothing."""
     out = tmp_path / "run"
     assert main(["run", "--preset", "tiny", "--out", str(out), override]) == 2
-    assert f"config key {key}:" in one_line_error(capsys)
+    msg = one_line_error(capsys)
+    assert f"config key {key}:" in msg or f"textdreamer run sets {key} itself" in msg
     assert not out.exists()
+
+
+def test_run_with_a_missing_root_is_one_line(tmp_path, capsys):
+    assert main(["run", "--root", str(tmp_path / "nope"), "--dataset", "R2R", "--out", str(tmp_path / "o")]) == 2
+    assert "nope: dataset root not found" in one_line_error(capsys)

@@ -28,6 +28,7 @@ WORLD_PRESET = {"tiny": "tiny", "cpu": "cpu", "paper": "large"}
 BRAIN_KINDS = ("state", "imagination")
 TABLE_METRICS = ("TL", "NE", "OSR", "SR", "SPL")
 SPLITS = ("val_seen", "val_unseen")
+PIPELINE_KEYS = ("policy.brains", "policy.state_brain", "policy.imagination_brain", "policy.brain_cache")
 
 
 @dataclass
@@ -249,6 +250,12 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
 
     cfg = load_config(preset, overrides)
     rc = cfg.run
+    for ov in overrides:  # the pipeline trains the brains and sets these itself for the ATD row
+        if ov.split("=", 1)[0] in PIPELINE_KEYS:
+            raise ConfigError(f"override {ov!r}: textdreamer run sets {ov.split('=', 1)[0]} itself "
+                              "(baseline: none; ATD: both, with the brains it trains)")
+    if root is not None and not root.is_dir():
+        raise ConfigError(f"{root}: dataset root not found (--root)")
     out.mkdir(parents=True, exist_ok=True)
     stages: list[Stage] = []
     user = [o for o in overrides if not o.startswith(("run.", "world."))]  # passed on to every stage command
