@@ -20,15 +20,15 @@ from typing import Callable
 from tqdm import tqdm
 
 from .config import load_config
+from .policy.config import PolicyConfig
 from .data.jsonio import write_json_atomic
 from .errors import ConfigError
-from .run_config import ZERO_SHOT_DATASETS
 
 WORLD_PRESET = {"tiny": "tiny", "cpu": "cpu", "paper": "large"}
 BRAIN_KINDS = ("state", "imagination")
 TABLE_METRICS = ("TL", "NE", "OSR", "SR", "SPL")
 SPLITS = ("val_seen", "val_unseen")
-PIPELINE_KEYS = ("policy.brains", "policy.state_brain", "policy.imagination_brain", "policy.brain_cache")
+PIPELINE_KEYS = ("brains", "state_brain", "imagination_brain", "brain_cache")  # policy keys run sets itself
 
 
 @dataclass
@@ -104,7 +104,7 @@ def _cli_parallel(jobs: dict[str, list[list[str]]], log_dir: Path, width: int) -
 
 
 def _is_off(value) -> bool:
-    return value is None or value is False or value == 0 or value == "" or value == []
+    return value is None or value == 0 or value == "" or value == []  # (False == 0)
 
 
 def _compatible(done, now) -> bool:
@@ -142,11 +142,11 @@ def _skip_or_run(stage: Stage, marker_dir: Path, bar: tqdm) -> None:
             done = json.loads(marker.read_text())
         except json.JSONDecodeError:
             done = {}
-        now = json.loads(json.dumps(stage.inputs, default=str))
-        if done.get("digest") == stage.digest() or (
-                "inputs" in done and done.get("digest") and _compatible(done["inputs"], now)):
-            if done["digest"] != stage.digest():
-                stage.inputs = done["inputs"]  # its digest stays the stored one (the later stages get it)
+        same = done.get("digest") == stage.digest()
+        if not same and done.get("digest") and "inputs" in done and _compatible(
+                done["inputs"], json.loads(json.dumps(stage.inputs, default=str))):
+            stage.inputs, same = done["inputs"], True  # its digest stays the stored one (the later stages get it)
+        if same:
             stage.skipped, stage.seconds = True, float(done.get("seconds", 0.0))
             stage.extra = done.get("extra", {})
             bar.write(f"[{stage.name}] up to date, skipped")
@@ -250,9 +250,9 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
 
     cfg = load_config(preset, overrides)
     rc = cfg.run
-    for ov in overrides:  # the pipeline trains the brains and sets these itself for the ATD row
-        if ov.split("=", 1)[0] in PIPELINE_KEYS:
-            raise ConfigError(f"override {ov!r}: textdreamer run sets {ov.split('=', 1)[0]} itself "
+    for key in PIPELINE_KEYS:  # the pipeline trains the brains and sets these itself for the ATD row
+        if getattr(cfg.policy, key) != getattr(PolicyConfig, key):  # (an override, bare key or YAML preset)
+            raise ConfigError(f"config key policy.{key}: textdreamer run sets policy.{key} itself "
                               "(baseline: none; ATD: both, with the brains it trains)")
     if root is not None and not root.is_dir():
         raise ConfigError(f"{root}: dataset root not found (--root)")
@@ -383,9 +383,7 @@ def zero_shot_table(root: Path, agents: dict[str, str], out_dir: Path, seed: int
     CLS as well). Returns {dataset: {label: summary}}; leaderboard files under ``out_dir/{dataset}/``.
     """
     out: dict[str, dict] = {}
-    for ds in datasets:
-        if ds not in ZERO_SHOT_DATASETS:
-            raise ConfigError(f"config key run.zero_shot: {ds!r} is not one of {', '.join(ZERO_SHOT_DATASETS)}")
+    for ds in datasets:  # (run.zero_shot is checked when the config loads: REVERIE, R4R)
         if ds == "R4R":
             _cli(["data", "make-r4r", "--root", str(root), "--splits", "val_unseen", "--seed", str(seed),
                   *(["--max-per-split", str(r4r_paths)] if r4r_paths else [])])

@@ -45,8 +45,8 @@ from .inputs import Observer, Sample
 class SlotStore:
     """Fixed-size slots [rows, dim] for the in-memory layer, allocated in pages of ``page`` slots.
 
-    ``put(value)`` copies a [m <= rows, dim] tensor into a free slot and returns (slot, view); ``free``
-    gives a slot back. Pages are big single allocations, so entries coming and going do not fragment
+    ``put(value)`` copies a [m, dim] tensor (m <= rows: the caller checks) into a free slot and returns
+    (slot, view); ``free`` gives a slot back. Pages are big single allocations, so entries coming and going do not fragment
     the heap."""
 
     def __init__(self, rows: int, dim: int, dtype: torch.dtype, page: int = 256):
@@ -55,8 +55,6 @@ class SlotStore:
         self.free_slots: list[int] = []
 
     def put(self, value: torch.Tensor) -> tuple[int, torch.Tensor]:
-        if value.shape[0] > self.rows or value.shape[1] != self.dim:
-            raise ValueError(f"entry {tuple(value.shape)} does not fit a [{self.rows}, {self.dim}] slot")
         if not self.free_slots:
             base = len(self.pages) * self.page
             self.pages.append(torch.empty(self.page, self.rows, self.dim, dtype=self.dtype))
