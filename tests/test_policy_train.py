@@ -94,7 +94,7 @@ def test_loss_sums_bc_and_pid(feat_root, tmp_path):
 
 def test_tiny_run_overfits_to_sr_100(feat_root, tmp_path):
     cfg = load_config("tiny", ["train.iterations=60", "train.val_every=20", "train.ckpt_every=20",
-                               "train.val_splits=[train]", "train.train_max_episodes=3", "train.val_max_episodes=3"])
+                               "train.val_splits=[train]", "train.best_split=train", "train.train_max_episodes=3", "train.val_max_episodes=3"])
     res = PolicyTrainer(cfg, feat_root, "R2R", tmp_path / "run", progress=False).run()
     assert res["last_val"]["train"]["SR"] == 100.0 and res["last_val"]["train"]["episodes"] == 3
     recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]

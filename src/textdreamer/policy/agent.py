@@ -20,7 +20,7 @@ from ..train.checkpoint import is_checkpoint, load_weights, read_meta, read_poin
 from .atd import make_injection
 from .brain_source import BrainSource
 from .config import PolicyConfig
-from .instruction import InstructionCache, make_instruction_encoder
+from .instruction import InstructionCache, instruction_cache, make_instruction_encoder
 from .model import GraphPolicy
 from .rollout import rollout
 
@@ -59,6 +59,10 @@ class PolicyAgent(Agent):
         self.model, self.cfg, self.features, self.texts, self.name = model.eval(), cfg, features, texts, name
         self.brains = brains
 
+    def check_episodes(self, episodes: Sequence[Episode]) -> None:
+        """Encode (or read from the store) every instruction once, before the first batch."""
+        self.texts.add([(ep.instr_id, ep.instruction) for ep in episodes])
+
     def rollout(self, env, episodes: Sequence[Episode]) -> dict[str, Trajectory]:
         return decode_batch(self.model, env, episodes, self.texts, self.cfg, self.brains)
 
@@ -91,4 +95,4 @@ def load_policy_agent(path: str | Path, root: DatasetRoot | str | Path, seed: in
     torch.manual_seed(seed)
     model = GraphPolicy(cfg, ff.dim, enc.dim, injection=make_injection(cfg, brains.dim if brains else None))
     load_weights(ckpt, model)
-    return PolicyAgent(model, cfg, ff, InstructionCache(enc), name=f"policy {Path(path).name}", brains=brains)
+    return PolicyAgent(model, cfg, ff, instruction_cache(enc, root.work), name=f"policy {Path(path).name}", brains=brains)

@@ -75,7 +75,8 @@ class TrainConfig:
     bc_weight: float = 0.2  # lambda in L = lambda * BC + PID (DUET ml_weight 0.2)
     pid_weight: float = 1.0  # weight of the PID term (1 in the paper; 0 turns it off for ablations)
     val_every: int = 200  # iterations between validations on val_seen and val_unseen (0: only at the end)
-    val_splits: list[str] = field(default_factory=lambda: ["val_seen", "val_unseen"])  # splits validated (default val_seen, val_unseen); best checkpoint by the last's SPL
+    val_splits: list[str] = field(default_factory=lambda: ["val_seen", "val_unseen"])  # splits validated during training
+    best_split: str = "val_seen"  # the best checkpoint is the one of the highest SPL on this split (one of val_splits; DUET: val_unseen)
     val_max_episodes: int = 0  # episodes per validation split, the first n in file order (0: all)
     eval_batch_size: int = 64  # episodes per greedy validation rollout
     ckpt_every: int = 100  # iterations between resumable checkpoints (also written at the end)

@@ -4,16 +4,25 @@ The policy never sees an encoder directly: it gets token states [B, L, D_txt] an
 :class:`InstructionEncoder` (frozen: no gradients flow back). The baseline uses frozen MiniLM token
 states; ATD will plug in the brains' LM encoder with the same two members (``dim``, ``encode``).
 Because the encoder is frozen, tokens are computed once per instruction and cached by instr_id
-(trimmed to their length, float16 on the host).
+(trimmed to their length, float16 on the host). With a store directory (:class:`InstructionStore`,
+``{root work}/instructions/{encoder fingerprint}/``) they are computed once per dataset split and
+machine, like the view features: every later run and evaluation reads them from HDF5.
 """
 from __future__ import annotations
 
+import hashlib
+import os
+import uuid
+from functools import lru_cache
+from pathlib import Path
 from typing import Protocol, runtime_checkable
 
+import h5py
+import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..errors import ConfigError
+from ..errors import ConfigError, DataError
 from .config import TEXT_ENCODERS as ENCODERS
 
 
@@ -31,6 +40,21 @@ class InstructionEncoder(Protocol):
     def encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]: ...
 
 
+@lru_cache(maxsize=None)
+def weights_fingerprint(model_dir: str, *extra: str) -> str:
+    """sha256 (16 hex) of a model directory's config and weight files' bytes, plus ``extra`` settings:
+    any change of the weights (even at the same size) gives another fingerprint."""
+    path = Path(model_dir)
+    h = hashlib.sha256("|".join(extra).encode())
+    files = sorted(f for f in path.iterdir() if f.is_file() and (f.suffix in (".safetensors", ".bin") or f.name == "config.json"))
+    for f in files:
+        h.update(f.name.encode())
+        with open(f, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 22), b""):
+                h.update(chunk)
+    return h.hexdigest()[:16]
+
+
 class MiniLMInstructionEncoder:
     """Frozen all-MiniLM-L6-v2 token states (``data.text_encoder.MiniLMEncoder``), D_txt = 384."""
 
@@ -40,6 +64,10 @@ class MiniLMInstructionEncoder:
         self.max_len = max_len
         self._enc = MiniLMEncoder(device=device)
         self.dim = self._enc.dim
+
+    @property
+    def fingerprint(self) -> str:
+        return weights_fingerprint(str(self._enc.path), "minilm", str(self.max_len))
 
     def encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         return self._enc.encode_tokens(list(texts), self.max_len)
@@ -55,6 +83,11 @@ class LMInstructionEncoder:
         self.tokenizer, self.max_len = backbone.tokenizer, max_len
         self.encoder = backbone.lm.get_encoder().eval()
         self.dim = backbone.d_model
+        self.path = backbone.path
+
+    @property
+    def fingerprint(self) -> str:
+        return weights_fingerprint(str(self.path), "lm-encoder", str(self.max_len))
 
     @torch.no_grad()
     def encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -76,6 +109,15 @@ def lm_of_brains(cfg) -> str:
                       "(policy.state_brain / policy.imagination_brain)")
 
 
+def instruction_cache(encoder: InstructionEncoder, work_dir: str | Path | None) -> InstructionCache:
+    """An :class:`InstructionCache` backed by the store under ``work_dir`` (a dataset root's work
+    directory) when the encoder has a ``fingerprint``; in memory only otherwise."""
+    store = None
+    if work_dir is not None and getattr(encoder, "fingerprint", None):
+        store = InstructionStore.for_root(work_dir, encoder)
+    return InstructionCache(encoder, store=store)
+
+
 def make_instruction_encoder(name: str, max_len: int, cfg=None) -> InstructionEncoder:
     """The encoder named by ``policy.text_encoder`` (``cfg``: the PolicyConfig, for ``lm``)."""
     if name == "minilm":
@@ -87,42 +129,123 @@ def make_instruction_encoder(name: str, max_len: int, cfg=None) -> InstructionEn
     raise ConfigError(f"policy.text_encoder: unknown instruction encoder {name!r} (choose from {', '.join(ENCODERS)})")
 
 
+class InstructionStore:
+    """Instruction token states of one encoder on disk: a directory of HDF5 parts, each written once
+    (atomically) and never changed, so several processes can share it.
+
+    Part layout: ``ids`` [n] utf-8 strings, ``offsets`` [n + 1] int64, ``tokens`` [sum L_i, D] float16
+    (instruction i = ``tokens[offsets[i]:offsets[i+1]]``); attributes ``fingerprint`` and ``dim``.
+    The directory name is the encoder's fingerprint: another encoder (or other weights) never
+    reads these entries. A part that is not readable is a one-line :class:`DataError` naming it.
+    """
+
+    def __init__(self, path: str | Path, fingerprint: str, dim: int):
+        self.path, self.fingerprint, self.dim = Path(path), fingerprint, dim
+
+    @classmethod
+    def for_root(cls, work_dir: str | Path, encoder) -> "InstructionStore":
+        """The store of ``encoder`` under a dataset root's work directory."""
+        return cls(Path(work_dir) / "instructions" / encoder.fingerprint, encoder.fingerprint, encoder.dim)
+
+    def parts(self) -> list[Path]:
+        return sorted(self.path.glob("part-*.h5")) if self.path.is_dir() else []
+
+    def read(self, wanted: set[str]) -> dict[str, torch.Tensor]:
+        """``{instr_id: [L, D] float16}`` for the ids of ``wanted`` that the store holds."""
+        out: dict[str, torch.Tensor] = {}
+        for part in self.parts():
+            if not wanted - out.keys():
+                break
+            try:
+                with h5py.File(part, "r") as f:
+                    fp, dim = f.attrs.get("fingerprint"), int(f.attrs.get("dim", -1))
+                    ids = [x.decode() if isinstance(x, bytes) else str(x) for x in f["ids"][()]]
+                    offsets = f["offsets"][()]
+                    rows = [k for k, i in enumerate(ids) if i in wanted and i not in out]
+                    tokens = f["tokens"][()] if rows else None
+            except (OSError, KeyError, ValueError) as e:
+                raise DataError(part, None, f"not a readable instruction store part ({type(e).__name__}); "
+                                            "delete it to rebuild") from None
+            if fp != self.fingerprint or dim != self.dim:
+                raise DataError(part, "fingerprint", f"written by encoder {fp} (dim {dim}), expected "
+                                                     f"{self.fingerprint} (dim {self.dim})")
+            for k in rows:
+                out[ids[k]] = torch.from_numpy(tokens[offsets[k]: offsets[k + 1]].copy())
+        return out
+
+    def write(self, entries: dict[str, torch.Tensor]) -> Path | None:
+        """Write ``entries`` ({instr_id: [L, D] float16}) as a new part; returns its path."""
+        if not entries:
+            return None
+        self.path.mkdir(parents=True, exist_ok=True)
+        ids = list(entries)
+        digest = hashlib.sha256("\n".join(ids).encode()).hexdigest()[:16]
+        final = self.path / f"part-{digest}.h5"
+        tmp = self.path / f".tmp-{uuid.uuid4().hex}.h5"
+        lengths = [entries[i].shape[0] for i in ids]
+        try:
+            with h5py.File(tmp, "w") as f:
+                f.create_dataset("ids", data=np.array(ids, dtype=h5py.string_dtype()))
+                f.create_dataset("offsets", data=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64))
+                f.create_dataset("tokens", data=torch.cat([entries[i] for i in ids]).numpy())
+                f.attrs["fingerprint"], f.attrs["dim"] = self.fingerprint, self.dim
+            os.replace(tmp, final)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+        return final
+
+
 class InstructionCache:
     """Encoded instructions by instr_id; ``batch`` pads a list of them.
 
     Args:
         encoder: any :class:`InstructionEncoder`.
         batch_size: texts per encoder call when filling the cache.
+        store: optional :class:`InstructionStore`: ``add`` reads what it holds and writes what it
+            had to encode, so the encoder runs once per instruction across runs.
     """
 
-    def __init__(self, encoder: InstructionEncoder, batch_size: int = 128):
-        self.encoder, self.batch_size = encoder, batch_size
+    def __init__(self, encoder: InstructionEncoder, batch_size: int = 128, store: InstructionStore | None = None):
+        self.encoder, self.batch_size, self.store = encoder, batch_size, store
         self.dim = encoder.dim
         self._tokens: dict[str, torch.Tensor] = {}  # instr_id -> [L_i, D_txt] float16
+        self.encoded = 0  # instructions this cache ran the encoder on (the rest came from the store)
 
     def __len__(self) -> int:
         return len(self._tokens)
 
-    def add(self, items: list[tuple[str, str]], progress: bool = False) -> None:
-        """Encode the (instr_id, text) pairs not cached yet."""
-        todo = list({iid: text for iid, text in items if iid not in self._tokens}.items())
-        todo.sort(key=lambda kv: len(kv[1]))  # similar lengths per call: less padding
+    def add(self, items: list[tuple[str, str]], progress: bool = False, persist: bool = True) -> None:
+        """Encode the (instr_id, text) pairs not cached yet (reading the store first, when there is one;
+        ``persist``: write what was encoded to the store)."""
+        todo_map = {iid: text for iid, text in items if iid not in self._tokens}
+        if self.store is not None and todo_map:
+            self._tokens.update(self.store.read(set(todo_map)))
+            todo_map = {iid: text for iid, text in todo_map.items() if iid not in self._tokens}
+        todo = sorted(todo_map.items(), key=lambda kv: len(kv[1]))  # similar lengths per call: less padding
         bar = tqdm(total=len(todo), desc="encode instructions", unit="instr", disable=not progress or not todo,
                    mininterval=2.0)
+        new: dict[str, torch.Tensor] = {}
         for start in range(0, len(todo), self.batch_size):
             chunk = todo[start: start + self.batch_size]
             with torch.no_grad():
                 tokens, mask = self.encoder.encode([text for _, text in chunk])
             for (iid, _), tok, m in zip(chunk, tokens, mask):
-                self._tokens[iid] = tok[m].to(torch.float16).cpu()
+                new[iid] = tok[m].to(torch.float16).cpu()
             bar.update(len(chunk))
         bar.close()
+        self._tokens.update(new)
+        self.encoded += len(new)
+        if self.store is not None and persist:
+            self.store.write(new)
 
     def batch(self, instr_ids: list[str], texts: list[str] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(tokens [B, L, D_txt] float32, mask [B, L] bool) for ``instr_ids``; encodes missing ones
         from ``texts`` (KeyError when one is missing and no text is given)."""
         if texts is not None:
-            self.add([(i, t) for i, t in zip(instr_ids, texts) if i not in self._tokens])
+            missing = [(i, t) for i, t in zip(instr_ids, texts) if i not in self._tokens]
+            if missing:  # e.g. a custom instruction: kept in memory, not stored
+                self.add(missing, persist=False)
         rows = [self._tokens[i] for i in instr_ids]
         length = max(r.shape[0] for r in rows)
         out = torch.zeros(len(rows), length, self.dim)

@@ -154,9 +154,16 @@ def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: Instruction
     graphs = env.root.graph
     obs = env.reset(episodes)
     text_ids = [ep.extra.get(TEXT_ID, ep.instr_id) for ep in episodes]
-    tok, tmask = texts.batch(text_ids, [ep.instruction for ep in episodes])
+    text_row = {}  # text id -> its row in ``text`` (a twin pair shares one row)
+    for k, tid in enumerate(text_ids):
+        text_row.setdefault(tid, k)
+    u_text = list(text_row)
+    tok, tmask = texts.batch(u_text, [episodes[text_row[i]].instruction for i in u_text])
+    text_row = {tid: r for r, tid in enumerate(u_text)}
     text = model.prepare_text(tok.to(device), tmask.to(device))
     gmaps = [GraphMap(graphs(ep.scan), ep.start) for ep in episodes]
+    histories = _Histories()
+    hist = [histories.start(text_ids[k], obs[k]) for k in range(b)]
     ended = [ob.done for ob in obs]
     bank: list[torch.Tensor] = []
     n_slots = 0
@@ -167,29 +174,43 @@ def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: Instruction
         active = [k for k in range(b) if not ended[k]]
         if not active:
             break
+        # items with the same history (instruction and decision poses) get the same model inputs:
+        # the forward runs once per distinct history (``uniq``) and ``inv`` maps each active item to it
+        first: dict[int, int] = {}
+        inv, uniq = [], []
+        for k in active:
+            u = first.setdefault(hist[k], len(uniq))
+            if u == len(uniq):
+                uniq.append(k)
+            inv.append(u)
         a_obs = [obs[k] for k in active]
+        u_obs = [obs[k] for k in uniq]
         rows = torch.as_tensor(active, device=device)
-        feats, angles, types, pmask, ncand = panorama_inputs(a_obs)
+        feats, angles, types, pmask, ncand = panorama_inputs(u_obs)
         pmask_t = torch.from_numpy(pmask).to(device)
         pano = model.encode_panorama(torch.from_numpy(feats).to(device), torch.from_numpy(angles).to(device),
-                                     torch.from_numpy(types).to(device), pmask_t)  # [Ba, P, H]
-        mean = (pano * pmask_t.unsqueeze(-1)).sum(1) / pmask_t.sum(1, keepdim=True)  # [Ba, H]
+                                     torch.from_numpy(types).to(device), pmask_t)  # [U, P, H]
+        mean = (pano * pmask_t.unsqueeze(-1)).sum(1) / pmask_t.sum(1, keepdim=True)  # [U, H]
         c = max(ncand)
         width = 1 + c
-        bank.append(torch.cat([mean.unsqueeze(1), pano[:, :c]], 1).reshape(-1, pano.shape[-1]))  # [Ba*(1+C), H]
+        bank.append(torch.cat([mean.unsqueeze(1), pano[:, :c]], 1).reshape(-1, pano.shape[-1]))  # [U*(1+C), H]
         for r, k in enumerate(active):
-            off = n_slots + r * width
-            gmaps[k].visit(obs[k].viewpoint, t, obs[k].candidates, off, range(off + 1, off + 1 + ncand[r]))
-        n_slots += len(active) * width
+            u = inv[r]
+            off = n_slots + u * width
+            gmaps[k].visit(obs[k].viewpoint, t, obs[k].candidates, off, range(off + 1, off + 1 + ncand[u]))
+        n_slots += len(uniq) * width
         a_maps = [gmaps[k] for k in active]
-        gb = collate_graph_maps(a_maps, [o.viewpoint for o in a_obs], [o.heading for o in a_obs],
-                                [o.elevation for o in a_obs]).to(device)
+        gb = collate_graph_maps([gmaps[k] for k in uniq], [o.viewpoint for o in u_obs], [o.heading for o in u_obs],
+                                [o.elevation for o in u_obs]).to(device)
         node_img = model.gather_nodes(torch.cat(bank), gb)
-        extra, extra_mask = step_tokens(a_obs) if step_tokens is not None else (None, None)
+        extra, extra_mask = step_tokens(u_obs) if step_tokens is not None else (None, None)
         if extra is not None:
             extra = extra.to(device)
-        out = model.navigate(text.select(rows), node_img, gb, extra, extra_mask)
-        probs = torch.softmax(out.logits.detach(), -1)
+        u_text_rows = torch.as_tensor([text_row[text_ids[k]] for k in uniq], device=device)
+        out = model.navigate(text.select(u_text_rows), node_img, gb, extra, extra_mask)
+        logits = out.logits if len(uniq) == len(active) else out.logits[torch.as_tensor(inv, device=device)]
+        vpids = [gb.vpids[u] for u in inv]
+        probs = torch.softmax(logits.detach(), -1)
         for gm, o, p in zip(a_maps, a_obs, probs[:, 0].tolist()):
             gm.record_stop(o.viewpoint, p)
         result.decisions += len(active)
@@ -201,12 +222,12 @@ def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: Instruction
             sel = [r for r, am in enumerate(a_modes) if am == m]
             if sel:
                 ti, tv = _targets(m, graphs, [a_eps[r] for r in sel], [a_obs[r] for r in sel],
-                                  [a_maps[r] for r in sel], [gb.vpids[r] for r in sel])
+                                  [a_maps[r] for r in sel], [vpids[r] for r in sel])
                 for r, i, v in zip(sel, ti, tv):
                     tgt[r], tgt_vps[r] = i, v
                 result.targets[m] += sum(1 for i in ti if i != IGNORE)
         if any(train[k] for k in active):
-            ce = F.cross_entropy(out.logits, torch.as_tensor(tgt, device=device), ignore_index=IGNORE,
+            ce = F.cross_entropy(logits, torch.as_tensor(tgt, device=device), ignore_index=IGNORE,
                                  reduction="none")  # [Ba], 0 where ignored
             item_loss = item_loss.index_add(0, rows, ce)
         choice = [0] * len(active)
@@ -216,7 +237,7 @@ def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: Instruction
             for r, a in zip(sample_rows, drawn):
                 choice[r] = a
         if "argmax" in a_modes:
-            best_a = out.logits.argmax(-1).tolist()
+            best_a = logits.argmax(-1).tolist()
             for r, am in enumerate(a_modes):
                 if am == "argmax":
                     choice[r] = best_a[r]
@@ -225,7 +246,7 @@ def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: Instruction
         stops: set[int] = set()
         for r, k in enumerate(active):
             ob, gm = obs[k], a_maps[r]
-            target_vp = tgt_vps[r] if a_modes[r] == "teacher" else gb.vpids[r][choice[r]]
+            target_vp = tgt_vps[r] if a_modes[r] == "teacher" else vpids[r][choice[r]]
             at_goal = train[k] and ob.viewpoint == a_eps[r].goal
             if at_goal or target_vp is None or t == max_steps - 1 or not gm.unvisited_nodes():
                 stops.add(k)
@@ -241,6 +262,8 @@ def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: Instruction
             ended[k] = True
         for k in range(b):
             ended[k] = ended[k] or obs[k].done
+            if not ended[k]:
+                hist[k] = histories.extend(hist[k], obs[k])
     result.loss = item_loss.sum()
     result.losses = {m: item_loss[torch.as_tensor([k for k in range(b) if modes[k] == m])].sum() for m in set(modes)}
     result.trajectories = {ep.instr_id: list(env.trajectories[ep.instr_id]) for ep in episodes}
@@ -248,8 +271,32 @@ def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: Instruction
     return result
 
 
+class _Histories:
+    """Interned ids of decision histories: (instruction id, pose at each decision so far).
+
+    Two items with the same id have built the same graph map from the same observations, so the
+    policy's inputs at their next decision are identical (the twins of a training batch share one
+    history until the sampled copy leaves the ground-truth path)."""
+
+    def __init__(self):
+        self._ids: dict[tuple, int] = {}
+
+    def _intern(self, key: tuple) -> int:
+        return self._ids.setdefault(key, len(self._ids))
+
+    @staticmethod
+    def _pose(ob) -> tuple:
+        return ob.scan, ob.viewpoint, round(ob.heading, 9), round(ob.elevation, 9)
+
+    def start(self, text_id: str, ob) -> int:
+        return self._intern((text_id, self._pose(ob)))
+
+    def extend(self, prev: int, ob) -> int:
+        return self._intern((prev, self._pose(ob)))
+
+
 def twin_episodes(episodes: list[Episode], suffix: str) -> list[Episode]:
     """Copies of ``episodes`` with instr_id ``{id}{suffix}`` (so one env batch can hold an episode
     twice); the instruction cache still finds them under their own id."""
-    return [dataclasses.replace(ep, instr_id=ep.instr_id + suffix, extra={**ep.extra, TEXT_ID: ep.instr_id})
+    return [dataclasses.replace(ep, instr_id=ep.instr_id + suffix, extra={**ep.extra, TEXT_ID: ep.extra.get(TEXT_ID, ep.instr_id)})
             for ep in episodes]

@@ -9,8 +9,10 @@ rollout of 2B items):
 
 The total ``bc_weight * BC + pid_weight * PID`` is backpropagated once (both terms summed: NavGPT-2
 overwrote the BC term), gradients are clipped and AdamW steps. Every ``val_every`` iterations the
-policy decodes greedily on the validation splits, the real scorer scores it, and the best checkpoint
-by the last split's SPL (val_unseen) is kept.
+policy decodes greedily on the validation splits (``train.val_max_episodes``: a fixed subset, the
+first n of each split), the real scorer scores it, and the checkpoint of the best SPL on
+``train.best_split`` (val_seen by default: never select on val_unseen; DUET's rule is one override
+away) is kept.
 
 Under ``torchrun --nproc_per_node=N`` (:mod:`textdreamer.train.distributed`) every rank draws the same
 global batch and runs its ``batch[r::N]``; gradients are summed over ranks (each rank's loss weighted
@@ -50,7 +52,7 @@ from ..env.graph_env import NavBatchEnv
 from ..errors import ConfigError, DataError
 from ..policy.atd import make_injection
 from ..policy.brain_source import BrainSource
-from ..policy.instruction import InstructionCache, make_instruction_encoder
+from ..policy.instruction import instruction_cache, make_instruction_encoder
 from ..policy.model import GraphPolicy
 from ..policy.rollout import rollout, twin_episodes
 from . import distributed
@@ -150,7 +152,7 @@ class PolicyTrainer:
             eps = self.root.episodes(dataset, split)
             self.val_eps[split] = eps[: self.tc.val_max_episodes] if self.tc.val_max_episodes > 0 else eps
         encoder = encoder or make_instruction_encoder(self.pc.text_encoder, self.pc.text_max_len, self.pc)
-        self.texts = InstructionCache(encoder)
+        self.texts = instruction_cache(encoder, self.root.work)
         self.brains = BrainSource(self.pc, self.root, self.features) if self.pc.brains != "none" else None
         seed_everything(self.tc.seed)
         self.model = GraphPolicy(self.pc, self.features.dim, self.texts.dim,
@@ -187,6 +189,14 @@ class PolicyTrainer:
             raise ConfigError("config keys train.bc_weight / train.pid_weight: need non-negative weights, not both 0")
         if not tc.val_splits:
             raise ConfigError("config key train.val_splits: at least one split is needed (best checkpoint)")
+        if self.best_split not in tc.val_splits:
+            raise ConfigError(f"config key train.best_split: {tc.best_split!r} is not one of train.val_splits "
+                              f"({', '.join(tc.val_splits)})")
+
+    @property
+    def best_split(self) -> str:
+        """The split whose SPL picks the best checkpoint."""
+        return self.tc.best_split
 
     # ---- metadata --------------------------------------------------------------------------------
     def meta(self) -> dict:
@@ -299,7 +309,7 @@ class PolicyTrainer:
             pointer["best"] = best
             pointer["best_score"] = self.best["score"]
             pointer["best_iteration"] = self.iteration
-            pointer["best_metric"] = f"{self.tc.val_splits[-1]} SPL"
+            pointer["best_metric"] = f"{self.best_split} SPL"
         write_pointer(self.out, pointer)
         distributed.barrier()
 
@@ -405,7 +415,7 @@ class PolicyTrainer:
                     for split, s in self.last_val.items():
                         self._log(metrics, writer, {"event": "val", "iteration": self.iteration, "split": split, **s,
                                                     "val_s": val_s})
-                    key = tc.val_splits[-1]
+                    key = self.best_split
                     score_now = self.last_val.get(key, {}).get("SPL", -1.0)
                     if score_now > self.best["score"]:
                         self.best = {"score": score_now, "iteration": self.iteration}
@@ -425,7 +435,7 @@ class PolicyTrainer:
 
     def _postfix(self, rec: dict) -> dict:
         out = {"loss": f"{rec['total']:.3f}"} if "total" in rec else {}
-        v = self.last_val.get(self.tc.val_splits[-1])
+        v = self.last_val.get(self.best_split)
         if v:
             out |= {"SR": f"{v['SR']:.1f}", "SPL": f"{v['SPL']:.1f}"}
         return out
