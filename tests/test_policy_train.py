@@ -239,3 +239,14 @@ def test_impossible_values_are_rejected_before_any_stage_runs(override, key, tmp
 def test_run_with_a_missing_root_is_one_line(tmp_path, capsys):
     assert main(["run", "--root", str(tmp_path / "nope"), "--dataset", "R2R", "--out", str(tmp_path / "o")]) == 2
     assert "nope: dataset root not found" in one_line_error(capsys)
+
+
+def test_bc_warmup_runs_the_teacher_rollout_alone(feat_root, tmp_path):
+    cfg = load_config("tiny", ["train.iterations=4", "train.bc_warmup_iters=2", "train.val_splits=[train]",
+                               "train.best_split=train", "train.val_max_episodes=2", "train.log_every=1"])
+    PolicyTrainer(cfg, feat_root, "R2R", tmp_path / "run", progress=False).run()
+    recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    train = [r for r in recs if r["event"] == "train"]
+    assert [r["pid"] for r in train[:2]] == [0.0, 0.0] and all(r["pid"] > 0 for r in train[2:])
+    assert all(r["total"] == r["bc"] for r in train[:2])
+    assert all(r["total"] != r["bc"] for r in train[2:])

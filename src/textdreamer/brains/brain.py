@@ -218,10 +218,13 @@ class Brain(nn.Module):
 
     @torch.no_grad()
     def generate(self, inp: BrainInput, max_new_tokens: int | None = None) -> list[str]:
-        """Greedy decoding of the state / imagination text; B strings."""
+        """Greedy decoding of the state / imagination text; B strings. A trigram never repeats and a
+        token already generated is penalised (x1/1.2): a small frozen LM steered by a few query tokens
+        otherwise loops on its most frequent word ("a a a ...")."""
         embeds, mask = self.lm_inputs(inp)
         ids = self.lm.generate(inputs_embeds=embeds, attention_mask=mask, do_sample=False, num_beams=1,
-                               max_new_tokens=max_new_tokens or self.cfg.max_new_tokens)
+                               max_new_tokens=max_new_tokens or self.cfg.max_new_tokens,
+                               no_repeat_ngram_size=3, repetition_penalty=1.2)
         return [s.strip() for s in self.tokenizer.batch_decode(ids, skip_special_tokens=True)]
 
 

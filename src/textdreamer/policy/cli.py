@@ -10,7 +10,7 @@ def register(sub) -> None:
     psub = p.add_subparsers(dest="policy_command", required=True)
     t = psub.add_parser("train", help="train the policy with lambda * BC + PID",
                         description="Train the graph policy: teacher-forced BC + sampled PID rollouts, "
-                                    "greedy validation with the reference scorer, best checkpoint by val_unseen SPL.")
+                                    "greedy validation with the reference scorer, best checkpoint by the SPL of train.best_split (val_seen).")
     t.add_argument("--root", required=True, help="dataset root folder")
     t.add_argument("--dataset", default="SYN", help="annotation set (SYN, R2R, ...)")
     t.add_argument("--features", default=None, help="feature file name under ROOT/features (default: the only one)")

@@ -74,6 +74,7 @@ class TrainConfig:
     grad_clip: float = 5.0  # max gradient norm (DUET: 40)
     bc_weight: float = 0.2  # lambda in L = lambda * BC + PID (DUET ml_weight 0.2)
     pid_weight: float = 1.0  # weight of the PID term (1 in the paper; 0 turns it off for ablations)
+    bc_warmup_iters: int = 0  # first iterations with the teacher-forced BC rollout alone (no sampled PID rollout)
     val_every: int = 200  # iterations between validations on val_seen and val_unseen (0: only at the end)
     val_splits: list[str] = field(default_factory=lambda: ["val_seen", "val_unseen"])  # splits validated during training
     best_split: str = "val_seen"  # the best checkpoint is the one of the highest SPL on this split (one of val_splits; DUET: val_unseen)

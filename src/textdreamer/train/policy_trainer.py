@@ -3,7 +3,8 @@
 Each iteration draws B training episodes and runs them twice with the same weights (as one batched
 rollout of 2B items):
 
-* a teacher-forced rollout along the ground truth: BC = sum_t CE(pi, a*_t) / B;
+* a teacher-forced rollout along the ground truth: BC = sum_t CE(pi, a*_t) / B (alone during the
+  first ``train.bc_warmup_iters`` iterations: behaviour cloning before on-policy sampling);
 * an on-policy rollout sampling from the policy: PID = sum_t CE(pi, a~*_t) / B, the target being the
   pseudo demonstrator's node (``pid_target`` over the agent's unvisited nodes; STOP at the goal).
 
@@ -185,6 +186,8 @@ class PolicyTrainer:
         if pc.hidden_size % pc.num_heads:
             raise ConfigError(f"config key policy.hidden_size: {pc.hidden_size} is not a multiple of "
                               f"policy.num_heads {pc.num_heads}")
+        if tc.bc_warmup_iters < 0:
+            raise ConfigError(f"config key train.bc_warmup_iters: must be >= 0, got {tc.bc_warmup_iters}")
         if tc.bc_weight < 0 or tc.pid_weight < 0 or tc.bc_weight + tc.pid_weight == 0:
             raise ConfigError("config keys train.bc_weight / train.pid_weight: need non-negative weights, not both 0")
         if not tc.val_splits:
@@ -212,10 +215,19 @@ class PolicyTrainer:
 
     # ---- one optimisation step -------------------------------------------------------------------
     def losses(self, episodes) -> dict[str, torch.Tensor]:
-        """``{"bc", "pid", "total"}`` on a batch: both rollouts always run (same RNG use whatever the
-        weights), total = bc_weight * bc + pid_weight * pid."""
+        """``{"bc", "pid", "total"}`` on a batch: total = bc_weight * bc + pid_weight * pid; both rollouts
+        always run (same RNG use whatever the weights). During the BC warm-up (the first
+        ``train.bc_warmup_iters`` iterations) only the teacher-forced rollout runs and total = bc."""
         self.model.train()
         b = len(episodes)
+        if self.iteration < self.tc.bc_warmup_iters:
+            with distributed.autocast(self.device):
+                res = rollout(self.model, self.env, twin_episodes(episodes, "#bc"), self.texts, "teacher",
+                              self.pc.max_steps, step_tokens=self.brains, device=self.device)
+            out = {"bc": res.losses["teacher"] / b, "pid": torch.zeros(())}
+            out["total"] = out["bc"]
+            out["decisions"] = torch.tensor(float(res.decisions))
+            return out
         both = twin_episodes(episodes, "#bc") + twin_episodes(episodes, "#pid")
         with distributed.autocast(self.device):  # bf16 on CUDA, nothing on CPU
             res = rollout(self.model, self.env, both, self.texts, ["teacher"] * b + ["sample"] * b,
