@@ -94,3 +94,21 @@ def test_explain_bad_scan_or_viewpoint(runs, capsys, scan, start, name):
     assert rc == 2 and len(err) == 1 and name in err[0] and err[0].startswith("textdreamer: error:")
     with pytest.raises(DataError):
         custom_episode(DatasetRoot(root.path), scan, start, INSTR)
+
+
+def test_exported_baseline_moves_and_still_evaluates_and_explains(runs, tmp_path, capsys):
+    import shutil
+
+    root, atd, base = runs
+    assert main(["policy", "export", "--run", str(base), "--out", str(tmp_path / "m")]) == 0
+    moved = tmp_path / "elsewhere" / "r2r-cap-baseline"
+    moved.parent.mkdir()
+    shutil.move(str(tmp_path / "m"), moved)
+    assert not list(moved.rglob("optimizer.safetensors"))
+    assert main(["eval", "--root", str(root.path), "--dataset", "R2R", "--split", "val_seen", "--agent", str(moved),
+                 "--json"]) == 0
+    capsys.readouterr()
+    assert _explain(root, moved) == 0
+    assert _steps(capsys.readouterr().out.splitlines())
+    assert main(["policy", "export", "--run", str(atd), "--out", str(tmp_path / "a")]) == 2
+    assert "ATD" in capsys.readouterr().err and not (tmp_path / "a").exists()

@@ -20,6 +20,13 @@ def register(sub) -> None:
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     t.add_argument("--quiet", action="store_true", help="no progress bars")
     t.set_defaults(func=run_train)
+    e = psub.add_parser("export", help="a run's best checkpoint as a model directory (models/NAME)",
+                        description="Copy the best checkpoint of a run (weights and meta, no optimizer state), its "
+                                    "run.json and metrics.jsonl into a directory that `textdreamer eval --agent DIR` "
+                                    "and `textdreamer explain --run DIR` load.")
+    e.add_argument("--run", required=True, help="policy run directory (policy train --out)")
+    e.add_argument("--out", required=True, help="model directory to write (must not exist)")
+    e.set_defaults(func=run_export)
 
 
 def run_train(args) -> int:
@@ -41,4 +48,32 @@ def run_train(args) -> int:
         print(json.dumps({"out": str(args.out), "iteration": res["iteration"], "best": res["best"],
                           "val": {k: {m: round(v[m], 2) for m in ("SR", "SPL", "NE")}
                                   for k, v in res["last_val"].items()}}))
+    return 0
+
+
+def run_export(args) -> int:
+    import shutil
+    from pathlib import Path
+
+    from ..errors import ConfigError
+    from ..train.checkpoint import read_meta, write_pointer
+    from .agent import resolve_checkpoint
+
+    run, out = Path(args.run), Path(args.out)
+    if out.exists():
+        raise ConfigError(f"{out}: already exists (export writes a new directory)")
+    ckpt = resolve_checkpoint(run)
+    if read_meta(ckpt)["policy"].get("brains", "none") != "none":
+        raise ConfigError(f"{run}: an ATD policy names its brains by path; export ships baseline policies only")
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "ckpt" / ckpt.name).mkdir(parents=True)
+    for name in ("model.safetensors", "meta.json"):
+        shutil.copy2(ckpt / name, tmp / "ckpt" / ckpt.name / name)
+    for name in ("run.json", "metrics.jsonl"):
+        if (run / name).is_file():
+            shutil.copy2(run / name, tmp / name)
+    write_pointer(tmp, {"best": f"ckpt/{ckpt.name}", "last": None, "exported_from": str(run)})
+    tmp.rename(out)
+    print(json.dumps({"out": str(out), "checkpoint": ckpt.name}))
     return 0
