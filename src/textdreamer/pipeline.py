@@ -319,6 +319,8 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
     # ---- stage 2: baseline and ATD policies (same encoder, features, iterations, seed) -------------
     policy_dirs = {"baseline": out / "policy" / "baseline", "ATD": out / "policy" / "atd"}
     iters = [f"train.iterations={rc.policy_iterations}"] if rc.policy_iterations else []
+    if rc.policy_val_points:  # a curve with that many points, whatever the budget
+        iters.append(f"train.val_every={max(1, (rc.policy_iterations or cfg.train.iterations) // rc.policy_val_points)}")
     common = ["policy", "train", "--root", str(root), "--dataset", dataset, "--features", str(features),
               "--config", preset, "--quiet", *user, *iters, f"train.seed={seed}"]
     atd = ["policy.brains=both", f"policy.state_brain={brain_dirs['state']}",

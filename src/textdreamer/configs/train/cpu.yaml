@@ -7,6 +7,8 @@ warmup_iters: 100
 schedule: cosine
 grad_clip: 5.0
 bc_weight: 0.2
+# behaviour cloning alone for the first 100 iterations (~1 SYN epoch), then BC + PID
+bc_warmup_iters: 100
 val_every: 200
 eval_batch_size: 64
 ckpt_every: 200
