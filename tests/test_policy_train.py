@@ -226,7 +226,8 @@ def test_bad_inputs_exit_2(trained_run, tiny_root, tmp_path, capsys):
     ("policy.brains=all", "policy.brains"), ("policy.sgca_variant=up", "policy.sgca_variant"),
     ("policy.num_heads=3", "policy.num_heads"), ("run.zero_shot=[R2R]", "run.zero_shot"),
     ("run.jobs=0", "run.jobs"), ("policy.state_brain=/nowhere", "policy.state_brain"),
-    ("state_brain=/nowhere", "policy.state_brain")])
+    ("state_brain=/nowhere", "policy.state_brain"), ("train.best_split=test", "train.best_split"),
+    ("train.bc_warmup_iters=-1", "train.bc_warmup_iters"), ("run.policy_val_points=-2", "run.policy_val_points")])
 def test_impossible_values_are_rejected_before_any_stage_runs(override, key, tmp_path, capsys):
     """A bad value stops ``run`` (and every other command) with one line naming the key, writing nothing."""
     out = tmp_path / "run"

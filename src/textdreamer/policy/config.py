@@ -85,3 +85,12 @@ class TrainConfig:
     train_max_episodes: int = 0  # use only the first n training episodes (0: all; for overfitting tests)
     threads: int = 0  # torch intra-op threads (0: leave torch's default)
     device: str = "auto"  # "auto" (CUDA when available) | "cpu" | "cuda" (cuda:LOCAL_RANK under torchrun; bf16 autocast)
+
+    def validate(self) -> "TrainConfig":
+        """Raise ConfigError (one line naming the key) on an impossible setting; return self."""
+        if self.bc_warmup_iters < 0:
+            raise ConfigError(f"config key train.bc_warmup_iters: must be >= 0, got {self.bc_warmup_iters}")
+        if self.val_splits and self.best_split not in self.val_splits:
+            raise ConfigError(f"config key train.best_split: {self.best_split!r} is not one of train.val_splits "
+                              f"({', '.join(self.val_splits)})")
+        return self

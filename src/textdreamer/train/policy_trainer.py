@@ -186,15 +186,11 @@ class PolicyTrainer:
         if pc.hidden_size % pc.num_heads:
             raise ConfigError(f"config key policy.hidden_size: {pc.hidden_size} is not a multiple of "
                               f"policy.num_heads {pc.num_heads}")
-        if tc.bc_warmup_iters < 0:
-            raise ConfigError(f"config key train.bc_warmup_iters: must be >= 0, got {tc.bc_warmup_iters}")
         if tc.bc_weight < 0 or tc.pid_weight < 0 or tc.bc_weight + tc.pid_weight == 0:
             raise ConfigError("config keys train.bc_weight / train.pid_weight: need non-negative weights, not both 0")
         if not tc.val_splits:
             raise ConfigError("config key train.val_splits: at least one split is needed (best checkpoint)")
-        if self.best_split not in tc.val_splits:
-            raise ConfigError(f"config key train.best_split: {tc.best_split!r} is not one of train.val_splits "
-                              f"({', '.join(tc.val_splits)})")
+        tc.validate()
 
     @property
     def best_split(self) -> str:
