@@ -154,12 +154,9 @@ def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: Instruction
     graphs = env.root.graph
     obs = env.reset(episodes)
     text_ids = [ep.extra.get(TEXT_ID, ep.instr_id) for ep in episodes]
-    text_row = {}  # text id -> its row in ``text`` (a twin pair shares one row)
-    for k, tid in enumerate(text_ids):
-        text_row.setdefault(tid, k)
-    u_text = list(text_row)
-    tok, tmask = texts.batch(u_text, [episodes[text_row[i]].instruction for i in u_text])
-    text_row = {tid: r for r, tid in enumerate(u_text)}
+    instruction = {tid: ep.instruction for tid, ep in zip(text_ids, episodes)}  # one row per text (twins share it)
+    text_row = {tid: r for r, tid in enumerate(instruction)}
+    tok, tmask = texts.batch(list(instruction), list(instruction.values()))
     text = model.prepare_text(tok.to(device), tmask.to(device))
     gmaps = [GraphMap(graphs(ep.scan), ep.start) for ep in episodes]
     histories = _Histories()

@@ -216,20 +216,14 @@ class PolicyTrainer:
         ``train.bc_warmup_iters`` iterations) only the teacher-forced rollout runs and total = bc."""
         self.model.train()
         b = len(episodes)
-        if self.iteration < self.tc.bc_warmup_iters:
-            with distributed.autocast(self.device):
-                res = rollout(self.model, self.env, twin_episodes(episodes, "#bc"), self.texts, "teacher",
-                              self.pc.max_steps, step_tokens=self.brains, device=self.device)
-            out = {"bc": res.losses["teacher"] / b, "pid": torch.zeros(())}
-            out["total"] = out["bc"]
-            out["decisions"] = torch.tensor(float(res.decisions))
-            return out
-        both = twin_episodes(episodes, "#bc") + twin_episodes(episodes, "#pid")
+        warmup = self.iteration < self.tc.bc_warmup_iters
+        items = twin_episodes(episodes, "#bc") + ([] if warmup else twin_episodes(episodes, "#pid"))
+        modes = ["teacher"] * b + ([] if warmup else ["sample"] * b)
         with distributed.autocast(self.device):  # bf16 on CUDA, nothing on CPU
-            res = rollout(self.model, self.env, both, self.texts, ["teacher"] * b + ["sample"] * b,
-                          self.pc.max_steps, step_tokens=self.brains, device=self.device)
-        out = {"bc": res.losses["teacher"] / b, "pid": res.losses["sample"] / b}
-        out["total"] = self.tc.bc_weight * out["bc"] + self.tc.pid_weight * out["pid"]
+            res = rollout(self.model, self.env, items, self.texts, modes, self.pc.max_steps,
+                          step_tokens=self.brains, device=self.device)
+        out = {"bc": res.losses["teacher"] / b, "pid": torch.zeros(()) if warmup else res.losses["sample"] / b}
+        out["total"] = out["bc"] if warmup else self.tc.bc_weight * out["bc"] + self.tc.pid_weight * out["pid"]
         out["decisions"] = torch.tensor(float(res.decisions))
         return out
 
