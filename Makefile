@@ -20,6 +20,8 @@ run: $(STAMP)
 	$(BIN)/textdreamer run
 
 test: $(STAMP)
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff format --check src tests benchmarks
 	$(BIN)/python -m pytest tests
 
 bench: $(STAMP)

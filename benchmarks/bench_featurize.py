@@ -9,6 +9,7 @@ Target: captions under 15 minutes on 2 cores.
 
 Run: ``.venv/bin/python -m benchmarks.bench_featurize`` -> benchmarks/results/featurize.json
 """
+
 from __future__ import annotations
 
 import json
@@ -30,10 +31,10 @@ def child(source: str) -> None:
     t0 = time.perf_counter()
     import torch
 
+    from textdreamer.data.features import FeatureFile, root_keys
     from textdreamer.data.featurize import featurize
     from textdreamer.data.root import DatasetRoot, real_data_root
     from textdreamer.data.text_encoder import MiniLMEncoder
-    from textdreamer.data.features import FeatureFile, root_keys
 
     root = DatasetRoot(real_data_root())
     if root.work.resolve() == root.path.resolve():
@@ -43,11 +44,20 @@ def child(source: str) -> None:
     with FeatureFile(stats.path) as ff:  # the written file is complete and well formed
         ff.validate(root_keys(root))
     ru = resource.getrusage(resource.RUSAGE_SELF)
-    print(json.dumps({"wall_s": round(wall, 2), "cpu_s": round(ru.ru_utime + ru.ru_stime, 2),
-                      "peak_rss_mib": round(ru.ru_maxrss / 1024, 1),
-                      "torch_threads": torch.get_num_threads(), "file_mib": round(os.path.getsize(stats.path) / 2**20, 1),
-                      "encode_str_per_s": round(stats.distinct_strings / max(stats.encode_seconds, 1e-9), 1),
-                      "load_avg_after": os.getloadavg(), **stats.to_dict()}))
+    print(
+        json.dumps(
+            {
+                "wall_s": round(wall, 2),
+                "cpu_s": round(ru.ru_utime + ru.ru_stime, 2),
+                "peak_rss_mib": round(ru.ru_maxrss / 1024, 1),
+                "torch_threads": torch.get_num_threads(),
+                "file_mib": round(os.path.getsize(stats.path) / 2**20, 1),
+                "encode_str_per_s": round(stats.distinct_strings / max(stats.encode_seconds, 1e-9), 1),
+                "load_avg_after": os.getloadavg(),
+                **stats.to_dict(),
+            }
+        )
+    )
 
 
 def main() -> None:
@@ -58,18 +68,29 @@ def main() -> None:
     results = {}
     for source in SOURCES:
         load_before = os.getloadavg()
-        proc = subprocess.run([sys.executable, "-m", "benchmarks.bench_featurize", "--child", source],
-                              stdout=subprocess.PIPE, text=True, check=True)
+        proc = subprocess.run(
+            [sys.executable, "-m", "benchmarks.bench_featurize", "--child", source],
+            stdout=subprocess.PIPE,
+            text=True,
+            check=True,
+        )
         res = json.loads(proc.stdout.strip().splitlines()[-1])
         res["load_avg_before"] = load_before
         if source in TARGET_S:
             res["target_s"] = TARGET_S[source]
         results[source] = res
-        print(f"{source}: {res['wall_s']} s wall, {res['cpu_s']} s CPU, peak RSS {res['peak_rss_mib']} MiB, "
-              f"{res['distinct_strings']} distinct strings -> {res['path']}", flush=True)
-    out = {"what": "textdreamer data featurize on the real data (90 scans, 10,567 viewpoints), fresh process per source",
-           "cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-           "results": results}
+        print(
+            f"{source}: {res['wall_s']} s wall, {res['cpu_s']} s CPU, peak RSS {res['peak_rss_mib']} MiB, "
+            f"{res['distinct_strings']} distinct strings -> {res['path']}",
+            flush=True,
+        )
+    out = {
+        "what": "textdreamer data featurize on the real data (90 scans, 10,567 viewpoints), fresh process per source",
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "results": results,
+    }
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {OUT}")

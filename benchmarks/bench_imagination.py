@@ -25,6 +25,7 @@ T5 encoder over the prompt; head = its layers over 36 tokens.
 Run: ``.venv/bin/python -m benchmarks.bench_imagination [--brain DIR] [--root DIR] [--batch-sizes 1,32]
 [--head-steps 400] [--out FILE]`` -> benchmarks/results/imagination.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -80,6 +81,7 @@ def pairs(root, split: str) -> list[tuple[str, str, str, float]]:
 def head_tensors(features, items) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """views [N, 36, D], angles [N, 36, 4] (relative to the candidate heading), targets [N, 36, D]."""
     from textdreamer.brains.directions import view_angles
+
     views = np.stack([features.get(s, vp) for s, vp, _, _ in items])
     angles = np.stack([view_angles(h) for *_, h in items])
     target = np.stack([features.get(s, nb) for s, _, nb, _ in items])
@@ -93,12 +95,18 @@ def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
 def head_quality(pred: torch.Tensor, views: torch.Tensor, target: torch.Tensor) -> dict:
     """Per-view and pooled cosines of ``pred`` and of the trivial baselines."""
     mean = views.mean(1, keepdim=True).expand_as(views)
-    return {"per_view_cosine": round(cosine(pred, target), 4),
-            "pooled_cosine": round(cosine(pred.mean(1), target.mean(1)), 4),
-            "copy_current_views": {"per_view_cosine": round(cosine(views, target), 4),
-                                   "pooled_cosine": round(cosine(views.mean(1), target.mean(1)), 4)},
-            "current_panorama_mean": {"per_view_cosine": round(cosine(mean, target), 4),
-                                      "pooled_cosine": round(cosine(views.mean(1), target.mean(1)), 4)}}
+    return {
+        "per_view_cosine": round(cosine(pred, target), 4),
+        "pooled_cosine": round(cosine(pred.mean(1), target.mean(1)), 4),
+        "copy_current_views": {
+            "per_view_cosine": round(cosine(views, target), 4),
+            "pooled_cosine": round(cosine(views.mean(1), target.mean(1)), 4),
+        },
+        "current_panorama_mean": {
+            "per_view_cosine": round(cosine(mean, target), 4),
+            "pooled_cosine": round(cosine(views.mean(1), target.mean(1)), 4),
+        },
+    }
 
 
 def train_head(features, root, steps: int, batch: int, seed: int) -> tuple[VisualImaginationHead, dict]:
@@ -121,24 +129,35 @@ def train_head(features, root, steps: int, batch: int, seed: int) -> tuple[Visua
     wall = time.perf_counter() - t0
     head.eval()
     with torch.no_grad():
-        val = head_quality(torch.cat([head(vv[i:i + 256], va[i:i + 256]) for i in range(0, len(vv), 256)]), vv, vt)
-        train_q = head_quality(torch.cat([head(tv[i:i + 256], ta[i:i + 256]) for i in range(0, len(tv), 256)]),
-                               tv, tt)
-    return head, {"train_pairs": len(tr_items), "val_unseen_pairs": len(va_items), "steps": steps, "batch_size": batch,
-                  "lr": 1e-3, "train_wall_s": round(wall, 1), "final_train_loss_mean_last_20": round(
-                      float(np.mean(losses[-20:])), 4), "val_unseen": val, "train": train_q,
-                  "params": sum(p.numel() for p in head.parameters())}
+        val = head_quality(torch.cat([head(vv[i : i + 256], va[i : i + 256]) for i in range(0, len(vv), 256)]), vv, vt)
+        train_q = head_quality(
+            torch.cat([head(tv[i : i + 256], ta[i : i + 256]) for i in range(0, len(tv), 256)]), tv, tt
+        )
+    return head, {
+        "train_pairs": len(tr_items),
+        "val_unseen_pairs": len(va_items),
+        "steps": steps,
+        "batch_size": batch,
+        "lr": 1e-3,
+        "train_wall_s": round(wall, 1),
+        "final_train_loss_mean_last_20": round(float(np.mean(losses[-20:])), 4),
+        "val_unseen": val,
+        "train": train_q,
+        "params": sum(p.numel() for p in head.parameters()),
+    }
 
 
 def queries(root, n_episodes: int) -> list:
     """Brain samples of the val_unseen episodes' annotated path steps."""
     from textdreamer.brains.directions import move_heading
     from textdreamer.brains.inputs import Sample
+
     out = []
     for ep in root.episodes(DATASET, "val_unseen")[:n_episodes]:
         g = root.graph(ep.scan)
-        out += [Sample(ep.instruction, ep.scan, vp, move_heading(g, ep.path, t, ep.heading)) for t, vp in
-                enumerate(ep.path)]
+        out += [
+            Sample(ep.instruction, ep.scan, vp, move_heading(g, ep.path, t, ep.heading)) for t, vp in enumerate(ep.path)
+        ]
     return out
 
 
@@ -152,11 +171,12 @@ def _timed(fn, reps: int) -> dict:
 
 
 def time_text(brain, obs, samples, b: int, reps: int, gen_reps: int) -> dict:
-    batches = [samples[(i * b) % max(1, len(samples) - b):][:b] for i in range(max(reps, gen_reps))]
+    batches = [samples[(i * b) % max(1, len(samples) - b) :][:b] for i in range(max(reps, gen_reps))]
     it = iter(range(10**9))
 
     def nxt():
         return batches[next(it) % len(batches)]
+
     with torch.no_grad():
         brain.encode(obs.batch(batches[0]))  # warm-up
         built = [obs.batch(x) for x in batches]
@@ -167,13 +187,19 @@ def time_text(brain, obs, samples, b: int, reps: int, gen_reps: int) -> dict:
         gen = _timed(lambda: brain.generate(built[next(k) % len(built)]), gen_reps)
         hidden, mask = brain.encode(built[0])
         _, q_mask = brain._qformer_ids(built[0])
-    return {"qformer_tokens_per_sample": round(float(q_mask.sum(1).float().mean()) + brain.num_queries, 1), "inputs": inputs, "encode": encode, "generate": gen, "encode_tokens_per_sample": round(
-        float(mask.sum(1).float().mean()), 1), "encode_output_shape": list(hidden.shape),
-        "step_s_inputs_plus_encode": round(inputs["median_s"] + encode["median_s"], 5)}
+    return {
+        "qformer_tokens_per_sample": round(float(q_mask.sum(1).float().mean()) + brain.num_queries, 1),
+        "inputs": inputs,
+        "encode": encode,
+        "generate": gen,
+        "encode_tokens_per_sample": round(float(mask.sum(1).float().mean()), 1),
+        "encode_output_shape": list(hidden.shape),
+        "step_s_inputs_plus_encode": round(inputs["median_s"] + encode["median_s"], 5),
+    }
 
 
 def time_head(head, features, items, b: int, reps: int) -> dict:
-    batches = [items[(i * b) % max(1, len(items) - b):][:b] for i in range(reps)]
+    batches = [items[(i * b) % max(1, len(items) - b) :][:b] for i in range(reps)]
     k = iter(range(10**9))
     built = [head_tensors(features, x)[:2] for x in batches]
     with torch.no_grad():
@@ -181,20 +207,34 @@ def time_head(head, features, items, b: int, reps: int) -> dict:
         inputs = _timed(lambda: head_tensors(features, batches[next(k) % len(batches)]), reps)
         k2 = iter(range(10**9))
         fwd = _timed(lambda: head(*built[next(k2) % len(built)]), reps)
-    return {"inputs": inputs, "forward": fwd, "step_s_inputs_plus_forward": round(inputs["median_s"] + fwd["median_s"], 5)}
+    return {
+        "inputs": inputs,
+        "forward": fwd,
+        "step_s_inputs_plus_forward": round(inputs["median_s"] + fwd["median_s"], 5),
+    }
 
 
 def macs_estimate(brain, tokens_lm: float, q_tokens: float, head: VisualImaginationHead) -> dict:
     """2 x parameters x tokens per sample (dense layers; attention products and embeddings left out)."""
+
     def n(mod):
         return sum(p.numel() for p in mod.parameters())
+
     enc = brain.lm.get_encoder()
     emb = n(enc.embed_tokens) if getattr(enc, "embed_tokens", None) is not None else 0
-    text = 2 * ((n(enc) - emb) * tokens_lm + (n(brain.qformer) - n(brain.qformer.embeddings)) * q_tokens + n(brain.view_proj) * 36)
+    text = 2 * (
+        (n(enc) - emb) * tokens_lm
+        + (n(brain.qformer) - n(brain.qformer.embeddings)) * q_tokens
+        + n(brain.view_proj) * 36
+    )
     hd = 2 * n(head) * 36
-    return {"text_flops_per_sample": int(text), "head_flops_per_sample": int(hd), "ratio": round(text / hd, 2),
-            "tokens_per_sample": {"lm_encoder": tokens_lm, "qformer": q_tokens, "head": 36},
-            "note": "rough: 2 x params x tokens (measured mean token counts of the first timed batch)"}
+    return {
+        "text_flops_per_sample": int(text),
+        "head_flops_per_sample": int(hd),
+        "ratio": round(text / hd, 2),
+        "tokens_per_sample": {"lm_encoder": tokens_lm, "qformer": q_tokens, "head": 36},
+        "note": "rough: 2 x params x tokens (measured mean token counts of the first timed batch)",
+    }
 
 
 def main() -> None:
@@ -217,6 +257,7 @@ def main() -> None:
     from textdreamer.data.jsonio import read_json
     from textdreamer.data.root import DatasetRoot
     from textdreamer.train.brain_trainer import load_brain
+
     root = DatasetRoot(args.root)
     brain, meta = load_brain(args.brain)
     if meta["kind"] != "imagination":
@@ -233,30 +274,62 @@ def main() -> None:
         print(f"timing B={b} ...", file=sys.stderr)
         text = time_text(brain, obs, samples, b, args.reps, args.gen_reps)
         vis = time_head(head, features, va_items, b, args.reps)
-        rows[str(b)] = {"text_imagination": text, "visual_head": vis, "ratios": {
-            "encode_over_head_forward": round(text["encode"]["median_s"] / vis["forward"]["median_s"], 2),
-            "text_step_over_head_step": round(text["step_s_inputs_plus_encode"] / vis["step_s_inputs_plus_forward"], 2),
-            "generate_over_head_forward": round(text["generate"]["median_s"] / vis["forward"]["median_s"], 2)}}
+        rows[str(b)] = {
+            "text_imagination": text,
+            "visual_head": vis,
+            "ratios": {
+                "encode_over_head_forward": round(text["encode"]["median_s"] / vis["forward"]["median_s"], 2),
+                "text_step_over_head_step": round(
+                    text["step_s_inputs_plus_encode"] / vis["step_s_inputs_plus_forward"], 2
+                ),
+                "generate_over_head_forward": round(text["generate"]["median_s"] / vis["forward"]["median_s"], 2),
+            },
+        }
     first = rows[next(iter(rows))]["text_imagination"]
     tokens, q_tokens = first["encode_tokens_per_sample"], first["qformer_tokens_per_sample"]
     report = {
         "benchmark": "imagination cost: text imagination (brain encoder / generate) vs a visual imagination head",
-        "root": args.root, "brain": args.brain, "features": meta["features"], "feature_dim": features.dim,
-        "threads": torch.get_num_threads(), "batch_sizes": [int(x) for x in args.batch_sizes.split(",")],
-        "text_brain": {"kind": meta["kind"], "trained_steps": state["step"], "best": {
-            k: state["best"][k] for k in ("step", "val_loss", "val_token_acc")},
+        "root": args.root,
+        "brain": args.brain,
+        "features": meta["features"],
+        "feature_dim": features.dim,
+        "threads": torch.get_num_threads(),
+        "batch_sizes": [int(x) for x in args.batch_sizes.split(",")],
+        "text_brain": {
+            "kind": meta["kind"],
+            "trained_steps": state["step"],
+            "best": {k: state["best"][k] for k in ("step", "val_loss", "val_token_acc")},
             "quality": "teacher-forced val token accuracy of the imagination text (brain's validation records)",
             "trainable_params": sum(p.numel() for p in brain.parameters() if p.requires_grad),
-            "params_in_encode": sum(p.numel() for m in (brain.view_proj, brain.view_norm, brain.qformer,
-                                                        brain.language_projection, brain.lm.get_encoder())
-                                    for p in m.parameters()) + brain.query_tokens.numel(),
-            "max_new_tokens": brain.cfg.max_new_tokens},
-        "visual_head": {**head_info, "quality": "cosine of predicted vs true candidate-neighbour view features on "
-                                                "val_unseen scans, with the trivial baselines"},
-        "per_batch_size": rows, "flops_estimate": macs_estimate(brain, tokens, q_tokens, head),
+            "params_in_encode": sum(
+                p.numel()
+                for m in (
+                    brain.view_proj,
+                    brain.view_norm,
+                    brain.qformer,
+                    brain.language_projection,
+                    brain.lm.get_encoder(),
+                )
+                for p in m.parameters()
+            )
+            + brain.query_tokens.numel(),
+            "max_new_tokens": brain.cfg.max_new_tokens,
+        },
+        "visual_head": {
+            **head_info,
+            "quality": "cosine of predicted vs true candidate-neighbour view features on "
+            "val_unseen scans, with the trivial baselines",
+        },
+        "per_batch_size": rows,
+        "flops_estimate": macs_estimate(brain, tokens, q_tokens, head),
         "wall_s": round(time.perf_counter() - t_all, 1),
-        "machine": {"cpu_count": os.cpu_count(), "affinity_cores": len(os.sched_getaffinity(0)),
-                    "python": platform.python_version(), "platform": platform.platform(), "torch": torch.__version__},
+        "machine": {
+            "cpu_count": os.cpu_count(),
+            "affinity_cores": len(os.sched_getaffinity(0)),
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+            "torch": torch.__version__,
+        },
         "load_avg": {**load, "end": os.getloadavg()},
     }
     out = Path(args.out)

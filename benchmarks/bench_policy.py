@@ -32,6 +32,7 @@ Run: ``.venv/bin/python -m benchmarks.bench_policy [--root DIR] [--runs DIR] [--
 ``.venv/bin/python -m benchmarks.bench_policy --throughput [--state-brain DIR --imagination-brain DIR
 [--brain-cache FILE]] [--out FILE] [key=value ...]`` -> benchmarks/results/policy_throughput.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -58,15 +59,22 @@ TARGET_RATIO = 1.3
 
 def machine() -> dict:
     import torch
-    return {"cpu_count": os.cpu_count(), "affinity_cores": len(os.sched_getaffinity(0)),
-            "python": platform.python_version(), "platform": platform.platform(), "torch": torch.__version__,
-            "torch_threads": torch.get_num_threads()}
+
+    return {
+        "cpu_count": os.cpu_count(),
+        "affinity_cores": len(os.sched_getaffinity(0)),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+    }
 
 
 # ---- default mode: aggregate finished runs ---------------------------------------------------------
 def run_status(run_dir: Path) -> dict:
     """``{"finished", "iteration", "iterations", ...}`` of one policy run directory (read-only)."""
     from textdreamer.data.jsonio import read_json
+
     st = {"run": str(run_dir), "finished": False, "iteration": None, "iterations": None}
     if not (run_dir / "run.json").is_file():
         return st | {"why": "no run.json"}
@@ -94,22 +102,30 @@ def run_status(run_dir: Path) -> dict:
         return st | {"why": f"last checkpoint {pointer.get('last')}, not the final one yet"}
     if not pointer.get("best"):
         return st | {"why": "no best checkpoint in checkpoints.json"}
-    return st | {"finished": True, "seed": int(run["config"]["train"]["seed"]), "digest": run["digest"],
-                 "policy_brains": run["config"]["policy"]["brains"], "train_wall_s": round(last["elapsed_s"], 1),
-                 "episodes_per_s": round(last["episodes_per_s"], 3),
-                 "s_per_iter": round(sum(step_s) / len(step_s), 4) if step_s else None,  # train_step alone
-                 "best_iteration": pointer.get("best_iteration"),
-                 "best_metric": pointer.get("best_metric"), "best_score": pointer.get("best_score")}
+    return st | {
+        "finished": True,
+        "seed": int(run["config"]["train"]["seed"]),
+        "digest": run["digest"],
+        "policy_brains": run["config"]["policy"]["brains"],
+        "train_wall_s": round(last["elapsed_s"], 1),
+        "episodes_per_s": round(last["episodes_per_s"], 3),
+        "s_per_iter": round(sum(step_s) / len(step_s), 4) if step_s else None,  # train_step alone
+        "best_iteration": pointer.get("best_iteration"),
+        "best_metric": pointer.get("best_metric"),
+        "best_score": pointer.get("best_score"),
+    }
 
 
 def _split_table(summary: dict) -> dict:
     from textdreamer.pipeline import SPLITS, TABLE_METRICS
+
     return {s: {m: round(summary[s][m], 3) for m in TABLE_METRICS} for s in SPLITS}
 
 
 def evaluate_group(root: Path, runs: Path, folder: str) -> dict:
     """Scores of every finished seed run of ``runs/folder``; unfinished ones listed apart."""
     from textdreamer.ablate import _scores, aggregate
+
     per_seed, seeds, unfinished = {}, {}, []
     for run_dir in sorted((runs / folder).glob("seed*")):
         st = run_status(run_dir)
@@ -119,10 +135,24 @@ def evaluate_group(root: Path, runs: Path, folder: str) -> dict:
         t0 = time.perf_counter()
         summary, cached = _scores(root, DATASET, run_dir, runs / "eval" / folder, st["seed"], st["digest"])
         per_seed[st["seed"]] = summary
-        seeds[str(st["seed"])] = {**{k: st[k] for k in ("run", "policy_brains", "train_wall_s", "episodes_per_s", "s_per_iter",
-                                                        "best_iteration", "best_metric", "best_score")},
-                                  "eval_s": round(time.perf_counter() - t0, 1), "eval_cached": cached,
-                                  **_split_table(summary)}
+        seeds[str(st["seed"])] = {
+            **{
+                k: st[k]
+                for k in (
+                    "run",
+                    "policy_brains",
+                    "train_wall_s",
+                    "episodes_per_s",
+                    "s_per_iter",
+                    "best_iteration",
+                    "best_metric",
+                    "best_score",
+                )
+            },
+            "eval_s": round(time.perf_counter() - t0, 1),
+            "eval_cached": cached,
+            **_split_table(summary),
+        }
         took = "cached" if cached else f"{seeds[str(st['seed'])]['eval_s']} s"
         print(f"[{folder} seed{st['seed']}] scored ({took})", file=sys.stderr)
     out = {"folder": str(runs / folder), "n": len(per_seed), "seeds": seeds, "unfinished": unfinished}
@@ -135,13 +165,20 @@ def evaluate_references(root: Path, work: Path) -> dict:
     """random over RANDOM_SEEDS (aggregated), greedy and shortest (seed 0)."""
     from textdreamer.ablate import aggregate
     from textdreamer.pipeline import _evaluate
-    rnd = {s: _evaluate(root, DATASET, {"random": "random"}, work / f"random_seed{s}", s, progress=False)["random"]
-           for s in RANDOM_SEEDS}
-    out = {"random": {"n": len(rnd), "seeds": {str(s): _split_table(v) for s, v in rnd.items()},
-                      "metrics": aggregate(rnd)}}
+
+    rnd = {
+        s: _evaluate(root, DATASET, {"random": "random"}, work / f"random_seed{s}", s, progress=False)["random"]
+        for s in RANDOM_SEEDS
+    }
+    out = {
+        "random": {"n": len(rnd), "seeds": {str(s): _split_table(v) for s, v in rnd.items()}, "metrics": aggregate(rnd)}
+    }
     for name in ("greedy", "shortest"):
-        out[name] = {"n": 1, "seed": 0, **_split_table(_evaluate(root, DATASET, {name: name}, work, 0,
-                                                                 progress=False)[name])}
+        out[name] = {
+            "n": 1,
+            "seed": 0,
+            **_split_table(_evaluate(root, DATASET, {name: name}, work, 0, progress=False)[name]),
+        }
     return out
 
 
@@ -155,14 +192,20 @@ def paired_difference(groups: dict, a: str, b: str) -> dict | None:
 
     Seed s of every group draws the same batches in the same order, so the difference is paired."""
     from textdreamer.ablate import mean_ci
+
     sa, sb = groups[a]["seeds"], groups[b]["seeds"]
     common = sorted(set(sa) & set(sb), key=int)
     if len(common) < 2:
         return None
     diffs = [round(sa[k]["val_unseen"]["SR"] - sb[k]["val_unseen"]["SR"], 3) for k in common]
     md, hd = mean_ci(diffs)
-    return {"seeds": [int(k) for k in common], "diffs": diffs, "mean": round(md, 3), "ci95": round(hd, 3),
-            "excludes_zero": bool(md - hd > 0 or md + hd < 0)}
+    return {
+        "seeds": [int(k) for k in common],
+        "diffs": diffs,
+        "mean": round(md, 3),
+        "ci95": round(hd, 3),
+        "excludes_zero": bool(md - hd > 0 or md + hd < 0),
+    }
 
 
 def compare(groups: dict, refs: dict) -> dict:
@@ -172,9 +215,13 @@ def compare(groups: dict, refs: dict) -> dict:
     if base and atd:
         (mb, hb), (ma, ha) = _interval(base, "val_unseen", "SR"), _interval(atd, "val_unseen", "SR")
         overlap = None if hb is None or ha is None else bool(ma - ha <= mb + hb and mb - hb <= ma + ha)
-        out["atd_minus_baseline_val_unseen_SR"] = {"diff": round(ma - mb, 3), "baseline": [mb, hb], "ATD": [ma, ha],
-                                                   "intervals_overlap": overlap,
-                                                   "n": [groups["baseline"]["n"], groups["ATD"]["n"]]}
+        out["atd_minus_baseline_val_unseen_SR"] = {
+            "diff": round(ma - mb, 3),
+            "baseline": [mb, hb],
+            "ATD": [ma, ha],
+            "intervals_overlap": overlap,
+            "n": [groups["baseline"]["n"], groups["ATD"]["n"]],
+        }
         paired = paired_difference(groups, "ATD", "baseline")
         if paired:
             out["paired_val_unseen_SR_difference"] = paired
@@ -193,19 +240,28 @@ def compare(groups: dict, refs: dict) -> dict:
 
 def bench_runs(args) -> dict:
     from textdreamer.data.root import DatasetRoot
+
     root, runs = Path(args.root), Path(args.runs)
     DatasetRoot(root)  # fail early on a bad root
     t0 = time.perf_counter()
     groups = {g: evaluate_group(root, runs, folder) for g, folder in GROUPS.items()}
-    groups |= {g: evaluate_group(root, runs, folder) for g, folder in OPTIONAL_GROUPS.items() if (runs / folder).is_dir()}
+    groups |= {
+        g: evaluate_group(root, runs, folder) for g, folder in OPTIONAL_GROUPS.items() if (runs / folder).is_dir()
+    }
     t1 = time.perf_counter()
     refs = evaluate_references(root, runs / "eval" / "references")
     t2 = time.perf_counter()
-    return {"what": "SYN cpu: baseline vs ATD policies (best checkpoints, greedy decoding, reference scorer) "
-                    "over seeds, and the reference agents; mean ± 95% Student-t half-width",
-            "root": str(root), "runs": str(runs), "dataset": DATASET, "groups": groups, "references": refs,
-            "comparison": compare(groups, refs),
-            "eval_wall_s": {"policies": round(t1 - t0, 1), "references": round(t2 - t1, 1)}}
+    return {
+        "what": "SYN cpu: baseline vs ATD policies (best checkpoints, greedy decoding, reference scorer) "
+        "over seeds, and the reference agents; mean ± 95% Student-t half-width",
+        "root": str(root),
+        "runs": str(runs),
+        "dataset": DATASET,
+        "groups": groups,
+        "references": refs,
+        "comparison": compare(groups, refs),
+        "eval_wall_s": {"policies": round(t1 - t0, 1), "references": round(t2 - t1, 1)},
+    }
 
 
 # ---- --throughput mode ---------------------------------------------------------------------------
@@ -215,13 +271,18 @@ def variants(args) -> dict[str, list[str]]:
     if args.state_brain or args.imagination_brain:
         if not (args.state_brain and args.imagination_brain):
             sys.exit("--throughput with brains needs both --state-brain and --imagination-brain")
-        atd = ["policy.brains=both", f"policy.state_brain={args.state_brain}",
-               f"policy.imagination_brain={args.imagination_brain}"]
+        atd = [
+            "policy.brains=both",
+            f"policy.state_brain={args.state_brain}",
+            f"policy.imagination_brain={args.imagination_brain}",
+        ]
         if args.brain_cache:
             atd.append(f"policy.brain_cache={args.brain_cache}")
         out["ATD_cache"] = atd + ["policy.brain_serve=cache"]
         if args.brain_tokens:
-            out[f"ATD_cache_pooled{args.brain_tokens}"] = out["ATD_cache"] + [f"policy.brain_tokens={args.brain_tokens}"]
+            out[f"ATD_cache_pooled{args.brain_tokens}"] = out["ATD_cache"] + [
+                f"policy.brain_tokens={args.brain_tokens}"
+            ]
         if not args.no_recompute:
             out["ATD_recompute"] = atd + ["policy.brain_serve=recompute"]
     return out
@@ -230,9 +291,11 @@ def variants(args) -> dict[str, list[str]]:
 def throughput_child(root: str, warmup: int, timed: int, overrides: list[str]) -> dict:
     """Time ``warmup`` + ``timed`` train_steps of a fresh PolicyTrainer (this process); one JSON object."""
     import torch
+
     torch.set_num_threads(1)
     from textdreamer.config import load_config
     from textdreamer.train.policy_trainer import PolicyTrainer
+
     cfg = load_config("cpu", ["train.threads=1", "train.device=cpu", *overrides])
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
@@ -250,14 +313,23 @@ def throughput_child(root: str, warmup: int, timed: int, overrides: list[str]) -
             tr.train_step(batch)
             if k >= warmup:
                 times.append(time.perf_counter() - t0)
-        out = {"overrides": overrides, "policy_brains": cfg.policy.brains, "brain_serve": cfg.policy.brain_serve,
-               "batch_size": cfg.train.batch_size, "warmup_iterations": warmup, "timed_iterations": timed,
-               "s_per_iter_mean": round(statistics.mean(times), 4), "s_per_iter_median": round(statistics.median(times), 4),
-               "s_per_iter": [round(t, 4) for t in times],
-               "episodes_per_s": round(cfg.train.batch_size * len(times) / sum(times), 3),
-               "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-               "setup_s": round(setup_s, 2), "instruction_encode_s": round(encode_s, 2),
-               "params": sum(p.numel() for p in tr.model.parameters()), "torch_threads": torch.get_num_threads()}
+        out = {
+            "overrides": overrides,
+            "policy_brains": cfg.policy.brains,
+            "brain_serve": cfg.policy.brain_serve,
+            "batch_size": cfg.train.batch_size,
+            "warmup_iterations": warmup,
+            "timed_iterations": timed,
+            "s_per_iter_mean": round(statistics.mean(times), 4),
+            "s_per_iter_median": round(statistics.median(times), 4),
+            "s_per_iter": [round(t, 4) for t in times],
+            "episodes_per_s": round(cfg.train.batch_size * len(times) / sum(times), 3),
+            "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "setup_s": round(setup_s, 2),
+            "instruction_encode_s": round(encode_s, 2),
+            "params": sum(p.numel() for p in tr.model.parameters()),
+            "torch_threads": torch.get_num_threads(),
+        }
         if tr.brains is not None and tr.brains.caches:
             total = tr.brains.stats()
             timed = {}
@@ -275,7 +347,17 @@ def bench_throughput(args) -> dict:
     res = {}
     for name, ovs in variants(args).items():
         print(f"[throughput] {name} ...", file=sys.stderr)
-        cmd = [sys.executable, "-m", "benchmarks.bench_policy", "--child", args.root, str(args.warmup), str(args.iters), *ovs, *args.overrides]
+        cmd = [
+            sys.executable,
+            "-m",
+            "benchmarks.bench_policy",
+            "--child",
+            args.root,
+            str(args.warmup),
+            str(args.iters),
+            *ovs,
+            *args.overrides,
+        ]
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false"}
         p = subprocess.run(cmd, capture_output=True, text=True, cwd=Path(__file__).parents[1], env=env)
         if p.returncode:
@@ -284,10 +366,15 @@ def bench_throughput(args) -> dict:
         print(f"[throughput] {name}: {res[name]['s_per_iter_mean']} s/it", file=sys.stderr)
     base = res["baseline"]["s_per_iter_mean"]
     ratios = {f"{k}_over_baseline": round(v["s_per_iter_mean"] / base, 3) for k, v in res.items() if k != "baseline"}
-    out = {"what": f"policy training step cost, cpu preset on {args.root}, one thread, {args.warmup} warm-up + {args.iters} "
-                   "timed train_step iterations per variant in a fresh process",
-           "root": args.root, "dataset": DATASET, "extra_overrides": args.overrides, "variants": res,
-           "ratios_mean_s_per_iter": ratios}
+    out = {
+        "what": f"policy training step cost, cpu preset on {args.root}, one thread, {args.warmup} warm-up + {args.iters} "
+        "timed train_step iterations per variant in a fresh process",
+        "root": args.root,
+        "dataset": DATASET,
+        "extra_overrides": args.overrides,
+        "variants": res,
+        "ratios_mean_s_per_iter": ratios,
+    }
     if "ATD_cache_over_baseline" in ratios:
         out["target_atd_cache_ratio"] = TARGET_RATIO
         out["meets_target"] = ratios["ATD_cache_over_baseline"] <= TARGET_RATIO
@@ -301,9 +388,15 @@ def main() -> None:
     ap.add_argument("--throughput", action="store_true", help="time PolicyTrainer.train_step instead")
     ap.add_argument("--state-brain", default=None, help="--throughput: trained state brain directory")
     ap.add_argument("--imagination-brain", default=None, help="--throughput: trained imagination brain directory")
-    ap.add_argument("--brain-cache", default=None, help="--throughput: embedding cache file (default: each brain's cache.h5)")
-    ap.add_argument("--brain-tokens", type=int, default=0,
-                    help="--throughput: also time ATD with each brain's states pooled to this many tokens")
+    ap.add_argument(
+        "--brain-cache", default=None, help="--throughput: embedding cache file (default: each brain's cache.h5)"
+    )
+    ap.add_argument(
+        "--brain-tokens",
+        type=int,
+        default=0,
+        help="--throughput: also time ATD with each brain's states pooled to this many tokens",
+    )
     ap.add_argument("--no-recompute", action="store_true", help="--throughput: skip the recompute variant")
     ap.add_argument("--warmup", type=int, default=WARMUP, help="--throughput: untimed iterations first")
     ap.add_argument("--iters", type=int, default=TIMED, help="--throughput: timed iterations")
@@ -313,13 +406,18 @@ def main() -> None:
     if args.overrides and not args.throughput:
         ap.error("config overrides only apply with --throughput")
     import torch
+
     torch.set_num_threads(1)
     load = {"start": os.getloadavg()}
     t0 = time.perf_counter()
     report = bench_throughput(args) if args.throughput else bench_runs(args)
-    report = {"benchmark": "policy throughput" if args.throughput else "policy baseline vs ATD", **report,
-              "wall_s": round(time.perf_counter() - t0, 1), "machine": machine(),
-              "load_avg": {**load, "end": os.getloadavg()}}
+    report = {
+        "benchmark": "policy throughput" if args.throughput else "policy baseline vs ATD",
+        **report,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "machine": machine(),
+        "load_avg": {**load, "end": os.getloadavg()},
+    }
     out = Path(args.out) if args.out else RESULTS / ("policy_throughput.json" if args.throughput else "policy.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1) + "\n")

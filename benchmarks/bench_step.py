@@ -17,6 +17,7 @@ The trees run one after the other on the same machine; the machine's load averag
 Run: ``.venv/bin/python -m benchmarks.bench_step --root ROOT --dataset SYN --trees old=/tmp/old new=.
 [--checkpoint CKPT] [--overrides new:policy.dropout=0 ...]`` -> benchmarks/results/step_speed.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,11 +63,23 @@ print(json.dumps({"s_per_iter": total / len(times), "train_episodes_per_s": tr.t
 
 
 def run_child(tree: Path, args, threads: int, overrides: list[str], out_dir: Path) -> dict:
-    spec = {"root": str(args.root), "dataset": args.dataset, "preset": args.preset, "overrides": overrides,
-            "threads": threads, "checkpoint": str(args.checkpoint or ""), "iters": args.iters,
-            "eval_episodes": args.eval_episodes, "out": str(out_dir)}
-    env = {**os.environ, "PYTHONPATH": str(tree / "src"), "OMP_NUM_THREADS": str(threads),
-           "MKL_NUM_THREADS": str(threads)}
+    spec = {
+        "root": str(args.root),
+        "dataset": args.dataset,
+        "preset": args.preset,
+        "overrides": overrides,
+        "threads": threads,
+        "checkpoint": str(args.checkpoint or ""),
+        "iters": args.iters,
+        "eval_episodes": args.eval_episodes,
+        "out": str(out_dir),
+    }
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(tree / "src"),
+        "OMP_NUM_THREADS": str(threads),
+        "MKL_NUM_THREADS": str(threads),
+    }
     proc = subprocess.run([sys.executable, "-c", CHILD, json.dumps(spec)], env=env, capture_output=True, text=True)
     if proc.returncode:
         raise SystemExit(f"bench_step: {tree} (threads {threads}) failed: {proc.stderr.strip().splitlines()[-1]}")
@@ -95,16 +108,30 @@ def main(argv=None) -> int:
     rows = {}
     for threads in args.threads:
         for name, path in trees.items():
-            rows[f"{name}/threads{threads}"] = run_child(Path(path).resolve(), args, threads, overrides[name],
-                                                         args.work / f"{name}_t{threads}_{os.getpid()}")
+            rows[f"{name}/threads{threads}"] = run_child(
+                Path(path).resolve(), args, threads, overrides[name], args.work / f"{name}_t{threads}_{os.getpid()}"
+            )
             print(name, threads, rows[f"{name}/threads{threads}"], flush=True)
     ref = next(iter(trees))
-    speedup = {f"{k}": {"train": rows[f"{ref}/threads1"]["s_per_iter"] / v["s_per_iter"],
-                        "eval": v["eval_episodes_per_s"] / rows[f"{ref}/threads1"]["eval_episodes_per_s"]}
-               for k, v in rows.items()}
-    out = {"root": str(args.root), "dataset": args.dataset, "preset": args.preset, "trees": trees,
-           "overrides": overrides, "checkpoint": str(args.checkpoint or ""), "iters": args.iters,
-           "load_average": os.getloadavg(), "rows": rows, f"speedup_vs_{ref}_threads1": speedup}
+    speedup = {
+        f"{k}": {
+            "train": rows[f"{ref}/threads1"]["s_per_iter"] / v["s_per_iter"],
+            "eval": v["eval_episodes_per_s"] / rows[f"{ref}/threads1"]["eval_episodes_per_s"],
+        }
+        for k, v in rows.items()
+    }
+    out = {
+        "root": str(args.root),
+        "dataset": args.dataset,
+        "preset": args.preset,
+        "trees": trees,
+        "overrides": overrides,
+        "checkpoint": str(args.checkpoint or ""),
+        "iters": args.iters,
+        "load_average": os.getloadavg(),
+        "rows": rows,
+        f"speedup_vs_{ref}_threads1": speedup,
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1))
     print(json.dumps(speedup, indent=1))

@@ -10,6 +10,7 @@ split; greedy clearly above random and far from shortest. The load average is re
 
 Run: ``.venv/bin/python -m benchmarks.bench_world`` -> benchmarks/results/world.json
 """
+
 from __future__ import annotations
 
 import json
@@ -40,8 +41,10 @@ def _run(args: list[str]) -> str:
 
 
 def main() -> None:
-    results: dict = {"machine": {"platform": platform.platform(), "python": platform.python_version(),
-                                 "cpu_count": os.cpu_count()}, "presets": {}}
+    results: dict = {
+        "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count()},
+        "presets": {},
+    }
     tmp = Path(tempfile.mkdtemp(prefix="bench_world_"))
     try:
         for preset in PRESETS:
@@ -50,11 +53,17 @@ def main() -> None:
             t0 = time.perf_counter()
             line = _run(["world", "generate", "--out", str(root), "--preset", preset, "--no-progress"])
             wall = time.perf_counter() - t0
-            gen_s = float(re.search(r"in ([0-9.]+) s$", line.strip()).group(1))  # generation only, as the CLI reports it
-            res = {"generate_s": gen_s, "process_wall_s": round(wall, 2),
-                   "load_avg_before": load_before, "load_avg_after": os.getloadavg(),
-                   "peak_rss_children_mib": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1),
-                   "root_mib": _du_mib(root)}
+            gen_s = float(
+                re.search(r"in ([0-9.]+) s$", line.strip()).group(1)
+            )  # generation only, as the CLI reports it
+            res = {
+                "generate_s": gen_s,
+                "process_wall_s": round(wall, 2),
+                "load_avg_before": load_before,
+                "load_avg_after": os.getloadavg(),
+                "peak_rss_children_mib": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1),
+                "root_mib": _du_mib(root),
+            }
             if preset in TARGET_S:
                 res["target_s"] = TARGET_S[preset]
                 res["within_target"] = wall < TARGET_S[preset]  # process time, CLI start-up included
@@ -64,8 +73,22 @@ def main() -> None:
                 for split in ("val_seen", "val_unseen"):
                     for agent in AGENTS:
                         t1 = time.perf_counter()
-                        out = _run(["eval", "--root", str(root), "--dataset", "SYN", "--split", split, "--agent", agent,
-                                    "--json", "--out", str(tmp / f"lb_{split}_{agent}.json")])
+                        out = _run(
+                            [
+                                "eval",
+                                "--root",
+                                str(root),
+                                "--dataset",
+                                "SYN",
+                                "--split",
+                                split,
+                                "--agent",
+                                agent,
+                                "--json",
+                                "--out",
+                                str(tmp / f"lb_{split}_{agent}.json"),
+                            ]
+                        )
                         summary = json.loads(out.strip().splitlines()[-1])
                         summary["wall_s"] = round(time.perf_counter() - t1, 2)
                         res["agents"].setdefault(split, {})[agent] = summary

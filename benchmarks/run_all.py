@@ -10,6 +10,7 @@
 
 Hours on 2 cores (featurize ~15 min, brains ~30 min); ``--only NAME ...`` runs a subset.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,10 +22,22 @@ BRAINS = "benchmarks/work/brains"
 
 def steps(real_data: bool) -> list[tuple[str, list[str]]]:
     out = [("score", []), ("featurize", [])] if real_data else []
-    out += [("world", []), ("brains", ["--threads", "1"]), ("imagination", ["--brain", f"{BRAINS}/imagination_brain"]),
-            ("policy", ["--throughput", "--state-brain", f"{BRAINS}/state_brain",
-                        "--imagination-brain", f"{BRAINS}/imagination_brain"]),
-            ("policy", [])]
+    out += [
+        ("world", []),
+        ("brains", ["--threads", "1"]),
+        ("imagination", ["--brain", f"{BRAINS}/imagination_brain"]),
+        (
+            "policy",
+            [
+                "--throughput",
+                "--state-brain",
+                f"{BRAINS}/state_brain",
+                "--imagination-brain",
+                f"{BRAINS}/imagination_brain",
+            ],
+        ),
+        ("policy", []),
+    ]
     return out
 
 
@@ -33,10 +46,13 @@ def main() -> int:
     ap.add_argument("--only", nargs="+", default=None, help="benchmark names (score, featurize, world, brains, ...)")
     args = ap.parse_args()
     from textdreamer.data.root import real_data_root
+
     data = real_data_root()
     if data is None:
-        print("run_all: no real data ($TEXTDREAMER_DATA or ../shared/data/r2r): skipping score and featurize",
-              file=sys.stderr)
+        print(
+            "run_all: no real data ($TEXTDREAMER_DATA or ../shared/data/r2r): skipping score and featurize",
+            file=sys.stderr,
+        )
     for name, extra in steps(data is not None):
         if args.only and name not in args.only:
             continue

@@ -4,6 +4,7 @@
 trained a few steps and an embedding cache filled for R2R. :func:`atd_overrides` gives the
 ``policy.*`` overrides of an ATD (brains=both) policy on them.
 """
+
 from __future__ import annotations
 
 from collections.abc import Iterator
@@ -39,8 +40,11 @@ def build_brains(base: Path) -> tuple[DatasetRoot, Path, dict[str, Path], Path]:
     """(root, lm dir, {kind: brain dir}, cache file); run it with torch at one thread."""
     root = DatasetRoot(make_tiny_root(base / "root"))
     rng = np.random.default_rng(0)
-    write_features(root.features_dir() / "rand.hdf5", [(k, rng.standard_normal((36, DIM)).astype(np.float32))
-                                                        for k in root_keys(root)], {"name": "rand", "source": "test"})
+    write_features(
+        root.features_dir() / "rand.hdf5",
+        [(k, rng.standard_normal((36, DIM)).astype(np.float32)) for k in root_keys(root)],
+        {"name": "rand", "source": "test"},
+    )
     for kind in ("state", "imagination"):
         collect_labels(root, "R2R", kind, ["train", "val_unseen"])
     lm = base / "lm"
@@ -48,20 +52,60 @@ def build_brains(base: Path) -> tuple[DatasetRoot, Path, dict[str, Path], Path]:
     dirs = {}
     for kind in ("state", "imagination"):
         dirs[kind] = base / f"brain_{kind}"
-        assert main(["brain", "train", "--brain", kind, "--root", str(root.path), "--dataset", "R2R", "--lm", str(lm),
-                     "--config", "tiny", "--out", str(dirs[kind]), "brain.steps=4", "brain.eval_every=4"]) == 0
+        assert (
+            main(
+                [
+                    "brain",
+                    "train",
+                    "--brain",
+                    kind,
+                    "--root",
+                    str(root.path),
+                    "--dataset",
+                    "R2R",
+                    "--lm",
+                    str(lm),
+                    "--config",
+                    "tiny",
+                    "--out",
+                    str(dirs[kind]),
+                    "brain.steps=4",
+                    "brain.eval_every=4",
+                ]
+            )
+            == 0
+        )
     cache = base / "cache.h5"
     for kind in ("state", "imagination"):
-        assert main(["brain", "cache", "--brain", str(dirs[kind]), "--root", str(root.path), "--dataset", "R2R",
-                     "--out", str(cache)]) == 0
+        assert (
+            main(
+                [
+                    "brain",
+                    "cache",
+                    "--brain",
+                    str(dirs[kind]),
+                    "--root",
+                    str(root.path),
+                    "--dataset",
+                    "R2R",
+                    "--out",
+                    str(cache),
+                ]
+            )
+            == 0
+        )
     return root, lm, dirs, cache
 
 
 def atd_overrides(brains, mode: str = "both") -> list[str]:
     """``policy.*`` overrides of an ATD policy on ``build_brains``' output."""
     _, _, dirs, cache = brains
-    return [f"policy.brains={mode}", f"policy.state_brain={dirs['state']}",
-            f"policy.imagination_brain={dirs['imagination']}", f"policy.brain_cache={cache}"]
+    return [
+        f"policy.brains={mode}",
+        f"policy.state_brain={dirs['state']}",
+        f"policy.imagination_brain={dirs['imagination']}",
+        f"policy.brain_cache={cache}",
+    ]
 
 
 def atd_and_baseline_runs(base: Path, *atd_extra: str) -> tuple[DatasetRoot, Path, Path]:
@@ -71,6 +115,24 @@ def atd_and_baseline_runs(base: Path, *atd_extra: str) -> tuple[DatasetRoot, Pat
     out = {}
     for name, extra in (("atd", [*atd_overrides(brains), *atd_extra]), ("base", [])):
         out[name] = base / name
-        assert main(["policy", "train", "--root", str(root.path), "--dataset", "R2R", "--config", "tiny", "--quiet",
-                     "--out", str(out[name]), "train.iterations=2", *extra]) == 0
+        assert (
+            main(
+                [
+                    "policy",
+                    "train",
+                    "--root",
+                    str(root.path),
+                    "--dataset",
+                    "R2R",
+                    "--config",
+                    "tiny",
+                    "--quiet",
+                    "--out",
+                    str(out[name]),
+                    "train.iterations=2",
+                    *extra,
+                ]
+            )
+            == 0
+        )
     return root, out["atd"], out["base"]

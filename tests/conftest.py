@@ -1,4 +1,5 @@
 """Shared fixtures: a hand-made tiny dataset root, and the real data root (skipped when absent)."""
+
 from __future__ import annotations
 
 import os
@@ -24,6 +25,7 @@ def tiny_root(tmp_path) -> Path:
 def real_root() -> Path:
     """The real R2R data ($TEXTDREAMER_DATA or ../shared/data/r2r); skip when it is absent."""
     from textdreamer.data.root import real_data_root
+
     root = real_data_root()
     if root is None:
         pytest.skip("real data not found: set TEXTDREAMER_DATA or provide ../shared/data/r2r")

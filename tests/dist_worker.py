@@ -8,6 +8,7 @@
 (as ``grad.NAME``) last gradients to OUT/rank{r}.safetensors, rank 0
 writes OUT/train.json (the run's result).
 """
+
 from __future__ import annotations
 
 import json
@@ -27,8 +28,10 @@ def validation_trainer(root, ckpt, overrides: list[str], scratch) -> PolicyTrain
     """A trainer holding ``ckpt``'s weights, its instructions encoded as ``run()`` encodes them."""
     tr = PolicyTrainer(load_config("tiny", overrides), root, "R2R", scratch, progress=False)
     load_weights(ckpt, tr.model)
-    tr.texts.add([(ep.instr_id, ep.instruction) for ep in tr.train_eps]
-                 + [(ep.instr_id, ep.instruction) for eps in tr.val_eps.values() for ep in eps])
+    tr.texts.add(
+        [(ep.instr_id, ep.instruction) for ep in tr.train_eps]
+        + [(ep.instr_id, ep.instruction) for eps in tr.val_eps.values() for ep in eps]
+    )
     return tr
 
 
@@ -46,8 +49,10 @@ def main(argv: list[str]) -> int:
             tr = PolicyTrainer(load_config("tiny", overrides), root, "R2R", path, progress=False)
             res = tr.run()
             grads = {f"grad.{n}": p.grad for n, p in tr.model.named_parameters() if p.grad is not None}
-            save_file({k: v.detach().contiguous() for k, v in (tr.model.state_dict() | grads).items()},
-                      str(out / f"rank{tr.rank}.safetensors"))
+            save_file(
+                {k: v.detach().contiguous() for k, v in (tr.model.state_dict() | grads).items()},
+                str(out / f"rank{tr.rank}.safetensors"),
+            )
             if tr.rank == 0:
                 (out / "train.json").write_text(json.dumps({"world": tr.world, **res}))
         else:

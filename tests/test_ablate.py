@@ -1,4 +1,5 @@
 """``textdreamer ablate``: rows x seeds trained and scored, mean ± Student-t CI, rerun skips, bad input."""
+
 from __future__ import annotations
 
 import json
@@ -22,15 +23,31 @@ def brains(tmp_path_factory):
 
 def _argv(brains, out, *extra):
     root, dirs = brains
-    return ["ablate", "--root", str(root.path), "--dataset", "R2R", "--config", "tiny", "--out", str(out), "--quiet",
-            *extra, f"policy.state_brain={dirs['state']}", f"policy.imagination_brain={dirs['imagination']}"]
+    return [
+        "ablate",
+        "--root",
+        str(root.path),
+        "--dataset",
+        "R2R",
+        "--config",
+        "tiny",
+        "--out",
+        str(out),
+        "--quiet",
+        *extra,
+        f"policy.state_brain={dirs['state']}",
+        f"policy.imagination_brain={dirs['imagination']}",
+    ]
 
 
 @pytest.mark.parametrize("values", [[1.0, 2.0], [3.0, 5.0, 4.5, 10.0], [0.0, 0.0, 0.0]])
 def test_mean_ci_matches_scipy_t(values):
     mean, half = mean_ci(values)
-    lo, hi = stats.t.interval(0.95, len(values) - 1, loc=np.mean(values), scale=stats.sem(values)) \
-        if np.std(values) > 0 else (np.mean(values), np.mean(values))
+    lo, hi = (
+        stats.t.interval(0.95, len(values) - 1, loc=np.mean(values), scale=stats.sem(values))
+        if np.std(values) > 0
+        else (np.mean(values), np.mean(values))
+    )
     assert mean == pytest.approx(np.mean(values))
     assert half == pytest.approx((hi - lo) / 2)
     assert mean_ci([7.5]) == (7.5, None)
@@ -44,8 +61,18 @@ def test_one_seed_table_shows_mean_and_n1():
 
 def test_structure_table_two_seeds_and_rerun_skips(brains, tmp_path, capsys):
     out = tmp_path / "abl"
-    argv = _argv(brains, out, "--table", "structure", "--rows", "left_to_right,parallel", "--seeds", "2",
-                 "train.iterations=2", "train.threads=1")
+    argv = _argv(
+        brains,
+        out,
+        "--table",
+        "structure",
+        "--rows",
+        "left_to_right,parallel",
+        "--seeds",
+        "2",
+        "train.iterations=2",
+        "train.threads=1",
+    )
     assert main(argv) == 0
     printed = capsys.readouterr().out
     rep = json.loads((out / "structure" / "report.json").read_text())
@@ -78,13 +105,16 @@ def test_structure_table_two_seeds_and_rerun_skips(brains, tmp_path, capsys):
     assert all(p.stat().st_mtime_ns == t for p, t in stamp.items() if "report" not in p.name)
 
 
-@pytest.mark.parametrize("extra,match", [
-    (["--table", "speed"], "unknown table"),
-    (["--table", "layers", "--rows", "1,7"], "unknown row '7'"),
-    (["--table", "structure", "--seeds", "0"], "at least 1 seed"),
-    (["--table", "layers", "policy.sgca_layers=2"], "policy.sgca_layers"),
-    (["--table", "brains", "train.seed=3"], "train.seed"),
-])
+@pytest.mark.parametrize(
+    "extra,match",
+    [
+        (["--table", "speed"], "unknown table"),
+        (["--table", "layers", "--rows", "1,7"], "unknown row '7'"),
+        (["--table", "structure", "--seeds", "0"], "at least 1 seed"),
+        (["--table", "layers", "policy.sgca_layers=2"], "policy.sgca_layers"),
+        (["--table", "brains", "train.seed=3"], "train.seed"),
+    ],
+)
 def test_bad_input_exits_2(tmp_path, capsys, extra, match):
     argv = ["ablate", "--root", str(tmp_path / "none"), "--out", str(tmp_path / "o"), "--config", "tiny", *extra]
     assert main(argv) == 2
@@ -93,9 +123,14 @@ def test_bad_input_exits_2(tmp_path, capsys, extra, match):
     assert not (tmp_path / "o").exists()
 
 
-@pytest.mark.parametrize("table,rows,match", [("brains", "none,state", "policy.state_brain"),
-                                              ("brains", "imagination", "policy.imagination_brain"),
-                                              ("structure", None, "policy.state_brain")])
+@pytest.mark.parametrize(
+    "table,rows,match",
+    [
+        ("brains", "none,state", "policy.state_brain"),
+        ("brains", "imagination", "policy.imagination_brain"),
+        ("structure", None, "policy.state_brain"),
+    ],
+)
 def test_brain_rows_need_brains(tmp_path, capsys, table, rows, match):
     argv = ["ablate", "--table", table, "--root", str(tmp_path), "--out", str(tmp_path / "o"), "--config", "tiny"]
     assert main(argv + (["--rows", rows] if rows else [])) == 2
@@ -107,8 +142,19 @@ def test_interrupted_run_resumes(brains, tmp_path, monkeypatch, capsys):
     from textdreamer.train.policy_trainer import PolicyTrainer
 
     out = tmp_path / "abl"
-    argv = _argv(brains, out, "--table", "layers", "--rows", "2", "--seeds", "1", "train.iterations=2",
-                 "train.ckpt_every=1", "train.threads=1")
+    argv = _argv(
+        brains,
+        out,
+        "--table",
+        "layers",
+        "--rows",
+        "2",
+        "--seeds",
+        "1",
+        "train.iterations=2",
+        "train.ckpt_every=1",
+        "train.threads=1",
+    )
     step, calls = PolicyTrainer.train_step, []
 
     def killed_at_second(self, episodes):

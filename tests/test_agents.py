@@ -1,4 +1,5 @@
 """Reference agents (shortest, random), the agent registry, and ``textdreamer eval`` end to end."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -23,8 +24,15 @@ DEG = math.pi / 180
 
 
 def ep(instr_id, scan, start, heading=0.0, goal=None):
-    return Episode(instr_id=instr_id, scan=scan, path=[start] + ([goal] if goal else []), heading=heading,
-                   instruction="go", path_id=instr_id.split("_")[0], has_goal=goal is not None)
+    return Episode(
+        instr_id=instr_id,
+        scan=scan,
+        path=[start] + ([goal] if goal else []),
+        heading=heading,
+        instruction="go",
+        path_id=instr_id.split("_")[0],
+        has_goal=goal is not None,
+    )
 
 
 def write_graph(root, scan, nodes: dict[str, tuple[float, float, float]], edges):
@@ -32,8 +40,16 @@ def write_graph(root, scan, nodes: dict[str, tuple[float, float, float]], edges)
     (root / "connectivity").mkdir(parents=True, exist_ok=True)
     ids = list(nodes)
     linked = {v: {b for a, b in edges if a == v} | {a for a, b in edges if b == v} for v in ids}
-    conn = [{"image_id": v, "pose": [1, 0, 0, nodes[v][0], 0, 1, 0, nodes[v][1], 0, 0, 1, nodes[v][2], 0, 0, 0, 1],
-             "included": True, "height": 1.5, "unobstructed": [o in linked[v] for o in ids]} for v in ids]
+    conn = [
+        {
+            "image_id": v,
+            "pose": [1, 0, 0, nodes[v][0], 0, 1, 0, nodes[v][1], 0, 0, 1, nodes[v][2], 0, 0, 0, 1],
+            "included": True,
+            "height": 1.5,
+            "unobstructed": [o in linked[v] for o in ids],
+        }
+        for v in ids
+    ]
     (root / "connectivity" / f"{scan}_connectivity.json").write_text(json.dumps(conn))
 
 
@@ -46,11 +62,19 @@ def hand_root(tmp_path):
     """``star``: a centre with neighbours at headings 20, 325, 90, 200 deg, one at 10 deg but 45 deg up,
     one straight above; ``corridor``: p0..p6 along +y, 2 m apart; ``lonely``: one isolated viewpoint."""
     root = tmp_path / "hand"
-    star = {"c": (0.0, 0.0, 0.0), "n20": polar(20), "n325": polar(325), "n90": polar(90), "n200": polar(200),
-            "n10up": polar(10, dz=2.0), "above": (0.0, 0.0, 3.0)}
+    star = {
+        "c": (0.0, 0.0, 0.0),
+        "n20": polar(20),
+        "n325": polar(325),
+        "n90": polar(90),
+        "n200": polar(200),
+        "n10up": polar(10, dz=2.0),
+        "above": (0.0, 0.0, 3.0),
+    }
     write_graph(root, "star", star, [("c", v) for v in star if v != "c"])
-    write_graph(root, "corridor", {f"p{k}": (0.0, 2.0 * k, 0.0) for k in range(7)},
-                [(f"p{k}", f"p{k + 1}") for k in range(6)])
+    write_graph(
+        root, "corridor", {f"p{k}": (0.0, 2.0 * k, 0.0) for k in range(7)}, [(f"p{k}", f"p{k + 1}") for k in range(6)]
+    )
     write_graph(root, "lonely", {"x": (0.0, 0.0, 0.0)}, [])
     return DatasetRoot(root)
 
@@ -76,7 +100,7 @@ def test_shortest_agent_refuses_test_split(tiny_root):
 # ---- random -----------------------------------------------------------------------------------
 def test_forward_neighbour_rule(hand_root):
     tab = NavBatchEnv(hand_root).neighbours("star", "c")
-    pick = lambda h, **kw: (None if (j := forward_neighbour(tab, h * DEG, **kw)) is None else tab.viewpoints[j])  # noqa: E731
+    pick = lambda h, **kw: None if (j := forward_neighbour(tab, h * DEG, **kw)) is None else tab.viewpoints[j]  # noqa: E731
     assert pick(0) == "n20"  # n10up is closer in heading but 45 deg up: hypot(10, 45) > 20
     assert pick(330) == "n325"  # 5 deg off; n20 is 50 deg off: outside the 40 deg half-FOV
     assert pick(90) == "n90" and pick(200) == "n200"
@@ -98,7 +122,8 @@ def test_random_agent_on_a_corridor(hand_root):
         # agent keeps turning right until it faces 330 deg; then five forward moves keep that heading
         heading = {0: 0.0, 1: 30.0, 11: 330.0}.get(n, 330.0) * DEG
         assert trajs[e.instr_id] == [("p0", pytest.approx(0.2), 0.0)] + [
-            (f"p{k}", pytest.approx(heading), 0.0) for k in range(1, 6)]
+            (f"p{k}", pytest.approx(heading), 0.0) for k in range(1, 6)
+        ]
     assert len(seen) >= 8 and seen <= set(range(12))
 
 
@@ -128,8 +153,10 @@ def test_random_agent_action_budget_and_dead_ends(hand_root):
 def test_random_agent_is_seeded(tiny_root):
     root = DatasetRoot(tiny_root)
     eps = root.episodes("R2R", "train") + root.episodes("R2R", "val_unseen")
-    many = [Episode(instr_id=f"{k}_0", scan=e.scan, path=e.path, heading=e.heading, instruction="go",
-                    path_id=str(k)) for k, e in enumerate(eps * 10)]
+    many = [
+        Episode(instr_id=f"{k}_0", scan=e.scan, path=e.path, heading=e.heading, instruction="go", path_id=str(k))
+        for k, e in enumerate(eps * 10)
+    ]
     run = lambda seed, bs: run_agent(make_agent("random", root, seed=seed), root, many, batch_size=bs, progress=False)  # noqa: E731
     a = run(0, 4)
     assert a == run(0, 4) == run(0, 50)  # reproducible, independent of batching
@@ -175,8 +202,26 @@ def test_cli_eval_json_and_default_out(tiny_root, tmp_path, monkeypatch, capsys)
     assert set(out) == KEYS and out["SR"] == 100.0 and out["SPL"] == 100.0 and out["episodes"] == 3
     written = leaderboard.read_leaderboard(tmp_path / "runs" / "eval" / "R2R_val_unseen_shortest.json")
     assert set(written) == {"4_0", "4_1", "5_0"} and written["5_0"][0][0] == "b3"
-    assert main(["eval", "--root", str(tiny_root), "--split", "val_seen", "--agent", "random", "--seed", "2",
-                 "--batch-size", "1", "--out", str(tmp_path / "r.json")]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--root",
+                str(tiny_root),
+                "--split",
+                "val_seen",
+                "--agent",
+                "random",
+                "--seed",
+                "2",
+                "--batch-size",
+                "1",
+                "--out",
+                str(tmp_path / "r.json"),
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "SR (%)" in text and (tmp_path / "r.json").is_file()
 
@@ -189,11 +234,14 @@ def test_cli_eval_test_split_writes_submission(tiny_root, tmp_path, capsys):
     assert traj[0][0] == "b0" and len(traj) >= 1
 
 
-@pytest.mark.parametrize("argv, what", [
-    (["--agent", "nope"], "agent nope: not a reference agent"),
-    (["--agent", "shortest", "--split", "test"], "has no goal"),
-    (["--agent", "random", "--batch-size", "0"], "--batch-size must be >= 1"),
-])
+@pytest.mark.parametrize(
+    "argv, what",
+    [
+        (["--agent", "nope"], "agent nope: not a reference agent"),
+        (["--agent", "shortest", "--split", "test"], "has no goal"),
+        (["--agent", "random", "--batch-size", "0"], "--batch-size must be >= 1"),
+    ],
+)
 def test_cli_eval_errors_are_one_line(tiny_root, tmp_path, capsys, argv, what):
     args = ["eval", "--root", str(tiny_root), "--split", "val_seen", "--out", str(tmp_path / "x.json")] + argv
     assert main(args) == 2
@@ -205,8 +253,12 @@ def test_reference_agents_on_real_data(real_root):
     """Shortest scores 100; random lands near the R2R paper's random row (val unseen SR 16.3, NE 9.23)."""
     root = DatasetRoot(real_root)
     eps = root.episodes("R2R", "val_unseen")
-    preds = lambda name: {k: [st[0] for st in t] for k, t in run_agent(  # noqa: E731
-        make_agent(name, root, seed=0), root, eps, batch_size=128, progress=False).items()}
+    preds = lambda name: {
+        k: [st[0] for st in t]
+        for k, t in run_agent(  # noqa: E731
+            make_agent(name, root, seed=0), root, eps, batch_size=128, progress=False
+        ).items()
+    }
     oracle, _ = scorer.score(root, "R2R", "val_unseen", preds("shortest"))
     assert (oracle["SR"], oracle["OSR"], oracle["SPL"]) == (100.0, 100.0, 100.0)
     rand, _ = scorer.score(root, "R2R", "val_unseen", preds("random"))

@@ -1,4 +1,5 @@
 """The API teacher's chat client against a local HTTP server (127.0.0.1): retries, Retry-After, cache, key."""
+
 from __future__ import annotations
 
 import json

@@ -1,5 +1,6 @@
 """Stage 2 with the brains: ATD injection (SGCA + MCA), brains switch, LM instruction encoder, brain
 states served from the cache, gradients reach policy/SGCA/MCA and never the brains, eval of an ATD run."""
+
 from __future__ import annotations
 
 import json
@@ -30,8 +31,12 @@ def _cfg(brains, *extra):
 def test_injection_modes_shapes_and_sgca_attention():
     torch.manual_seed(0)
     b, s, h, d = 3, 5, 16, 8
-    tokens = BrainTokens(torch.randn(b, 4, d), torch.tensor([[1, 1, 1, 0]] * b).bool(),
-                         torch.randn(b, 6, d), torch.ones(b, 6, dtype=torch.bool))
+    tokens = BrainTokens(
+        torch.randn(b, 4, d),
+        torch.tensor([[1, 1, 1, 0]] * b).bool(),
+        torch.randn(b, 6, d),
+        torch.ones(b, 6, dtype=torch.bool),
+    )
     nodes = torch.randn(b, s, h)
     for mode in ("state", "imagination", "both"):
         inj = ATDInjection(mode, d, h, 2, sgca_layers=2)
@@ -63,8 +68,14 @@ def test_stage2_gradients_reach_policy_sgca_mca_never_brains(brains, tmp_path):
     trainer.optimizer.zero_grad()
     trainer.losses(eps)["total"].backward()
     named = dict(trainer.model.named_parameters())
-    for prefix in ("injection.sgca.", "injection.mca.", "injection.state_in.", "injection.imagine_in.",
-                   "layers.0.", "panorama."):
+    for prefix in (
+        "injection.sgca.",
+        "injection.mca.",
+        "injection.state_in.",
+        "injection.imagine_in.",
+        "layers.0.",
+        "panorama.",
+    ):
         grads = [p.grad for n, p in named.items() if n.startswith(prefix)]
         assert grads and any(g is not None and g.abs().sum() > 0 for g in grads), prefix
     assert named["injection.sgca.layers.0.log_tau"].grad is not None  # tau is learned
@@ -92,14 +103,42 @@ def test_atd_run_hits_cache_and_evaluates(brains, tmp_path, capsys):
     assert any(k.startswith("injection.sgca.") for k in ckpt_weights)
     assert not any("qformer" in k for k in ckpt_weights)
     capsys.readouterr()
-    rc = main(["eval", "--root", str(root.path), "--dataset", "R2R", "--split", "val_unseen", "--agent", str(run),
-               "--json", "--out", str(tmp_path / "preds.json")])
+    rc = main(
+        [
+            "eval",
+            "--root",
+            str(root.path),
+            "--dataset",
+            "R2R",
+            "--split",
+            "val_unseen",
+            "--agent",
+            str(run),
+            "--json",
+            "--out",
+            str(tmp_path / "preds.json"),
+        ]
+    )
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["episodes"] == len(root.episodes("R2R", "val_unseen"))
     # zero-shot cross-dataset: the R2R-trained ATD on REVERIE (success = target object visible)
-    rc = main(["eval", "--root", str(root.path), "--dataset", "REVERIE", "--split", "val_unseen", "--agent", str(run),
-               "--json", "--out", str(tmp_path / "rev.json")])
+    rc = main(
+        [
+            "eval",
+            "--root",
+            str(root.path),
+            "--dataset",
+            "REVERIE",
+            "--split",
+            "val_unseen",
+            "--agent",
+            str(run),
+            "--json",
+            "--out",
+            str(tmp_path / "rev.json"),
+        ]
+    )
     assert rc == 0
     rev = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rev["episodes"] == len(root.episodes("REVERIE", "val_unseen")) and 0 <= rev["SR"] <= 100
@@ -118,9 +157,14 @@ def test_recompute_serving_matches_cache(brains, tmp_path):
     b.brains.close()
 
 
-@pytest.mark.parametrize("override,match", [("policy.brains=left", "policy.brains"),
-                                            ("policy.state_brain=", "policy.state_brain"),
-                                            ("policy.brain_serve=sometimes", "policy.brain_serve")])
+@pytest.mark.parametrize(
+    "override,match",
+    [
+        ("policy.brains=left", "policy.brains"),
+        ("policy.state_brain=", "policy.state_brain"),
+        ("policy.brain_serve=sometimes", "policy.brain_serve"),
+    ],
+)
 def test_bad_brain_config(brains, tmp_path, override, match):
     with pytest.raises(ConfigError, match=match):
         PolicyTrainer(_cfg(brains, override), brains[0], "R2R", tmp_path / "run", progress=False)
@@ -128,6 +172,7 @@ def test_bad_brain_config(brains, tmp_path, override, match):
 
 def test_pooled_brain_tokens_are_segment_means():
     from textdreamer.policy.atd import pool_tokens
+
     x = torch.arange(2 * 5 * 1, dtype=torch.float32).reshape(2, 5, 1)
     mask = torch.tensor([[1, 1, 1, 1, 1], [1, 1, 0, 0, 0]]).bool()
     pooled, pmask = pool_tokens(x, mask, 3)
@@ -136,8 +181,12 @@ def test_pooled_brain_tokens_are_segment_means():
     assert pooled[1, :2, 0].tolist() == [5.0, 6.0] and pmask[1].tolist() == [True, True, False]
     # the injection with pooling: SGCA attends P pooled state segments over P imagination segments
     torch.manual_seed(0)
-    tokens = BrainTokens(torch.randn(3, 9, 8), torch.ones(3, 9, dtype=torch.bool),
-                         torch.randn(3, 7, 8), torch.ones(3, 7, dtype=torch.bool))
+    tokens = BrainTokens(
+        torch.randn(3, 9, 8),
+        torch.ones(3, 9, dtype=torch.bool),
+        torch.randn(3, 7, 8),
+        torch.ones(3, 7, dtype=torch.bool),
+    )
     inj = ATDInjection("both", 8, 16, 2, brain_tokens=4)
     inj.record = True
     assert inj(torch.randn(3, 5, 16), tokens).shape == (3, 5, 16)

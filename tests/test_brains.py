@@ -1,4 +1,5 @@
 """The brains: trainable parts, frozen LM, encode/generate, stage-1 training, checkpoints, embedding cache."""
+
 from __future__ import annotations
 
 import json
@@ -23,8 +24,15 @@ from textdreamer.errors import ConfigError
 from textdreamer.train.brain_trainer import load_brain, train_brain
 from tinyroot import make_tiny_root
 
-TRAINABLE = ("query_tokens", "qformer.", "language_projection.", "view_proj.", "view_norm.", "view_dir_embed.",
-             "visual_gate")
+TRAINABLE = (
+    "query_tokens",
+    "qformer.",
+    "language_projection.",
+    "view_proj.",
+    "view_norm.",
+    "view_dir_embed.",
+    "visual_gate",
+)
 DIM = 16
 
 
@@ -47,8 +55,11 @@ def setup(tmp_path_factory, one_thread):
     base = tmp_path_factory.mktemp("brains")
     root = DatasetRoot(make_tiny_root(base / "root"))
     rng = np.random.default_rng(0)
-    write_features(root.features_dir() / "rand.hdf5", [(k, rng.standard_normal((36, DIM)).astype(np.float32))
-                                                        for k in root_keys(root)], {"name": "rand", "source": "test"})
+    write_features(
+        root.features_dir() / "rand.hdf5",
+        [(k, rng.standard_normal((36, DIM)).astype(np.float32)) for k in root_keys(root)],
+        {"name": "rand", "source": "test"},
+    )
     for brain in ("state", "imagination"):
         collect_labels(root, "R2R", brain, ["train", "val_unseen"])
     lm = base / "lm"
@@ -63,7 +74,9 @@ def _cfg(*ov):
 def _batch(root, n=3):
     obs = Observer(root, FeatureFile(root.feature_file()))
     ep = root.episodes("R2R", "train")[0]
-    return obs, obs.batch([Sample(ep.instruction, ep.scan, vp, 0.3 * i, "left: a kitchen") for i, vp in enumerate(ep.path[:n])])
+    return obs, obs.batch(
+        [Sample(ep.instruction, ep.scan, vp, 0.3 * i, "left: a kitchen") for i, vp in enumerate(ep.path[:n])]
+    )
 
 
 def test_only_qformer_queries_projections_train(setup):
@@ -109,15 +122,21 @@ def test_candidate_view_markers(setup):
     g = root.graph(ep.scan)
     # each candidate's view carries 1 + the index of its direction word; every other view 0
     from textdreamer.brains.directions import DIRECTIONS, candidates, snap_heading
+
     cands = candidates(g, ep.path[0], snap_heading(0.0))
     want = {g.candidate_view(ep.path[0], nb): 1 + DIRECTIONS.index(w) for nb, w in cands}
     assert {i: int(v) for i, v in enumerate(inp.view_dirs[0]) if v} == want and len(want) > 0
     brain = make_brain("imagination", load_backbone(lm), _cfg("brain.candidate_views=true"), DIM).eval()
-    assert brain.view_dir_embed is not None and make_brain("imagination", load_backbone(lm), _cfg(), DIM).view_dir_embed is None
+    assert (
+        brain.view_dir_embed is not None
+        and make_brain("imagination", load_backbone(lm), _cfg(), DIM).view_dir_embed is None
+    )
     a = brain.encode(inp)[0]
     inp.view_dirs = torch.zeros_like(inp.view_dirs)
     assert not torch.allclose(a, brain.encode(inp)[0])  # the markers reach the encoder states
-    blind = make_brain("imagination", load_backbone(lm), _cfg("brain.candidate_views=true", "brain.zero_visual=true"), DIM).eval()
+    blind = make_brain(
+        "imagination", load_backbone(lm), _cfg("brain.candidate_views=true", "brain.zero_visual=true"), DIM
+    ).eval()
     b = blind.encode(inp)[0]
     inp.view_dirs = obs.batch([Sample(ep.instruction, ep.scan, ep.path[0], 0.0)]).view_dirs.expand(3, -1).clone()
     assert torch.equal(b, blind.encode(inp)[0])  # the blind twin sees no markers either
@@ -126,8 +145,12 @@ def test_candidate_view_markers(setup):
 def test_visual_gate_starts_blind_and_opens(setup):
     """brain.visual_gate: at g = 0 the views do not matter (the blind twin); one step opens the gate."""
     root, lm = setup
-    brain = make_brain("imagination", load_backbone(lm), _cfg("brain.visual_gate=true", "brain.qformer_dropout=0.0"), DIM)
-    assert brain.visual_gate is not None and brain.visual_gate.requires_grad and float(brain.visual_gate.detach()) == 0.0
+    brain = make_brain(
+        "imagination", load_backbone(lm), _cfg("brain.visual_gate=true", "brain.qformer_dropout=0.0"), DIM
+    )
+    assert (
+        brain.visual_gate is not None and brain.visual_gate.requires_grad and float(brain.visual_gate.detach()) == 0.0
+    )
     _, inp = _batch(root)
     brain.eval()
     a = brain.encode(inp)[0]
@@ -164,8 +187,25 @@ def test_train_cli_lm_bit_identical_and_checkpoint(setup, tmp_path):
     root, lm = setup
     before = load_file(str(lm / "model.safetensors"))
     out = tmp_path / "brain"
-    rc = main(["brain", "train", "--brain", "state", "--root", str(root.path), "--dataset", "R2R", "--lm", str(lm),
-               "--config", "tiny", "--out", str(out), "brain.steps=20"])
+    rc = main(
+        [
+            "brain",
+            "train",
+            "--brain",
+            "state",
+            "--root",
+            str(root.path),
+            "--dataset",
+            "R2R",
+            "--lm",
+            str(lm),
+            "--config",
+            "tiny",
+            "--out",
+            str(out),
+            "brain.steps=20",
+        ]
+    )
     assert rc == 0
     brain, meta = load_brain(out)
     for k, v in brain.lm.state_dict().items():  # the LM did not move
@@ -188,11 +228,13 @@ def test_resume_matches_uninterrupted(setup, tmp_path):
     full = train_brain("imagination", root, "R2R", lm, _cfg("brain.steps=20"), tmp_path / "full", log=_quiet)
     # Interrupted at step 10: the first run is configured identically but stopped by a raised error.
     import textdreamer.train.brain_trainer as bt
+
     orig = bt._checkpoint
 
     def stop_after(*a, **k):
-        meta = orig(*a, **k)
+        orig(*a, **k)
         raise KeyboardInterrupt
+
     bt._checkpoint = stop_after
     try:
         with pytest.raises(KeyboardInterrupt):
@@ -200,7 +242,9 @@ def test_resume_matches_uninterrupted(setup, tmp_path):
     finally:
         bt._checkpoint = orig
     assert json.loads((tmp_path / "part" / "state.json").read_text())["step"] == 10
-    res = train_brain("imagination", root, "R2R", lm, _cfg("brain.steps=20"), tmp_path / "part", resume=True, log=_quiet)
+    res = train_brain(
+        "imagination", root, "R2R", lm, _cfg("brain.steps=20"), tmp_path / "part", resume=True, log=_quiet
+    )
     a = load_file(str(tmp_path / "full" / full["weights"]))
     b = load_file(str(tmp_path / "part" / res["weights"]))
     assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
@@ -243,8 +287,22 @@ def test_embedding_cache_hits_identical(setup, tmp_path):
     # The cached value is the (storage-rounded) encoder output of the same input.
     direct = brain.encode(obs.batch([Sample(ep.instruction, ep.scan, ep.path[1], 0.1)]))[0][0]
     assert torch.allclose(first[1], direct[: len(first[1])], atol=1e-2)
-    rc = main(["brain", "cache", "--brain", str(tmp_path / "b"), "--root", str(root.path), "--dataset", "R2R",
-               "--split", "val_unseen", "--out", str(path)])
+    rc = main(
+        [
+            "brain",
+            "cache",
+            "--brain",
+            str(tmp_path / "b"),
+            "--root",
+            str(root.path),
+            "--dataset",
+            "R2R",
+            "--split",
+            "val_unseen",
+            "--out",
+            str(path),
+        ]
+    )
     assert rc == 0
     with EmbeddingCache(path, brain, obs, mode="r") as reader:
         got = reader.get(qs)
@@ -259,12 +317,38 @@ def test_explain_prints_text_and_label(setup, tmp_path, capsys):
     train_brain("imagination", root, "R2R", lm, _cfg("brain.steps=10"), tmp_path / "b", log=_quiet)
     capsys.readouterr()
     ep = root.episodes("R2R", "train")[0]
-    rc = main(["brain", "explain", "--brain", str(tmp_path / "b"), "--root", str(root.path), "--dataset", "R2R",
-               "--instr-id", ep.instr_id, "--step", "1"])
+    rc = main(
+        [
+            "brain",
+            "explain",
+            "--brain",
+            str(tmp_path / "b"),
+            "--root",
+            str(root.path),
+            "--dataset",
+            "R2R",
+            "--instr-id",
+            ep.instr_id,
+            "--step",
+            "1",
+        ]
+    )
     out = capsys.readouterr().out
     assert rc == 0 and "imagination brain:" in out and "label:       ahead:" in out
-    rc = main(["brain", "explain", "--brain", str(tmp_path / "b"), "--root", str(root.path), "--dataset", "R2R",
-               "--instr-id", "nope_0"])
+    rc = main(
+        [
+            "brain",
+            "explain",
+            "--brain",
+            str(tmp_path / "b"),
+            "--root",
+            str(root.path),
+            "--dataset",
+            "R2R",
+            "--instr-id",
+            "nope_0",
+        ]
+    )
     assert rc == 2
 
 

@@ -1,4 +1,5 @@
 """``textdreamer data check`` in-process on a good tiny root and on each kind of bad input."""
+
 import gzip
 import json
 
@@ -24,14 +25,17 @@ def test_check_good_root(tiny_root, capsys):
     assert main(["data", "check", "--root", str(tiny_root), "--captions"]) == 0
     out, err = capsys.readouterr()
     assert err == ""
-    for line in ["connectivity: 2 scans, 10 viewpoints, 10 edges",
-                 "R2R train: 2 scans, 8 viewpoints, 2 paths, 3 instructions",
-                 "R2R val_unseen: 2 scans, 7 viewpoints, 2 paths, 3 instructions",
-                 "R2R test: 1 scans, 1 viewpoints, 1 paths, 1 instructions",
-                 "REVERIE val_unseen: 1 scans, 4 viewpoints, 1 paths, 1 instructions",
-                 "objects: 10 viewpoints, 10 with objects, 10 with a visible object, 9 names",
-                 "captions: 2 files, 360 views, 9 distinct global captions, 120 dense captions",
-                 "10 keys, dim 8", "ok"]:
+    for line in [
+        "connectivity: 2 scans, 10 viewpoints, 10 edges",
+        "R2R train: 2 scans, 8 viewpoints, 2 paths, 3 instructions",
+        "R2R val_unseen: 2 scans, 7 viewpoints, 2 paths, 3 instructions",
+        "R2R test: 1 scans, 1 viewpoints, 1 paths, 1 instructions",
+        "REVERIE val_unseen: 1 scans, 4 viewpoints, 1 paths, 1 instructions",
+        "objects: 10 viewpoints, 10 with objects, 10 with a visible object, 9 names",
+        "captions: 2 files, 360 views, 9 distinct global captions, 120 dense captions",
+        "10 keys, dim 8",
+        "ok",
+    ]:
         assert line in out
     assert main(["data", "check", "--root", str(tiny_root), "--features", "rand"]) == 0
     assert "contents not parsed" in capsys.readouterr().out
@@ -81,29 +85,67 @@ def _bad_box(data):
 
 
 BAD = {
-    "truncated annotations": (lambda r: _truncate(r / "annotations/R2R_val_seen.json"),
-                              [], "R2R_val_seen.json: line 1 column 41: malformed or truncated JSON"),
-    "malformed connectivity": (lambda r: _truncate(r / "connectivity/scanB_connectivity.json", 100),
-                               [], "scanB_connectivity.json: line 1 column "),
-    "truncated bboxes": (lambda r: _truncate(r / "objects/REVERIE_BBoxes.json", 200),
-                         [], "REVERIE_BBoxes.json: line 1 column "),
-    "malformed box": (lambda r: _edit_json(r / "objects/REVERIE_BBoxes.json", _bad_box),
-                      [], "REVERIE_BBoxes.json: scanA_a0."),
-    "bbox of an unknown viewpoint": (lambda r: _edit_json(r / "objects/REVERIE_BBoxes.json", lambda d: d.update(scanA_zz={})),
-                                     [], "REVERIE_BBoxes.json: scanA_zz: not an included viewpoint"),
+    "truncated annotations": (
+        lambda r: _truncate(r / "annotations/R2R_val_seen.json"),
+        [],
+        "R2R_val_seen.json: line 1 column 41: malformed or truncated JSON",
+    ),
+    "malformed connectivity": (
+        lambda r: _truncate(r / "connectivity/scanB_connectivity.json", 100),
+        [],
+        "scanB_connectivity.json: line 1 column ",
+    ),
+    "truncated bboxes": (
+        lambda r: _truncate(r / "objects/REVERIE_BBoxes.json", 200),
+        [],
+        "REVERIE_BBoxes.json: line 1 column ",
+    ),
+    "malformed box": (
+        lambda r: _edit_json(r / "objects/REVERIE_BBoxes.json", _bad_box),
+        [],
+        "REVERIE_BBoxes.json: scanA_a0.",
+    ),
+    "bbox of an unknown viewpoint": (
+        lambda r: _edit_json(r / "objects/REVERIE_BBoxes.json", lambda d: d.update(scanA_zz={})),
+        [],
+        "REVERIE_BBoxes.json: scanA_zz: not an included viewpoint",
+    ),
     "truncated captions": (_truncate_captions, ["--captions"], "scanA.json.gz: line 1 column"),
-    "captions without a viewpoint": (_drop_captions_viewpoint, ["--captions"], "scanA.json.gz: a2: viewpoint has no captions"),
-    "missing captions file": (lambda r: (r / CAPS / "scanB.json.gz").unlink(), [], "scanB.json.gz: scanB: captions file not found"),
-    "scan without a graph": (lambda r: (r / "connectivity/scanB_connectivity.json").unlink(),
-                             [], "scanB_connectivity.json: scanB: scan has no connectivity graph"),
-    "annotation scan without a graph": (lambda r: _edit_json(r / "annotations/R2R_train.json", lambda d: d[1].update(scan="scanZ")),
-                                        [], "R2R_train.json: path_id 2: scan scanZ has no connectivity graph"),
-    "path viewpoint not in scan": (lambda r: _edit_json(r / "annotations/R2R_val_unseen.json", lambda d: d[1]["path"].append("zz")),
-                                   [], "R2R_val_unseen.json: path_id 5: viewpoint zz is not an included viewpoint of scan scanB"),
-    "excluded viewpoint in path": (lambda r: _edit_json(r / "annotations/R2R_train.json", lambda d: d[0]["path"].append("aX")),
-                                   [], "R2R_train.json: path_id 1: viewpoint aX is not an included viewpoint"),
-    "non-edge step": (lambda r: _edit_json(r / "annotations/REVERIE_val_unseen.json", lambda d: d[0].update(path=["a0", "a4"])),
-                      [], "REVERIE_val_unseen.json: path_id 4_"),
+    "captions without a viewpoint": (
+        _drop_captions_viewpoint,
+        ["--captions"],
+        "scanA.json.gz: a2: viewpoint has no captions",
+    ),
+    "missing captions file": (
+        lambda r: (r / CAPS / "scanB.json.gz").unlink(),
+        [],
+        "scanB.json.gz: scanB: captions file not found",
+    ),
+    "scan without a graph": (
+        lambda r: (r / "connectivity/scanB_connectivity.json").unlink(),
+        [],
+        "scanB_connectivity.json: scanB: scan has no connectivity graph",
+    ),
+    "annotation scan without a graph": (
+        lambda r: _edit_json(r / "annotations/R2R_train.json", lambda d: d[1].update(scan="scanZ")),
+        [],
+        "R2R_train.json: path_id 2: scan scanZ has no connectivity graph",
+    ),
+    "path viewpoint not in scan": (
+        lambda r: _edit_json(r / "annotations/R2R_val_unseen.json", lambda d: d[1]["path"].append("zz")),
+        [],
+        "R2R_val_unseen.json: path_id 5: viewpoint zz is not an included viewpoint of scan scanB",
+    ),
+    "excluded viewpoint in path": (
+        lambda r: _edit_json(r / "annotations/R2R_train.json", lambda d: d[0]["path"].append("aX")),
+        [],
+        "R2R_train.json: path_id 1: viewpoint aX is not an included viewpoint",
+    ),
+    "non-edge step": (
+        lambda r: _edit_json(r / "annotations/REVERIE_val_unseen.json", lambda d: d[0].update(path=["a0", "a4"])),
+        [],
+        "REVERIE_val_unseen.json: path_id 4_",
+    ),
     "feature file missing a key": (lambda r: _features(r, skip={"scanB_b3"}), [], "rand.hdf5: scanB_b3: missing"),
     "feature file not HDF5": (_junk_features, [], "rand.hdf5: not a readable HDF5 file"),
     "feature wrong shape": (_bad_shape, [], "rand.hdf5: scanB_b1: expected shape [36, 8], got [35, 8]"),

@@ -3,6 +3,7 @@ equals a single-process evaluation; a 2-process training run writes its files on
 ranks end with identical weights and its gradient equals a single-process one on the whole batch;
 a 2-process run resumed with ``torchrun -m textdreamer.cli policy train --resume`` ends with the
 weights of an uninterrupted one."""
+
 from __future__ import annotations
 
 import json
@@ -15,13 +16,12 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from dist_worker import validation_trainer
+from test_policy_train import add_features
 from textdreamer.config import load_config
 from textdreamer.train import distributed
 from textdreamer.train.checkpoint import read_pointer
 from textdreamer.train.policy_trainer import PolicyTrainer
-
-from dist_worker import validation_trainer
-from test_policy_train import add_features
 from tinyroot import make_tiny_root
 
 WORKER = Path(__file__).with_name("dist_worker.py")
@@ -54,8 +54,9 @@ def test_single_process_helpers_are_identity():
 
 
 def test_sharded_validation_equals_single_process(root, tmp_path):
-    PolicyTrainer(load_config("tiny", ["train.iterations=6", "train.ckpt_every=6"]), root, "R2R", tmp_path / "run",
-                  progress=False).run()
+    PolicyTrainer(
+        load_config("tiny", ["train.iterations=6", "train.ckpt_every=6"]), root, "R2R", tmp_path / "run", progress=False
+    ).run()
     ckpt = tmp_path / "run" / read_pointer(tmp_path / "run")["last"]
     single = validation_trainer(root, ckpt, VAL, tmp_path / "scratch").validate()
     torchrun(str(WORKER), "validate", str(root), str(ckpt), str(tmp_path), *VAL)
@@ -69,8 +70,16 @@ def test_two_process_training_matches_one_process_step(root, tmp_path):
     # BC only: the update does not depend on the (per-rank) sampling RNG, so the 2-process gradient
     # on shards of 2 + 1 episodes must equal the 1-process gradient on the 3 episodes (no clipping,
     # which would hide a wrong scale)
-    args = ["train.iterations=2", "train.ckpt_every=1", "train.log_every=1", "train.val_every=0",
-            "train.bc_weight=1.0", "train.pid_weight=0.0", "train.seed=4", "train.grad_clip=1000000000.0"]
+    args = [
+        "train.iterations=2",
+        "train.ckpt_every=1",
+        "train.log_every=1",
+        "train.val_every=0",
+        "train.bc_weight=1.0",
+        "train.pid_weight=0.0",
+        "train.seed=4",
+        "train.grad_clip=1000000000.0",
+    ]
     run = tmp_path / "run"
     torchrun(str(WORKER), "train", str(root), str(run), str(tmp_path), *args)
     res = json.loads((tmp_path / "train.json").read_text())
@@ -78,7 +87,9 @@ def test_two_process_training_matches_one_process_step(root, tmp_path):
     w0, w1 = load_file(str(tmp_path / "rank0.safetensors")), load_file(str(tmp_path / "rank1.safetensors"))
     assert w0.keys() == w1.keys() and all(torch.equal(w0[k], w1[k]) for k in w0)  # ranks in sync
     ckpt = load_file(str(run / read_pointer(run)["last"] / "model.safetensors"))
-    assert ckpt.keys() == {k for k in w0 if not k.startswith("grad.")} and all(torch.equal(ckpt[k], w0[k]) for k in ckpt)
+    assert ckpt.keys() == {k for k in w0 if not k.startswith("grad.")} and all(
+        torch.equal(ckpt[k], w0[k]) for k in ckpt
+    )
     # files written once, by rank 0
     recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in recs if r["event"] == "train"] == [1, 2]
@@ -104,8 +115,22 @@ def test_two_process_training_matches_one_process_step(root, tmp_path):
 
 def test_two_process_cli_resume_matches_uninterrupted_run(root, tmp_path):
     # PID on: rank 1 samples from its own RNG stream, saved in the checkpoint and restored on resume
-    cli = ["-m", "textdreamer.cli", "policy", "train", "--root", str(root), "--dataset", "R2R", "--config", "tiny",
-           "--quiet", "train.ckpt_every=1", "train.val_every=0", "train.seed=7"]
+    cli = [
+        "-m",
+        "textdreamer.cli",
+        "policy",
+        "train",
+        "--root",
+        str(root),
+        "--dataset",
+        "R2R",
+        "--config",
+        "tiny",
+        "--quiet",
+        "train.ckpt_every=1",
+        "train.val_every=0",
+        "train.seed=7",
+    ]
     torchrun(*cli, "train.iterations=3", "--out", str(tmp_path / "full"))
     torchrun(*cli, "train.iterations=2", "--out", str(tmp_path / "cut"))
     torchrun(*cli, "train.iterations=3", "--out", str(tmp_path / "cut"), "--resume")

@@ -1,4 +1,5 @@
 """NavBatchEnv stepping, candidates, headings, trajectories, limits; teacher and PID."""
+
 from __future__ import annotations
 
 import itertools
@@ -20,8 +21,11 @@ class FakeFeatures:
 
     def __init__(self, root: DatasetRoot, dim: int = 8):
         rng = np.random.default_rng(0)
-        self.table = {(s, vp): rng.standard_normal((36, dim)).astype(np.float32)
-                      for s in root.scans for vp in root.graph(s).viewpoints}
+        self.table = {
+            (s, vp): rng.standard_normal((36, dim)).astype(np.float32)
+            for s in root.scans
+            for vp in root.graph(s).viewpoints
+        }
         self.calls = 0
 
     def get(self, scan, vp):
@@ -30,8 +34,15 @@ class FakeFeatures:
 
 
 def ep(instr_id, scan, path, heading=0.0, has_goal=True):
-    return Episode(instr_id=instr_id, scan=scan, path=list(path), heading=heading, instruction="go",
-                   path_id=instr_id.split("_")[0], has_goal=has_goal)
+    return Episode(
+        instr_id=instr_id,
+        scan=scan,
+        path=list(path),
+        heading=heading,
+        instruction="go",
+        path_id=instr_id.split("_")[0],
+        has_goal=has_goal,
+    )
 
 
 @pytest.fixture
@@ -154,8 +165,16 @@ def _random_graph_root(tmp_path, rng, n):
         if i != j:
             adj[i, j] = adj[j, i] = True
     ids = [f"v{k}" for k in rng.permutation(n)]
-    conn = [{"image_id": ids[i], "pose": [1, 0, 0, pos[i, 0], 0, 1, 0, pos[i, 1], 0, 0, 1, pos[i, 2], 0, 0, 0, 1],
-             "included": True, "unobstructed": adj[i].tolist(), "height": 1.5} for i in range(n)]
+    conn = [
+        {
+            "image_id": ids[i],
+            "pose": [1, 0, 0, pos[i, 0], 0, 1, 0, pos[i, 1], 0, 0, 1, pos[i, 2], 0, 0, 0, 1],
+            "included": True,
+            "unobstructed": adj[i].tolist(),
+            "height": 1.5,
+        }
+        for i in range(n)
+    ]
     f = tmp_path / "g_connectivity.json"
     f.write_text(json.dumps(conn))
     return load_scan_graph(f, "g"), ids, pos, adj
@@ -166,14 +185,14 @@ def _floyd(pos, adj):
     d = np.where(adj, np.linalg.norm(pos[:, None] - pos[None], axis=-1), np.inf)
     np.fill_diagonal(d, 0)
     for k in range(n):
-        d = np.minimum(d, d[:, k:k + 1] + d[k:k + 1, :])
+        d = np.minimum(d, d[:, k : k + 1] + d[k : k + 1, :])
     return d
 
 
 def test_pid_target_matches_brute_force(tmp_path):
     rng = np.random.default_rng(0)
     checked = ties = 0
-    for trial in range(4):
+    for _trial in range(4):
         g, ids, pos, adj = _random_graph_root(tmp_path, rng, 6)
         d = _floyd(pos, adj)
         for cur, goal in itertools.product(range(6), range(6)):

@@ -1,4 +1,5 @@
 """textdreamer explain: a trained policy's decisions on a custom instruction, with its brains' texts."""
+
 from __future__ import annotations
 
 import re
@@ -14,8 +15,10 @@ from textdreamer.policy.agent import decode_batch, load_policy_agent
 from textdreamer.policy.explain import custom_episode, trace_episode
 
 INSTR = "Walk through the kitchen and stop in the bathroom."
-STEP = re.compile(r"^step (\d+): at (\S+) \(heading \d+ deg\): "
-                  r"(STOP|-> (\S+)(?: \(\d+ hops\))?)\s+P\(STOP\)=([0-9.]+)$")
+STEP = re.compile(
+    r"^step (\d+): at (\S+) \(heading \d+ deg\): "
+    r"(STOP|-> (\S+)(?: \(\d+ hops\))?)\s+P\(STOP\)=([0-9.]+)$"
+)
 
 
 @pytest.fixture(scope="module")
@@ -26,8 +29,24 @@ def runs(tmp_path_factory):
 
 
 def _explain(root, run, *extra):
-    return main(["explain", "--run", str(run), "--root", str(root.path), "--scan", "scanA", "--start", "a0",
-                 "--instruction", INSTR, "--heading", "1.57", *extra])
+    return main(
+        [
+            "explain",
+            "--run",
+            str(run),
+            "--root",
+            str(root.path),
+            "--scan",
+            "scanA",
+            "--start",
+            "a0",
+            "--instruction",
+            INSTR,
+            "--heading",
+            "1.57",
+            *extra,
+        ]
+    )
 
 
 def _steps(lines):
@@ -59,12 +78,15 @@ def test_trace_matches_greedy_eval_decoding(runs):
     agent = load_policy_agent(atd, root)
     ep = custom_episode(root, "scanA", "a3", "Leave the bedroom and stop at the toilet.", 1.57)
     trace = trace_episode(agent, root, ep)
-    ref = decode_batch(agent.model, NavBatchEnv(root, agent.features, max_steps=None), [ep], agent.texts, agent.cfg,
-                       agent.brains)[ep.instr_id]
+    ref = decode_batch(
+        agent.model, NavBatchEnv(root, agent.features, max_steps=None), [ep], agent.texts, agent.cfg, agent.brains
+    )[ep.instr_id]
     assert trace.trajectory == ref  # explain decodes exactly as eval does
     assert len(trace.steps) == len(trace.graph_map.visit_order) <= agent.cfg.max_steps
     texts = agent.brains.generate(trace.observations)  # the brains' own text for the recorded observations
-    assert [s.state for s in trace.steps] == texts["state"] and [s.imagination for s in trace.steps] == texts["imagination"]
+    assert [s.state for s in trace.steps] == texts["state"] and [s.imagination for s in trace.steps] == texts[
+        "imagination"
+    ]
     assert all(len(s.attentions) == agent.cfg.sgca_layers for s in trace.steps)
     assert [s.choice for s in trace.steps[:-1]] == [s.viewpoint for s in trace.steps[1:]]
     assert trace.steps[-1].choice is None
@@ -83,13 +105,27 @@ def test_explain_baseline_has_no_brains(runs, capsys):
     assert not any(line.startswith(("  state:", "  imagination:", "  candidates:")) for line in lines)
 
 
-@pytest.mark.parametrize("scan,start,name", [("scanA", "nowhere", "nowhere"), ("scanZ", "a0", "scanZ"),
-                                             ("scanA", "aX", "aX")])
+@pytest.mark.parametrize(
+    "scan,start,name", [("scanA", "nowhere", "nowhere"), ("scanZ", "a0", "scanZ"), ("scanA", "aX", "aX")]
+)
 def test_explain_bad_scan_or_viewpoint(runs, capsys, scan, start, name):
     root, atd, _ = runs
     capsys.readouterr()
-    rc = main(["explain", "--run", str(atd), "--root", str(root.path), "--scan", scan, "--start", start,
-               "--instruction", INSTR])
+    rc = main(
+        [
+            "explain",
+            "--run",
+            str(atd),
+            "--root",
+            str(root.path),
+            "--scan",
+            scan,
+            "--start",
+            start,
+            "--instruction",
+            INSTR,
+        ]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and name in err[0] and err[0].startswith("textdreamer: error:")
     with pytest.raises(DataError):
@@ -105,8 +141,23 @@ def test_exported_baseline_moves_and_still_evaluates_and_explains(runs, tmp_path
     moved.parent.mkdir()
     shutil.move(str(tmp_path / "m"), moved)
     assert not list(moved.rglob("optimizer.safetensors"))
-    assert main(["eval", "--root", str(root.path), "--dataset", "R2R", "--split", "val_seen", "--agent", str(moved),
-                 "--json"]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--root",
+                str(root.path),
+                "--dataset",
+                "R2R",
+                "--split",
+                "val_seen",
+                "--agent",
+                str(moved),
+                "--json",
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     assert _explain(root, moved) == 0
     assert _steps(capsys.readouterr().out.splitlines())

@@ -1,4 +1,5 @@
 """MiniLM encoder, FeatureFile I/O, ViewText and ``data featurize`` on the tiny root."""
+
 import gzip
 import json
 import pickle
@@ -9,15 +10,20 @@ import pytest
 import torch
 
 from textdreamer.cli import main
-from textdreamer.data.featurize import DENSE_WEIGHT, featurize
 from textdreamer.data.features import FeatureFile, root_keys, write_features
+from textdreamer.data.featurize import DENSE_WEIGHT, featurize
 from textdreamer.data.root import DatasetRoot
 from textdreamer.data.text_encoder import MiniLMEncoder, model_dir
 from textdreamer.data.views import ViewText
 from textdreamer.errors import DataError
 
-TEXTS = ["a kitchen with a white fridge", "a bedroom with a bed and two pillows", "a blurry photo of a lamp",
-         "stairs", "a living room with a couch a chair and a bed and a large window next to a fireplace"]
+TEXTS = [
+    "a kitchen with a white fridge",
+    "a bedroom with a bed and two pillows",
+    "a blurry photo of a lamp",
+    "stairs",
+    "a living room with a couch a chair and a bed and a large window next to a fireplace",
+]
 
 
 @pytest.fixture(scope="session")
@@ -112,6 +118,7 @@ def test_feature_file_errors(tmp_path):
     def broken():
         yield "s_a", np.zeros((36, 4))
         yield "s_b", np.zeros((36, 5))
+
     with pytest.raises(ValueError, match="s_b"):
         write_features(tmp_path / "w.hdf5", broken(), {"name": "w"})
     assert not any(p.name.startswith("w.hdf5") for p in tmp_path.iterdir())  # atomic: nothing left behind
@@ -122,7 +129,9 @@ def test_view_text(tiny_root):
     vt = ViewText(DatasetRoot(tiny_root))
     assert vt.global_caption("scanA", "a0", 1) == "a kitchen with a wooden table"
     dense = vt.dense_captions("scanA", "a0", 0)
-    assert dense == [{"caption": "a white fridge", "obj_class": "fridge", "confidence": 0.87, "box": [10.0, 20.0, 200.0, 300.0]}]
+    assert dense == [
+        {"caption": "a white fridge", "obj_class": "fridge", "confidence": 0.87, "box": [10.0, 20.0, 200.0, 300.0]}
+    ]
     assert vt.dense_captions("scanA", "a0", 1) == []
     bboxes = DatasetRoot(tiny_root).bboxes["scanA_a0"]
     oid, obj = next(iter(bboxes.items()))
@@ -148,7 +157,8 @@ def _add_weighted_view(root):
     caps = json.load(gzip.open(f))
     caps["a1"]["5"]["dense_cap"] = [
         {"obj_class": "oven", "coordinates": "0 0 10 10", "confidence": "0.9", "caption": "a black oven"},
-        {"obj_class": "cup", "coordinates": "0 0 5 5", "confidence": "0.3", "caption": "a cup on a table"}]
+        {"obj_class": "cup", "coordinates": "0 0 5 5", "confidence": "0.3", "caption": "a cup on a table"},
+    ]
     with gzip.open(f, "wt") as fh:
         json.dump(caps, fh)
     return caps
@@ -159,10 +169,20 @@ def test_featurize_captions(tiny_root, minilm):
     root = DatasetRoot(tiny_root)
     enc = CountingEncoder(minilm)
     stats = featurize(root, "captions", encoder=enc, progress=False)
-    expected = {v["global_cap"] for s in ("scanA", "scanB") for vps in [ViewText(root).scan_captions(s)]
-                for views in vps.values() for v in views.values()}
-    expected |= {d["caption"] for s in ("scanA", "scanB") for views in ViewText(root).scan_captions(s).values()
-                 for v in views.values() for d in v["dense_cap"]}
+    expected = {
+        v["global_cap"]
+        for s in ("scanA", "scanB")
+        for vps in [ViewText(root).scan_captions(s)]
+        for views in vps.values()
+        for v in views.values()
+    }
+    expected |= {
+        d["caption"]
+        for s in ("scanA", "scanB")
+        for views in ViewText(root).scan_captions(s).values()
+        for v in views.values()
+        for d in v["dense_cap"]
+    }
     assert enc.calls == 1 and len(enc.seen) == len(set(enc.seen)) and set(enc.seen) == expected
     assert stats.distinct_strings == len(expected) and stats.viewpoints == 10 and stats.empty_views == 0
     ff = FeatureFile(stats.path)
@@ -209,8 +229,23 @@ def test_featurize_objects(tiny_root, minilm):
 
 def test_featurize_cli(tiny_root, minilm, capsys, tmp_path):
     out = tmp_path / "obj.hdf5"
-    assert main(["data", "featurize", "--root", str(tiny_root), "--source", "objects", "--out", str(out),
-                 "--batch-size", "4"]) == 0
+    assert (
+        main(
+            [
+                "data",
+                "featurize",
+                "--root",
+                str(tiny_root),
+                "--source",
+                "objects",
+                "--out",
+                str(out),
+                "--batch-size",
+                "4",
+            ]
+        )
+        == 0
+    )
     assert str(out) in capsys.readouterr().out
     assert sorted(FeatureFile(out).keys()) == sorted(root_keys(DatasetRoot(tiny_root)))
 

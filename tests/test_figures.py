@@ -1,4 +1,5 @@
 """Figures: SGCA attention maps (Fig. 3), SR/SPL curves (Fig. 4), episode plot with the brains' texts."""
+
 from __future__ import annotations
 
 import json
@@ -36,8 +37,27 @@ def test_attention_maps_per_layer_rows_normalised_and_labelled(runs, tmp_path):
     assert maps.rows != maps.cols  # state and imagination prompts differ
     out = plot_attention(maps, tmp_path / "attn.png")
     assert out.read_bytes()[:8] == PNG
-    assert main(["plot", "attention", "--run", str(atd), "--root", str(root.path), "--dataset", "R2R",
-                 "--instr-id", "4_0", "--step", "0", "--out", str(tmp_path / "cli.png")]) == 0
+    assert (
+        main(
+            [
+                "plot",
+                "attention",
+                "--run",
+                str(atd),
+                "--root",
+                str(root.path),
+                "--dataset",
+                "R2R",
+                "--instr-id",
+                "4_0",
+                "--step",
+                "0",
+                "--out",
+                str(tmp_path / "cli.png"),
+            ]
+        )
+        == 0
+    )
     assert (tmp_path / "cli.png").read_bytes()[:8] == PNG
 
 
@@ -48,8 +68,22 @@ def test_attention_needs_sgca_and_a_reached_step(runs, tmp_path, capsys):
     with pytest.raises(ConfigError, match="--step 99"):
         attention_maps(atd, root, "R2R", "val_unseen", "4_0", 99)
     capsys.readouterr()
-    rc = main(["plot", "attention", "--run", str(base), "--root", str(root.path), "--dataset", "R2R",
-               "--instr-id", "4_0", "--out", str(tmp_path / "x.png")])
+    rc = main(
+        [
+            "plot",
+            "attention",
+            "--run",
+            str(base),
+            "--root",
+            str(root.path),
+            "--dataset",
+            "R2R",
+            "--instr-id",
+            "4_0",
+            "--out",
+            str(tmp_path / "x.png"),
+        ]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "no SGCA" in err[0] and not (tmp_path / "x.png").exists()
 
@@ -77,8 +111,25 @@ def test_curves_from_metrics(tmp_path, capsys):
     with pytest.raises(ConfigError, match="--label"):
         plot_curves([a, b], "val_unseen", tmp_path / "d.png", ["only one"])
     capsys.readouterr()
-    assert main(["plot", "curves", "--run", str(a), "--run", str(b), "--label", "baseline", "--label", "ATD",
-                 "--out", str(tmp_path / "cli.png")]) == 0
+    assert (
+        main(
+            [
+                "plot",
+                "curves",
+                "--run",
+                str(a),
+                "--run",
+                str(b),
+                "--label",
+                "baseline",
+                "--label",
+                "ATD",
+                "--out",
+                str(tmp_path / "cli.png"),
+            ]
+        )
+        == 0
+    )
     assert (tmp_path / "cli.png").read_bytes()[:8] == PNG
 
 
@@ -94,6 +145,23 @@ def test_episode_plot_of_an_atd_run_has_the_texts(runs, tmp_path):
     assert run_episode(root, base, root.episodes("R2R", "val_unseen")[0]).steps[0].state is None
     for run in (atd, base):
         out = tmp_path / f"{run.name}.png"
-        assert main(["plot", "episode", "--run", str(run), "--root", str(root.path), "--dataset", "R2R",
-                     "--instr-id", "4_0", "--out", str(out)]) == 0
+        assert (
+            main(
+                [
+                    "plot",
+                    "episode",
+                    "--run",
+                    str(run),
+                    "--root",
+                    str(root.path),
+                    "--dataset",
+                    "R2R",
+                    "--instr-id",
+                    "4_0",
+                    "--out",
+                    str(out),
+                ]
+            )
+            == 0
+        )
         assert out.read_bytes()[:8] == PNG

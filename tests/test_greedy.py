@@ -1,4 +1,5 @@
 """The greedy reference agent: runs on a tiny SYN world and on the hand-made root, deterministic, valid moves."""
+
 from __future__ import annotations
 
 import math
@@ -23,7 +24,9 @@ def test_registered():
 
 
 def test_words_and_turns():
-    seq, goal = instruction_words("Turn left and exit the kitchen. Walk past the red sofas and stop next to the white fridge.")
+    seq, goal = instruction_words(
+        "Turn left and exit the kitchen. Walk past the red sofas and stop next to the white fridge."
+    )
     assert "kitchen" not in seq and seq == ["red", "sofa", "white", "fridge"] and goal == {"fridge"}
     assert words("A couch in the Hallway") == ["sofa", "hallway"]
     assert first_turn("Make a u-turn and walk") == "around" and first_turn("Turn slightly right, go") == "right"
@@ -56,6 +59,20 @@ def test_greedy_on_the_hand_made_root(tiny_root):
 
 
 def test_greedy_eval_cli(syn_root, tmp_path, capsys):
-    rc = main(["eval", "--root", str(syn_root.path), "--dataset", "SYN", "--split", "val_seen", "--agent", "greedy",
-               "--json", "--out", str(tmp_path / "lb.json")])
+    rc = main(
+        [
+            "eval",
+            "--root",
+            str(syn_root.path),
+            "--dataset",
+            "SYN",
+            "--split",
+            "val_seen",
+            "--agent",
+            "greedy",
+            "--json",
+            "--out",
+            str(tmp_path / "lb.json"),
+        ]
+    )
     assert rc == 0 and '"SR"' in capsys.readouterr().out

@@ -1,4 +1,5 @@
 """Stored instruction encodings: hits read from HDF5, a fingerprint change re-encodes, a bad part is one line."""
+
 import h5py
 import pytest
 import torch

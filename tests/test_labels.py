@@ -1,4 +1,5 @@
 """Brain labels: record layout, state/imagination targets, resumability, splitter and aligner on SYN."""
+
 from __future__ import annotations
 
 import json
@@ -55,8 +56,10 @@ def test_records_along_paths(tiny_root):
     assert s["test"]["written"] == 0  # test has no paths
     first = next(r for r in recs if r["instr_id"] == "1_0" and r["step"] == 1)
     assert first["viewpoint"] == "a1" and first["heading"] == pytest.approx(math.pi / 2, abs=1e-5)
-    assert first["target"] == ("ahead: a hallway with a red rug; left: a bedroom with a blue bed and a lamp; "
-                               "behind: a kitchen with a white fridge and a wooden table")
+    assert first["target"] == (
+        "ahead: a hallway with a red rug; left: a bedroom with a blue bed and a lamp; "
+        "behind: a kitchen with a white fridge and a wooden table"
+    )
     assert first["candidates"] == [["a2", "ahead"], ["a4", "left"], ["a0", "behind"]]
     assert all(len(r["target"].split()) <= L.MAX_TARGET_WORDS for r in recs)
     stair = next(r for r in recs if r["instr_id"] == "2_0" and r["step"] == 2)
@@ -67,8 +70,9 @@ def test_state_target_format():
     lf = LandmarkFinder({"sofa", "kitchen", "stairs", "table"})
     segs = ["Walk past the red sofa,", "turn left into the kitchen.", "Go up the stairs", "and stop."]
     assert state_target(segs, 0, lf) == "done: nothing yet; now: Walk past the red sofa; next landmark: red sofa"
-    assert state_target(segs, 3, lf) == ("done: ... turn left into the kitchen, Go up the stairs; now: stop; "
-                                         "next landmark: none")
+    assert state_target(segs, 3, lf) == (
+        "done: ... turn left into the kitchen, Go up the stairs; now: stop; next landmark: none"
+    )
     assert state_target(segs, 1, lf).endswith("now: turn left into the kitchen; next landmark: kitchen")
 
 
@@ -104,6 +108,7 @@ def test_resume_after_interruption(syn_root, monkeypatch):
         count["n"] += 1
         if count["n"] == 7:
             raise RuntimeError("killed")
+
     with pytest.raises(RuntimeError):
         collect_labels(syn_root, "SYN", "imagination", ["train"], on_record=boom)
     assert len(_lines(path)) == 7
@@ -132,8 +137,12 @@ def test_resumable_jsonl_keeps_complete_lines(tmp_path):
 def test_split_instruction_rules():
     s = "Walk out of the bedroom and turn left, then go past the table and chairs. Stop at the red sofa, wait there."
     assert [s[a:b] for a, b in split_instruction(s)] == [
-        "Walk out of the bedroom", "and turn left", "then go past the table and chairs.", "Stop at the red sofa",
-        "wait there."]
+        "Walk out of the bedroom",
+        "and turn left",
+        "then go past the table and chairs.",
+        "Stop at the red sofa",
+        "wait there.",
+    ]
     t = "Go to the sofa and the table"
     assert [t[a:b] for a, b in split_instruction(t)] == [t]
 
@@ -164,8 +173,22 @@ def test_condenser_rules(syn_root):
 
 
 def test_labels_cli(syn_root, capsys):
-    rc = main(["labels", "collect", "--root", str(syn_root.path), "--dataset", "SYN", "--brain", "state",
-               "--teacher", "aligner", "--split", "val_seen"])
+    rc = main(
+        [
+            "labels",
+            "collect",
+            "--root",
+            str(syn_root.path),
+            "--dataset",
+            "SYN",
+            "--brain",
+            "state",
+            "--teacher",
+            "aligner",
+            "--split",
+            "val_seen",
+        ]
+    )
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["val_seen"]["written"] > 0

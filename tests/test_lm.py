@@ -1,4 +1,5 @@
 """LM backbone: both checkpoint kinds load through one loader; the embedded LM pretrains on train text only."""
+
 from __future__ import annotations
 
 import json
@@ -22,13 +23,16 @@ def _frozen(lm) -> bool:
 
 
 def test_tokenizer_t5_layout(tmp_path):
-    tok = train_tokenizer(["walk past the red sofa", "turn left at the kitchen table"] * 10, vocab_size=120, extra_ids=8)
+    tok = train_tokenizer(
+        ["walk past the red sofa", "turn left at the kitchen table"] * 10, vocab_size=120, extra_ids=8
+    )
     assert (tok.pad_token_id, tok.eos_token_id, tok.unk_token_id) == (0, 1, 2)
     ids = sentinel_ids(tok, 8)
     assert ids[0] == len(tok) - 1 and ids == sorted(ids, reverse=True)  # <extra_id_0> is the top id
     assert tok("Walk")["input_ids"][-1] == tok.eos_token_id
     tok.save_pretrained(str(tmp_path))
     from transformers import AutoTokenizer
+
     back = AutoTokenizer.from_pretrained(str(tmp_path))
     assert back("Walk PAST the sofa")["input_ids"] == tok("walk past the sofa")["input_ids"]  # lower-cased
     assert back.convert_tokens_to_ids(sentinel(3)) == ids[3]
@@ -63,13 +67,17 @@ def test_both_checkpoint_kinds_load(tmp_path, kind):
         assert bb.qformer_init is None
     else:
         from safetensors import safe_open
+
         with safe_open(str(d / "model.safetensors"), "pt") as f:
             saved_q = f.get_tensor("query_tokens")
             saved_lm = f.get_tensor("language_model.encoder.block.0.layer.0.SelfAttention.q.weight")
         init = bb.qformer_init
         assert torch.equal(init.query_tokens, saved_q) and init.query_tokens.shape == (1, 4, 32)
         assert torch.equal(bb.lm.encoder.block[0].layer[0].SelfAttention.q.weight, saved_lm)
-        assert "language_projection" not in "".join(init.qformer) and set(init.language_projection) == {"weight", "bias"}
+        assert "language_projection" not in "".join(init.qformer) and set(init.language_projection) == {
+            "weight",
+            "bias",
+        }
         assert init.config.encoder_hidden_size == 24  # the checkpoint's vision width
     # The frozen LM still generates.
     ids = bb.tokenizer(["walk past the kitchen"], return_tensors="pt")
@@ -107,8 +115,21 @@ def test_corpus_excludes_unseen_scan_captions(tiny_root):
 
 def test_pretrain_saves_a_loadable_checkpoint(tiny_root, tmp_path):
     out = tmp_path / "lm"
-    rc = main(["lm", "pretrain", "--root", str(tiny_root), "--dataset", "R2R", "--config", "tiny", "--out", str(out),
-               "lm.steps=20"])
+    rc = main(
+        [
+            "lm",
+            "pretrain",
+            "--root",
+            str(tiny_root),
+            "--dataset",
+            "R2R",
+            "--config",
+            "tiny",
+            "--out",
+            str(out),
+            "lm.steps=20",
+        ]
+    )
     assert rc == 0
     m = json.loads((out / "pretrain_metrics.json").read_text())
     assert m["steps"] == 20 and np.isfinite(m["heldout_loss"]) and np.isfinite(m["unigram_baseline"])
@@ -129,6 +150,7 @@ def test_pretrain_is_seeded(tiny_root, tmp_path):
 
 def test_full_target_fraction_reconstructs_the_whole_text():
     from textdreamer.brains.pretrain import corrupt_batch
+
     cfg = load_config("tiny").lm
     chunks = [np.arange(10, 30), np.arange(40, 52)]
     cfg.full_target_len = 16

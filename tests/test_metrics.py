@@ -5,6 +5,7 @@ weights), runs its own heapq Dijkstra, and computes TL NE SR OSR SPL nDTW sDTW C
 so it shares no code with textdreamer.eval. Trajectories are deliberately not shortest paths: detours,
 backtracking, early stops, overshoots, random walks and stops in place (repeated viewpoints).
 """
+
 from __future__ import annotations
 
 import heapq
@@ -86,6 +87,7 @@ def perturb(g: RefGraph, path, rng: random.Random):
     """A valid (edge or stay) trajectory from path[0] that is not the annotated/shortest path."""
     kind = rng.choice(["detour", "backtrack", "early", "overshoot", "stay", "walk", "mixed"])
     out = [path[0]]
+
     def wander(n):  # n random moves, sometimes stopping in place off the path
         for _ in range(n):
             out.append(rng.choice(sorted(g.adj[out[-1]])))
@@ -164,7 +166,9 @@ def test_tiny_perturbed_against_reference(tiny_root):
         rg, g = RefGraph(root.graph_file(ep.scan)), root.graph(ep.scan)
         for _ in range(40):
             pred, kind = perturb(rg, ep.path, rng)
-            assert_close(metrics.episode_metrics(g, _ix(g, pred), _ix(g, ep.path)), ref_metrics(rg, pred, ep.path), kind)
+            assert_close(
+                metrics.episode_metrics(g, _ix(g, pred), _ix(g, ep.path)), ref_metrics(rg, pred, ep.path), kind
+            )
 
 
 def test_tiny_reverie(tiny_root):
@@ -181,7 +185,9 @@ def test_tiny_reverie(tiny_root):
     assert m["SR"] == 1 and m["NE"] == pytest.approx(2.0) and m["SPL"] == pytest.approx(1.0)  # 6 / max(4, 6)
     m = score(root, "REVERIE", "val_unseen", {ep0.instr_id: ["a0", "a3", "a4"]})[1][ep0.instr_id]
     assert m["SR"] == 0 and m["OSR"] == 0 and m["NE"] == pytest.approx(2.0)  # R2R rules would call it a success
-    m = score(root, "REVERIE", "val_unseen", {ep0.instr_id: ["a0", "a1", "a2", "a1", "a4", "a5", "a4"]})[1][ep0.instr_id]
+    m = score(root, "REVERIE", "val_unseen", {ep0.instr_id: ["a0", "a1", "a2", "a1", "a4", "a5", "a4"]})[1][
+        ep0.instr_id
+    ]
     assert m["SR"] == 0 and m["OSR"] == 1 and m["TL"] == pytest.approx(12.0)
     m = score(root, "REVERIE", "val_unseen", {ep0.instr_id: ["a0", "a1", "a4", "a3", "a4", "a5"]})[1][ep0.instr_id]
     assert m["SR"] == 1 and m["SPL"] == pytest.approx(6.0 / 10.0)

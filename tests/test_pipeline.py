@@ -1,5 +1,6 @@
 """The main job end to end on the tiny preset: every stage, the report, the figures, and a rerun
 that skips every finished stage."""
+
 from __future__ import annotations
 
 import json
@@ -54,6 +55,7 @@ def test_rerun_after_a_new_config_key_at_its_off_default_skips(tiny_run, capsys)
     """Markers written before a config key existed still count when the key is at its off default;
     a key set away from it (or any changed value) reruns the stage."""
     from textdreamer.pipeline import Stage, _compatible
+
     marker = tiny_run / ".stages" / "brains + cache.json"
     done = json.loads(marker.read_text())
     assert done["inputs"]["brain"]["visual_gate"] is False
@@ -83,18 +85,37 @@ def test_rerun_after_a_new_config_key_at_its_off_default_skips(tiny_run, capsys)
 # R2R on the hand-made root: scanA paths whose end lies 2 m from another's start, so that the zero-shot
 # stage's R4R val_unseen has joins (tests/tinyroot.py: a3 a4 a5 above a0 a1 a2, 2 m apart).
 R2R_VAL_UNSEEN = [
-    {"path_id": 20, "scan": "scanA", "path": ["a0", "a1", "a2"], "heading": 1.57, "distance": 4.0,
-     "instructions": ["Walk through the kitchen into the hallway and stop."]},
-    {"path_id": 21, "scan": "scanA", "path": ["a5", "a4", "a3"], "heading": 4.71, "distance": 4.0,
-     "instructions": ["Leave the bathroom, cross the bedroom and stop by the lamp."]},
-    {"path_id": 22, "scan": "scanB", "path": ["b3", "b2", "b1"], "heading": 3.14, "distance": 4.47,
-     "instructions": ["Go down the stairs and stop by the sofa."]},
+    {
+        "path_id": 20,
+        "scan": "scanA",
+        "path": ["a0", "a1", "a2"],
+        "heading": 1.57,
+        "distance": 4.0,
+        "instructions": ["Walk through the kitchen into the hallway and stop."],
+    },
+    {
+        "path_id": 21,
+        "scan": "scanA",
+        "path": ["a5", "a4", "a3"],
+        "heading": 4.71,
+        "distance": 4.0,
+        "instructions": ["Leave the bathroom, cross the bedroom and stop by the lamp."],
+    },
+    {
+        "path_id": 22,
+        "scan": "scanB",
+        "path": ["b3", "b2", "b1"],
+        "heading": 3.14,
+        "distance": 4.47,
+        "instructions": ["Go down the stairs and stop by the sofa."],
+    },
 ]
 
 
 @pytest.fixture(scope="module")
 def r2r_run(tmp_path_factory):
     from tinyroot import make_tiny_root
+
     root = make_tiny_root(tmp_path_factory.mktemp("r2r") / "root")
     (root / "annotations" / "R2R_val_unseen.json").write_text(json.dumps(R2R_VAL_UNSEEN))
     out = root.parent / "run"

@@ -1,5 +1,6 @@
 """Graph policy: graph map updates and partial-graph distances, GASA's distance bias, the batched
 forward, the injection hook, panorama inputs and PID targets (against brute force)."""
+
 from __future__ import annotations
 
 import itertools
@@ -81,8 +82,16 @@ def test_partial_graph_distances_match_scipy():
         edges = {(i, i + 1) for i in range(n - 1)} | {tuple(sorted(rng.choice(n, 2, replace=False))) for _ in range(n)}
         nbrs = [sorted({b for a, b in edges if a == i} | {a for a, b in edges if b == i}) for i in range(n)]
         vps = [f"v{i}" for i in range(n)]
-        g = ScanGraph(scan="s", viewpoints=vps, positions=pos, heights=np.zeros(n), neighbors=nbrs,
-                      dist=np.zeros((n, n)), hops=np.zeros((n, n)), pred=np.zeros((n, n), dtype=np.int32))
+        g = ScanGraph(
+            scan="s",
+            viewpoints=vps,
+            positions=pos,
+            heights=np.zeros(n),
+            neighbors=nbrs,
+            dist=np.zeros((n, n)),
+            hops=np.zeros((n, n)),
+            pred=np.zeros((n, n), dtype=np.int32),
+        )
         gm = GraphMap(g, "v0", capacity=2)  # tiny capacity: exercises growing
         observed, cur = set(), "v0"
         for t in range(int(rng.integers(1, n + 2))):
@@ -210,7 +219,7 @@ def test_forward_masks_and_batch_invariance(root):
     for r in range(2):
         one = collate_graph_maps([maps[r]], [cur[r]], [[0.0, 0.5][r]], [0.0])
         length = int(tmask[r].sum())
-        t1 = model.prepare_text(tok[r: r + 1, :length], tmask[r: r + 1, :length])
+        t1 = model.prepare_text(tok[r : r + 1, :length], tmask[r : r + 1, :length])
         o1 = model.navigate(t1, model.gather_nodes(bank, one), one)
         s = one.mask.shape[1]
         assert torch.allclose(o1.logits[0], out.logits[r, :s], atol=1e-5)
@@ -274,8 +283,10 @@ def test_injection_hook(root):
 
 # ---- panorama inputs and teachers ----------------------------------------------------------------
 def test_panorama_inputs_candidates_first(root):
-    feats = {vp: np.arange(36 * 3, dtype=np.float32).reshape(36, 3) + i * 1000
-             for i, vp in enumerate(root.graph("scanA").viewpoints)}
+    feats = {
+        vp: np.arange(36 * 3, dtype=np.float32).reshape(36, 3) + i * 1000
+        for i, vp in enumerate(root.graph("scanA").viewpoints)
+    }
     env = NavBatchEnv(root, SimpleNamespace(get=lambda s, vp: feats[vp]), max_steps=None)
     eps = [Episode("1_0", "scanA", ["a1", "a2"], 0.0, "go", "1"), Episode("2_0", "scanA", ["a0", "a1"], 0.0, "go", "2")]
     obs = env.reset(eps)
@@ -285,11 +296,13 @@ def test_panorama_inputs_candidates_first(root):
     assert f.shape[1] == 36 + sum(1 for _ in ob.candidates) - len({c.view_index for c in ob.candidates})
     for j, c in enumerate(ob.candidates):
         assert np.array_equal(f[0, j], feats["a1"][c.view_index]) and types[0, j] == 1
-        assert ang[0, j] == pytest.approx([math.sin(c.rel_heading), math.cos(c.rel_heading),
-                                           math.sin(c.rel_elevation), math.cos(c.rel_elevation)], abs=1e-6)
+        assert ang[0, j] == pytest.approx(
+            [math.sin(c.rel_heading), math.cos(c.rel_heading), math.sin(c.rel_elevation), math.cos(c.rel_elevation)],
+            abs=1e-6,
+        )
     assert types[0, 3:].sum() == 0 and mask[0].all() == (f.shape[1] == 36)
     used = {c.view_index for c in ob.candidates}
-    rest = f[0, 3: 3 + 36 - len(used)]
+    rest = f[0, 3 : 3 + 36 - len(used)]
     assert sorted(int(r[0] - 1000) // 3 for r in rest) == [ix for ix in range(36) if ix not in used]
 
 

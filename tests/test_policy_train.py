@@ -1,5 +1,6 @@
 """Policy training: the loss sums BC and PID, a tiny run overfits, SIGKILL + --resume reproduces an
 uninterrupted run, checkpoints load without pickles, eval of a run directory, bad inputs (exit 2)."""
+
 from __future__ import annotations
 
 import json
@@ -22,7 +23,6 @@ from textdreamer.data.features import write_features
 from textdreamer.data.root import DatasetRoot
 from textdreamer.train.checkpoint import read_pointer
 from textdreamer.train.policy_trainer import PolicyTrainer
-
 from tinyroot import EXCLUDED, SCANS, make_tiny_root
 
 FEAT_DIM = 16
@@ -30,8 +30,12 @@ FEAT_DIM = 16
 
 def add_features(root: Path, name: str = "rand", dim: int = FEAT_DIM, seed: int = 0) -> Path:
     rng = np.random.default_rng(seed)
-    items = [(f"{s}_{vp}", rng.standard_normal((36, dim)).astype(np.float32))
-             for s, vps in SCANS.items() for vp in vps if vp not in EXCLUDED]
+    items = [
+        (f"{s}_{vp}", rng.standard_normal((36, dim)).astype(np.float32))
+        for s, vps in SCANS.items()
+        for vp in vps
+        if vp not in EXCLUDED
+    ]
     return write_features(root / "features" / f"{name}.hdf5", items, {"name": name, "source": "random"})
 
 
@@ -93,8 +97,18 @@ def test_loss_sums_bc_and_pid(feat_root, tmp_path):
 
 
 def test_tiny_run_overfits_to_sr_100(feat_root, tmp_path):
-    cfg = load_config("tiny", ["train.iterations=60", "train.val_every=20", "train.ckpt_every=20",
-                               "train.val_splits=[train]", "train.best_split=train", "train.train_max_episodes=3", "train.val_max_episodes=3"])
+    cfg = load_config(
+        "tiny",
+        [
+            "train.iterations=60",
+            "train.val_every=20",
+            "train.ckpt_every=20",
+            "train.val_splits=[train]",
+            "train.best_split=train",
+            "train.train_max_episodes=3",
+            "train.val_max_episodes=3",
+        ],
+    )
     res = PolicyTrainer(cfg, feat_root, "R2R", tmp_path / "run", progress=False).run()
     assert res["last_val"]["train"]["SR"] == 100.0 and res["last_val"]["train"]["episodes"] == 3
     recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
@@ -113,8 +127,23 @@ def test_sigkill_and_resume_matches_uninterrupted_run(feat_root, tmp_path):
     PolicyTrainer(load_config("tiny", args), feat_root, "R2R", tmp_path / "full", progress=False).run()
 
     run = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "textdreamer.cli", "policy", "train", "--root", str(feat_root), "--dataset", "R2R",
-           "--config", "tiny", *args, "--out", str(run), "--quiet"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "textdreamer.cli",
+        "policy",
+        "train",
+        "--root",
+        str(feat_root),
+        "--dataset",
+        "R2R",
+        "--config",
+        "tiny",
+        *args,
+        "--out",
+        str(run),
+        "--quiet",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     killed_at = None
     deadline = time.time() + 120
@@ -130,11 +159,17 @@ def test_sigkill_and_resume_matches_uninterrupted_run(feat_root, tmp_path):
     assert 10 <= killed_at < 40
     res = PolicyTrainer(load_config("tiny", args), feat_root, "R2R", run, progress=False).run(resume=True)
     assert res["iteration"] == 40
-    a, b = weights(tmp_path / "full" / read_pointer(tmp_path / "full")["last"]), weights(run / read_pointer(run)["last"])
+    a, b = (
+        weights(tmp_path / "full" / read_pointer(tmp_path / "full")["last"]),
+        weights(run / read_pointer(run)["last"]),
+    )
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert read_pointer(run)["best_score"] == read_pointer(tmp_path / "full")["best_score"]
-    its = [json.loads(x)["iteration"] for x in (run / "metrics.jsonl").read_text().splitlines()
-           if json.loads(x)["event"] == "train"]
+    its = [
+        json.loads(x)["iteration"]
+        for x in (run / "metrics.jsonl").read_text().splitlines()
+        if json.loads(x)["event"] == "train"
+    ]
     assert its == sorted(set(its)) and its[-1] == 40  # records after the checkpoint were dropped, not doubled
 
 
@@ -142,7 +177,19 @@ def test_new_run_refuses_existing_dir_and_resume_checks_config(trained_run, tmp_
     root, run = trained_run
     copy = tmp_path / "run"
     shutil.copytree(run, copy)
-    base = ["policy", "train", "--root", str(root), "--dataset", "R2R", "--config", "tiny", "--out", str(copy), "--quiet"]
+    base = [
+        "policy",
+        "train",
+        "--root",
+        str(root),
+        "--dataset",
+        "R2R",
+        "--config",
+        "tiny",
+        "--out",
+        str(copy),
+        "--quiet",
+    ]
     assert main(base + ["train.iterations=12", "train.ckpt_every=6"]) == 2
     assert main(base + ["--resume", "policy.hidden_size=64"]) == 2
 
@@ -171,8 +218,25 @@ def test_eval_run_dir_writes_leaderboard_and_submission(trained_run, tmp_path, c
 
     root, run = trained_run
     out = tmp_path / "lb.json"
-    assert main(["eval", "--root", str(root), "--dataset", "R2R", "--split", "val_unseen", "--agent", str(run),
-                 "--out", str(out), "--json"]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--root",
+                str(root),
+                "--dataset",
+                "R2R",
+                "--split",
+                "val_unseen",
+                "--agent",
+                str(run),
+                "--out",
+                str(out),
+                "--json",
+            ]
+        )
+        == 0
+    )
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["episodes"] == 3 and 0 <= summary["SR"] <= 100
     trajs = read_leaderboard(out)
@@ -182,8 +246,25 @@ def test_eval_run_dir_writes_leaderboard_and_submission(trained_run, tmp_path, c
         assert all(a == b or g.is_edge(a, b) for a, b in zip(vps, vps[1:]) if a in g)
     ckpt = run / read_pointer(run)["last"]
     sub = tmp_path / "test.json"
-    assert main(["eval", "--root", str(root), "--dataset", "R2R", "--split", "test", "--agent", str(ckpt),
-                 "--out", str(sub), "--json"]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--root",
+                str(root),
+                "--dataset",
+                "R2R",
+                "--split",
+                "test",
+                "--agent",
+                str(ckpt),
+                "--out",
+                str(sub),
+                "--json",
+            ]
+        )
+        == 0
+    )
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == {"submission": str(sub), "episodes": 1}
     assert list(read_leaderboard(sub)) == ["6_0"]
 
@@ -221,13 +302,23 @@ def test_bad_inputs_exit_2(trained_run, tiny_root, tmp_path, capsys):
     assert "rand.hdf5: feature file not found" in one_line_error(capsys)
 
 
-@pytest.mark.parametrize("override, key", [
-    ("policy.brain_tokens=-1", "policy.brain_tokens"), ("policy.sgca_layers=5", "policy.sgca_layers"),
-    ("policy.brains=all", "policy.brains"), ("policy.sgca_variant=up", "policy.sgca_variant"),
-    ("policy.num_heads=3", "policy.num_heads"), ("run.zero_shot=[R2R]", "run.zero_shot"),
-    ("run.jobs=0", "run.jobs"), ("policy.state_brain=/nowhere", "policy.state_brain"),
-    ("state_brain=/nowhere", "policy.state_brain"), ("train.best_split=test", "train.best_split"),
-    ("train.bc_warmup_iters=-1", "train.bc_warmup_iters"), ("run.policy_val_points=-2", "run.policy_val_points")])
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("policy.brain_tokens=-1", "policy.brain_tokens"),
+        ("policy.sgca_layers=5", "policy.sgca_layers"),
+        ("policy.brains=all", "policy.brains"),
+        ("policy.sgca_variant=up", "policy.sgca_variant"),
+        ("policy.num_heads=3", "policy.num_heads"),
+        ("run.zero_shot=[R2R]", "run.zero_shot"),
+        ("run.jobs=0", "run.jobs"),
+        ("policy.state_brain=/nowhere", "policy.state_brain"),
+        ("state_brain=/nowhere", "policy.state_brain"),
+        ("train.best_split=test", "train.best_split"),
+        ("train.bc_warmup_iters=-1", "train.bc_warmup_iters"),
+        ("run.policy_val_points=-2", "run.policy_val_points"),
+    ],
+)
 def test_impossible_values_are_rejected_before_any_stage_runs(override, key, tmp_path, capsys):
     """A bad value stops ``run`` (and every other command) with one line naming the key, writing nothing."""
     out = tmp_path / "run"
@@ -243,8 +334,17 @@ def test_run_with_a_missing_root_is_one_line(tmp_path, capsys):
 
 
 def test_bc_warmup_runs_the_teacher_rollout_alone(feat_root, tmp_path):
-    cfg = load_config("tiny", ["train.iterations=4", "train.bc_warmup_iters=2", "train.val_splits=[train]",
-                               "train.best_split=train", "train.val_max_episodes=2", "train.log_every=1"])
+    cfg = load_config(
+        "tiny",
+        [
+            "train.iterations=4",
+            "train.bc_warmup_iters=2",
+            "train.val_splits=[train]",
+            "train.best_split=train",
+            "train.val_max_episodes=2",
+            "train.log_every=1",
+        ],
+    )
     PolicyTrainer(cfg, feat_root, "R2R", tmp_path / "run", progress=False).run()
     recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     train = [r for r in recs if r["event"] == "train"]

@@ -1,5 +1,6 @@
 """R4R generation (textdreamer.data.r4r): a hand-checked join on the tiny root, the work-dir overlay of
 generated annotations, errors, and the real R2R data (skipped when absent)."""
+
 import json
 import math
 import os
@@ -17,9 +18,22 @@ from textdreamer.errors import ConfigError, DataError
 # scanB is a line b0-b1 (2 m), b1-b2 and b2-b3 (sqrt 5 m each, with stairs).
 RECORDS = [
     {"path_id": 13, "scan": "scanB", "path": ["b1", "b2"], "heading": 0.0, "distance": 2.24, "instructions": ["S. "]},
-    {"path_id": 10, "scan": "scanA", "path": ["a0", "a1", "a2"], "heading": 1.57, "distance": 4.0,
-     "instructions": ["A1. ", "A2. "]},
-    {"path_id": 11, "scan": "scanA", "path": ["a5", "a4", "a3"], "heading": 4.71, "distance": 4.0, "instructions": ["B. "]},
+    {
+        "path_id": 10,
+        "scan": "scanA",
+        "path": ["a0", "a1", "a2"],
+        "heading": 1.57,
+        "distance": 4.0,
+        "instructions": ["A1. ", "A2. "],
+    },
+    {
+        "path_id": 11,
+        "scan": "scanA",
+        "path": ["a5", "a4", "a3"],
+        "heading": 4.71,
+        "distance": 4.0,
+        "instructions": ["B. "],
+    },
     {"path_id": 12, "scan": "scanA", "path": ["a1", "a4"], "heading": 0.0, "distance": 2.0, "instructions": ["C. "]},
 ]
 S5 = math.sqrt(5.0)
@@ -166,7 +180,8 @@ def test_real_r4r(real_root, tmp_path):
         assert len(rec["instructions"]) == len(a["instructions"]) * len(b["instructions"])
     eps = DatasetRoot(real_root, work=tmp_path).episodes("R4R", "val_seen")
     assert len(eps) == 1035
-    summary, _ = score(root, "R4R", "val_seen",
-                       {e.instr_id: root.graph(e.scan).shortest_path(e.start, e.goal) for e in eps})
+    summary, _ = score(
+        root, "R4R", "val_seen", {e.instr_id: root.graph(e.scan).shortest_path(e.start, e.goal) for e in eps}
+    )
     assert summary["SR"] == 100.0 and summary["nDTW"] < 100.0
     assert not any(p.name.startswith("R4R") for p in (real_root / "annotations").iterdir())

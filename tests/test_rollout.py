@@ -2,6 +2,7 @@
 graph edges while the other items wait, the decision horizon ends on STOP, stop_at_best, argmax
 does not stop at the goal (training modes do), per-mode losses of twin batches, determinism, and
 the sharing of one forward between items with the same history."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from test_policy_train import add_features
 from textdreamer.config import load_config
 from textdreamer.data.root import DatasetRoot
 from textdreamer.env.graph_env import NavBatchEnv
@@ -18,8 +20,6 @@ from textdreamer.policy.instruction import InstructionCache
 from textdreamer.policy.model import GraphPolicy
 from textdreamer.policy.rollout import TEXT_ID, rollout, twin_episodes
 from textdreamer.train.policy_trainer import open_features
-
-from test_policy_train import add_features
 from tinyroot import make_tiny_root
 
 TEXT_DIM = 12

@@ -1,4 +1,5 @@
 """Dataset-root loaders on the tiny hand-made root and on the real data."""
+
 import json
 
 import numpy as np

@@ -1,4 +1,5 @@
 """``textdreamer score`` in-process: JSON output, perfect scores, and one-line errors for bad input."""
+
 from __future__ import annotations
 
 import json
@@ -7,8 +8,8 @@ import pytest
 
 from textdreamer.cli import main
 from textdreamer.data.root import DatasetRoot
-from textdreamer.eval.leaderboard import headed_trajectory, read_leaderboard, write_leaderboard
 from textdreamer.errors import DataError
+from textdreamer.eval.leaderboard import headed_trajectory, read_leaderboard, write_leaderboard
 
 KEYS = ["TL", "NE", "SR", "OSR", "SPL", "nDTW", "sDTW", "CLS", "episodes"]
 
@@ -23,8 +24,9 @@ def shortest_preds(root_path, dataset="R2R", split="val_unseen") -> dict:
 
 
 def run(capsys, root, preds_file, *extra):
-    rc = main(["score", "--root", str(root), "--dataset", "R2R", "--split", "val_unseen",
-               "--preds", str(preds_file), *extra])
+    rc = main(
+        ["score", "--root", str(root), "--dataset", "R2R", "--split", "val_unseen", "--preds", str(preds_file), *extra]
+    )
     out, err = capsys.readouterr()
     return rc, out, err
 
@@ -48,7 +50,7 @@ def test_json_perfect(tiny_root, tmp_path, capsys, preds):
     s = json.loads(out)
     assert list(s) == KEYS and s["episodes"] == 3
     assert s["SR"] == s["OSR"] == s["SPL"] == 100.0 and s["NE"] == 0.0
-    assert s["TL"] == pytest.approx((6 + 6 + 2 * 5 ** 0.5) / 3, abs=1e-4)  # 6 m, 6 m, and b3 -> b2 -> b1 = 2 sqrt 5
+    assert s["TL"] == pytest.approx((6 + 6 + 2 * 5**0.5) / 3, abs=1e-4)  # 6 m, 6 m, and b3 -> b2 -> b1 = 2 sqrt 5
     rc, out, _ = run(capsys, tiny_root, f)
     assert rc == 0 and "SPL" in out and "100.00" in out and "3 episodes" in out
 
@@ -60,19 +62,24 @@ def _one_line_error(rc, out, err, *needles):
         assert n in err, (n, err)
 
 
-@pytest.mark.parametrize("case, needle", [
-    ("non_adjacent", "a0 -> a4 is neither a stay nor an edge"),
-    ("unknown_vp", "viewpoint nowhere is not an included viewpoint"),
-    ("excluded_vp", "viewpoint aX is not an included viewpoint"),
-    ("wrong_start", "not at the episode start a0"),
-    ("empty", "empty trajectory"),
-])
+@pytest.mark.parametrize(
+    "case, needle",
+    [
+        ("non_adjacent", "a0 -> a4 is neither a stay nor an edge"),
+        ("unknown_vp", "viewpoint nowhere is not an included viewpoint"),
+        ("excluded_vp", "viewpoint aX is not an included viewpoint"),
+        ("wrong_start", "not at the episode start a0"),
+        ("empty", "empty trajectory"),
+    ],
+)
 def test_bad_trajectory(tiny_root, tmp_path, capsys, preds, case, needle):
-    traj = {"non_adjacent": [["a0", 0, 0], ["a4", 0, 0], ["a5", 0, 0]],
-            "unknown_vp": [["a0", 0, 0], ["nowhere", 0, 0]],
-            "excluded_vp": [["a0", 0, 0], ["aX", 0, 0]],
-            "wrong_start": [["a1", 0, 0], ["a2", 0, 0]],
-            "empty": []}[case]
+    traj = {
+        "non_adjacent": [["a0", 0, 0], ["a4", 0, 0], ["a5", 0, 0]],
+        "unknown_vp": [["a0", 0, 0], ["nowhere", 0, 0]],
+        "excluded_vp": [["a0", 0, 0], ["aX", 0, 0]],
+        "wrong_start": [["a1", 0, 0], ["a2", 0, 0]],
+        "empty": [],
+    }[case]
     recs = [{"instr_id": i, "trajectory": traj if i == "4_0" else [list(s) for s in t]} for i, t in preds.items()]
     f = write_raw(tmp_path / "bad.json", recs)
     _one_line_error(*run(capsys, tiny_root, f, "--json"), str(f), "instr_id 4_0", needle)
@@ -94,16 +101,25 @@ def test_missing_ids(tiny_root, tmp_path, capsys, preds):
     assert err.startswith("textdreamer: warning: ") and err.count("\n") == 1 and "5_0" in err
 
 
-@pytest.mark.parametrize("content, needles", [
-    ('[{"instr_id": "4_0", "trajectory": [["a0", 0, 0]', ("malformed or truncated JSON",)),
-    ('{"instr_id": "4_0"}', ("expected a list",)),
-    ('[{"trajectory": []}]', ("[0].instr_id: missing",)),
-    ('[{"instr_id": "4_0"}]', ("instr_id 4_0.trajectory: missing",)),
-    ('[{"instr_id": "4_0", "trajectory": [["a0", "north", 0]]}]', ("instr_id 4_0.trajectory[0]", "str, number, number")),
-    ('[{"instr_id": "4_0", "trajectory": [["a0", 0]]}]', ("instr_id 4_0.trajectory[0]",)),
-    ('[{"instr_id": "4_0", "trajectory": [[7, 0, 0]]}]', ("instr_id 4_0.trajectory[0]",)),
-    ('[{"instr_id": "4_0", "trajectory": []}, {"instr_id": "4_0", "trajectory": []}]', ("instr_id 4_0: duplicate",)),
-])
+@pytest.mark.parametrize(
+    "content, needles",
+    [
+        ('[{"instr_id": "4_0", "trajectory": [["a0", 0, 0]', ("malformed or truncated JSON",)),
+        ('{"instr_id": "4_0"}', ("expected a list",)),
+        ('[{"trajectory": []}]', ("[0].instr_id: missing",)),
+        ('[{"instr_id": "4_0"}]', ("instr_id 4_0.trajectory: missing",)),
+        (
+            '[{"instr_id": "4_0", "trajectory": [["a0", "north", 0]]}]',
+            ("instr_id 4_0.trajectory[0]", "str, number, number"),
+        ),
+        ('[{"instr_id": "4_0", "trajectory": [["a0", 0]]}]', ("instr_id 4_0.trajectory[0]",)),
+        ('[{"instr_id": "4_0", "trajectory": [[7, 0, 0]]}]', ("instr_id 4_0.trajectory[0]",)),
+        (
+            '[{"instr_id": "4_0", "trajectory": []}, {"instr_id": "4_0", "trajectory": []}]',
+            ("instr_id 4_0: duplicate",),
+        ),
+    ],
+)
 def test_malformed_file(tiny_root, tmp_path, capsys, content, needles):
     f = tmp_path / "broken.json"
     f.write_text(content)

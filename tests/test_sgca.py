@@ -1,4 +1,5 @@
 """SGCA: cosine attention rows sum to 1, tau is learnable, variants' shapes and roles."""
+
 import pytest
 import torch
 

@@ -1,4 +1,5 @@
 """SYN world: determinism, real formats through the loaders, visibility limits, alignment, splits, CLI errors, plot."""
+
 from __future__ import annotations
 
 import gzip
@@ -43,8 +44,13 @@ def test_same_seed_same_bytes_other_seed_other_world(world, tmp_path):
 
 
 def test_layout_of_the_root(world):
-    for rel in ("connectivity/scans.txt", "objects/REVERIE_BBoxes.json", "rooms.json", "landmarks.json",
-                *(f"annotations/SYN_{s}.json" for s in SPLITS)):
+    for rel in (
+        "connectivity/scans.txt",
+        "objects/REVERIE_BBoxes.json",
+        "rooms.json",
+        "landmarks.json",
+        *(f"annotations/SYN_{s}.json" for s in SPLITS),
+    ):
         assert (world / rel).is_file(), rel
     scans = (world / "connectivity" / "scans.txt").read_text().split()
     assert len(scans) == 5 and all(len(s) == 11 for s in scans)
@@ -168,7 +174,7 @@ def test_bboxes_and_rooms(world):
                 assert len(obj["visible_pos"]) == len(obj["bbox2d"]) >= 1
                 for ix, (x, y, w, h) in zip(obj["visible_pos"], obj["bbox2d"]):
                     assert 0 <= ix < 36 and 0 <= x and 0 <= y and w > 0 and h > 0 and x + w <= 640 and y + h <= 480
-        for rid, r in rooms[scan]["rooms"].items():
+        for _rid, r in rooms[scan]["rooms"].items():
             for o in r["objects"].values():
                 assert o["label"].endswith(o["category"]) and o["name"] == o["category"].replace(" ", "#")
     assert any("#" in n for n in names)
@@ -204,7 +210,7 @@ def test_captions_format_and_view_text(world):
     n_dense, door_views = 0, 0
     for vp, views in caps.items():
         assert set(views) == {str(i) for i in range(36)}
-        for ix, v in views.items():
+        for _ix, v in views.items():
             assert set(v) == {"global_cap", "dense_cap"} and v["global_cap"]
             door_views += "doorway" in v["global_cap"] or "door to" in v["global_cap"]
             for d in v["dense_cap"]:
@@ -233,10 +239,17 @@ def test_captioner_room_error_rate(tmp_path):
                     total += 1
                     wrong += word not in cap
         return wrong / total
-    clean = room_words_wrong(_generate(tmp_path / "clean", "caption_room_error_rate=0", "test_houses=0",
-                                       "val_unseen_houses=1", "train_houses=1"))
-    noisy = room_words_wrong(_generate(tmp_path / "noisy", "caption_room_error_rate=0.5", "test_houses=0",
-                                       "val_unseen_houses=1", "train_houses=1"))
+
+    clean = room_words_wrong(
+        _generate(
+            tmp_path / "clean", "caption_room_error_rate=0", "test_houses=0", "val_unseen_houses=1", "train_houses=1"
+        )
+    )
+    noisy = room_words_wrong(
+        _generate(
+            tmp_path / "noisy", "caption_room_error_rate=0.5", "test_houses=0", "val_unseen_houses=1", "train_houses=1"
+        )
+    )
     assert clean < 0.25 < noisy  # clean: only captions of views without a room word
 
 
@@ -251,13 +264,16 @@ def test_stats_command(world, capsys):
         assert 15 <= s["words_mean"] <= 45
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["--preset", "huge"], "invalid choice"),
-    (["train_houses=-2"], "train_houses"),
-    (["world.rooms_per_floor_min=9", "world.rooms_per_floor_max=5"], "rooms_per_floor_min"),
-    (["policy.lr=1"], "world"),
-    (["caption_room_error_rate=1.5"], "caption_room_error_rate"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--preset", "huge"], "invalid choice"),
+        (["train_houses=-2"], "train_houses"),
+        (["world.rooms_per_floor_min=9", "world.rooms_per_floor_max=5"], "rooms_per_floor_min"),
+        (["policy.lr=1"], "world"),
+        (["caption_room_error_rate=1.5"], "caption_room_error_rate"),
+    ],
+)
 def test_bad_arguments_exit_2_one_line_nothing_written(tmp_path, capsys, argv, needle):
     out = tmp_path / "root"
     assert _run(["world", "generate", "--out", str(out), "--no-progress", *argv]) == 2
@@ -291,6 +307,7 @@ def test_failure_leaves_nothing_behind(tmp_path, monkeypatch):
         (root / "connectivity").mkdir(parents=True)
         (root / "connectivity" / "scans.txt").write_text("half\n")
         raise RuntimeError("disk full")
+
     monkeypatch.setattr(gen, "_write_root", boom)
     with pytest.raises(RuntimeError):
         gen.generate_world(tmp_path / "root", world_config("tiny", []), progress=False)
@@ -300,8 +317,9 @@ def test_failure_leaves_nothing_behind(tmp_path, monkeypatch):
 def test_presets():
     tiny, cpu, large = (world_config(p, []) for p in ("tiny", "cpu", "large"))
     assert world_config("paper", []) == large
-    assert yaml.safe_load((PRESET_DIR / "world" / "large.yaml").read_text()) == \
-        yaml.safe_load((PRESET_DIR / "world" / "paper.yaml").read_text())
+    assert yaml.safe_load((PRESET_DIR / "world" / "large.yaml").read_text()) == yaml.safe_load(
+        (PRESET_DIR / "world" / "paper.yaml").read_text()
+    )
     assert (large.train_houses, large.val_unseen_houses, large.test_houses) == (61, 11, 18)
     assert tiny.train_houses + tiny.val_unseen_houses + tiny.test_houses <= 6 < cpu.train_houses
     assert world_config("tiny", ["seed=7"]).seed == 7 and world_config("tiny", [], seed=3).seed == 3

@@ -14,6 +14,7 @@ run's best checkpoint is decoded greedily on val_seen and val_unseen and scored 
 scorer (``pipeline._evaluate``); scores are cached per checkpoint in ``DIR/{table}/{row}/eval``.
 ``DIR/{table}/report.md`` / ``report.json``: mean ± 95% Student-t half-width per row, split and metric.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -30,8 +31,12 @@ from .data.jsonio import read_json, write_json_atomic
 from .errors import ConfigError
 from .pipeline import SPLITS, TABLE_METRICS, _evaluate, _fresh_or_resume
 
-BRAIN_KEYS = {"state": ("state_brain",), "imagination": ("imagination_brain",),
-              "both": ("state_brain", "imagination_brain"), "none": ()}
+BRAIN_KEYS = {
+    "state": ("state_brain",),
+    "imagination": ("imagination_brain",),
+    "both": ("state_brain", "imagination_brain"),
+    "none": (),
+}
 
 
 @dataclass(frozen=True)
@@ -45,16 +50,24 @@ class Table:
 
 
 TABLES = {
-    "brains": Table("Table 4: effect of the state and imagination brains", "brains",
-                    {b: (f"policy.brains={b}",) for b in ("none", "state", "imagination", "both")},
-                    ("policy.brains",)),
-    "layers": Table("Table 5: number of SGCA layers", "SGCA layers",
-                    {str(k): ("policy.brains=both", f"policy.sgca_layers={k}") for k in (1, 2, 3, 4)},
-                    ("policy.brains", "policy.sgca_layers")),
-    "structure": Table("Supplementary Table 2: SGCA structure", "SGCA structure",
-                       {v: ("policy.brains=both", f"policy.sgca_variant={v}")
-                        for v in ("left_to_right", "right_to_left", "parallel")},
-                       ("policy.brains", "policy.sgca_variant")),
+    "brains": Table(
+        "Table 4: effect of the state and imagination brains",
+        "brains",
+        {b: (f"policy.brains={b}",) for b in ("none", "state", "imagination", "both")},
+        ("policy.brains",),
+    ),
+    "layers": Table(
+        "Table 5: number of SGCA layers",
+        "SGCA layers",
+        {str(k): ("policy.brains=both", f"policy.sgca_layers={k}") for k in (1, 2, 3, 4)},
+        ("policy.brains", "policy.sgca_layers"),
+    ),
+    "structure": Table(
+        "Supplementary Table 2: SGCA structure",
+        "SGCA structure",
+        {v: ("policy.brains=both", f"policy.sgca_variant={v}") for v in ("left_to_right", "right_to_left", "parallel")},
+        ("policy.brains", "policy.sgca_variant"),
+    ),
 }
 
 
@@ -86,8 +99,10 @@ def plan_rows(table: str, rows: str | None, seeds: int, preset: str, overrides: 
     names = [r.strip() for r in rows.split(",") if r.strip()] if rows else list(tab.rows)
     bad = [r for r in names if r not in tab.rows]
     if bad or not names:
-        raise ConfigError(f"--rows {rows!r}: unknown row {bad[0] if bad else '(none)'!r} of table {table} "
-                          f"(rows: {', '.join(tab.rows)})")
+        raise ConfigError(
+            f"--rows {rows!r}: unknown row {bad[0] if bad else '(none)'!r} of table {table} "
+            f"(rows: {', '.join(tab.rows)})"
+        )
     if seeds < 1:
         raise ConfigError(f"--seeds {seeds}: need at least 1 seed")
     for key in (*tab.keys, "train.seed"):
@@ -103,8 +118,10 @@ def plan_rows(table: str, rows: str | None, seeds: int, preset: str, overrides: 
         for key in BRAIN_KEYS.get(cfg.policy.brains, ()):
             path = getattr(cfg.policy, key)
             if not path:
-                raise ConfigError(f"row {name} of --table {table} (policy.brains={cfg.policy.brains}) "
-                                  f"needs policy.{key}=DIR (a trained brain)")
+                raise ConfigError(
+                    f"row {name} of --table {table} (policy.brains={cfg.policy.brains}) "
+                    f"needs policy.{key}=DIR (a trained brain)"
+                )
             if not Path(path).is_dir():
                 raise ConfigError(f"policy.{key}={path}: not a brain directory")
         cfgs[name] = cfg
@@ -138,8 +155,13 @@ def _scores(root: Path, dataset: str, run_dir: Path, eval_dir: Path, seed: int, 
     from .train.checkpoint import read_pointer
 
     pointer = read_pointer(run_dir)
-    key = {"inputs": digest, "best": pointer.get("best"), "best_iteration": pointer.get("best_iteration"),
-           "last": pointer.get("last"), "seed": seed}
+    key = {
+        "inputs": digest,
+        "best": pointer.get("best"),
+        "best_iteration": pointer.get("best_iteration"),
+        "last": pointer.get("last"),
+        "seed": seed,
+    }
     cache = eval_dir / f"seed{seed}.json"
     if cache.is_file():
         old = read_json(cache)
@@ -164,14 +186,24 @@ def aggregate(per_seed: dict[int, dict]) -> dict:
 
 def format_table(title: str, column: str, rows: dict[str, dict], n: int) -> str:
     """Markdown: rows = ablation rows, columns = split x metric, cells ``mean ± half-width``."""
+
     def cell(c):
         return f"{c['mean']:.2f} ± {c['ci95']:.2f}" if c["ci95"] is not None else f"{c['mean']:.2f} (n=1)"
 
     head = f"| {column} | " + " | ".join(f"{s} {m}" for s in SPLITS for m in TABLE_METRICS) + " |"
-    note = (f"mean ± 95% confidence half-width (Student t, {n - 1} dof) over {n} seeds" if n > 1
-            else "one seed (n=1): means only")
-    lines = [f"# {title}", "", f"TL and NE in metres; OSR, SR, SPL in percent; {note}.", "", head,
-             "|" + "---|" * (1 + len(SPLITS) * len(TABLE_METRICS))]
+    note = (
+        f"mean ± 95% confidence half-width (Student t, {n - 1} dof) over {n} seeds"
+        if n > 1
+        else "one seed (n=1): means only"
+    )
+    lines = [
+        f"# {title}",
+        "",
+        f"TL and NE in metres; OSR, SR, SPL in percent; {note}.",
+        "",
+        head,
+        "|" + "---|" * (1 + len(SPLITS) * len(TABLE_METRICS)),
+    ]
     for name, agg in rows.items():
         lines.append(f"| {name} | " + " | ".join(cell(agg[s][m]) for s in SPLITS for m in TABLE_METRICS) + " |")
     return "\n".join(lines) + "\n"
@@ -194,9 +226,18 @@ def _quiet_hf():
             hf_logging.enable_progress_bar()
 
 
-def run_ablation(table: str, root: Path, dataset: str, preset: str, seeds: int, out: Path,
-                 rows: str | None = None, overrides: tuple[str, ...] = (), features: str | None = None,
-                 progress: bool = True) -> dict:
+def run_ablation(
+    table: str,
+    root: Path,
+    dataset: str,
+    preset: str,
+    seeds: int,
+    out: Path,
+    rows: str | None = None,
+    overrides: tuple[str, ...] = (),
+    features: str | None = None,
+    progress: bool = True,
+) -> dict:
     """Train and score every (row, seed) run; write ``out/{table}/report.{md,json}``; return the report."""
     tab, cfgs, shared = plan_rows(table, rows, seeds, preset, tuple(overrides))
     tdir = out / table
@@ -214,18 +255,39 @@ def run_ablation(table: str, root: Path, dataset: str, preset: str, seeds: int, 
                 t1 = time.perf_counter()
                 per_seed[s], cached = _scores(root, dataset, run_dir, tdir / name / "eval", s, digest)
                 t2 = time.perf_counter()
-                runs[str(s)] = {"run": str(run_dir), "status": status, "train_s": round(t1 - t0, 2),
-                                "eval_s": round(t2 - t1, 2), **per_seed[s]}
-                bar.write(f"[{name} seed{s}] {status} ({t1 - t0:.1f} s), "
-                          + ("scores cached" if cached else f"scored ({t2 - t1:.1f} s)"))
+                runs[str(s)] = {
+                    "run": str(run_dir),
+                    "status": status,
+                    "train_s": round(t1 - t0, 2),
+                    "eval_s": round(t2 - t1, 2),
+                    **per_seed[s],
+                }
+                bar.write(
+                    f"[{name} seed{s}] {status} ({t1 - t0:.1f} s), "
+                    + ("scores cached" if cached else f"scored ({t2 - t1:.1f} s)")
+                )
                 bar.update(1)
-            report_rows[name] = {"overrides": list(tab.rows[name]), "policy_brains": row_cfg.policy.brains,
-                                 "n": seeds, "metrics": aggregate(per_seed), "seeds": runs}
+            report_rows[name] = {
+                "overrides": list(tab.rows[name]),
+                "policy_brains": row_cfg.policy.brains,
+                "n": seeds,
+                "metrics": aggregate(per_seed),
+                "seeds": runs,
+            }
     preset_name = next(iter(cfgs.values())).preset
     title = f"{tab.title} ({dataset}, preset {preset_name}, {seeds} seed{'s' if seeds > 1 else ''})"
     md = format_table(title, tab.column, {k: v["metrics"] for k, v in report_rows.items()}, seeds)
-    result = {"title": title, "table": table, "dataset": dataset, "root": str(root), "preset": preset,
-              "features": features, "seeds": seeds, "shared_overrides": shared, "rows": report_rows}
+    result = {
+        "title": title,
+        "table": table,
+        "dataset": dataset,
+        "root": str(root),
+        "preset": preset,
+        "features": features,
+        "seeds": seeds,
+        "shared_overrides": shared,
+        "rows": report_rows,
+    }
     write_json_atomic(tdir / "report.json", result, indent=1)
     (tdir / "report.md").write_text(md)
     return result
@@ -233,9 +295,12 @@ def run_ablation(table: str, root: Path, dataset: str, preset: str, seeds: int, 
 
 def register(sub) -> None:
     """Add ``ablate`` to the top-level subparsers."""
-    p = sub.add_parser("ablate", help="ablation tables (brains, SGCA layers, SGCA structure) over seeds",
-                       description="Train and score the rows of an ablation table over N seeds; "
-                                   "report mean ± 95%% CI of TL NE OSR SR SPL on val_seen and val_unseen.")
+    p = sub.add_parser(
+        "ablate",
+        help="ablation tables (brains, SGCA layers, SGCA structure) over seeds",
+        description="Train and score the rows of an ablation table over N seeds; "
+        "report mean ± 95%% CI of TL NE OSR SR SPL on val_seen and val_unseen.",
+    )
     p.add_argument("--table", required=True, help=f"one of {', '.join(TABLES)}")
     p.add_argument("--root", required=True, help="dataset root folder")
     p.add_argument("--dataset", default="R2R", help="annotation set (R2R, SYN, ...)")
@@ -253,8 +318,18 @@ def _main(args) -> int:
     for ov in args.overrides:
         if "=" not in ov:
             raise ConfigError(f"unexpected argument {ov!r}: overrides are key=value")
-    run_ablation(args.table, Path(args.root), args.dataset, args.config, args.seeds, Path(args.out), args.rows,
-                 tuple(args.overrides), args.features, progress=not args.quiet)
+    run_ablation(
+        args.table,
+        Path(args.root),
+        args.dataset,
+        args.config,
+        args.seeds,
+        Path(args.out),
+        args.rows,
+        tuple(args.overrides),
+        args.features,
+        progress=not args.quiet,
+    )
     out = Path(args.out) / args.table
     print((out / "report.md").read_text())
     print(f"report: {out / 'report.md'} and {out / 'report.json'}")

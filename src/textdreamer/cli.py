@@ -2,6 +2,7 @@
 
 Errors derived from TextdreamerError print one line to stderr and exit with code 2.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -13,16 +14,16 @@ from .errors import TextdreamerError
 
 # Modules that define ``register(subparsers)``; each owns its subcommands.
 COMMAND_MODULES = (
-    "textdreamer.data.cli",      # data check, data featurize
-    "textdreamer.eval.cli",      # score
-    "textdreamer.agents.cli",    # eval (reference agents and trained policies)
-    "textdreamer.world.cli",     # world generate
-    "textdreamer.viz.cli",       # plot house, plot episode
-    "textdreamer.policy.cli",    # policy train
+    "textdreamer.data.cli",  # data check, data featurize
+    "textdreamer.eval.cli",  # score
+    "textdreamer.agents.cli",  # eval (reference agents and trained policies)
+    "textdreamer.world.cli",  # world generate
+    "textdreamer.viz.cli",  # plot house, plot episode
+    "textdreamer.policy.cli",  # policy train
     "textdreamer.policy.explain_cli",  # explain
-    "textdreamer.brains.cli",    # lm pretrain, labels collect, brain train, brain explain
-    "textdreamer.pipeline",      # run
-    "textdreamer.ablate",        # ablate
+    "textdreamer.brains.cli",  # lm pretrain, labels collect, brain train, brain explain
+    "textdreamer.pipeline",  # run
+    "textdreamer.ablate",  # ablate
 )
 
 
@@ -32,7 +33,9 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="textdreamer", description="Adaptive Text Dreamer for VLN: data, env, brains, policy, evaluation.")
+    parser = _Parser(
+        prog="textdreamer", description="Adaptive Text Dreamer for VLN: data, env, brains, policy, evaluation."
+    )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)

@@ -7,6 +7,7 @@ is parsed as YAML, then checked against the field's type); a bare ``field=value`
 exactly one section has that field. Unknown presets, sections or fields are a one-line ConfigError
 (exit 2).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -30,8 +31,15 @@ def _sections() -> dict[str, type]:
     from .policy.config import PolicyConfig, TrainConfig
     from .run_config import RunConfig
     from .world.config import WorldConfig
-    return {"world": WorldConfig, "lm": LMConfig, "brain": BrainConfig, "policy": PolicyConfig, "train": TrainConfig,
-            "run": RunConfig}
+
+    return {
+        "world": WorldConfig,
+        "lm": LMConfig,
+        "brain": BrainConfig,
+        "policy": PolicyConfig,
+        "train": TrainConfig,
+        "run": RunConfig,
+    }
 
 
 @dataclass
@@ -134,9 +142,12 @@ def load_config(preset: str = "cpu", overrides: list[str] | tuple[str, ...] = ()
             # bare key: accept when exactly one section has it
             owners = [n for n, s in sections.items() if key in {f.name for f in dataclasses.fields(s)}]
             if len(owners) != 1:
-                raise ConfigError(f"override {ov!r}: unknown config key {key!r}" if not owners else
-                                  f"override {ov!r}: key {key!r} is ambiguous, write one of "
-                                  + ", ".join(f"{o}.{key}" for o in owners))
+                raise ConfigError(
+                    f"override {ov!r}: unknown config key {key!r}"
+                    if not owners
+                    else f"override {ov!r}: key {key!r} is ambiguous, write one of "
+                    + ", ".join(f"{o}.{key}" for o in owners)
+                )
             key = f"{owners[0]}.{key}"
         sec, name = key.split(".", 1)
         if sec not in sections:

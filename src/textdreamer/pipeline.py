@@ -8,21 +8,22 @@ Each stage is the same subcommand a user would run alone. A stage is skipped whe
 ``DIR/.stages/{name}.json`` records the same inputs digest (config sections + arguments) and its
 outputs still exist; change the preset or an override and the affected stages rerun.
 """
+
 from __future__ import annotations
 
 import hashlib
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from tqdm import tqdm
 
 from .config import load_config
-from .policy.config import PolicyConfig
 from .data.jsonio import write_json_atomic
 from .errors import ConfigError
+from .policy.config import PolicyConfig
 
 WORLD_PRESET = {"tiny": "tiny", "cpu": "cpu", "paper": "large"}
 BRAIN_KINDS = ("state", "imagination")
@@ -53,6 +54,7 @@ class Stage:
 def _cli(argv: list[str]) -> None:
     """Run a textdreamer subcommand in-process; a non-zero exit aborts the pipeline."""
     from .cli import main
+
     rc = main(argv)
     if rc:
         raise ConfigError(f"stage command failed (exit {rc}): textdreamer {' '.join(argv)}")
@@ -83,8 +85,9 @@ def _cli_parallel(jobs: dict[str, list[list[str]]], log_dir: Path, width: int) -
             for argv in argvs:
                 if failed.is_set():
                     return None
-                proc = subprocess.Popen([sys.executable, "-m", "textdreamer.cli", *argv], stdout=log,
-                                        stderr=subprocess.STDOUT, env=env)
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "textdreamer.cli", *argv], stdout=log, stderr=subprocess.STDOUT, env=env
+                )
                 procs.append(proc)
                 if proc.wait():
                     failed.set()
@@ -99,8 +102,9 @@ def _cli_parallel(jobs: dict[str, list[list[str]]], log_dir: Path, width: int) -
     for name, fut in results.items():
         if fut.result():
             lines = (log_dir / f"{name}.log").read_text(errors="replace").strip().splitlines()
-            raise ConfigError(f"stage job {name} failed ({fut.result()}; log {log_dir / f'{name}.log'}): "
-                              f"{lines[-1] if lines else ''}")
+            raise ConfigError(
+                f"stage job {name} failed ({fut.result()}; log {log_dir / f'{name}.log'}): {lines[-1] if lines else ''}"
+            )
 
 
 def _is_off(value) -> bool:
@@ -143,8 +147,12 @@ def _skip_or_run(stage: Stage, marker_dir: Path, bar: tqdm) -> None:
         except json.JSONDecodeError:
             done = {}
         same = done.get("digest") == stage.digest()
-        if not same and done.get("digest") and "inputs" in done and _compatible(
-                done["inputs"], json.loads(json.dumps(stage.inputs, default=str))):
+        if (
+            not same
+            and done.get("digest")
+            and "inputs" in done
+            and _compatible(done["inputs"], json.loads(json.dumps(stage.inputs, default=str)))
+        ):
             stage.inputs, same = done["inputs"], True  # its digest stays the stored one (the later stages get it)
         if same:
             stage.skipped, stage.seconds = True, float(done.get("seconds", 0.0))
@@ -158,8 +166,9 @@ def _skip_or_run(stage: Stage, marker_dir: Path, bar: tqdm) -> None:
     missing = [str(p) for p in stage.outputs if not p.exists()]
     if missing:
         raise ConfigError(f"stage {stage.name} did not write {missing[0]}")
-    write_json_atomic(marker, {"digest": stage.digest(), "seconds": stage.seconds, "inputs": stage.inputs,
-                               "extra": stage.extra})
+    write_json_atomic(
+        marker, {"digest": stage.digest(), "seconds": stage.seconds, "inputs": stage.inputs, "extra": stage.extra}
+    )
 
 
 def _fresh_or_resume(run_dir: Path, digest: str) -> list[str]:
@@ -182,8 +191,15 @@ def _training_argv(stage_inputs: dict, run_dir: Path, argv: list[str]) -> list[s
     return argv + ["--out", str(run_dir)] + _fresh_or_resume(run_dir, digest)
 
 
-def _evaluate(root_dir: Path, dataset: str, agents: dict[str, str], out_dir: Path, seed: int,
-              progress: bool = True, splits: tuple[str, ...] = SPLITS) -> dict:
+def _evaluate(
+    root_dir: Path,
+    dataset: str,
+    agents: dict[str, str],
+    out_dir: Path,
+    seed: int,
+    progress: bool = True,
+    splits: tuple[str, ...] = SPLITS,
+) -> dict:
     """Run each agent on ``splits`` (default val_seen and val_unseen); {label: {split: summary}}."""
     from .agents.base import make_agent, run_agent
     from .data.root import DatasetRoot
@@ -205,8 +221,14 @@ def _evaluate(root_dir: Path, dataset: str, agents: dict[str, str], out_dir: Pat
 
 def format_report(table: dict, stages: list[Stage], title: str, result: dict | None = None) -> str:
     head = "| agent | " + " | ".join(f"{s} {m}" for s in SPLITS for m in TABLE_METRICS) + " |"
-    lines = [f"# {title}", "", "TL and NE in metres; OSR, SR, SPL in percent.", "", head,
-             "|" + "---|" * (1 + len(SPLITS) * len(TABLE_METRICS))]
+    lines = [
+        f"# {title}",
+        "",
+        "TL and NE in metres; OSR, SR, SPL in percent.",
+        "",
+        head,
+        "|" + "---|" * (1 + len(SPLITS) * len(TABLE_METRICS)),
+    ]
     for label, per_split in table.items():
         cells = [f"{per_split[s][m]:.2f}" for s in SPLITS for m in TABLE_METRICS]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
@@ -215,27 +237,44 @@ def format_report(table: dict, stages: list[Stage], title: str, result: dict | N
         lines += ["", "## Stage 1", ""]
         if result.get("lm"):
             lm = result["lm"]
-            lines.append(f"- embedded LM: held-out span-corruption loss {lm['heldout_loss']:.3f} nats "
-                         f"(unigram baseline {lm['unigram_baseline']:.3f}) after {lm['steps']} steps")
+            lines.append(
+                f"- embedded LM: held-out span-corruption loss {lm['heldout_loss']:.3f} nats "
+                f"(unigram baseline {lm['unigram_baseline']:.3f}) after {lm['steps']} steps"
+            )
         for kind, b in (result.get("brains") or {}).items():
             if b and b.get("val_loss") is not None:
-                lines.append(f"- {kind} brain: val_unseen loss {b['val_loss']:.3f}, token accuracy "
-                             f"{100 * b['val_token_acc']:.1f}% after {b['step']} steps")
+                lines.append(
+                    f"- {kind} brain: val_unseen loss {b['val_loss']:.3f}, token accuracy "
+                    f"{100 * b['val_token_acc']:.1f}% after {b['step']} steps"
+                )
     if result.get("zero_shot"):
         cols = {"REVERIE": ("OSR", "SR", "SPL"), "R4R": ("SR", "SPL", "nDTW", "sDTW", "CLS")}
         zs = result["zero_shot"]
         head = [(ds, m) for ds in zs for m in cols.get(ds, TABLE_METRICS)]
-        lines += ["", "## Zero-shot on val_unseen (trained on R2R)", "",
-                  "| agent | " + " | ".join(f"{ds} {m}" for ds, m in head) + " |", "|" + "---|" * (1 + len(head))]
+        lines += [
+            "",
+            "## Zero-shot on val_unseen (trained on R2R)",
+            "",
+            "| agent | " + " | ".join(f"{ds} {m}" for ds, m in head) + " |",
+            "|" + "---|" * (1 + len(head)),
+        ]
         for label in next(iter(zs.values())):
             lines.append(f"| {label} | " + " | ".join(f"{zs[ds][label][m]:.2f}" for ds, m in head) + " |")
     cost = result.get("step_cost") or {}
     if cost.get("ratio") is not None:
-        hits = ", ".join(f"{k.removeprefix('cache_hit_rate_')} {v:.2f}" for k, v in cost["ATD"].items()
-                         if k.startswith("cache_hit_rate") and v is not None)
-        lines += ["", "## Stage 2 step cost", "",
-                  f"- seconds per training iteration (validation excluded{', while both trained' if cost.get('window') else ''}): baseline {cost['baseline']['s_per_iter']:.3f}, "
-                  f"ATD {cost['ATD']['s_per_iter']:.3f} ({cost['ratio']:.2f}x)" + (f"; ATD cache hit rate {hits}" if hits else "")]
+        hits = ", ".join(
+            f"{k.removeprefix('cache_hit_rate_')} {v:.2f}"
+            for k, v in cost["ATD"].items()
+            if k.startswith("cache_hit_rate") and v is not None
+        )
+        lines += [
+            "",
+            "## Stage 2 step cost",
+            "",
+            f"- seconds per training iteration (validation excluded{', while both trained' if cost.get('window') else ''}): baseline {cost['baseline']['s_per_iter']:.3f}, "
+            f"ATD {cost['ATD']['s_per_iter']:.3f} ({cost['ratio']:.2f}x)"
+            + (f"; ATD cache hit rate {hits}" if hits else ""),
+        ]
     if result.get("figures"):
         lines += ["", "## Figures", ""] + [f"- {f}" for f in result["figures"]]
     lines += ["", "## Stages", "", "| stage | wall time (s) | status |", "|---|---|---|"]
@@ -243,8 +282,14 @@ def format_report(table: dict, stages: list[Stage], title: str, result: dict | N
     return "\n".join(lines) + "\n"
 
 
-def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, dataset: str | None = None,
-                 seed: int = 0, overrides: tuple[str, ...] = ()) -> dict:
+def run_pipeline(
+    out: Path,
+    preset: str = "cpu",
+    root: Path | None = None,
+    dataset: str | None = None,
+    seed: int = 0,
+    overrides: tuple[str, ...] = (),
+) -> dict:
     """Build and run the stages; write the report; return the report dict."""
     from .data.root import default_work_dir
 
@@ -252,8 +297,10 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
     rc = cfg.run
     for key in PIPELINE_KEYS:  # the pipeline trains the brains and sets these itself for the ATD row
         if getattr(cfg.policy, key) != getattr(PolicyConfig, key):  # (an override, bare key or YAML preset)
-            raise ConfigError(f"config key policy.{key}: textdreamer run sets policy.{key} itself "
-                              "(baseline: none; ATD: both, with the brains it trains)")
+            raise ConfigError(
+                f"config key policy.{key}: textdreamer run sets policy.{key} itself "
+                "(baseline: none; ATD: both, with the brains it trains)"
+            )
     if root is not None and not root.is_dir():
         raise ConfigError(f"{root}: dataset root not found (--root)")
     out.mkdir(parents=True, exist_ok=True)
@@ -269,10 +316,27 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
         dataset, root = "SYN", out / "world"
         world_preset = WORLD_PRESET[cfg.preset] if cfg.preset in WORLD_PRESET else cfg.preset
         world_overrides = [o.split(".", 1)[1] for o in overrides if o.startswith("world.")]
-        stages.append(Stage("world", {"world": cfg.to_dict()["world"], "preset": world_preset, "seed": seed},
-                            [root / "connectivity" / "scans.txt"],
-                            lambda: _cli(["world", "generate", "--out", str(root), "--preset", world_preset,
-                                          "--seed", str(seed), "--overwrite", *world_overrides])))
+        stages.append(
+            Stage(
+                "world",
+                {"world": cfg.to_dict()["world"], "preset": world_preset, "seed": seed},
+                [root / "connectivity" / "scans.txt"],
+                lambda: _cli(
+                    [
+                        "world",
+                        "generate",
+                        "--out",
+                        str(root),
+                        "--preset",
+                        world_preset,
+                        "--seed",
+                        str(seed),
+                        "--overwrite",
+                        *world_overrides,
+                    ]
+                ),
+            )
+        )
     else:
         dataset = dataset or "R2R"
     work = default_work_dir(root) if root.exists() else root
@@ -281,24 +345,48 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
     def featurize():  # the root's work folder is shared by every run on it: reuse a finished feature file
         if not features.is_file():  # (data featurize writes it atomically: present means complete)
             _cli(["data", "featurize", "--root", str(root), "--source", "captions"])
-    stages.append(Stage("featurize", {"root": str(root), "source": "captions", "after": after()}, [features],
-                        featurize))
+
+    stages.append(
+        Stage("featurize", {"root": str(root), "source": "captions", "after": after()}, [features], featurize)
+    )
 
     # ---- stage 1: the embedded LM, labels, both brains, their embedding cache -------------------
     lm_dir = out / "lm"
     lm_steps = [f"lm.steps={rc.lm_steps}"] if rc.lm_steps else []
-    stages.append(Stage("lm pretrain", {"lm": cfg.to_dict()["lm"], "steps": lm_steps, "after": after()},
-                        [lm_dir / "pretrain_metrics.json"],
-                        lambda: _cli(["lm", "pretrain", "--root", str(root), "--dataset", dataset, "--config", preset,
-                                      "--out", str(lm_dir), *user, *lm_steps])))
+    stages.append(
+        Stage(
+            "lm pretrain",
+            {"lm": cfg.to_dict()["lm"], "steps": lm_steps, "after": after()},
+            [lm_dir / "pretrain_metrics.json"],
+            lambda: _cli(
+                [
+                    "lm",
+                    "pretrain",
+                    "--root",
+                    str(root),
+                    "--dataset",
+                    dataset,
+                    "--config",
+                    preset,
+                    "--out",
+                    str(lm_dir),
+                    *user,
+                    *lm_steps,
+                ]
+            ),
+        )
+    )
+
     def collect():
         for kind in BRAIN_KINDS:
             _cli(["labels", "collect", "--root", str(root), "--dataset", dataset, "--brain", kind])
+
     stages.append(Stage("labels", {"dataset": dataset, "after": after()}, [work / "labels"], collect))
     brain_dirs = {k: out / "brains" / k for k in BRAIN_KINDS}
     brain_steps = [f"brain.steps={rc.brain_steps}"] if rc.brain_steps else []
     cache_args = ["--hops", str(rc.cache_hops), "--split", *rc.cache_splits] + (
-        ["--path-headings"] if rc.cache_path_headings else [])
+        ["--path-headings"] if rc.cache_path_headings else []
+    )
     brain_inputs = {"brain": cfg.to_dict()["brain"], "steps": brain_steps, "cache": cache_args, "after": after()}
 
     def brains_and_caches():
@@ -307,36 +395,109 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
             # no cache is deleted: its keys carry the brain digest, so a resumed brain reuses its entries and
             # `brain cache` skips them; a brain of other inputs starts in a fresh directory (the old one is kept)
             jobs[f"brain_{k}"] = [
-                _training_argv({**brain_inputs, "kind": k}, d, [
-                    "brain", "train", "--brain", k, "--root", str(root), "--dataset", dataset, "--lm", str(lm_dir),
-                    "--features", str(features), "--config", preset, *user, *brain_steps]),
-                ["brain", "cache", "--brain", str(d), "--root", str(root), "--dataset", dataset, *cache_args,
-                 "--out", str(d / "cache.h5")]]
+                _training_argv(
+                    {**brain_inputs, "kind": k},
+                    d,
+                    [
+                        "brain",
+                        "train",
+                        "--brain",
+                        k,
+                        "--root",
+                        str(root),
+                        "--dataset",
+                        dataset,
+                        "--lm",
+                        str(lm_dir),
+                        "--features",
+                        str(features),
+                        "--config",
+                        preset,
+                        *user,
+                        *brain_steps,
+                    ],
+                ),
+                [
+                    "brain",
+                    "cache",
+                    "--brain",
+                    str(d),
+                    "--root",
+                    str(root),
+                    "--dataset",
+                    dataset,
+                    *cache_args,
+                    "--out",
+                    str(d / "cache.h5"),
+                ],
+            ]
         _cli_parallel(jobs, out / "logs", rc.jobs)
-    stages.append(Stage("brains + cache", brain_inputs,
-                        [p for d in brain_dirs.values() for p in (d / "state.json", d / "cache.h5")], brains_and_caches))
+
+    stages.append(
+        Stage(
+            "brains + cache",
+            brain_inputs,
+            [p for d in brain_dirs.values() for p in (d / "state.json", d / "cache.h5")],
+            brains_and_caches,
+        )
+    )
 
     # ---- stage 2: baseline and ATD policies (same encoder, features, iterations, seed) -------------
     policy_dirs = {"baseline": out / "policy" / "baseline", "ATD": out / "policy" / "atd"}
     iters = [f"train.iterations={rc.policy_iterations}"] if rc.policy_iterations else []
     if rc.policy_val_points:  # a curve with that many points, whatever the budget
-        iters.append(f"train.val_every={max(1, (rc.policy_iterations or cfg.train.iterations) // rc.policy_val_points)}")
-    common = ["policy", "train", "--root", str(root), "--dataset", dataset, "--features", str(features),
-              "--config", preset, "--quiet", *user, *iters, f"train.seed={seed}"]
-    atd = ["policy.brains=both", f"policy.state_brain={brain_dirs['state']}",
-           f"policy.imagination_brain={brain_dirs['imagination']}"]  # each brain's own cache.h5
-    policy_inputs = {"policy": cfg.to_dict()["policy"], "train": cfg.to_dict()["train"], "iters": iters,
-                     "after": after()}
+        iters.append(
+            f"train.val_every={max(1, (rc.policy_iterations or cfg.train.iterations) // rc.policy_val_points)}"
+        )
+    common = [
+        "policy",
+        "train",
+        "--root",
+        str(root),
+        "--dataset",
+        dataset,
+        "--features",
+        str(features),
+        "--config",
+        preset,
+        "--quiet",
+        *user,
+        *iters,
+        f"train.seed={seed}",
+    ]
+    atd = [
+        "policy.brains=both",
+        f"policy.state_brain={brain_dirs['state']}",
+        f"policy.imagination_brain={brain_dirs['imagination']}",
+    ]  # each brain's own cache.h5
+    policy_inputs = {
+        "policy": cfg.to_dict()["policy"],
+        "train": cfg.to_dict()["train"],
+        "iters": iters,
+        "after": after(),
+    }
 
     def train_policies():
-        _cli_parallel({"policy_baseline": [_training_argv(policy_inputs, policy_dirs["baseline"], common)],
-                       "policy_atd": [_training_argv({**policy_inputs, "atd": atd}, policy_dirs["ATD"], common + atd)]},
-                      out / "logs", rc.jobs)
-    stages.append(Stage("policies", policy_inputs, [d / "checkpoints.json" for d in policy_dirs.values()],
-                        train_policies))
+        _cli_parallel(
+            {
+                "policy_baseline": [_training_argv(policy_inputs, policy_dirs["baseline"], common)],
+                "policy_atd": [_training_argv({**policy_inputs, "atd": atd}, policy_dirs["ATD"], common + atd)],
+            },
+            out / "logs",
+            rc.jobs,
+        )
 
-    agents = {"random": "random", "greedy": "greedy", "baseline": str(policy_dirs["baseline"]),
-              "ATD": str(policy_dirs["ATD"]), "shortest": "shortest"}
+    stages.append(
+        Stage("policies", policy_inputs, [d / "checkpoints.json" for d in policy_dirs.values()], train_policies)
+    )
+
+    agents = {
+        "random": "random",
+        "greedy": "greedy",
+        "baseline": str(policy_dirs["baseline"]),
+        "ATD": str(policy_dirs["ATD"]),
+        "shortest": "shortest",
+    }
     report: dict = {}
 
     def evaluate():
@@ -352,32 +513,50 @@ def run_pipeline(out: Path, preset: str = "cpu", root: Path | None = None, datas
         def zero_shot():
             report["zero_shot"] = zero_shot_table(root, zs_agents, out / "zero_shot", seed, rc.zero_shot, rc.r4r_paths)
             zs_stage.extra = {"zero_shot": report["zero_shot"]}
-        zs_stage = Stage("zero-shot", {"agents": zs_agents, "datasets": rc.zero_shot, "r4r_paths": rc.r4r_paths,
-                                       "seed": seed, "after": after()}, [out / "zero_shot"], zero_shot)
+
+        zs_stage = Stage(
+            "zero-shot",
+            {"agents": zs_agents, "datasets": rc.zero_shot, "r4r_paths": rc.r4r_paths, "seed": seed, "after": after()},
+            [out / "zero_shot"],
+            zero_shot,
+        )
         stages.append(zs_stage)
     if rc.figures:
         fig_dir = out / "figures"
-        stages.append(Stage("figures", {"after": after()}, [fig_dir],
-                            lambda: _figures(fig_dir, root, dataset, policy_dirs, report)))
+        stages.append(
+            Stage(
+                "figures", {"after": after()}, [fig_dir], lambda: _figures(fig_dir, root, dataset, policy_dirs, report)
+            )
+        )
     bar = tqdm(stages, desc="textdreamer run", unit="stage")
     for i, stage in enumerate(bar):
         bar.set_postfix_str(stage.name)
-        _run_stage(stage, out / ".stages", bar, stages[i + 1:])
+        _run_stage(stage, out / ".stages", bar, stages[i + 1 :])
     table = report.get("table") or eval_stage.extra["table"]
     zero_shot = (report.get("zero_shot") or zs_stage.extra.get("zero_shot")) if zs_stage else None
     title = f"textdreamer run: {dataset} (preset {cfg.preset}, seed {seed})"
-    result = {"title": title, "dataset": dataset, "root": str(root), "preset": cfg.preset, "seed": seed,
-              "table": table, "zero_shot": zero_shot, "step_cost": step_cost(policy_dirs), "stages": {s.name: {"seconds": round(s.seconds, 2), "skipped": s.skipped} for s in stages},
-              "brains": {k: _brain_summary(d) for k, d in brain_dirs.items()},
-              "lm": _json_or_none(lm_dir / "pretrain_metrics.json", ("heldout_loss", "unigram_baseline", "steps")),
-              "figures": sorted(str(p) for p in (out / "figures").glob("*.png"))}
+    result = {
+        "title": title,
+        "dataset": dataset,
+        "root": str(root),
+        "preset": cfg.preset,
+        "seed": seed,
+        "table": table,
+        "zero_shot": zero_shot,
+        "step_cost": step_cost(policy_dirs),
+        "stages": {s.name: {"seconds": round(s.seconds, 2), "skipped": s.skipped} for s in stages},
+        "brains": {k: _brain_summary(d) for k, d in brain_dirs.items()},
+        "lm": _json_or_none(lm_dir / "pretrain_metrics.json", ("heldout_loss", "unigram_baseline", "steps")),
+        "figures": sorted(str(p) for p in (out / "figures").glob("*.png")),
+    }
     write_json_atomic(out / "report.json", result, indent=2)
     (out / "report.md").write_text(format_report(table, stages, title, result))
     return result
 
 
-def zero_shot_table(root: Path, agents: dict[str, str], out_dir: Path, seed: int, datasets: list[str],
-                    r4r_paths: int) -> dict:
+def zero_shot_table(
+    root: Path, agents: dict[str, str], out_dir: Path, seed: int, datasets: list[str], r4r_paths: int
+) -> dict:
     """Supplementary Table 1: the R2R-trained agents on other datasets' val_unseen, zero-shot.
 
     REVERIE (success: the target object visible from the final viewpoint) and R4R (joined R2R paths,
@@ -387,8 +566,19 @@ def zero_shot_table(root: Path, agents: dict[str, str], out_dir: Path, seed: int
     out: dict[str, dict] = {}
     for ds in datasets:  # (run.zero_shot is checked when the config loads: REVERIE, R4R)
         if ds == "R4R":
-            _cli(["data", "make-r4r", "--root", str(root), "--splits", "val_unseen", "--seed", str(seed),
-                  *(["--max-per-split", str(r4r_paths)] if r4r_paths else [])])
+            _cli(
+                [
+                    "data",
+                    "make-r4r",
+                    "--root",
+                    str(root),
+                    "--splits",
+                    "val_unseen",
+                    "--seed",
+                    str(seed),
+                    *(["--max-per-split", str(r4r_paths)] if r4r_paths else []),
+                ]
+            )
         table = _evaluate(root, ds, agents, out_dir / ds, seed, splits=("val_unseen",))
         out[ds] = {label: per_split["val_unseen"] for label, per_split in table.items()}
     return out
@@ -402,8 +592,11 @@ def step_cost(policy_dirs: dict[str, Path]) -> dict:
     over the records logged while both were running (``window`` in Unix seconds), so that neither is
     timed on a machine the other has left; without an overlap, over all records."""
     from .train.run_log import read_events
-    recs = {label: [r for r in read_events(d) if r.get("event") == "train" and "step_s" in r]
-            for label, d in policy_dirs.items()}
+
+    recs = {
+        label: [r for r in read_events(d) if r.get("event") == "train" and "step_s" in r]
+        for label, d in policy_dirs.items()
+    }
     recs = {k: v for k, v in recs.items() if v}
     window = None
     if len(recs) > 1 and all("time" in r for v in recs.values() for r in v):
@@ -413,8 +606,11 @@ def step_cost(policy_dirs: dict[str, Path]) -> dict:
             recs = {k: [r for r in v if lo <= r["time"] <= hi] for k, v in recs.items()}
     out: dict = {"window": window}
     for label, rs in recs.items():
-        out[label] = {"s_per_iter": sum(r["step_s"] for r in rs) / len(rs), "records": len(rs),
-                      **{k: v for k, v in rs[-1].items() if k.startswith("cache_hit_rate")}}
+        out[label] = {
+            "s_per_iter": sum(r["step_s"] for r in rs) / len(rs),
+            "records": len(rs),
+            **{k: v for k, v in rs[-1].items() if k.startswith("cache_hit_rate")},
+        }
     if "baseline" in out and "ATD" in out:
         out["ratio"] = out["ATD"]["s_per_iter"] / out["baseline"]["s_per_iter"]
     return out
@@ -433,8 +629,12 @@ def _brain_summary(brain_dir: Path) -> dict | None:
     if st is None or not st.get("best"):
         return st
     best = st["best"]
-    return {"step": st["step"], "val_loss": best.get("val_loss"), "val_token_acc": best.get("val_token_acc"),
-            "wall_s": st.get("wall_s")}
+    return {
+        "step": st["step"],
+        "val_loss": best.get("val_loss"),
+        "val_token_acc": best.get("val_token_acc"),
+        "wall_s": st.get("wall_s"),
+    }
 
 
 def _figures(fig_dir: Path, root: Path, dataset: str, policy_dirs: dict[str, Path], report: dict) -> None:
@@ -445,19 +645,25 @@ def _figures(fig_dir: Path, root: Path, dataset: str, policy_dirs: dict[str, Pat
     from .viz.figures import attention_maps, plot_attention, plot_curves
 
     fig_dir.mkdir(parents=True, exist_ok=True)
-    plot_curves([policy_dirs[k] for k in policy_dirs], "val_unseen", fig_dir / "curves_val_unseen.png",
-                labels=list(policy_dirs))
+    plot_curves(
+        [policy_dirs[k] for k in policy_dirs], "val_unseen", fig_dir / "curves_val_unseen.png", labels=list(policy_dirs)
+    )
     droot = DatasetRoot(root)
     episode = droot.episodes(dataset, "val_unseen")[0]
-    plot_attention(attention_maps(policy_dirs["ATD"], droot, dataset, "val_unseen", episode.instr_id, 0),
-                   fig_dir / "sgca_attention.png")
+    plot_attention(
+        attention_maps(policy_dirs["ATD"], droot, dataset, "val_unseen", episode.instr_id, 0),
+        fig_dir / "sgca_attention.png",
+    )
     plot_episode(droot, dataset, "val_unseen", policy_dirs["ATD"], episode.instr_id, fig_dir / "episode_atd.png")
 
 
 def register(sub) -> None:
     """Add ``run`` to the top-level subparsers."""
-    p = sub.add_parser("run", help="the whole pipeline: world, features, brains, policies, evaluation, report",
-                       description="Run the paper pipeline end to end, skipping stages whose outputs exist for the same config.")
+    p = sub.add_parser(
+        "run",
+        help="the whole pipeline: world, features, brains, policies, evaluation, report",
+        description="Run the paper pipeline end to end, skipping stages whose outputs exist for the same config.",
+    )
     p.add_argument("--root", default=None, help="dataset root (default: generate the SYN world under --out)")
     p.add_argument("--dataset", default=None, help="SYN (default without --root) or R2R")
     p.add_argument("--preset", default="cpu", help="tiny, cpu or paper")
@@ -468,8 +674,14 @@ def register(sub) -> None:
 
 
 def _main(args) -> int:
-    result = run_pipeline(Path(args.out), args.preset, Path(args.root) if args.root else None, args.dataset,
-                          args.seed, tuple(args.overrides))
+    result = run_pipeline(
+        Path(args.out),
+        args.preset,
+        Path(args.root) if args.root else None,
+        args.dataset,
+        args.seed,
+        tuple(args.overrides),
+    )
     print((Path(args.out) / "report.md").read_text())
     print(f"report: {Path(args.out) / 'report.md'} and {Path(args.out) / 'report.json'}")
     return 0 if result else 1

@@ -4,6 +4,7 @@ The sections ``lm``, ``brain``, ``policy`` and ``train`` of the same preset size
 only says how the pipeline chains them: how many stages run side by side and which step counts it
 cuts so that ``make run`` (preset ``cpu``) stays within minutes on 2 cores. 0 keeps the preset's value.
 """
+
 from dataclasses import dataclass, field
 
 from .errors import ConfigError
@@ -22,7 +23,9 @@ class RunConfig:
     cache_path_headings: bool = False  # cache ahead only the paths' own (viewpoint, heading) pairs (the rest on demand)
     cache_splits: list[str] = field(default_factory=lambda: ["train", "val_seen", "val_unseen"])  # splits cached ahead
     figures: bool = True  # write the curves, SGCA attention and episode PNGs
-    zero_shot: list[str] = field(default_factory=lambda: ["REVERIE", "R4R"])  # R2R runs: evaluated zero-shot on these val_unseen
+    zero_shot: list[str] = field(
+        default_factory=lambda: ["REVERIE", "R4R"]
+    )  # R2R runs: evaluated zero-shot on these val_unseen
     r4r_paths: int = 300  # R4R val_unseen paths generated for the zero-shot row (0: all joins, ~60k)
 
     def validate(self) -> "RunConfig":

@@ -5,6 +5,7 @@ Agents register with ``@register_agent("name")``; modules holding agents are lis
 A name that is an existing directory is a trained policy run, loaded by
 ``textdreamer.policy.agent.load_policy_agent``.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -25,7 +26,7 @@ Trajectory = list[tuple[str, float, float]]  # [(viewpoint, heading, elevation),
 # Modules that define agents with @register_agent (imported lazily, in this order).
 AGENT_MODULES = ("textdreamer.agents.reference", "textdreamer.agents.greedy")
 
-_REGISTRY: dict[str, Callable[..., "Agent"]] = {}
+_REGISTRY: dict[str, Callable[..., Agent]] = {}
 
 
 class Agent(ABC):
@@ -40,7 +41,11 @@ class Agent(ABC):
     features = None
 
     def check_episodes(self, episodes: Sequence[Episode]) -> None:
-        """Raise ConfigError when the agent cannot run these episodes (called before any rollout)."""
+        """Raise ConfigError when the agent cannot run these episodes (called before any rollout).
+
+        The default accepts every episode; agents with inputs to check override it.
+        """
+        return None
 
     @abstractmethod
     def rollout(self, env: NavBatchEnv, episodes: Sequence[Episode]) -> dict[str, Trajectory]:
@@ -49,11 +54,13 @@ class Agent(ABC):
 
 def register_agent(name: str):
     """Class/function decorator: ``make_agent(name, root, seed, **kw)`` calls ``factory(root, seed=seed, **kw)``."""
+
     def deco(factory):
         if name in _REGISTRY and _REGISTRY[name] is not factory:
             raise ValueError(f"agent {name!r} registered twice")
         _REGISTRY[name] = factory
         return factory
+
     return deco
 
 
@@ -77,16 +84,26 @@ def make_agent(name: str, root: DatasetRoot | str | Path, seed: int = 0, **kw) -
         return _REGISTRY[name](root, seed=seed, **kw)
     if Path(name).is_dir():
         if importlib.util.find_spec("textdreamer.policy.agent") is None:
-            raise ConfigError(f"agent {name}: not a reference agent and not a trained run directory "
-                              "(textdreamer.policy.agent is not available)")
+            raise ConfigError(
+                f"agent {name}: not a reference agent and not a trained run directory "
+                "(textdreamer.policy.agent is not available)"
+            )
         from ..policy.agent import load_policy_agent
+
         return load_policy_agent(Path(name), root, seed=seed, **kw)
-    raise ConfigError(f"agent {name}: not a reference agent ({', '.join(sorted(_REGISTRY))}) "
-                      "and not a trained run directory")
+    raise ConfigError(
+        f"agent {name}: not a reference agent ({', '.join(sorted(_REGISTRY))}) and not a trained run directory"
+    )
 
 
-def run_agent(agent: Agent, root: DatasetRoot, episodes: Sequence[Episode], batch_size: int = 64,
-              progress: bool = True, desc: str | None = None) -> dict[str, Trajectory]:
+def run_agent(
+    agent: Agent,
+    root: DatasetRoot,
+    episodes: Sequence[Episode],
+    batch_size: int = 64,
+    progress: bool = True,
+    desc: str | None = None,
+) -> dict[str, Trajectory]:
     """Run all ``episodes`` through ``agent`` in batches of ``batch_size`` (tqdm progress bar).
 
     Returns ``{instr_id: trajectory}`` in episode order.
@@ -96,10 +113,11 @@ def run_agent(agent: Agent, root: DatasetRoot, episodes: Sequence[Episode], batc
     agent.check_episodes(episodes)
     env = NavBatchEnv(root, features=agent.features, max_steps=agent.max_steps)
     out: dict[str, Trajectory] = {}
-    with tqdm(total=len(episodes), desc=desc or f"eval {agent.name}", unit="ep", disable=not progress,
-              leave=False) as bar:
+    with tqdm(
+        total=len(episodes), desc=desc or f"eval {agent.name}", unit="ep", disable=not progress, leave=False
+    ) as bar:
         for s in range(0, len(episodes), batch_size):
-            batch = episodes[s:s + batch_size]
+            batch = episodes[s : s + batch_size]
             out.update(agent.rollout(env, batch))
             bar.update(len(batch))
     return out

@@ -1,5 +1,6 @@
 """``textdreamer eval``: run an agent (reference or trained run directory) on a split, write the
 leaderboard file and print the reference scores (test splits: write the submission only)."""
+
 from __future__ import annotations
 
 import json
@@ -11,12 +12,17 @@ from ..errors import ConfigError
 
 def register(sub) -> None:
     """Add ``eval`` to the top-level subparsers."""
-    p = sub.add_parser("eval", help="run an agent on a split, write its leaderboard file and score it",
-                       description="Run an agent on a split, write the leaderboard file, score it (test: submission only).")
+    p = sub.add_parser(
+        "eval",
+        help="run an agent on a split, write its leaderboard file and score it",
+        description="Run an agent on a split, write the leaderboard file, score it (test: submission only).",
+    )
     p.add_argument("--root", required=True, help="dataset root folder")
     p.add_argument("--dataset", default="R2R", help="annotation set (R2R, R4R, REVERIE, REVERIE_v2, SYN)")
     p.add_argument("--split", required=True, help="train, val_seen, val_unseen or test")
-    p.add_argument("--agent", required=True, help="a reference agent (shortest, random, ...) or a trained run directory")
+    p.add_argument(
+        "--agent", required=True, help="a reference agent (shortest, random, ...) or a trained run directory"
+    )
     p.add_argument("--seed", type=int, default=0, help="agent seed")
     p.add_argument("--out", default=None, help="leaderboard file (default runs/eval/{dataset}_{split}_{agent}.json)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -51,8 +57,9 @@ def run_eval(args) -> int:
         else:
             print(f"wrote the {args.dataset} {args.split} submission ({len(trajs)} episodes) to {out}")
         return 0
-    summary, _ = score(root, args.dataset, args.split, {iid: [st[0] for st in t] for iid, t in trajs.items()},
-                       source=str(out))
+    summary, _ = score(
+        root, args.dataset, args.split, {iid: [st[0] for st in t] for iid, t in trajs.items()}, source=str(out)
+    )
     if args.json:
         print(json.dumps(summary_json(summary)))
     else:

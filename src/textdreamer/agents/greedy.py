@@ -20,6 +20,7 @@ Rule, per step at viewpoint v (after ``t`` moves):
 
 Deterministic (no random draws); ``seed`` is accepted for the registry's interface.
 """
+
 from __future__ import annotations
 
 import re
@@ -32,7 +33,8 @@ from ..env.graph_env import NavBatchEnv
 from ..errors import ConfigError
 from .base import Agent, Trajectory, register_agent
 
-STOPWORDS = set("""
+STOPWORDS = set(
+    """
 a an the and or then next now after that once you your yourself it its this there here is are be of to in into
 on onto at by with from for as so until till when where which way room area side end
 walk go head move turn take make continue keep step enter exit leave stop wait reach get pass passing past proceed
@@ -40,11 +42,24 @@ cross follow climb descend
 left right straight around ahead forward forwards back backwards slightly slight bear veer u-turn u
 through across down along up toward towards near front beside between inside outside out over under
 first second third last another other one two few all just very small large big
-""".split())
-ALIASES = {"staircase": "stairs", "stair": "stairs", "steps": "stairs", "step": "stairs", "hall": "hallway",
-           "corridor": "hallway", "refrigerator": "fridge", "couch": "sofa", "television": "tv",
-           "restroom": "bathroom", "lounge": "living", "study": "office", "foyer": "entryway",
-           "entrance": "entryway"}
+""".split()
+)
+ALIASES = {
+    "staircase": "stairs",
+    "stair": "stairs",
+    "steps": "stairs",
+    "step": "stairs",
+    "hall": "hallway",
+    "corridor": "hallway",
+    "refrigerator": "fridge",
+    "couch": "sofa",
+    "television": "tv",
+    "restroom": "bathroom",
+    "lounge": "living",
+    "study": "office",
+    "foyer": "entryway",
+    "entrance": "entryway",
+}
 LEAVE_WORDS = ("exit", "leave", "out of", "go out", "walk out", "step out")
 _WORD = re.compile(r"[a-z]+(?:-[a-z]+)?")
 
@@ -79,8 +94,10 @@ def instruction_words(text: str) -> tuple[list[str], set[str]]:
 def first_turn(text: str) -> str | None:
     """'left', 'right' or 'around' when the instruction's first sentence opens with a turn, else None."""
     text = re.split(r"[.!?]", text, maxsplit=1)[0]
-    m = re.match(r"\W*(?:\w+\W+){0,3}?(?:turn|go|make a|take a|bear|veer)\s+(?:slightly\s+)?(left|right|around|back)\b",
-                 text.lower())
+    m = re.match(
+        r"\W*(?:\w+\W+){0,3}?(?:turn|go|make a|take a|bear|veer)\s+(?:slightly\s+)?(left|right|around|back)\b",
+        text.lower(),
+    )
     if m:
         return "around" if m.group(1) in ("around", "back") else m.group(1)
     return "around" if re.match(r"\W*(make a u-turn|turn back)", text.lower()) else None
@@ -103,8 +120,15 @@ class GreedyAgent(Agent):
 
     name = "greedy"
 
-    def __init__(self, root: DatasetRoot, seed: int = 0, min_moves: int = 2, max_moves: int = 7,
-                 stop_area: float = 30000.0, decay: float = 0.5):
+    def __init__(
+        self,
+        root: DatasetRoot,
+        seed: int = 0,
+        min_moves: int = 2,
+        max_moves: int = 7,
+        stop_area: float = 30000.0,
+        decay: float = 0.5,
+    ):
         if not 0 <= min_moves <= max_moves:
             raise ConfigError(f"agent greedy: need 0 <= min_moves <= max_moves, got {min_moves}, {max_moves}")
         self.root, self.seed = root, int(seed)
@@ -120,8 +144,10 @@ class GreedyAgent(Agent):
         key = (scan, vp, ix)
         got = self._text.get(key)
         if got is None:
-            text = " ".join([self.views.global_caption(scan, vp, ix)] +
-                            [d["caption"] + " " + d["obj_class"] for d in self.views.dense_captions(scan, vp, ix)])
+            text = " ".join(
+                [self.views.global_caption(scan, vp, ix)]
+                + [d["caption"] + " " + d["obj_class"] for d in self.views.dense_captions(scan, vp, ix)]
+            )
             got = self._text[key] = set(words(text))
         return got
 
@@ -169,7 +195,9 @@ class GreedyAgent(Agent):
                 if ob.t == 0 and any(turn_ok(turns[ob.instr_id], c.rel_heading) for c in cands):
                     cands = [c for c in cands if turn_ok(turns[ob.instr_id], c.rel_heading)]
                 for c in cands:
-                    s, last = self.score(seq, pointer[ob.instr_id], self.view_words(ob.scan, ob.viewpoint, c.view_index))
+                    s, last = self.score(
+                        seq, pointer[ob.instr_id], self.view_words(ob.scan, ob.viewpoint, c.view_index)
+                    )
                     key = (-s, abs(c.rel_heading), c.viewpoint)
                     if best_key is None or key < best_key:
                         best, best_key, best_last = c, key, last

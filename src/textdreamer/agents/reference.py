@@ -1,6 +1,7 @@
 """Reference agents: ``shortest`` (oracle, follows the shortest path to the goal) and ``random``
 (the R2R paper's random baseline, Anderson et al. 2018, ``RandomAgent`` of Matterport3DSimulator).
 """
+
 from __future__ import annotations
 
 import math
@@ -35,21 +36,28 @@ class ShortestAgent(Agent):
     def check_episodes(self, episodes: Sequence[Episode]) -> None:
         for ep in episodes:
             if not ep.has_goal:
-                raise ConfigError(f"agent shortest: instr_id {ep.instr_id} has no goal (a test split): "
-                                  "the shortest-path oracle needs goals")
+                raise ConfigError(
+                    f"agent shortest: instr_id {ep.instr_id} has no goal (a test split): "
+                    "the shortest-path oracle needs goals"
+                )
 
     def rollout(self, env: NavBatchEnv, episodes: Sequence[Episode]) -> dict[str, Trajectory]:
         self.check_episodes(episodes)
         plans = {ep.instr_id: self.root.graph(ep.scan).shortest_path(ep.start, ep.goal) for ep in episodes}
         obs = env.reset(episodes)
         while not all(ob.done for ob in obs):
-            obs = env.step([None if ob.done or ob.t + 1 >= len(plans[ob.instr_id]) else plans[ob.instr_id][ob.t + 1]
-                            for ob in obs])
+            obs = env.step(
+                [None if ob.done or ob.t + 1 >= len(plans[ob.instr_id]) else plans[ob.instr_id][ob.t + 1] for ob in obs]
+            )
         return {ep.instr_id: env.trajectories[ep.instr_id] for ep in episodes}
 
 
-def forward_neighbour(tab: NeighbourTable, heading: float, elevation: float = 0.0,
-                      half_hfov: float = math.radians(MATTERSIM_HALF_HFOV_DEG)) -> int | None:
+def forward_neighbour(
+    tab: NeighbourTable,
+    heading: float,
+    elevation: float = 0.0,
+    half_hfov: float = math.radians(MATTERSIM_HALF_HFOV_DEG),
+) -> int | None:
     """Index into ``tab`` of MatterSim's forward move (``navigableLocations[1]``), None if none.
 
     A neighbour is in view when the angle between its horizontal direction and the camera's heading
@@ -85,8 +93,14 @@ class RandomAgent(Agent):
 
     name = "random"
 
-    def __init__(self, root: DatasetRoot, seed: int = 0, max_forward: int = 5, max_actions: int = 30,
-                 half_hfov_deg: float = MATTERSIM_HALF_HFOV_DEG):
+    def __init__(
+        self,
+        root: DatasetRoot,
+        seed: int = 0,
+        max_forward: int = 5,
+        max_actions: int = 30,
+        half_hfov_deg: float = MATTERSIM_HALF_HFOV_DEG,
+    ):
         if not 0 < half_hfov_deg <= 180:
             raise ConfigError(f"agent random: half_hfov_deg must be in (0, 180], got {half_hfov_deg}")
         self.root, self.seed = root, int(seed)

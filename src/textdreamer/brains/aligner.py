@@ -24,6 +24,7 @@ chooses a non-decreasing k(t) with k(0) = 0 and k(T-1) = K-1 (clauses may be ski
 The current sub-instruction at step t is k(t). The weights were set by a grid search on SYN train;
 :func:`evaluate` measures step accuracy against SYN's oracle alignment on any split.
 """
+
 from __future__ import annotations
 
 import math
@@ -37,12 +38,79 @@ from ..data.root import DatasetRoot
 from ..data.views import ViewText
 from .text import HORIZON_VIEWS, Condenser, LandmarkFinder, canonical_room, landmark_vocabulary, room_words_in, words
 
-VERBS = {"walk", "go", "turn", "take", "head", "continue", "exit", "enter", "stop", "wait", "proceed", "climb",
-         "make", "move", "pass", "veer", "follow", "keep", "descend", "ascend", "stand", "step", "leave", "cross",
-         "bear", "travel", "approach", "stay", "come", "use", "get", "pause", "face", "back", "return",
-         "straight", "immediately", "once", "when", "after", "now", "finally", "next"}
-STOPWORDS = {"the", "a", "an", "of", "to", "and", "then", "into", "in", "on", "at", "by", "with", "room", "your",
-             "you", "left", "right", "front", "up", "down", "past", "through", "toward", "towards", "from"}
+VERBS = {
+    "walk",
+    "go",
+    "turn",
+    "take",
+    "head",
+    "continue",
+    "exit",
+    "enter",
+    "stop",
+    "wait",
+    "proceed",
+    "climb",
+    "make",
+    "move",
+    "pass",
+    "veer",
+    "follow",
+    "keep",
+    "descend",
+    "ascend",
+    "stand",
+    "step",
+    "leave",
+    "cross",
+    "bear",
+    "travel",
+    "approach",
+    "stay",
+    "come",
+    "use",
+    "get",
+    "pause",
+    "face",
+    "back",
+    "return",
+    "straight",
+    "immediately",
+    "once",
+    "when",
+    "after",
+    "now",
+    "finally",
+    "next",
+}
+STOPWORDS = {
+    "the",
+    "a",
+    "an",
+    "of",
+    "to",
+    "and",
+    "then",
+    "into",
+    "in",
+    "on",
+    "at",
+    "by",
+    "with",
+    "room",
+    "your",
+    "you",
+    "left",
+    "right",
+    "front",
+    "up",
+    "down",
+    "past",
+    "through",
+    "toward",
+    "towards",
+    "from",
+}
 LAMBDA = 2.0  # weight of the length prior (per step, per unit of path fraction outside the clause's share)
 MU = 1.0  # penalty per skipped clause
 ROOM_W = 1.0  # evidence of a clause naming the room reached next
@@ -76,8 +144,16 @@ def _stem(w: str) -> str:
 class Aligner:
     """Monotone DP alignment of an instruction's clauses to its path's steps."""
 
-    def __init__(self, root: DatasetRoot, views: ViewText, lam: float = LAMBDA, mu: float = MU,
-                 room_w: float = ROOM_W, object_w: float = OBJECT_W, advance: float = ADVANCE):
+    def __init__(
+        self,
+        root: DatasetRoot,
+        views: ViewText,
+        lam: float = LAMBDA,
+        mu: float = MU,
+        room_w: float = ROOM_W,
+        object_w: float = OBJECT_W,
+        advance: float = ADVANCE,
+    ):
         self.root, self.views = root, views
         self.lam, self.mu, self.room_w, self.object_w, self.advance = lam, mu, room_w, object_w, advance
         self.condenser = Condenser(views)
@@ -157,7 +233,7 @@ class Aligner:
             bonus = self.advance if change[t] else 0.0
             for k in range(K):
                 j = np.arange(k + 1)
-                prev = f[t - 1, :k + 1] - self.mu * np.maximum(k - j - 1, 0) + np.where(j < k, bonus, -bonus)
+                prev = f[t - 1, : k + 1] - self.mu * np.maximum(k - j - 1, 0) + np.where(j < k, bonus, -bonus)
                 best = int(np.argmax(prev))
                 f[t, k], back[t, k] = prev[best] + score[k, t], best
         out = [K - 1]
@@ -193,6 +269,7 @@ def evaluate(root: DatasetRoot, dataset: str, split: str, max_episodes: int | No
     - ``split_exact``: share of instructions whose clauses equal the oracle sub-instructions.
     """
     from .labels import oracle_current
+
     al = Aligner(root, ViewText(root), **weights)
     eps = [e for e in root.episodes(dataset, split) if e.sub_instructions and e.has_goal][:max_episodes]
     n = ok_o = ok_p = ok_e = exact = 0
@@ -215,10 +292,17 @@ def evaluate(root: DatasetRoot, dataset: str, split: str, max_episodes: int | No
                 a, b = spans[pred_e[t]]
                 overlap = [max(0, min(b, y) - max(a, x)) for x, y in oracle_spans]
                 ok_e += int(np.argmax(overlap)) == truth[t] and max(overlap) > 0
-    return {"dataset": dataset, "split": split, "episodes": len(eps), "steps": n,
-            "step_acc_oracle_clauses": round(ok_o / max(n, 1), 4), "step_acc_prior_only": round(ok_p / max(n, 1), 4),
-            "step_acc_end_to_end": round(ok_e / max(n, 1), 4), "split_exact": round(exact / max(len(eps), 1), 4),
-            "weights": {"lam": al.lam, "mu": al.mu, "room_w": al.room_w, "object_w": al.object_w, "advance": al.advance}}
+    return {
+        "dataset": dataset,
+        "split": split,
+        "episodes": len(eps),
+        "steps": n,
+        "step_acc_oracle_clauses": round(ok_o / max(n, 1), 4),
+        "step_acc_prior_only": round(ok_p / max(n, 1), 4),
+        "step_acc_end_to_end": round(ok_e / max(n, 1), 4),
+        "split_exact": round(exact / max(len(eps), 1), 4),
+        "weights": {"lam": al.lam, "mu": al.mu, "room_w": al.room_w, "object_w": al.object_w, "advance": al.advance},
+    }
 
 
 def _clause_key(text: str) -> str:

@@ -13,6 +13,7 @@ text of the current view (the caption of the view the agent faces and a condense
 steps taken so far; it asks for the "done / now / next landmark" line. Requests run in a thread
 pool of ``workers``.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -27,14 +28,16 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from threading import Lock
 
-from ..errors import TextdreamerError
 from ..data.connectivity import nearest_view
+from ..errors import TextdreamerError
 from .directions import candidates, direction_word, move_heading
 
-SYSTEM_PROMPT = ("You are a navigation state estimator for an agent that follows a natural-language instruction "
-                 "through a house. From the instruction, what the agent sees now and the steps it has taken, "
-                 "reason about which parts of the instruction are completed, which part the agent is executing "
-                 "now, and which landmark it should look for next.")
+SYSTEM_PROMPT = (
+    "You are a navigation state estimator for an agent that follows a natural-language instruction "
+    "through a house. From the instruction, what the agent sees now and the steps it has taken, "
+    "reason about which parts of the instruction are completed, which part the agent is executing "
+    "now, and which landmark it should look for next."
+)
 ANSWER_FORMAT = "Reply with one line exactly in this format: done: <completed parts or 'nothing yet'>; now: <current part>; next landmark: <landmark>"
 
 
@@ -45,9 +48,19 @@ class TeacherError(TextdreamerError):
 class ChatClient:
     """Minimal OpenAI-compatible chat-completions client with retries and an on-disk cache."""
 
-    def __init__(self, base_url: str, model: str, api_key_env: str = "OPENAI_API_KEY",
-                 cache_dir: str | Path | None = None, timeout: float = 60.0, max_retries: int = 5,
-                 backoff: float = 1.0, max_backoff: float = 60.0, temperature: float = 0.0, max_tokens: int = 96):
+    def __init__(
+        self,
+        base_url: str,
+        model: str,
+        api_key_env: str = "OPENAI_API_KEY",
+        cache_dir: str | Path | None = None,
+        timeout: float = 60.0,
+        max_retries: int = 5,
+        backoff: float = 1.0,
+        max_backoff: float = 60.0,
+        temperature: float = 0.0,
+        max_tokens: int = 96,
+    ):
         self.url = base_url.rstrip("/") + "/chat/completions"
         self.model, self.api_key_env = model, api_key_env
         self.cache_dir = Path(cache_dir) if cache_dir else None
@@ -57,7 +70,9 @@ class ChatClient:
         self._lock = Lock()
 
     def cache_key(self, messages: list[dict]) -> str:
-        return hashlib.sha256(json.dumps({"model": self.model, "messages": messages}, sort_keys=True).encode()).hexdigest()
+        return hashlib.sha256(
+            json.dumps({"model": self.model, "messages": messages}, sort_keys=True).encode()
+        ).hexdigest()
 
     def _cache_file(self, key: str) -> Path | None:
         return self.cache_dir / key[:2] / f"{key}.json" if self.cache_dir else None
@@ -83,8 +98,9 @@ class ChatClient:
         return text
 
     def _post(self, messages: list[dict]) -> str:
-        body = json.dumps({"model": self.model, "messages": messages, "temperature": self.temperature,
-                           "max_tokens": self.max_tokens}).encode()
+        body = json.dumps(
+            {"model": self.model, "messages": messages, "temperature": self.temperature, "max_tokens": self.max_tokens}
+        ).encode()
         headers = {"Content-Type": "application/json"}
         key = os.environ.get(self.api_key_env)
         if key:
@@ -115,7 +131,7 @@ class ChatClient:
             with self._lock:
                 self.retries += 1
             if wait is None:
-                wait = min(self.backoff * 2 ** attempt, self.max_backoff) * (1 + 0.1 * random.random())
+                wait = min(self.backoff * 2**attempt, self.max_backoff) * (1 + 0.1 * random.random())
             time.sleep(min(wait, self.max_backoff))
         raise AssertionError("unreachable")
 
@@ -150,12 +166,15 @@ class ApiStateTeacher:
         facing = self.condenser.views.global_caption(ep.scan, item.viewpoint, nearest_view(item.heading, 0.0))
         moves = [w for w in (_move_word(g, ep.path, s, ep.heading) for s in range(1, t + 1)) if w]
         steps = f"{t} step{'s' if t != 1 else ''}" + (f" ({', '.join(moves)})" if moves else "")
-        around = "; ".join(f"{w}: {self.condenser.describe(ep.scan, nb)}"
-                           for nb, w in candidates(g, item.viewpoint, item.heading))
-        user = (f"Instruction: {ep.instruction}\n"
-                f"Current view: {facing}. Here: {self.condenser.describe(ep.scan, item.viewpoint)}.\n"
-                f"Navigable directions: {around or 'none'}.\n"
-                f"Steps taken: {steps}.\n{ANSWER_FORMAT}")
+        around = "; ".join(
+            f"{w}: {self.condenser.describe(ep.scan, nb)}" for nb, w in candidates(g, item.viewpoint, item.heading)
+        )
+        user = (
+            f"Instruction: {ep.instruction}\n"
+            f"Current view: {facing}. Here: {self.condenser.describe(ep.scan, item.viewpoint)}.\n"
+            f"Navigable directions: {around or 'none'}.\n"
+            f"Steps taken: {steps}.\n{ANSWER_FORMAT}"
+        )
         return [{"role": "system", "content": SYSTEM_PROMPT}, {"role": "user", "content": user}]
 
     def __call__(self, items: Iterable) -> Iterator[tuple[object, str]]:
@@ -175,4 +194,3 @@ def _move_word(graph, path: list[str], step: int, start_heading: float) -> str |
     if path[step] == path[step - 1]:
         return None
     return direction_word(graph, path[step - 1], path[step], move_heading(graph, path, step - 1, start_heading))
-

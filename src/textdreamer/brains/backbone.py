@@ -10,6 +10,7 @@ cross-attend to pre-extracted view features instead).
 
 The returned LM is frozen: ``requires_grad`` False on every parameter and eval mode.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -19,7 +20,13 @@ from pathlib import Path
 
 import torch
 from safetensors import safe_open
-from transformers import AutoTokenizer, InstructBlipConfig, InstructBlipQFormerConfig, T5Config, T5ForConditionalGeneration
+from transformers import (
+    AutoTokenizer,
+    InstructBlipConfig,
+    InstructBlipQFormerConfig,
+    T5Config,
+    T5ForConditionalGeneration,
+)
 
 from ..errors import DataError
 
@@ -88,7 +95,7 @@ def _read_prefixed(files: list[Path], prefixes: tuple[str, ...]) -> dict[str, to
 
 
 def _strip(sd: dict, prefix: str) -> dict:
-    return {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
+    return {k[len(prefix) :]: v for k, v in sd.items() if k.startswith(prefix)}
 
 
 def freeze(lm: torch.nn.Module) -> torch.nn.Module:
@@ -108,7 +115,9 @@ def _load_tokenizer(path: Path, where: str):
     try:
         return AutoTokenizer.from_pretrained(str(path))
     except (OSError, ValueError, TypeError) as e:
-        raise DataError(path, where, f"cannot load tokenizer ({type(e).__name__}: {str(e).splitlines()[0][:160]})") from None
+        raise DataError(
+            path, where, f"cannot load tokenizer ({type(e).__name__}: {str(e).splitlines()[0][:160]})"
+        ) from None
 
 
 def load_backbone(path: str | Path) -> Backbone:
@@ -141,11 +150,18 @@ def load_backbone(path: str | Path) -> Backbone:
         lm.tie_weights()
         bad = [k for k in missing if k not in tied]
         if bad or unexpected or "query_tokens" not in sd:
-            raise DataError(path, "model.safetensors", f"incomplete InstructBLIP weights (missing {bad[:3]}, "
-                            f"unexpected {list(unexpected)[:3]}, query_tokens {'query_tokens' in sd})")
-        qinit = QFormerInit(config=cfg.qformer_config, qformer=_strip(sd, "qformer."),
-                            query_tokens=sd["query_tokens"].float(),
-                            language_projection=_strip(sd, "language_projection."))
+            raise DataError(
+                path,
+                "model.safetensors",
+                f"incomplete InstructBLIP weights (missing {bad[:3]}, "
+                f"unexpected {list(unexpected)[:3]}, query_tokens {'query_tokens' in sd})",
+            )
+        qinit = QFormerInit(
+            config=cfg.qformer_config,
+            qformer=_strip(sd, "qformer."),
+            query_tokens=sd["query_tokens"].float(),
+            language_projection=_strip(sd, "language_projection."),
+        )
         qdir = path / "qformer_tokenizer"
         qtok = _load_tokenizer(qdir, "qformer_tokenizer") if qdir.is_dir() else tokenizer
     else:
@@ -153,5 +169,12 @@ def load_backbone(path: str | Path) -> Backbone:
     lm = freeze(lm.float())
     if tokenizer.pad_token_id is None:
         raise DataError(path, "tokenizer", "tokenizer has no pad token")
-    return Backbone(tokenizer=tokenizer, lm=lm, qformer_init=qinit, qformer_tokenizer=qtok, kind=kind, path=path,
-                    fingerprint=_fingerprint(path, files))
+    return Backbone(
+        tokenizer=tokenizer,
+        lm=lm,
+        qformer_init=qinit,
+        qformer_tokenizer=qtok,
+        kind=kind,
+        path=path,
+        fingerprint=_fingerprint(path, files),
+    )

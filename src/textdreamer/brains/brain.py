@@ -14,6 +14,7 @@ Only the query tokens Q, the Q-Former, ``language_projection`` (W_p) and the vie
 W_v (which maps the features to the Q-Former's ``encoder_hidden_size``) have gradients; the T5 stays
 frozen in eval mode. With an InstructBLIP backbone, Q, the Q-Former and W_p start from its weights.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -69,23 +70,35 @@ class Brain(nn.Module):
         self.lm = freeze(backbone.lm)
         init = backbone.qformer_init
         if init is not None:
-            qcfg = InstructBlipQFormerConfig(**{**init.config.to_dict(), "max_position_embeddings": max(
-                init.config.max_position_embeddings, cfg.max_instruction_tokens)})
+            qcfg = InstructBlipQFormerConfig(
+                **{
+                    **init.config.to_dict(),
+                    "max_position_embeddings": max(init.config.max_position_embeddings, cfg.max_instruction_tokens),
+                }
+            )
             n = init.query_tokens.shape[1]
         else:
             qcfg = InstructBlipQFormerConfig(
-                vocab_size=len(self.qformer_tokenizer), hidden_size=cfg.qformer_hidden,
-                num_hidden_layers=cfg.qformer_layers, num_attention_heads=cfg.qformer_heads,
-                intermediate_size=cfg.qformer_intermediate, cross_attention_frequency=cfg.cross_attention_frequency,
-                encoder_hidden_size=cfg.encoder_hidden, max_position_embeddings=cfg.max_instruction_tokens,
-                hidden_dropout_prob=cfg.qformer_dropout, attention_probs_dropout_prob=cfg.qformer_dropout,
-                pad_token_id=self.qformer_tokenizer.pad_token_id)
+                vocab_size=len(self.qformer_tokenizer),
+                hidden_size=cfg.qformer_hidden,
+                num_hidden_layers=cfg.qformer_layers,
+                num_attention_heads=cfg.qformer_heads,
+                intermediate_size=cfg.qformer_intermediate,
+                cross_attention_frequency=cfg.cross_attention_frequency,
+                encoder_hidden_size=cfg.encoder_hidden,
+                max_position_embeddings=cfg.max_instruction_tokens,
+                hidden_dropout_prob=cfg.qformer_dropout,
+                attention_probs_dropout_prob=cfg.qformer_dropout,
+                pad_token_id=self.qformer_tokenizer.pad_token_id,
+            )
             n = cfg.num_query_tokens
         self.num_queries = n
         self.view_proj = nn.Linear(feature_dim + 4, qcfg.encoder_hidden_size)
         self.view_norm = nn.LayerNorm(qcfg.encoder_hidden_size)
         # candidate marker (like the policy's nav-type embedding): which view looks at which candidate
-        self.view_dir_embed = nn.Embedding(len(DIRECTIONS) + 1, qcfg.encoder_hidden_size) if cfg.candidate_views else None
+        self.view_dir_embed = (
+            nn.Embedding(len(DIRECTIONS) + 1, qcfg.encoder_hidden_size) if cfg.candidate_views else None
+        )
         # gate on the view tokens (brain.visual_gate): tanh(0) = 0, so training starts from the blind twin
         self.visual_gate = nn.Parameter(torch.zeros(())) if cfg.visual_gate else None
         self.query_tokens = nn.Parameter(torch.randn(1, n, qcfg.hidden_size) * qcfg.initializer_range)
@@ -109,7 +122,7 @@ class Brain(nn.Module):
         pos = "embeddings.position_embeddings.weight"
         if pos in sd and sd[pos].shape[0] < qcfg.max_position_embeddings:
             grown = self.qformer.embeddings.position_embeddings.weight.detach().clone()
-            grown[:sd[pos].shape[0]] = sd[pos]
+            grown[: sd[pos].shape[0]] = sd[pos]
             sd[pos] = grown
         self.qformer.load_state_dict(sd, strict=False)
         with torch.no_grad():
@@ -147,20 +160,22 @@ class Brain(nn.Module):
         for b, instr in enumerate(inp.instructions):
             pre, mid, post = self.prompt_parts(instr, inp.candidates[b] if inp.candidates else None)
             enc = tok([pre, mid, post], add_special_tokens=False)["input_ids"]
-            ids = enc[0] + enc[1][:cfg.max_instruction_tokens] + enc[2]
-            rows.append(ids[:cfg.max_prompt_tokens - 1] + [tok.eos_token_id])
+            ids = enc[0] + enc[1][: cfg.max_instruction_tokens] + enc[2]
+            rows.append(ids[: cfg.max_prompt_tokens - 1] + [tok.eos_token_id])
         return _pad(rows, tok.pad_token_id, self.device)
 
     def _qformer_ids(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
         qt = self.qformer_tokenizer
-        rows = [ids[:self.cfg.max_instruction_tokens] for ids in qt(list(inp.instructions))["input_ids"]]
+        rows = [ids[: self.cfg.max_instruction_tokens] for ids in qt(list(inp.instructions))["input_ids"]]
         return _pad(rows, qt.pad_token_id, self.device)
 
     def _target_ids(self, targets: list[str]) -> torch.Tensor:
         """[B, T] target ids ending in </s>, padded with -100."""
         tok = self.tokenizer
-        rows = [ids[:self.cfg.max_target_tokens - 1] + [tok.eos_token_id]
-                for ids in tok(list(targets), add_special_tokens=False)["input_ids"]]
+        rows = [
+            ids[: self.cfg.max_target_tokens - 1] + [tok.eos_token_id]
+            for ids in tok(list(targets), add_special_tokens=False)["input_ids"]
+        ]
         ids, mask = _pad(rows, tok.pad_token_id, self.device)
         return ids.masked_fill(mask == 0, -100)
 
@@ -183,9 +198,14 @@ class Brain(nn.Module):
         b = len(inp)
         query = self.query_tokens.expand(b, -1, -1)
         attn = torch.cat([torch.ones(b, self.num_queries, dtype=q_mask.dtype, device=self.device), q_mask], 1)
-        out = self.qformer(input_ids=q_ids, attention_mask=attn, query_embeds=query, encoder_hidden_states=enc,
-                           encoder_attention_mask=torch.ones(enc.shape[:2], dtype=torch.long, device=self.device))
-        return self.language_projection(out.last_hidden_state[:, :self.num_queries])
+        out = self.qformer(
+            input_ids=q_ids,
+            attention_mask=attn,
+            query_embeds=query,
+            encoder_hidden_states=enc,
+            encoder_attention_mask=torch.ones(enc.shape[:2], dtype=torch.long, device=self.device),
+        )
+        return self.language_projection(out.last_hidden_state[:, : self.num_queries])
 
     def lm_inputs(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
         """LM encoder input ``[projected queries ; prompt embeddings]``: embeds [B, n + L, d_lm], mask [B, n + L]."""
@@ -222,9 +242,15 @@ class Brain(nn.Module):
         token already generated is penalised (x1/1.2): a small frozen LM steered by a few query tokens
         otherwise loops on its most frequent word ("a a a ...")."""
         embeds, mask = self.lm_inputs(inp)
-        ids = self.lm.generate(inputs_embeds=embeds, attention_mask=mask, do_sample=False, num_beams=1,
-                               max_new_tokens=max_new_tokens or self.cfg.max_new_tokens,
-                               no_repeat_ngram_size=3, repetition_penalty=1.2)
+        ids = self.lm.generate(
+            inputs_embeds=embeds,
+            attention_mask=mask,
+            do_sample=False,
+            num_beams=1,
+            max_new_tokens=max_new_tokens or self.cfg.max_new_tokens,
+            no_repeat_ngram_size=3,
+            repetition_penalty=1.2,
+        )
         return [s.strip() for s in self.tokenizer.batch_decode(ids, skip_special_tokens=True)]
 
 
@@ -266,6 +292,6 @@ def _pad(rows: list[list[int]], pad: int, device) -> tuple[torch.Tensor, torch.T
     ids = torch.full((len(rows), width), pad, dtype=torch.long)
     mask = torch.zeros((len(rows), width), dtype=torch.long)
     for b, r in enumerate(rows):
-        ids[b, :len(r)] = torch.tensor(r, dtype=torch.long)
-        mask[b, :len(r)] = 1
+        ids[b, : len(r)] = torch.tensor(r, dtype=torch.long)
+        mask[b, : len(r)] = 1
     return ids.to(device), mask.to(device)

@@ -22,6 +22,7 @@ pages (:class:`SlotStore`), not in one small allocation each: tens of thousands 
 evicted and replaced all run long, fragmented the C heap to about 3x their size (a hops-1 fill of the
 SYN cpu train split reached 9.7 GB). The writer keeps nothing it has written (a later hit reads it once).
 """
+
 from __future__ import annotations
 
 import fcntl
@@ -60,7 +61,7 @@ class SlotStore:
             self.pages.append(torch.empty(self.page, self.rows, self.dim, dtype=self.dtype))
             self.free_slots = list(range(base + self.page - 1, base - 1, -1))
         slot = self.free_slots.pop()
-        view = self.pages[slot // self.page][slot % self.page, :value.shape[0]]
+        view = self.pages[slot // self.page][slot % self.page, : value.shape[0]]
         view.copy_(value)
         return slot, view
 
@@ -86,8 +87,16 @@ class Query:
 class EmbeddingCache:
     """HDF5-backed cache of ``brain.encode`` outputs keyed by (brain digest, instr_id, viewpoint, heading bin)."""
 
-    def __init__(self, path: str | Path, brain: Brain, observer: Observer, mode: str = "r",
-                 dtype: str = "float16", batch_size: int = 32, mem_limit: int = 40_000):
+    def __init__(
+        self,
+        path: str | Path,
+        brain: Brain,
+        observer: Observer,
+        mode: str = "r",
+        dtype: str = "float16",
+        batch_size: int = 32,
+        mem_limit: int = 40_000,
+    ):
         if mode not in ("r", "a"):
             raise ValueError("mode must be 'r' (reader) or 'a' (the one writer)")
         if not brain.digest:
@@ -97,8 +106,9 @@ class EmbeddingCache:
         self.hits = self.misses = 0
         self.mem: OrderedDict[str, tuple[int, torch.Tensor]] = OrderedDict()  # key -> (slot, [m, d] view)
         self.mem_limit = mem_limit
-        self.slots = SlotStore(brain.num_queries + brain.cfg.max_prompt_tokens, brain.lm.config.d_model,
-                               getattr(torch, self.dtype.name))
+        self.slots = SlotStore(
+            brain.num_queries + brain.cfg.max_prompt_tokens, brain.lm.config.d_model, getattr(torch, self.dtype.name)
+        )
         self._h5: h5py.File | None = None
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = open(f"{self.path}.lock", "a+")
@@ -113,8 +123,10 @@ class EmbeddingCache:
                 raise ConfigError(f"{self.path}: the embedding cache is being written by another process")
             self._h5 = h5py.File(self.path, "a")
         elif not locked:
-            print(f"textdreamer: {self.path} is being written by another process; using an in-memory cache",
-                  file=sys.stderr)
+            print(
+                f"textdreamer: {self.path} is being written by another process; using an in-memory cache",
+                file=sys.stderr,
+            )
         elif self.path.is_file():
             self._h5 = h5py.File(self.path, "r")
 
@@ -188,8 +200,8 @@ class EmbeddingCache:
         hidden = torch.zeros(len(rows), m, rows[0].shape[1])
         mask = torch.zeros(len(rows), m, dtype=torch.long)
         for b, r in enumerate(rows):
-            hidden[b, :len(r)] = r
-            mask[b, :len(r)] = 1
+            hidden[b, : len(r)] = r
+            mask[b, : len(r)] = 1
         return hidden, mask
 
     @torch.no_grad()
@@ -202,7 +214,7 @@ class EmbeddingCache:
         if was:  # Module.train/eval walks every submodule: skip it when the brain is already frozen in eval
             self.brain.eval()
         for i in range(0, len(items), self.batch_size):
-            chunk = items[i:i + self.batch_size]
+            chunk = items[i : i + self.batch_size]
             inp = self.obs.batch([Sample(q.instruction, q.scan, q.viewpoint, q.heading) for _, q in chunk])
             hidden, mask = self.brain.encode(inp)
             for (key, _), h, m in zip(chunk, hidden, mask):
@@ -220,8 +232,9 @@ class EmbeddingCache:
             self.brain.train()
         return done
 
-    def fill(self, episodes: Iterable[Episode], k_hops: int = 1, path_headings: bool = False,
-             progress: bool = True) -> int:
+    def fill(
+        self, episodes: Iterable[Episode], k_hops: int = 1, path_headings: bool = False, progress: bool = True
+    ) -> int:
         """Encode ahead, for each episode, every viewpoint within ``k_hops`` of its path at every heading
         an agent can have there (arrival directions from its neighbours, plus the start heading); with
         ``path_headings`` only the ground-truth path's own (viewpoint, heading) pairs, the states a
@@ -230,6 +243,7 @@ class EmbeddingCache:
         from tqdm import tqdm
 
         from .directions import move_heading
+
         todo: dict[str, Query] = {}
 
         def want(ep, vp, h):
@@ -248,8 +262,10 @@ class EmbeddingCache:
             near = np.where((g.hops[path_ix] <= k_hops).any(0))[0] if path_ix else []
             for j in near:
                 vp = g.viewpoints[j]
-                heads = {heading_bin(g.heading_elevation(nb, vp)[0]): g.heading_elevation(nb, vp)[0]
-                         for nb in g.neighbor_ids(vp)}
+                heads = {
+                    heading_bin(g.heading_elevation(nb, vp)[0]): g.heading_elevation(nb, vp)[0]
+                    for nb in g.neighbor_ids(vp)
+                }
                 if vp == ep.start:
                     heads[heading_bin(ep.heading)] = ep.heading
                 for h in heads.values():
@@ -257,5 +273,5 @@ class EmbeddingCache:
         items = list(todo.items())
         step = self.batch_size * 8
         for i in tqdm(range(0, len(items), step), desc="cache fill", unit="chunk", disable=not progress or not items):
-            self._compute(items[i:i + step])
+            self._compute(items[i : i + step])
         return len(items)

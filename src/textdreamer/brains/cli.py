@@ -1,4 +1,5 @@
 """Subcommands of the brains: ``lm pretrain``, ``labels collect``, ``brain train|explain|cache``."""
+
 from __future__ import annotations
 
 import json
@@ -12,6 +13,7 @@ def _overrides(p) -> None:
 def _config(args):
     from ..config import load_config
     from ..errors import ConfigError
+
     for ov in args.overrides:
         if "=" not in ov:
             raise ConfigError(f"unexpected argument {ov!r}: overrides are key=value")
@@ -22,9 +24,12 @@ def register(sub) -> None:
     """Add this area's subcommands to the top-level subparsers."""
     lm = sub.add_parser("lm", help="the embedded language model", description="The embedded T5 backbone.")
     lsub = lm.add_subparsers(dest="lm_command", required=True)
-    p = lsub.add_parser("pretrain", help="train a tokenizer and a small T5 (span corruption) on train-split text",
-                        description="Train a Unigram tokenizer and a small T5 with span corruption on the train "
-                                    "split's instructions and train-scan captions; save both with save_pretrained.")
+    p = lsub.add_parser(
+        "pretrain",
+        help="train a tokenizer and a small T5 (span corruption) on train-split text",
+        description="Train a Unigram tokenizer and a small T5 with span corruption on the train "
+        "split's instructions and train-scan captions; save both with save_pretrained.",
+    )
     p.add_argument("--root", required=True, help="dataset root folder")
     p.add_argument("--dataset", default="SYN", help="annotation set whose train split gives the text")
     p.add_argument("--out", required=True, help="checkpoint directory to write")
@@ -33,15 +38,22 @@ def register(sub) -> None:
 
     lab = sub.add_parser("labels", help="brain training targets", description="Brain training targets.")
     labsub = lab.add_subparsers(dest="labels_command", required=True)
-    c = labsub.add_parser("collect", help="write state or imagination labels along the ground-truth paths",
-                          description="Write ROOT labels/{brain}_{split}.jsonl, one record per (instr_id, step); "
-                                      "resumable (existing records are kept and skipped).")
+    c = labsub.add_parser(
+        "collect",
+        help="write state or imagination labels along the ground-truth paths",
+        description="Write ROOT labels/{brain}_{split}.jsonl, one record per (instr_id, step); "
+        "resumable (existing records are kept and skipped).",
+    )
     c.add_argument("--root", required=True, help="dataset root folder")
     c.add_argument("--dataset", default="SYN", help="annotation set")
     c.add_argument("--brain", required=True, choices=("state", "imagination"), help="which brain's targets")
-    c.add_argument("--teacher", choices=("oracle", "aligner", "api", "captions"), default=None,
-                   help="state: oracle (SYN alignment, default for SYN), aligner (default otherwise) or api; "
-                        "imagination: captions")
+    c.add_argument(
+        "--teacher",
+        choices=("oracle", "aligner", "api", "captions"),
+        default=None,
+        help="state: oracle (SYN alignment, default for SYN), aligner (default otherwise) or api; "
+        "imagination: captions",
+    )
     c.add_argument("--split", nargs="+", default=None, help="splits (default: all with paths)")
     c.add_argument("--api-base-url", default="https://api.openai.com/v1", help="OpenAI-compatible API base URL")
     c.add_argument("--api-model", default="gpt-4o-mini", help="teacher model name")
@@ -50,21 +62,31 @@ def register(sub) -> None:
     c.add_argument("--api-cache", default=None, help="answer cache folder (default: LABELS_DIR/api_cache)")
     c.set_defaults(func=run_labels)
 
-    b = sub.add_parser("brain", help="the two brains (Q-Former + frozen T5)", description="State and imagination brains.")
+    b = sub.add_parser(
+        "brain", help="the two brains (Q-Former + frozen T5)", description="State and imagination brains."
+    )
     bsub = b.add_subparsers(dest="brain_command", required=True)
-    t = bsub.add_parser("train", help="stage 1: train a brain's Q-Former on its labels",
-                        description="Train query tokens, Q-Former and projections of a brain; the LM stays frozen.")
+    t = bsub.add_parser(
+        "train",
+        help="stage 1: train a brain's Q-Former on its labels",
+        description="Train query tokens, Q-Former and projections of a brain; the LM stays frozen.",
+    )
     t.add_argument("--brain", required=True, choices=("state", "imagination"), help="which brain")
     t.add_argument("--root", required=True, help="dataset root folder")
     t.add_argument("--dataset", default="SYN", help="annotation set of the labels")
-    t.add_argument("--lm", required=True, help="LM checkpoint directory (Flan-T5, InstructBLIP-Flan-T5, or lm pretrain)")
+    t.add_argument(
+        "--lm", required=True, help="LM checkpoint directory (Flan-T5, InstructBLIP-Flan-T5, or lm pretrain)"
+    )
     t.add_argument("--features", default=None, help="feature file name under ROOT/features (default: the only one)")
     t.add_argument("--out", required=True, help="brain checkpoint directory")
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     _overrides(t)
     t.set_defaults(func=run_train)
-    e = bsub.add_parser("explain", help="print a brain's generated text next to its label",
-                        description="Generate the state or imagination text at one step of one episode.")
+    e = bsub.add_parser(
+        "explain",
+        help="print a brain's generated text next to its label",
+        description="Generate the state or imagination text at one step of one episode.",
+    )
     e.add_argument("--brain", required=True, help="trained brain directory (brain train --out)")
     e.add_argument("--root", required=True, help="dataset root folder")
     e.add_argument("--dataset", default="SYN", help="annotation set")
@@ -72,17 +94,23 @@ def register(sub) -> None:
     e.add_argument("--step", type=int, default=0, help="step along the ground-truth path")
     e.add_argument("--features", default=None, help="feature file (default: the one the brain was trained on)")
     e.set_defaults(func=run_explain)
-    k = bsub.add_parser("cache", help="fill a brain's embedding cache ahead of policy training",
-                        description="Encode, for each episode, every viewpoint within --hops of its path at every "
-                                    "heading an agent can arrive with, into an HDF5 embedding cache (one writer).")
+    k = bsub.add_parser(
+        "cache",
+        help="fill a brain's embedding cache ahead of policy training",
+        description="Encode, for each episode, every viewpoint within --hops of its path at every "
+        "heading an agent can arrive with, into an HDF5 embedding cache (one writer).",
+    )
     k.add_argument("--brain", required=True, help="trained brain directory (brain train --out)")
     k.add_argument("--root", required=True, help="dataset root folder")
     k.add_argument("--dataset", default="SYN", help="annotation set")
     k.add_argument("--split", nargs="+", default=None, help="splits (default: all)")
     k.add_argument("--hops", type=int, default=1, help="viewpoints within this many hops of each path")
-    k.add_argument("--path-headings", action="store_true",
-                   help="only each path's own (viewpoint, heading) pairs, as a teacher-forced rollout meets them "
-                        "(the rest is encoded on demand during training)")
+    k.add_argument(
+        "--path-headings",
+        action="store_true",
+        help="only each path's own (viewpoint, heading) pairs, as a teacher-forced rollout meets them "
+        "(the rest is encoded on demand during training)",
+    )
     k.add_argument("--out", required=True, help="HDF5 cache file (shared by brains: keys carry the brain digest)")
     k.add_argument("--features", default=None, help="feature file (default: the one the brain was trained on)")
     k.set_defaults(func=run_cache)
@@ -91,6 +119,7 @@ def register(sub) -> None:
 def run_pretrain(args) -> int:
     from ..data.root import DatasetRoot
     from .pretrain import pretrain_lm
+
     cfg = _config(args)
     m = pretrain_lm(DatasetRoot(args.root), args.dataset, cfg.lm, args.out)
     print(json.dumps({k: m[k] for k in ("heldout_loss", "unigram_baseline", "steps", "train_texts", "wall_s")}))
@@ -100,11 +129,17 @@ def run_pretrain(args) -> int:
 def run_labels(args) -> int:
     from ..data.root import DatasetRoot
     from .labels import collect_labels, default_splits
+
     root = DatasetRoot(args.root)
     api = None
     if args.teacher == "api":
-        api = {"base_url": args.api_base_url, "model": args.api_model, "api_key_env": args.api_key_env,
-               "cache_dir": args.api_cache or str(root.labels_dir() / "api_cache"), "workers": args.api_workers}
+        api = {
+            "base_url": args.api_base_url,
+            "model": args.api_model,
+            "api_key_env": args.api_key_env,
+            "cache_dir": args.api_cache or str(root.labels_dir() / "api_cache"),
+            "workers": args.api_workers,
+        }
     splits = args.split or default_splits(root, args.dataset)
     summary = collect_labels(root, args.dataset, args.brain, splits, args.teacher, api_options=api)
     print(json.dumps(summary))
@@ -114,9 +149,18 @@ def run_labels(args) -> int:
 def run_train(args) -> int:
     from ..data.root import DatasetRoot
     from ..train.brain_trainer import train_brain
+
     cfg = _config(args)
-    meta = train_brain(args.brain, DatasetRoot(args.root), args.dataset, args.lm, cfg.brain, args.out,
-                       features=args.features, resume=args.resume)
+    meta = train_brain(
+        args.brain,
+        DatasetRoot(args.root),
+        args.dataset,
+        args.lm,
+        cfg.brain,
+        args.out,
+        features=args.features,
+        resume=args.resume,
+    )
     print(json.dumps({"out": args.out, "step": meta["step"], "best": meta["best"]}))
     return 0
 
@@ -127,13 +171,16 @@ def run_cache(args) -> int:
     from ..train.brain_trainer import load_brain
     from .cache import EmbeddingCache
     from .inputs import Observer
+
     root = DatasetRoot(args.root)
     brain, meta = load_brain(args.brain)
     obs = Observer(root, FeatureFile(args.features and root.feature_file(args.features) or meta["features"]))
     splits = args.split or root.datasets().get(args.dataset, [])
     with EmbeddingCache(args.out, brain, obs, mode="a") as cache:
-        n = sum(cache.fill(root.episodes(args.dataset, s), k_hops=args.hops, path_headings=args.path_headings)
-                for s in splits)
+        n = sum(
+            cache.fill(root.episodes(args.dataset, s), k_hops=args.hops, path_headings=args.path_headings)
+            for s in splits
+        )
         print(json.dumps({"out": args.out, "brain": brain.digest, "computed": n, "entries": len(cache)}))
     return 0
 
@@ -146,14 +193,24 @@ def run_explain(args) -> int:
     from .directions import move_heading
     from .inputs import Observer, Sample
     from .labels import labels_path, read_labels
+
     root = DatasetRoot(args.root)
     brain, meta = load_brain(args.brain)
-    ep = next((e for s in root.datasets().get(args.dataset, []) for e in root.episodes(args.dataset, s)
-               if e.instr_id == args.instr_id), None)
+    ep = next(
+        (
+            e
+            for s in root.datasets().get(args.dataset, [])
+            for e in root.episodes(args.dataset, s)
+            if e.instr_id == args.instr_id
+        ),
+        None,
+    )
     if ep is None:
         raise DataError(root.path / "annotations", args.instr_id, f"no {args.dataset} episode with this instr_id")
     if not 0 <= args.step < len(ep.path):
-        raise DataError(root.path / "annotations", f"{args.instr_id}.step", f"step {args.step} outside 0..{len(ep.path) - 1}")
+        raise DataError(
+            root.path / "annotations", f"{args.instr_id}.step", f"step {args.step} outside 0..{len(ep.path) - 1}"
+        )
     vp = ep.path[args.step]
     heading = move_heading(root.graph(ep.scan), ep.path, args.step, ep.heading)
     feats = FeatureFile(args.features and root.feature_file(args.features) or meta["features"])

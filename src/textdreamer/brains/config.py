@@ -1,4 +1,5 @@
 """Embedded LM pretraining (section ``lm``) and brain training (section ``brain``) config."""
+
 from dataclasses import dataclass
 
 
@@ -16,7 +17,9 @@ class LMConfig:
     seq_len: int = 96  # packed pretraining sequence length before corruption (tokens)
     noise_density: float = 0.15  # fraction of tokens masked by span corruption
     mean_span: float = 3.0  # mean length of a masked span
-    full_target_frac: float = 0.5  # share of training sequences whose target is the uncorrupted text (denoising reconstruction)
+    full_target_frac: float = (
+        0.5  # share of training sequences whose target is the uncorrupted text (denoising reconstruction)
+    )
     full_target_len: int = 48  # tokens of the uncorrupted text in such a target (the decoder's cost grows with it)
     heldout_frac: float = 0.05  # slice of the train text kept out of training for the held-out loss
     steps: int = 1500  # optimizer steps
@@ -43,7 +46,9 @@ class BrainConfig:
     max_target_tokens: int = 64  # target text tokens (longer labels are cut)
     zero_visual: bool = False  # ablation: zero the Q-Former's visual input (the blind baseline)
     candidate_views: bool = False  # add a learned embedding of its direction word to the view toward each candidate
-    visual_gate: bool = False  # scale the view tokens by tanh(g), g learnable from 0: the brain starts as its blind twin
+    visual_gate: bool = (
+        False  # scale the view tokens by tanh(g), g learnable from 0: the brain starts as its blind twin
+    )
     lr: float = 3e-4  # AdamW learning rate (paper: 1e-5)
     weight_decay: float = 0.05  # AdamW weight decay (paper: 0.05)
     batch_size: int = 16  # records per step (paper: 1)

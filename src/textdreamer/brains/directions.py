@@ -5,6 +5,7 @@ Relative direction of a neighbour b seen from viewpoint a with agent heading h (
 right (headings grow clockwise), ``-135 <= rel < -45``: left, else behind. An edge whose elevation
 exceeds ``STAIR_ELEVATION_DEG`` is "up" or "down" instead (stairs).
 """
+
 from __future__ import annotations
 
 import math

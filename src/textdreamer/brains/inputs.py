@@ -4,6 +4,7 @@ The heading is snapped to ``HEADING_BIN_DEG`` (30 deg, the spacing of the 36 vie
 features and the candidate directions are computed, so a brain's output is a function of
 (instruction, viewpoint, heading bin) only: exactly what the embedding cache keys on.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -63,8 +64,11 @@ class Observer:
         angles = np.stack([view_angles(snap_heading(s.heading)) for s in samples])
         targets = [s.target for s in samples] if all(s.target is not None for s in samples) else None
         cands = [self._candidates(s.scan, s.viewpoint, s.heading) for s in samples]
-        return BrainInput(instructions=[s.instruction for s in samples], views=torch.from_numpy(views),
-                          angles=torch.from_numpy(angles),
-                          candidates=[words for words, _ in cands],
-                          targets=targets,
-                          view_dirs=torch.from_numpy(np.stack([marks for _, marks in cands])))
+        return BrainInput(
+            instructions=[s.instruction for s in samples],
+            views=torch.from_numpy(views),
+            angles=torch.from_numpy(angles),
+            candidates=[words for words, _ in cands],
+            targets=targets,
+            view_dirs=torch.from_numpy(np.stack([marks for _, marks in cands])),
+        )

@@ -19,6 +19,7 @@ Targets:
 Resumable: records are appended and flushed one by one; on start the existing file is read, a truncated
 last line is cut off (and redone), and keys already present are skipped.
 """
+
 from __future__ import annotations
 
 import json
@@ -70,7 +71,12 @@ def path_items(dataset: str, split: str, episodes: Iterable[Episode], root: Data
 # ---- state targets ----------------------------------------------------------------------------------
 def _clause(text: str) -> str:
     """A sub-instruction as target text: whitespace collapsed, no end punctuation or leading and/then."""
-    return re.sub(r"^((and|then|next|finally|after that|now),?\s+)+", "", " ".join(text.strip().rstrip(".,;!").split()), flags=re.I)
+    return re.sub(
+        r"^((and|then|next|finally|after that|now),?\s+)+",
+        "",
+        " ".join(text.strip().rstrip(".,;!").split()),
+        flags=re.I,
+    )
 
 
 def state_target(segments: list[str], current: int, landmarks: LandmarkFinder) -> str:
@@ -98,8 +104,11 @@ class OracleTeacher:
         for it in items:
             subs = it.episode.sub_instructions
             if not subs:
-                raise DataError(annotation_file(self.root.path, it.dataset, it.split), f"path_id {it.episode.path_id}.sub_instructions",
-                                "missing: the oracle teacher needs SYN alignments (use --teacher aligner)")
+                raise DataError(
+                    annotation_file(self.root.path, it.dataset, it.split),
+                    f"path_id {it.episode.path_id}.sub_instructions",
+                    "missing: the oracle teacher needs SYN alignments (use --teacher aligner)",
+                )
             yield it, state_target([s["text"] for s in subs], oracle_current(subs, it.step), self.landmarks)
 
 
@@ -110,6 +119,7 @@ class AlignerTeacher:
 
     def __init__(self, root: DatasetRoot, views: ViewText):
         from .aligner import Aligner
+
         self.aligner = Aligner(root, views)
         self._memo: dict[str, tuple[list[str], list[int]]] = {}
 
@@ -213,14 +223,17 @@ def labels_path(root: DatasetRoot, brain: str, split: str) -> Path:
     return root.labels_dir() / f"{brain}_{split}.jsonl"
 
 
-def make_teacher(root: DatasetRoot, dataset: str, brain: str, teacher: str | None, views: ViewText,
-                 api_options: dict | None = None):
+def make_teacher(
+    root: DatasetRoot, dataset: str, brain: str, teacher: str | None, views: ViewText, api_options: dict | None = None
+):
     """The teacher callable of a brain; the default is oracle (SYN) or aligner (others) for state."""
     if brain not in TEACHERS:
         raise ConfigError(f"unknown brain {brain!r} (choose from {', '.join(TEACHERS)})")
     teacher = teacher or ("captions" if brain == "imagination" else "oracle" if dataset == "SYN" else "aligner")
     if teacher not in TEACHERS[brain]:
-        raise ConfigError(f"teacher {teacher!r} does not make {brain} labels (choose from {', '.join(TEACHERS[brain])})")
+        raise ConfigError(
+            f"teacher {teacher!r} does not make {brain} labels (choose from {', '.join(TEACHERS[brain])})"
+        )
     if teacher == "captions":
         return CaptionTeacher(root, views)
     if teacher == "oracle":
@@ -228,14 +241,22 @@ def make_teacher(root: DatasetRoot, dataset: str, brain: str, teacher: str | Non
     if teacher == "aligner":
         return AlignerTeacher(root, views)
     from .api_teacher import ApiStateTeacher, ChatClient
+
     opts = dict(api_options or {})
     workers = opts.pop("workers", 4)
     return ApiStateTeacher(ChatClient(**opts), Condenser(views), root, workers=workers)
 
 
-def collect_labels(root: DatasetRoot, dataset: str, brain: str, splits: Iterable[str], teacher: str | None = None,
-                   api_options: dict | None = None, limit: int | None = None,
-                   on_record: Callable[[dict], None] | None = None) -> dict[str, dict]:
+def collect_labels(
+    root: DatasetRoot,
+    dataset: str,
+    brain: str,
+    splits: Iterable[str],
+    teacher: str | None = None,
+    api_options: dict | None = None,
+    limit: int | None = None,
+    on_record: Callable[[dict], None] | None = None,
+) -> dict[str, dict]:
     """Write (or complete) the labels files of the splits; returns per split {written, skipped, path}."""
     views = ViewText(root)
     teach = make_teacher(root, dataset, brain, teacher, views, api_options)
@@ -249,11 +270,26 @@ def collect_labels(root: DatasetRoot, dataset: str, brain: str, splits: Iterable
                 items = items[:limit]
             skipped = sum(1 for _ in path_items(dataset, split, eps, root)) - len(items)
             written = 0
-            for it, target in tqdm(teach(items), total=len(items), desc=f"labels {brain} {split}", unit="rec",
-                                   dynamic_ncols=True, disable=not items):
-                rec = {"key": it.key, "dataset": dataset, "instr_id": it.episode.instr_id, "scan": it.episode.scan,
-                       "step": it.step, "viewpoint": it.viewpoint, "heading": round(it.heading, 6),
-                       "instruction": it.episode.instruction, "target": target, "teacher": teach.name}
+            for it, target in tqdm(
+                teach(items),
+                total=len(items),
+                desc=f"labels {brain} {split}",
+                unit="rec",
+                dynamic_ncols=True,
+                disable=not items,
+            ):
+                rec = {
+                    "key": it.key,
+                    "dataset": dataset,
+                    "instr_id": it.episode.instr_id,
+                    "scan": it.episode.scan,
+                    "step": it.step,
+                    "viewpoint": it.viewpoint,
+                    "heading": round(it.heading, 6),
+                    "instruction": it.episode.instruction,
+                    "target": target,
+                    "teacher": teach.name,
+                }
                 if brain == "imagination":
                     rec["candidates"] = [list(c) for c in teach.candidates(it)]
                 out.append(rec)

@@ -17,6 +17,7 @@ writes sentences. Held-out: a seeded slice of the train texts
 cross-entropy of the held-out target tokens under the add-one-smoothed unigram frequencies of the
 training targets); both are measured on span-corruption targets only.
 """
+
 from __future__ import annotations
 
 import json
@@ -56,8 +57,14 @@ def train_corpus(root: DatasetRoot, dataset: str) -> tuple[list[str], dict]:
     scans = sorted({ep.scan for ep in episodes})
     captions = [c for s in scans for c in caption_texts(root, s)]
     texts = list(dict.fromkeys(t.strip() for t in instructions + captions if t.strip()))
-    info = {"dataset": dataset, "split": "train", "scans": scans, "instructions": len(instructions),
-            "captions": len(captions), "distinct_texts": len(texts)}
+    info = {
+        "dataset": dataset,
+        "split": "train",
+        "scans": scans,
+        "instructions": len(instructions),
+        "captions": len(captions),
+        "distinct_texts": len(texts),
+    }
     return texts, info
 
 
@@ -105,12 +112,19 @@ def pack(texts: list[str], tokenizer, seq_len: int) -> list[np.ndarray]:
     stream = []
     for ids in tokenizer(texts, add_special_tokens=False)["input_ids"]:
         stream += ids + [eos]
-    chunks = [np.array(stream[i:i + seq_len]) for i in range(0, len(stream), seq_len)]
+    chunks = [np.array(stream[i : i + seq_len]) for i in range(0, len(stream), seq_len)]
     return [c for c in chunks if len(c) >= 8]
 
 
-def corrupt_batch(chunks: list[np.ndarray], cfg: LMConfig, sentinels: list[int], eos: int, pad: int,
-                  rng: np.random.Generator, full_target_frac: float = 0.0) -> dict[str, torch.Tensor]:
+def corrupt_batch(
+    chunks: list[np.ndarray],
+    cfg: LMConfig,
+    sentinels: list[int],
+    eos: int,
+    pad: int,
+    rng: np.random.Generator,
+    full_target_frac: float = 0.0,
+) -> dict[str, torch.Tensor]:
     """Batch of span-corrupted chunks: input_ids/attention_mask [B, Li], labels [B, Lt] (-100 padding).
 
     With probability ``full_target_frac`` a chunk is cut to ``cfg.full_target_len`` tokens instead,
@@ -119,7 +133,7 @@ def corrupt_batch(chunks: list[np.ndarray], cfg: LMConfig, sentinels: list[int],
     pairs = []
     for c in chunks:
         if full_target_frac > 0 and rng.random() < full_target_frac:
-            c = c[:cfg.full_target_len]
+            c = c[: cfg.full_target_len]
             kept = c[rng.random(len(c)) >= cfg.noise_density]  # token deletion: no sentinel in the input
             pairs.append((kept.tolist() + [eos], c.tolist() + [eos]))
         else:
@@ -128,26 +142,38 @@ def corrupt_batch(chunks: list[np.ndarray], cfg: LMConfig, sentinels: list[int],
     inp = torch.full((len(pairs), li), pad, dtype=torch.long)
     lab = torch.full((len(pairs), lt), -100, dtype=torch.long)
     for b, (x, y) in enumerate(pairs):
-        inp[b, :len(x)] = torch.tensor(x)
-        lab[b, :len(y)] = torch.tensor(y)
+        inp[b, : len(x)] = torch.tensor(x)
+        lab[b, : len(y)] = torch.tensor(y)
     return {"input_ids": inp, "attention_mask": (inp != pad).long(), "labels": lab}
 
 
 def t5_config(cfg: LMConfig, tokenizer) -> T5Config:
     """Flan-T5-style (gated-GELU, untied head) config of the embedded LM."""
-    return T5Config(vocab_size=len(tokenizer), d_model=cfg.d_model, d_ff=cfg.d_ff, d_kv=cfg.d_kv,
-                    num_layers=cfg.num_layers, num_decoder_layers=cfg.num_decoder_layers, num_heads=cfg.num_heads,
-                    dropout_rate=cfg.dropout, feed_forward_proj="gated-gelu", tie_word_embeddings=False,
-                    pad_token_id=tokenizer.pad_token_id, eos_token_id=tokenizer.eos_token_id,
-                    decoder_start_token_id=tokenizer.pad_token_id)
+    return T5Config(
+        vocab_size=len(tokenizer),
+        d_model=cfg.d_model,
+        d_ff=cfg.d_ff,
+        d_kv=cfg.d_kv,
+        num_layers=cfg.num_layers,
+        num_decoder_layers=cfg.num_decoder_layers,
+        num_heads=cfg.num_heads,
+        dropout_rate=cfg.dropout,
+        feed_forward_proj="gated-gelu",
+        tie_word_embeddings=False,
+        pad_token_id=tokenizer.pad_token_id,
+        eos_token_id=tokenizer.eos_token_id,
+        decoder_start_token_id=tokenizer.pad_token_id,
+    )
 
 
 def warmup_cosine(warmup: int, steps: int):
     """LR multiplier: linear warmup over ``warmup`` steps, then cosine decay to 0 at ``steps``."""
+
     def f(s: int) -> float:
         if s < warmup:
             return (s + 1) / warmup
         return 0.5 * (1 + math.cos(math.pi * min(s - warmup, steps - warmup) / max(steps - warmup, 1)))
+
     return f
 
 
@@ -185,8 +211,11 @@ def pretrain_lm(root: DatasetRoot, dataset: str, cfg: LMConfig, out: str | Path,
     rng = np.random.default_rng(cfg.seed)
     texts, info = train_corpus(root, dataset)
     if len(texts) < 20:
-        raise DataError(root.path / "annotations" / f"{dataset}_train.json", None,
-                        f"only {len(texts)} distinct train texts: too few to pretrain an LM")
+        raise DataError(
+            root.path / "annotations" / f"{dataset}_train.json",
+            None,
+            f"only {len(texts)} distinct train texts: too few to pretrain an LM",
+        )
     order = rng.permutation(len(texts))
     n_held = max(int(round(len(texts) * cfg.heldout_frac)), 4)
     held_texts = [texts[i] for i in order[:n_held]]
@@ -199,8 +228,13 @@ def pretrain_lm(root: DatasetRoot, dataset: str, cfg: LMConfig, out: str | Path,
         raise DataError(root.path, dataset, "train text too short to form pretraining sequences")
     held_rng = np.random.default_rng(cfg.seed + 1)
     bs = cfg.batch_size
-    held = [corrupt_batch(held_chunks[i:i + bs], cfg, sent, eos, pad, held_rng) for i in range(0, min(len(held_chunks), 32 * bs), bs)]
-    base_train = [corrupt_batch(train_chunks[i:i + bs], cfg, sent, eos, pad, held_rng) for i in range(0, len(train_chunks), bs)]
+    held = [
+        corrupt_batch(held_chunks[i : i + bs], cfg, sent, eos, pad, held_rng)
+        for i in range(0, min(len(held_chunks), 32 * bs), bs)
+    ]
+    base_train = [
+        corrupt_batch(train_chunks[i : i + bs], cfg, sent, eos, pad, held_rng) for i in range(0, len(train_chunks), bs)
+    ]
     baseline = unigram_baseline(base_train, held, len(tokenizer))
 
     model = T5ForConditionalGeneration(t5_config(cfg, tokenizer))
@@ -215,7 +249,7 @@ def pretrain_lm(root: DatasetRoot, dataset: str, cfg: LMConfig, out: str | Path,
         for step in bar:
             if pos + bs > len(perm):
                 perm, pos = rng.permutation(len(train_chunks)), 0
-            idx = perm[pos:pos + bs]
+            idx = perm[pos : pos + bs]
             pos += bs
             batch = corrupt_batch([train_chunks[i] for i in idx], cfg, sent, eos, pad, rng, cfg.full_target_frac)
             loss = model(**batch).loss
@@ -234,13 +268,23 @@ def pretrain_lm(root: DatasetRoot, dataset: str, cfg: LMConfig, out: str | Path,
     model.eval()
     model.save_pretrained(str(out))
     tokenizer.save_pretrained(str(out))
-    metrics = {"heldout_loss": metrics["heldout_loss"], "unigram_baseline": round(baseline, 5),
-               "steps": cfg.steps, "train_texts": len(train_texts), "heldout_texts": len(held_texts),
-               "train_sequences": len(train_chunks), "heldout_sequences": sum(len(b["labels"]) for b in held),
-               "vocab": len(tokenizer), "parameters": sum(p.numel() for p in model.parameters()),
-               "wall_s": round(time.time() - t0, 1), "corpus": {k: v for k, v in info.items() if k != "scans"},
-               "train_scans": info["scans"]}
+    metrics = {
+        "heldout_loss": metrics["heldout_loss"],
+        "unigram_baseline": round(baseline, 5),
+        "steps": cfg.steps,
+        "train_texts": len(train_texts),
+        "heldout_texts": len(held_texts),
+        "train_sequences": len(train_chunks),
+        "heldout_sequences": sum(len(b["labels"]) for b in held),
+        "vocab": len(tokenizer),
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "wall_s": round(time.time() - t0, 1),
+        "corpus": {k: v for k, v in info.items() if k != "scans"},
+        "train_scans": info["scans"],
+    }
     write_json_atomic(out / "pretrain_metrics.json", metrics, indent=1)
-    log(f"lm pretrain: held-out loss {metrics['heldout_loss']:.3f} vs unigram baseline {baseline:.3f} nats "
-        f"({len(train_texts)} train texts, {cfg.steps} steps, {metrics['wall_s']} s) -> {out}")
+    log(
+        f"lm pretrain: held-out loss {metrics['heldout_loss']:.3f} vs unigram baseline {baseline:.3f} nats "
+        f"({len(train_texts)} train texts, {cfg.steps} steps, {metrics['wall_s']} s) -> {out}"
+    )
     return metrics

@@ -11,6 +11,7 @@ the horizon row (views 12-23) of its per-view captions,
   "with ..." part of its global captions;
 - text = "a <room> with a <obj1> and a <obj2>" (or just the objects, or just the room).
 """
+
 from __future__ import annotations
 
 import re
@@ -19,24 +20,111 @@ from collections import Counter
 from ..data.views import ViewText, object_name
 
 # Room words of SYN and of Matterport3D regions (longest first when matched).
-ROOM_WORDS = ("living room", "living area", "dining room", "dining area", "family room", "laundry room",
-              "utility room", "game room", "tv room", "sitting room", "exercise room", "hotel room",
-              "walk-in closet", "entrance", "warehouse", "bedroom", "bathroom", "kitchen", "hallway", "hall", "corridor",
-              "office", "study", "library", "closet", "garage", "gym", "stairs", "staircase", "stairway",
-              "entryway", "foyer", "lobby", "porch", "balcony", "patio", "terrace", "den", "lounge", "attic",
-              "basement", "pantry", "nursery", "spa", "restroom", "washroom")
-CANONICAL_ROOM = {"lounge": "living room", "living area": "living room", "family room": "living room",
-                  "sitting room": "living room", "tv room": "living room", "foyer": "entryway", "entrance": "entryway",
-                  "lobby": "entryway", "hall": "hallway", "corridor": "hallway", "restroom": "bathroom",
-                  "washroom": "bathroom", "study": "office", "utility room": "laundry room",
-                  "dining area": "dining room", "exercise room": "gym", "walk-in closet": "closet",
-                  "hotel room": "bedroom"}
-ATTRIBUTES = {"red", "blue", "green", "yellow", "white", "black", "brown", "grey", "gray", "orange", "pink",
-              "purple", "beige", "wooden", "wood", "glass", "metal", "leather", "marble", "small", "large",
-              "big", "tall", "round", "long", "striped", "silver", "golden", "dark", "light"}
+ROOM_WORDS = (
+    "living room",
+    "living area",
+    "dining room",
+    "dining area",
+    "family room",
+    "laundry room",
+    "utility room",
+    "game room",
+    "tv room",
+    "sitting room",
+    "exercise room",
+    "hotel room",
+    "walk-in closet",
+    "entrance",
+    "warehouse",
+    "bedroom",
+    "bathroom",
+    "kitchen",
+    "hallway",
+    "hall",
+    "corridor",
+    "office",
+    "study",
+    "library",
+    "closet",
+    "garage",
+    "gym",
+    "stairs",
+    "staircase",
+    "stairway",
+    "entryway",
+    "foyer",
+    "lobby",
+    "porch",
+    "balcony",
+    "patio",
+    "terrace",
+    "den",
+    "lounge",
+    "attic",
+    "basement",
+    "pantry",
+    "nursery",
+    "spa",
+    "restroom",
+    "washroom",
+)
+CANONICAL_ROOM = {
+    "lounge": "living room",
+    "living area": "living room",
+    "family room": "living room",
+    "sitting room": "living room",
+    "tv room": "living room",
+    "foyer": "entryway",
+    "entrance": "entryway",
+    "lobby": "entryway",
+    "hall": "hallway",
+    "corridor": "hallway",
+    "restroom": "bathroom",
+    "washroom": "bathroom",
+    "study": "office",
+    "utility room": "laundry room",
+    "dining area": "dining room",
+    "exercise room": "gym",
+    "walk-in closet": "closet",
+    "hotel room": "bedroom",
+}
+ATTRIBUTES = {
+    "red",
+    "blue",
+    "green",
+    "yellow",
+    "white",
+    "black",
+    "brown",
+    "grey",
+    "gray",
+    "orange",
+    "pink",
+    "purple",
+    "beige",
+    "wooden",
+    "wood",
+    "glass",
+    "metal",
+    "leather",
+    "marble",
+    "small",
+    "large",
+    "big",
+    "tall",
+    "round",
+    "long",
+    "striped",
+    "silver",
+    "golden",
+    "dark",
+    "light",
+}
 HORIZON_VIEWS = range(12, 24)  # the elevation-0 row of the 36 views
 _ROOM_RE = re.compile(r"\b(" + "|".join(sorted(ROOM_WORDS, key=len, reverse=True)) + r")s?\b")
-_NOISE = re.compile(r"^(a|an|the)?\s*(blurry |black and white )?(close up|closeup|photo|picture|image|view)( photo)? of\s+")
+_NOISE = re.compile(
+    r"^(a|an|the)?\s*(blurry |black and white )?(close up|closeup|photo|picture|image|view)( photo)? of\s+"
+)
 _ARTICLE = re.compile(r"^(a|an|the|two|three|some)\s+")
 
 
@@ -52,8 +140,10 @@ def clean_phrase(text: str) -> str:
     return _ARTICLE.sub("", t).strip()
 
 
-_RELATION = re.compile(r"\s+(next to|against|in front of|on top of|in|on|near|by|beside|behind|under|above|"
-                       r"with|at|sitting|standing|hanging|that|and|of)\s+.*$")
+_RELATION = re.compile(
+    r"\s+(next to|against|in front of|on top of|in|on|near|by|beside|behind|under|above|"
+    r"with|at|sitting|standing|hanging|that|and|of)\s+.*$"
+)
 
 
 def object_phrase(text: str) -> str:
@@ -83,8 +173,9 @@ def canonical_room(word: str) -> str:
 
 
 def is_room_phrase(phrase: str) -> bool:
-    return bool(room_words_in(phrase)) and all(w in ATTRIBUTES or any(w in r.split() for r in ROOM_WORDS)
-                                              for w in words(phrase))
+    return bool(room_words_in(phrase)) and all(
+        w in ATTRIBUTES or any(w in r.split() for r in ROOM_WORDS) for w in words(phrase)
+    )
 
 
 class Condenser:
@@ -95,7 +186,9 @@ class Condenser:
         self._memo: dict[tuple[str, str, int], str] = {}
 
     def room(self, scan: str, vp: str) -> str | None:
-        counts = Counter(r for ix in HORIZON_VIEWS for r in dict.fromkeys(room_words_in(self.views.global_caption(scan, vp, ix))))
+        counts = Counter(
+            r for ix in HORIZON_VIEWS for r in dict.fromkeys(room_words_in(self.views.global_caption(scan, vp, ix)))
+        )
         return counts.most_common(1)[0][0] if counts else None
 
     def objects(self, scan: str, vp: str, room: str | None) -> list[str]:
@@ -162,8 +255,13 @@ class LandmarkFinder:
 
     def __init__(self, vocab: set[str]):
         singles = sorted(vocab, key=len, reverse=True)
-        self._re = re.compile(r"\b(?:(" + "|".join(sorted(ATTRIBUTES)) + r")\s+)?(" +
-                              "|".join(re.escape(v) for v in singles) + r")(?:s|es)?\b")
+        self._re = re.compile(
+            r"\b(?:("
+            + "|".join(sorted(ATTRIBUTES))
+            + r")\s+)?("
+            + "|".join(re.escape(v) for v in singles)
+            + r")(?:s|es)?\b"
+        )
 
     def all(self, text: str) -> list[str]:
         out = []

@@ -6,6 +6,7 @@ as in T5). Text is NFKC-normalised and lower-cased; every encoded sequence ends 
 saved in the Hugging Face format (``tokenizer.json`` + ``tokenizer_config.json``), so
 ``AutoTokenizer.from_pretrained(dir)`` loads it like any local checkpoint's tokenizer.
 """
+
 from __future__ import annotations
 
 import json
@@ -30,16 +31,23 @@ def train_tokenizer(texts: Iterable[str], vocab_size: int, extra_ids: int) -> Pr
     tok.normalizer = normalizers.Sequence([normalizers.NFKC(), normalizers.Lowercase()])
     tok.pre_tokenizer = pre_tokenizers.Metaspace(replacement="▁", prepend_scheme="always", split=True)
     tok.decoder = decoders.Metaspace(replacement="▁", prepend_scheme="always", split=True)
-    trainer = trainers.UnigramTrainer(vocab_size=vocab_size - extra_ids, special_tokens=list(SPECIALS),
-                                      unk_token="<unk>", show_progress=False)
+    trainer = trainers.UnigramTrainer(
+        vocab_size=vocab_size - extra_ids, special_tokens=list(SPECIALS), unk_token="<unk>", show_progress=False
+    )
     tok.train_from_iterator(texts, trainer)
     tok.model = _canonical(tok)
     sentinels = [sentinel(k) for k in range(extra_ids)]
     tok.add_special_tokens(sentinels[::-1])  # <extra_id_0> gets the highest id
     tok.post_processor = processors.TemplateProcessing(
-        single=["$A", "</s>"], pair=["$A", "</s>", "$B", "</s>"], special_tokens=[("</s>", tok.token_to_id("</s>"))])
-    return PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", eos_token="</s>", unk_token="<unk>",
-                                   additional_special_tokens=sentinels)
+        single=["$A", "</s>"], pair=["$A", "</s>", "$B", "</s>"], special_tokens=[("</s>", tok.token_to_id("</s>"))]
+    )
+    return PreTrainedTokenizerFast(
+        tokenizer_object=tok,
+        pad_token="<pad>",
+        eos_token="</s>",
+        unk_token="<unk>",
+        additional_special_tokens=sentinels,
+    )
 
 
 def _canonical(tok: Tokenizer) -> models.Unigram:

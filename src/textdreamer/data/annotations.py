@@ -4,6 +4,7 @@ instr_id: ``{path_id}_{j}`` for R2R/R4R/SYN; ``{path_id}_{objId}_{j}`` for REVER
 is ``{path_id}_{objId}``). SYN records also carry ``sub_instructions``: one list per instruction of
 ``{"text", "span": [first_step, last_step]}`` aligning it to path steps.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -68,14 +69,26 @@ def parse_episodes(data, path: Path, dataset: str, split: str) -> list[Episode]:
         if subs is not None and len(subs) != len(item["instructions"]):
             raise DataError(path, f"{where}.sub_instructions", "expected one list per instruction")
         has_goal = not (split == "test" and len(item["path"]) == 1)
-        extra = {k2: v for k2, v in item.items() if k2 not in ("scan", "path", "heading", "instructions",
-                                                                "sub_instructions", "path_id", "id")}
+        extra = {
+            k2: v
+            for k2, v in item.items()
+            if k2 not in ("scan", "path", "heading", "instructions", "sub_instructions", "path_id", "id")
+        }
         for j, instr in enumerate(item["instructions"]):
-            out.append(Episode(
-                instr_id=f"{pid}_{j}", scan=item["scan"], path=list(item["path"]),
-                heading=float(item["heading"]), instruction=instr.strip(), path_id=str(pid),
-                has_goal=has_goal, obj_id=str(item["objId"]) if "objId" in item else None,
-                sub_instructions=subs[j] if subs is not None else None, extra=extra))
+            out.append(
+                Episode(
+                    instr_id=f"{pid}_{j}",
+                    scan=item["scan"],
+                    path=list(item["path"]),
+                    heading=float(item["heading"]),
+                    instruction=instr.strip(),
+                    path_id=str(pid),
+                    has_goal=has_goal,
+                    obj_id=str(item["objId"]) if "objId" in item else None,
+                    sub_instructions=subs[j] if subs is not None else None,
+                    extra=extra,
+                )
+            )
     return out
 
 

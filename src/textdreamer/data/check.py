@@ -13,6 +13,7 @@ Checks, in order (the first problem stops the check as one DataError line naming
 5. features: the named feature files (default: all of the root's) hold a [36, dim] array for every
    included viewpoint (``FeatureFile.validate``).
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -24,8 +25,9 @@ from .root import DatasetRoot
 from .views import ViewText, object_name
 
 
-def check_root(root: DatasetRoot, features: list[str] | None = None, captions: bool = False,
-               say: Callable[[str], None] = print) -> None:
+def check_root(
+    root: DatasetRoot, features: list[str] | None = None, captions: bool = False, say: Callable[[str], None] = print
+) -> None:
     """Validate ``root``, reporting counts line by line through ``say``; raise DataError on the first problem."""
     say(f"root {root.path}")
     # 1. graphs
@@ -33,8 +35,10 @@ def check_root(root: DatasetRoot, features: list[str] | None = None, captions: b
     if not scans:
         raise DataError(root.path / "connectivity", None, "no scans (scans.txt empty and no *_connectivity.json)")
     graphs = {s: root.graph(s) for s in scans}
-    say(f"connectivity: {len(scans)} scans, {sum(g.num_nodes for g in graphs.values())} viewpoints, "
-        f"{sum(g.num_edges for g in graphs.values())} edges")
+    say(
+        f"connectivity: {len(scans)} scans, {sum(g.num_nodes for g in graphs.values())} viewpoints, "
+        f"{sum(g.num_edges for g in graphs.values())} edges"
+    )
     keys = root_keys(root)
 
     # 2. annotations
@@ -45,8 +49,10 @@ def check_root(root: DatasetRoot, features: list[str] | None = None, captions: b
         for split in splits:
             eps = root.episodes(ds, split)
             vps = {(e.scan, v) for e in eps for v in e.path}
-            say(f"{ds} {split}: {len({e.scan for e in eps})} scans, {len(vps)} viewpoints, "
-                f"{len({e.path_id for e in eps})} paths, {len(eps)} instructions")
+            say(
+                f"{ds} {split}: {len({e.scan for e in eps})} scans, {len(vps)} viewpoints, "
+                f"{len({e.path_id for e in eps})} paths, {len(eps)} instructions"
+            )
 
     vt = ViewText(root, cache_scans=1)
     # 3. objects
@@ -61,8 +67,10 @@ def check_root(root: DatasetRoot, features: list[str] | None = None, captions: b
             for vp in g.viewpoints:
                 visible += any(vt.viewpoint_objects(scan, vp))  # validates the entry
         names = {object_name(o["name"]) for entry in bboxes.values() for o in entry.values()}
-        say(f"objects: {len(bboxes)} viewpoints, {sum(map(bool, bboxes.values()))} with objects, "
-            f"{visible} with a visible object, {len(names)} names")
+        say(
+            f"objects: {len(bboxes)} viewpoints, {sum(map(bool, bboxes.values()))} with objects, "
+            f"{visible} with a visible object, {len(names)} names"
+        )
     else:
         say("objects: none")
 
@@ -81,8 +89,10 @@ def check_root(root: DatasetRoot, features: list[str] | None = None, captions: b
                         distinct.add(vt.global_caption(scan, vp, ix))
                         n_dense += len(vt.dense_captions(scan, vp, ix))
                         n_views += 1
-            say(f"captions: {len(scans)} files, {n_views} views, {len(distinct)} distinct global captions, "
-                f"{n_dense} dense captions")
+            say(
+                f"captions: {len(scans)} files, {n_views} views, {len(distinct)} distinct global captions, "
+                f"{n_dense} dense captions"
+            )
         else:
             say(f"captions: {len(scans)} files present (contents not parsed; pass --captions to validate them)")
     else:

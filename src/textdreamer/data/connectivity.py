@@ -8,6 +8,7 @@ Angles follow MatterSim: heading is measured clockwise from +y (``atan2(dx, dy)`
 ``atan2(dz, horizontal distance)``. The 36 views: heading ``(ix % 12) * 30deg``, elevation
 ``(ix // 12 - 1) * 30deg``.
 """
+
 from __future__ import annotations
 
 import math
@@ -141,8 +142,9 @@ def load_scan_graph(path: str | Path, scan: str | None = None) -> ScanGraph:
         if len(item["pose"]) != 16:
             raise DataError(path, f"{item['image_id']}.pose", f"expected 16 numbers, got {len(item['pose'])}")
         if len(item["unobstructed"]) != n_all:
-            raise DataError(path, f"{item['image_id']}.unobstructed",
-                            f"expected {n_all} entries, got {len(item['unobstructed'])}")
+            raise DataError(
+                path, f"{item['image_id']}.unobstructed", f"expected {n_all} entries, got {len(item['unobstructed'])}"
+            )
     keep = [k for k, item in enumerate(data) if item["included"]]
     if not keep:
         raise DataError(path, None, "no included viewpoints")
@@ -169,6 +171,14 @@ def load_scan_graph(path: str | Path, scan: str | None = None) -> ScanGraph:
     adj = csr_matrix((w, (rows, cols)), shape=(n, n))
     dist, pred = shortest_path(adj, method="D", directed=False, return_predecessors=True)
     hops = shortest_path(adj, method="D", directed=False, unweighted=True)
-    return ScanGraph(scan=scan, viewpoints=vps, positions=pos, heights=heights,
-                     neighbors=[sorted(s) for s in neighbors], dist=dist, hops=hops, pred=pred.astype(np.int32),
-                     excluded={item["image_id"] for item in data if not item["included"]})
+    return ScanGraph(
+        scan=scan,
+        viewpoints=vps,
+        positions=pos,
+        heights=heights,
+        neighbors=[sorted(s) for s in neighbors],
+        dist=dist,
+        hops=hops,
+        pred=pred.astype(np.int32),
+        excluded={item["image_id"] for item in data if not item["included"]},
+    )

@@ -4,6 +4,7 @@ File attributes: ``name`` (feature name, e.g. ``captions``), ``dim`` (D) and ``s
 were made). Files written elsewhere (e.g. a user's CLIP/ViT HDF5 of [36, D]) may lack the attributes;
 then ``dim`` is read from the first dataset.
 """
+
 from __future__ import annotations
 
 import os

@@ -1,4 +1,5 @@
 """Strict JSON reading: a truncated or malformed file becomes a one-line DataError."""
+
 from __future__ import annotations
 
 import gzip

@@ -36,6 +36,7 @@ Addition of ours: ``max_paths`` keeps a uniform random subset (numpy ``default_r
 replacement) of the joined paths, in generation order and with their full-run ``path_id``, so a
 subsampled file is a subset of the full one. Without it the output has no randomness at all.
 """
+
 from __future__ import annotations
 
 import math
@@ -93,8 +94,9 @@ def _r2r_records(root: DatasetRoot, split: str) -> list[dict]:
     return records
 
 
-def join_r2r(root: DatasetRoot, records: list[dict], threshold: float = DISTANCE_THRESHOLD,
-             desc: str = "r4r") -> tuple[list[dict], int]:
+def join_r2r(
+    root: DatasetRoot, records: list[dict], threshold: float = DISTANCE_THRESHOLD, desc: str = "r4r"
+) -> tuple[list[dict], int]:
     """Join R2R path records into R4R records (module docstring, rules 2-8).
 
     Returns:
@@ -147,17 +149,28 @@ def _stats(split: str, file: Path, n_r2r: int, pairs: int, joined: int, records:
         return float(np.mean([f(r[key]) for r in records])) if records else 0.0
 
     return R4RStats(
-        split=split, file=str(file), r2r_paths=n_r2r, pairs=pairs, filtered_distance=pairs - joined,
-        paths=len(records), instructions=sum(len(r["instructions"]) for r in records),
-        mean_distance=mean("distance"), mean_steps=float(steps.mean()),
-        mean_shortest_path_distance=mean("shortest_path_distance"), mean_shortest_path_steps=mean("shortest_path", len),
-        min_steps=int(steps.min()), median_steps=float(np.median(steps)), max_steps=int(steps.max()),
+        split=split,
+        file=str(file),
+        r2r_paths=n_r2r,
+        pairs=pairs,
+        filtered_distance=pairs - joined,
+        paths=len(records),
+        instructions=sum(len(r["instructions"]) for r in records),
+        mean_distance=mean("distance"),
+        mean_steps=float(steps.mean()),
+        mean_shortest_path_distance=mean("shortest_path_distance"),
+        mean_shortest_path_steps=mean("shortest_path", len),
+        min_steps=int(steps.min()),
+        median_steps=float(np.median(steps)),
+        max_steps=int(steps.max()),
         revisiting=sum(len(set(r["path"])) < len(r["path"]) for r in records),
-        self_joins=sum(r["first_path_id"] == r["second_path_id"] for r in records))
+        self_joins=sum(r["first_path_id"] == r["second_path_id"] for r in records),
+    )
 
 
-def make_r4r_split(root: DatasetRoot, split: str, threshold: float = DISTANCE_THRESHOLD, seed: int = 0,
-                   max_paths: int | None = None) -> R4RStats:
+def make_r4r_split(
+    root: DatasetRoot, split: str, threshold: float = DISTANCE_THRESHOLD, seed: int = 0, max_paths: int | None = None
+) -> R4RStats:
     """Build ``R4R_{split}.json`` from the root's ``R2R_{split}.json`` into ``root.work/annotations``."""
     if not (math.isfinite(threshold) and threshold >= 0):
         raise ConfigError(f"--threshold must be a finite number >= 0 (metres), got {threshold}")
@@ -171,7 +184,12 @@ def make_r4r_split(root: DatasetRoot, split: str, threshold: float = DISTANCE_TH
     return _stats(split, out, len(records), pairs, len(joined), kept)
 
 
-def make_r4r(root: DatasetRoot, splits=R4R_SPLITS, threshold: float = DISTANCE_THRESHOLD, seed: int = 0,
-             max_paths: int | None = None) -> list[R4RStats]:
+def make_r4r(
+    root: DatasetRoot,
+    splits=R4R_SPLITS,
+    threshold: float = DISTANCE_THRESHOLD,
+    seed: int = 0,
+    max_paths: int | None = None,
+) -> list[R4RStats]:
     """:func:`make_r4r_split` for each split."""
     return [make_r4r_split(root, s, threshold=threshold, seed=seed, max_paths=max_paths) for s in splits]

@@ -12,6 +12,7 @@ Layout (DESIGN.md section 1)::
 Derived files (features/, labels/, generated annotations such as R4R) are written to ``work`` (the root
 itself when it is writable) and read from ``work`` first, then from the root.
 """
+
 from __future__ import annotations
 
 import os
@@ -69,7 +70,9 @@ class DatasetRoot:
         txt = self.path / "connectivity" / "scans.txt"
         if txt.is_file():
             return [s.strip() for s in txt.read_text().splitlines() if s.strip()]
-        return sorted(p.name.replace("_connectivity.json", "") for p in (self.path / "connectivity").glob("*_connectivity.json"))
+        return sorted(
+            p.name.replace("_connectivity.json", "") for p in (self.path / "connectivity").glob("*_connectivity.json")
+        )
 
     def graph_file(self, scan: str) -> Path:
         return self.path / "connectivity" / f"{scan}_connectivity.json"
@@ -123,7 +126,9 @@ class DatasetRoot:
             g = self.graph(ep.scan)
             for vp in ep.path:
                 if vp not in g:
-                    raise DataError(file, f"path_id {ep.path_id}", f"viewpoint {vp} is not an included viewpoint of scan {ep.scan}")
+                    raise DataError(
+                        file, f"path_id {ep.path_id}", f"viewpoint {vp} is not an included viewpoint of scan {ep.scan}"
+                    )
             for a, b in zip(ep.path[:-1], ep.path[1:]):
                 if a != b and not g.is_edge(a, b):
                     raise DataError(file, f"path_id {ep.path_id}", f"step {a} -> {b} is not an edge of scan {ep.scan}")
@@ -185,6 +190,9 @@ class DatasetRoot:
             return p
         files = self.feature_files()
         if len(files) != 1:
-            raise DataError(self.features_dir(), None,
-                            f"expected exactly one feature file to default to, found {len(files)}: pass --features NAME")
+            raise DataError(
+                self.features_dir(),
+                None,
+                f"expected exactly one feature file to default to, found {len(files)}: pass --features NAME",
+            )
         return files[0]

@@ -8,10 +8,11 @@ exactly as sentence-transformers' modules ``Transformer -> Pooling(mean) -> Norm
 The model is loaded once per process (module-level cache), kept in eval mode, and run without
 gradients. ``torch.set_num_threads`` is left to the caller.
 """
+
 from __future__ import annotations
 
 import importlib.util
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,7 @@ def model_dir() -> Path:
     return path
 
 
-@lru_cache(maxsize=None)
+@cache
 def _load(path: str, device: str):
     """(tokenizer, model) loaded once per (path, device) in this process."""
     from transformers import AutoModel, AutoTokenizer
@@ -74,8 +75,14 @@ class MiniLMEncoder:
 
     def _tokenize(self, texts: list[str], max_length: int) -> list[list[int]]:
         """Token ids per text with [CLS]/[SEP], truncated to ``max_length`` (no padding)."""
-        return self.tokenizer(list(texts), truncation=True, max_length=max_length, padding=False,
-                              return_attention_mask=False, return_token_type_ids=False)["input_ids"]
+        return self.tokenizer(
+            list(texts),
+            truncation=True,
+            max_length=max_length,
+            padding=False,
+            return_attention_mask=False,
+            return_token_type_ids=False,
+        )["input_ids"]
 
     def _pad(self, ids: list[list[int]]) -> tuple[torch.Tensor, torch.Tensor]:
         """Right-padded ``input_ids`` [B, L] long and ``attention_mask`` [B, L] long (L = longest)."""
@@ -91,13 +98,20 @@ class MiniLMEncoder:
     def _hidden(self, ids: list[list[int]]) -> tuple[torch.Tensor, torch.Tensor]:
         """Last hidden states [B, L, 384] float32 and the attention mask [B, L] long."""
         input_ids, mask = self._pad(ids)
-        hidden = self.model(input_ids=input_ids, attention_mask=mask,
-                            token_type_ids=torch.zeros_like(input_ids)).last_hidden_state
+        hidden = self.model(
+            input_ids=input_ids, attention_mask=mask, token_type_ids=torch.zeros_like(input_ids)
+        ).last_hidden_state
         return hidden, mask
 
     @torch.no_grad()
-    def encode(self, texts: list[str], batch_size: int = 256, max_length: int = MAX_SEQ_LENGTH,
-               progress: bool = False, desc: str = "MiniLM") -> np.ndarray:
+    def encode(
+        self,
+        texts: list[str],
+        batch_size: int = 256,
+        max_length: int = MAX_SEQ_LENGTH,
+        progress: bool = False,
+        desc: str = "MiniLM",
+    ) -> np.ndarray:
         """Sentence embeddings [n, 384] float32, unit L2 norm (mean pooling over the mask).
 
         Texts are tokenized once, sorted by token length and batched so that each batch pads to
@@ -112,7 +126,7 @@ class MiniLMEncoder:
         order = np.argsort([len(x) for x in ids], kind="stable")
         bar = tqdm(total=len(texts), desc=desc, unit="str", disable=not progress, mininterval=2.0)
         for start in range(0, len(order), batch_size):
-            rows = order[start: start + batch_size]
+            rows = order[start : start + batch_size]
             hidden, mask = self._hidden([ids[i] for i in rows])
             m = mask.unsqueeze(-1).to(hidden.dtype)  # [B, L, 1]
             pooled = (hidden * m).sum(1) / m.sum(1).clamp(min=1e-9)  # [B, 384]

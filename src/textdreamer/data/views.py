@@ -11,6 +11,7 @@ Two sources, both keyed by (scan, viewpoint, view index 0..35):
 Used by featurization, the brains' labels and ``explain``. Malformed entries raise DataError naming the
 file and the key (``{vp}.{ix}.global_cap``, ``{scan}_{vp}.{objId}.bbox2d``...).
 """
+
 from __future__ import annotations
 
 from collections import OrderedDict
@@ -95,13 +96,20 @@ class ViewText:
         for k, d in enumerate(raw):
             try:
                 box = [float(x) for x in str(d.get("coordinates", "")).split()]
-                item = {"caption": d["caption"], "obj_class": str(d.get("obj_class", "")),
-                        "confidence": float(d["confidence"]), "box": box}
+                item = {
+                    "caption": d["caption"],
+                    "obj_class": str(d.get("obj_class", "")),
+                    "confidence": float(d["confidence"]),
+                    "box": box,
+                }
                 if not isinstance(item["caption"], str) or len(box) != 4:
                     raise ValueError
             except (AttributeError, KeyError, TypeError, ValueError):
-                raise DataError(self.root.captions_file(scan), f"{where}[{k}]",
-                                "expected {caption, obj_class, confidence, coordinates 'x1 y1 x2 y2'}") from None
+                raise DataError(
+                    self.root.captions_file(scan),
+                    f"{where}[{k}]",
+                    "expected {caption, obj_class, confidence, coordinates 'x1 y1 x2 y2'}",
+                ) from None
             out.append(item)
         return out
 
@@ -140,5 +148,6 @@ class ViewText:
 
     def view(self, scan: str, vp: str, ix: int) -> ViewDescription:
         """Global caption, dense captions and objects of one view."""
-        return ViewDescription(self.global_caption(scan, vp, ix), self.dense_captions(scan, vp, ix),
-                               self.objects(scan, vp, ix))
+        return ViewDescription(
+            self.global_caption(scan, vp, ix), self.dense_captions(scan, vp, ix), self.objects(scan, vp, ix)
+        )

@@ -9,6 +9,7 @@ Per (scan, viewpoint) the static candidate data (neighbour ids, absolute directi
 edge lengths) is computed once and cached in a :class:`NeighbourTable`; each observation only adds
 the angles relative to the agent's current heading.
 """
+
 from __future__ import annotations
 
 import math
@@ -124,7 +125,10 @@ class NavBatchEnv:
             tab = NeighbourTable(
                 viewpoints=tuple(g.viewpoints[j] for j in nbrs),
                 view_index=np.array([nearest_view(h, e) for h, e in zip(heading, elevation)], dtype=np.int64),
-                heading=heading, elevation=elevation, distance=np.linalg.norm(d, axis=1))
+                heading=heading,
+                elevation=elevation,
+                distance=np.linalg.norm(d, axis=1),
+            )
             self._tables[key] = tab
         return tab
 
@@ -150,13 +154,27 @@ class NavBatchEnv:
         tab = self.neighbours(ep.scan, vp)
         rel_h = wrap_angle(tab.heading - heading)
         rel_e = tab.elevation - elevation
-        cands = [Candidate(v, int(ix), float(h), float(e), float(rh), float(re), float(d))
-                 for v, ix, h, e, rh, re, d in zip(tab.viewpoints, tab.view_index, tab.heading, tab.elevation,
-                                                   rel_h, rel_e, tab.distance)]
+        cands = [
+            Candidate(v, int(ix), float(h), float(e), float(rh), float(re), float(d))
+            for v, ix, h, e, rh, re, d in zip(
+                tab.viewpoints, tab.view_index, tab.heading, tab.elevation, rel_h, rel_e, tab.distance
+            )
+        ]
         feats = self.features.get(ep.scan, vp) if self.features is not None else None
-        return Observation(instr_id=ep.instr_id, scan=ep.scan, viewpoint=vp, heading=heading, elevation=elevation,
-                           t=t, instruction=ep.instruction, episode=ep, view_feats=feats,
-                           angle_feats=self.angle_feats(heading, elevation), candidates=cands, done=done)
+        return Observation(
+            instr_id=ep.instr_id,
+            scan=ep.scan,
+            viewpoint=vp,
+            heading=heading,
+            elevation=elevation,
+            t=t,
+            instruction=ep.instruction,
+            episode=ep,
+            view_feats=feats,
+            angle_feats=self.angle_feats(heading, elevation),
+            candidates=cands,
+            done=done,
+        )
 
     def reset(self, episodes: Sequence[Episode]) -> list[Observation]:
         """Start a batch at each episode's start viewpoint and heading (elevation 0)."""
@@ -169,15 +187,21 @@ class NavBatchEnv:
         for k, ep in enumerate(self.episodes):
             g = self.root.graph(ep.scan)
             if ep.start not in g:
-                raise InvalidAction(f"reset: instr_id {ep.instr_id}: start {ep.start} is not a viewpoint of scan {ep.scan}")
+                raise InvalidAction(
+                    f"reset: instr_id {ep.instr_id}: start {ep.start} is not a viewpoint of scan {ep.scan}"
+                )
             heading = float(ep.heading) % TWO_PI
             self.trajectories[ep.instr_id] = [(ep.start, heading, 0.0)]
             self.paths[ep.instr_id] = [ep.start]
             self._obs.append(self._observe(k, ep.start, heading, 0.0, 0, done=self.max_steps == 0))
         return list(self._obs)
 
-    def step(self, actions: Sequence[str | None], headings: Sequence[float | None] | None = None,
-             wait: Sequence[bool] | None = None) -> list[Observation]:
+    def step(
+        self,
+        actions: Sequence[str | None],
+        headings: Sequence[float | None] | None = None,
+        wait: Sequence[bool] | None = None,
+    ) -> list[Observation]:
         """Apply one action per item: a neighbouring viewpoint id to move to, or None to STOP.
 
         Ended items ignore their action. ``headings`` optionally gives, per item, the heading to face
@@ -202,8 +226,10 @@ class NavBatchEnv:
             try:
                 j = tab.viewpoints.index(act)
             except ValueError:
-                raise InvalidAction(f"step: instr_id {ob.instr_id}: {act!r} is not a navigable neighbour of "
-                                    f"{ob.viewpoint} in scan {ob.scan} (neighbours: {', '.join(tab.viewpoints) or 'none'})") from None
+                raise InvalidAction(
+                    f"step: instr_id {ob.instr_id}: {act!r} is not a navigable neighbour of "
+                    f"{ob.viewpoint} in scan {ob.scan} (neighbours: {', '.join(tab.viewpoints) or 'none'})"
+                ) from None
             h = headings[k] if headings is not None else None
             heading = float(tab.heading[j]) if h is None else float(h) % TWO_PI
             t = ob.t + 1

@@ -5,6 +5,7 @@ PID (DUET, ``_teacher_action``; ATD Sec. 3.3): at the goal the target is STOP; o
 unvisited node j of the agent's partial graph minimising ``d(cur, j) + d(j, goal)`` with d the
 shortest-path metres on the full scan graph. All functions here are pure.
 """
+
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
@@ -36,8 +37,9 @@ def _path_position(path: Sequence[str], current: str, visited: Sequence[str] | N
     return next((i for i in occ if i >= k - 1), occ[-1])
 
 
-def gt_next_hop(graph: ScanGraph, episode: Episode, current_vp: str,
-                visited: Sequence[str] | None = None) -> str | None:
+def gt_next_hop(
+    graph: ScanGraph, episode: Episode, current_vp: str, visited: Sequence[str] | None = None
+) -> str | None:
     """The ground-truth next viewpoint from ``current_vp``, or None (STOP) at the goal.
 
     On the annotated path: the next path node (stays in the annotation are skipped); off it: the

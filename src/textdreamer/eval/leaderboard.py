@@ -3,6 +3,7 @@
 This is the format of the R2R/REVERIE evaluation servers and of the reference evaluator. Headings and
 elevations are radians (MatterSim convention); the scorer only uses the viewpoints.
 """
+
 from __future__ import annotations
 
 import math
@@ -49,10 +50,18 @@ def read_leaderboard(path: str | Path) -> dict[str, list[Step]]:
             raise DataError(path, f"{where}.trajectory", "expected a list of [viewpoint, heading, elevation]")
         steps: list[Step] = []
         for t, st in enumerate(traj):
-            if not (isinstance(st, list) and len(st) == 3 and isinstance(st[0], str)
-                    and _is_number(st[1]) and _is_number(st[2])):
-                raise DataError(path, f"{where}.trajectory[{t}]",
-                                f"expected [viewpoint, heading, elevation] (str, number, number), got {st!r}"[:300])
+            if not (
+                isinstance(st, list)
+                and len(st) == 3
+                and isinstance(st[0], str)
+                and _is_number(st[1])
+                and _is_number(st[2])
+            ):
+                raise DataError(
+                    path,
+                    f"{where}.trajectory[{t}]",
+                    f"expected [viewpoint, heading, elevation] (str, number, number), got {st!r}"[:300],
+                )
             steps.append((st[0], float(st[1]), float(st[2])))
         out[iid] = steps
     return out
@@ -60,8 +69,10 @@ def read_leaderboard(path: str | Path) -> dict[str, list[Step]]:
 
 def write_leaderboard(path: str | Path, trajectories: Mapping[str, Sequence[Sequence]]) -> None:
     """Write ``{instr_id: [(vp, heading, elevation), ...]}`` as a leaderboard file (atomically)."""
-    recs = [{"instr_id": str(iid), "trajectory": [[str(vp), float(h), float(e)] for vp, h, e in traj]}
-            for iid, traj in trajectories.items()]
+    recs = [
+        {"instr_id": str(iid), "trajectory": [[str(vp), float(h), float(e)] for vp, h, e in traj]}
+        for iid, traj in trajectories.items()
+    ]
     write_json_atomic(path, recs)
 
 

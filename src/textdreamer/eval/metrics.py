@@ -17,6 +17,7 @@ annotated path; NE is measured to the annotated goal.
 
 Every function takes a :class:`ScanGraph` and integer node indices (``graph.idx(vp)``) and is pure.
 """
+
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
@@ -81,8 +82,13 @@ def cls(graph: ScanGraph, pred: Sequence[int], ref: Sequence[int], threshold: fl
     return coverage * (expected / denom if denom > 0 else 1.0)
 
 
-def episode_metrics(graph: ScanGraph, pred: Sequence[int], ref: Sequence[int],
-                    goals: Iterable[int] | None = None, threshold: float = SUCCESS_DISTANCE) -> dict[str, float]:
+def episode_metrics(
+    graph: ScanGraph,
+    pred: Sequence[int],
+    ref: Sequence[int],
+    goals: Iterable[int] | None = None,
+    threshold: float = SUCCESS_DISTANCE,
+) -> dict[str, float]:
     """All metrics of one episode, as fractions (TL, NE in metres).
 
     Args:
@@ -112,8 +118,16 @@ def episode_metrics(graph: ScanGraph, pred: Sequence[int], ref: Sequence[int],
         best = path_length(graph, ref)
     spl = sr * best / max(tl, best) if max(tl, best) > 0 else sr
     nd = ndtw(graph, pred, ref, threshold)
-    return {"TL": tl, "NE": ne, "SR": sr, "OSR": osr, "SPL": spl,
-            "nDTW": nd, "sDTW": sr * nd, "CLS": cls(graph, pred, ref, threshold)}
+    return {
+        "TL": tl,
+        "NE": ne,
+        "SR": sr,
+        "OSR": osr,
+        "SPL": spl,
+        "nDTW": nd,
+        "sDTW": sr * nd,
+        "CLS": cls(graph, pred, ref, threshold),
+    }
 
 
 def summarize(per_episode: Iterable[dict[str, float]]) -> dict[str, float]:

@@ -4,6 +4,7 @@
 start, each step a stay or a graph edge) and raises a one-line DataError naming the source file and the
 instr_id; missing instr_ids are an error unless ``allow_partial``. Metrics are in ``metrics.py``.
 """
+
 from __future__ import annotations
 
 import sys
@@ -28,14 +29,21 @@ def _check_trajectory(root: DatasetRoot, ep: Episode, vps: Sequence[str], source
     ix = []
     for t, vp in enumerate(vps):
         if vp not in g:
-            raise DataError(source, f"{where}.trajectory[{t}]", f"viewpoint {vp} is not an included viewpoint of scan {ep.scan}")
+            raise DataError(
+                source, f"{where}.trajectory[{t}]", f"viewpoint {vp} is not an included viewpoint of scan {ep.scan}"
+            )
         ix.append(g.idx(vp))
     if vps[0] != ep.start:
-        raise DataError(source, f"{where}.trajectory[0]", f"trajectory starts at {vps[0]}, not at the episode start {ep.start}")
+        raise DataError(
+            source, f"{where}.trajectory[0]", f"trajectory starts at {vps[0]}, not at the episode start {ep.start}"
+        )
     for t in range(1, len(vps)):
         if vps[t] != vps[t - 1] and not g.is_edge(vps[t - 1], vps[t]):
-            raise DataError(source, f"{where}.trajectory[{t}]",
-                            f"step {vps[t - 1]} -> {vps[t]} is neither a stay nor an edge of scan {ep.scan}")
+            raise DataError(
+                source,
+                f"{where}.trajectory[{t}]",
+                f"step {vps[t - 1]} -> {vps[t]} is neither a stay nor an edge of scan {ep.scan}",
+            )
     return ix
 
 
@@ -51,12 +59,20 @@ def _reverie_goals(root: DatasetRoot, ep: Episode, cache: dict[str, dict[str, li
         cache[ep.scan] = index
     goals = cache[ep.scan].get(str(ep.obj_id))
     if not goals:
-        raise DataError(file, f"instr_id {ep.instr_id}", f"object {ep.obj_id} is visible from no viewpoint of scan {ep.scan}")
+        raise DataError(
+            file, f"instr_id {ep.instr_id}", f"object {ep.obj_id} is visible from no viewpoint of scan {ep.scan}"
+        )
     return goals
 
 
-def score(root: DatasetRoot, dataset: str, split: str, predictions: Mapping[str, Sequence[str]],
-          allow_partial: bool = False, source: str = "<preds>") -> tuple[dict, dict[str, dict]]:
+def score(
+    root: DatasetRoot,
+    dataset: str,
+    split: str,
+    predictions: Mapping[str, Sequence[str]],
+    allow_partial: bool = False,
+    source: str = "<preds>",
+) -> tuple[dict, dict[str, dict]]:
     """Score ``{instr_id: [vp, ...]}`` on ``dataset``/``split`` of ``root``.
 
     Returns:
@@ -94,8 +110,9 @@ def score(root: DatasetRoot, dataset: str, split: str, predictions: Mapping[str,
     return summarize(per_episode.values()), per_episode
 
 
-def score_file(root: DatasetRoot, dataset: str, split: str, preds_path: str | Path,
-               allow_partial: bool = False) -> tuple[dict, dict[str, dict]]:
+def score_file(
+    root: DatasetRoot, dataset: str, split: str, preds_path: str | Path, allow_partial: bool = False
+) -> tuple[dict, dict[str, dict]]:
     """Read a leaderboard file strictly and :func:`score` it (errors name the file)."""
     preds = viewpoints(read_leaderboard(preds_path))
     return score(root, dataset, split, preds, allow_partial=allow_partial, source=str(preds_path))

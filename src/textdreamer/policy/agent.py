@@ -4,6 +4,7 @@
 checkpoint directory. The checkpoint's ``meta.json`` names the policy config, the feature file and
 the widths; the features are looked up by name in the evaluation root (``--features`` style).
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -25,13 +26,29 @@ from .model import GraphPolicy
 from .rollout import rollout
 
 
-def decode_batch(model: GraphPolicy, env, episodes: Sequence[Episode], texts: InstructionCache,
-                 cfg: PolicyConfig, brains=None, device: str | torch.device = "cpu") -> dict[str, Trajectory]:
+def decode_batch(
+    model: GraphPolicy,
+    env,
+    episodes: Sequence[Episode],
+    texts: InstructionCache,
+    cfg: PolicyConfig,
+    brains=None,
+    device: str | torch.device = "cpu",
+) -> dict[str, Trajectory]:
     """Greedy (argmax) trajectories of one batch, STOP-at-best as ``cfg.stop_at_best``; ``brains``: the
     :class:`~textdreamer.policy.brain_source.BrainSource` of an ATD policy; ``device``: the model's."""
     with torch.no_grad():
-        res = rollout(model, env, list(episodes), texts, "argmax", cfg.max_steps, stop_at_best=cfg.stop_at_best,
-                      step_tokens=brains, device=device)
+        res = rollout(
+            model,
+            env,
+            list(episodes),
+            texts,
+            "argmax",
+            cfg.max_steps,
+            stop_at_best=cfg.stop_at_best,
+            step_tokens=brains,
+            device=device,
+        )
     return res.trajectories
 
 
@@ -54,8 +71,15 @@ class PolicyAgent(Agent):
 
     max_steps = None
 
-    def __init__(self, model: GraphPolicy, cfg: PolicyConfig, features: FeatureFile, texts: InstructionCache,
-                 name: str = "policy", brains=None):
+    def __init__(
+        self,
+        model: GraphPolicy,
+        cfg: PolicyConfig,
+        features: FeatureFile,
+        texts: InstructionCache,
+        name: str = "policy",
+        brains=None,
+    ):
         self.model, self.cfg, self.features, self.texts, self.name = model.eval(), cfg, features, texts, name
         self.brains = brains
 
@@ -67,8 +91,9 @@ class PolicyAgent(Agent):
         return decode_batch(self.model, env, episodes, self.texts, self.cfg, self.brains)
 
 
-def load_policy_agent(path: str | Path, root: DatasetRoot | str | Path, seed: int = 0,
-                      features: str | None = None, encoder=None, **_) -> PolicyAgent:
+def load_policy_agent(
+    path: str | Path, root: DatasetRoot | str | Path, seed: int = 0, features: str | None = None, encoder=None, **_
+) -> PolicyAgent:
     """Rebuild the policy of a run/checkpoint directory on ``root``'s features.
 
     Args:
@@ -85,8 +110,10 @@ def load_policy_agent(path: str | Path, root: DatasetRoot | str | Path, seed: in
         raise DataError(ckpt / "meta.json", "policy", f"does not match this version's PolicyConfig ({e})") from None
     ff = FeatureFile(root.feature_file(features or meta.get("features")))
     if ff.dim != int(meta["feat_dim"]):
-        raise ConfigError(f"{ff.path}: features have dimension {ff.dim} but the checkpoint {ckpt} was trained "
-                          f"on dimension {meta['feat_dim']} ({meta.get('features')})")
+        raise ConfigError(
+            f"{ff.path}: features have dimension {ff.dim} but the checkpoint {ckpt} was trained "
+            f"on dimension {meta['feat_dim']} ({meta.get('features')})"
+        )
     ff.preload()
     enc = encoder or make_instruction_encoder(cfg.text_encoder, cfg.text_max_len, cfg)
     if enc.dim != int(meta["text_dim"]):
@@ -95,4 +122,6 @@ def load_policy_agent(path: str | Path, root: DatasetRoot | str | Path, seed: in
     torch.manual_seed(seed)
     model = GraphPolicy(cfg, ff.dim, enc.dim, injection=make_injection(cfg, brains.dim if brains else None))
     load_weights(ckpt, model)
-    return PolicyAgent(model, cfg, ff, instruction_cache(enc, root.work), name=f"policy {Path(path).name}", brains=brains)
+    return PolicyAgent(
+        model, cfg, ff, instruction_cache(enc, root.work), name=f"policy {Path(path).name}", brains=brains
+    )

@@ -14,6 +14,7 @@ Per decision step, the two frozen brains give their LM-encoder states (served by
 ``imagination``, ``both`` (SGCA). ``policy.sgca_variant`` picks supplementary Table 2's structure and
 ``policy.sgca_layers`` Table 5's depth.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -41,9 +42,13 @@ class BrainTokens:
     imagine: torch.Tensor | None = None
     imagine_mask: torch.Tensor | None = None
 
-    def to(self, device) -> "BrainTokens":
-        return BrainTokens(*(t.to(device) if t is not None else None
-                             for t in (self.state, self.state_mask, self.imagine, self.imagine_mask)))
+    def to(self, device) -> BrainTokens:
+        return BrainTokens(
+            *(
+                t.to(device) if t is not None else None
+                for t in (self.state, self.state_mask, self.imagine, self.imagine_mask)
+            )
+        )
 
 
 def pool_tokens(x: torch.Tensor, mask: torch.Tensor, segments: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -76,9 +81,18 @@ class ATDInjection(nn.Module):
     the last call's SGCA attention maps are kept in ``last_attentions`` (list per layer of [B, Nq, Mkv]).
     """
 
-    def __init__(self, mode: str, brain_dim: int, hidden: int, heads: int, sgca_layers: int = 1,
-                 sgca_variant: str = "left_to_right", sgca_tau: float = 0.1, dropout: float = 0.0,
-                 brain_tokens: int = 0):
+    def __init__(
+        self,
+        mode: str,
+        brain_dim: int,
+        hidden: int,
+        heads: int,
+        sgca_layers: int = 1,
+        sgca_variant: str = "left_to_right",
+        sgca_tau: float = 0.1,
+        dropout: float = 0.0,
+        brain_tokens: int = 0,
+    ):
         super().__init__()
         if brain_tokens < 0:
             raise ValueError(f"policy.brain_tokens must be >= 0, got {brain_tokens}")
@@ -99,15 +113,18 @@ class ATDInjection(nn.Module):
     def fused_tokens(self, tokens: BrainTokens) -> tuple[torch.Tensor, torch.Tensor]:
         """The key/value tokens of MCA: T [B, M, H] and its mask [B, M] bool."""
         if self.brain_tokens:
-            pooled = [pool_tokens(t, m, self.brain_tokens) if t is not None else (None, None)
-                      for t, m in ((tokens.state, tokens.state_mask), (tokens.imagine, tokens.imagine_mask))]
+            pooled = [
+                pool_tokens(t, m, self.brain_tokens) if t is not None else (None, None)
+                for t, m in ((tokens.state, tokens.state_mask), (tokens.imagine, tokens.imagine_mask))
+            ]
             tokens = BrainTokens(*pooled[0], *pooled[1])
         if self.mode == "state":
             return self.state_in(tokens.state), tokens.state_mask
         if self.mode == "imagination":
             return self.imagine_in(tokens.imagine), tokens.imagine_mask
-        out, mask, attentions = self.sgca(self.state_in(tokens.state), self.imagine_in(tokens.imagine),
-                                          tokens.state_mask, tokens.imagine_mask)
+        out, mask, attentions = self.sgca(
+            self.state_in(tokens.state), self.imagine_in(tokens.imagine), tokens.state_mask, tokens.imagine_mask
+        )
         if self.record:
             self.last_attentions = [a.detach() for a in attentions]
         return out, mask
@@ -124,5 +141,14 @@ def make_injection(cfg, brain_dim: int | None) -> ATDInjection | None:
         return None
     if not brain_dim:
         raise ValueError("policy.brains needs the brains' encoder width")
-    return ATDInjection(cfg.brains, brain_dim, cfg.hidden_size, cfg.num_heads, cfg.sgca_layers,
-                        cfg.sgca_variant, cfg.sgca_tau, cfg.dropout, cfg.brain_tokens)
+    return ATDInjection(
+        cfg.brains,
+        brain_dim,
+        cfg.hidden_size,
+        cfg.num_heads,
+        cfg.sgca_layers,
+        cfg.sgca_variant,
+        cfg.sgca_tau,
+        cfg.dropout,
+        cfg.brain_tokens,
+    )

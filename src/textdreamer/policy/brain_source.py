@@ -10,6 +10,7 @@ receive gradients: their states are served
 * ``recompute``: by running ``brain.encode`` at every step, as NavGPT-2 runs its LLM (for the
   step-cost benchmark).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -24,7 +25,6 @@ from .config import SERVE_MODES
 from .rollout import TEXT_ID
 
 
-
 def brain_dirs(cfg) -> dict[str, str]:
     """{kind: brain directory} of the brains ``policy.brains`` uses (``cfg`` a PolicyConfig)."""
     kinds = {"none": (), "state": ("state",), "imagination": ("imagination",), "both": ("state", "imagination")}
@@ -34,10 +34,14 @@ def brain_dirs(cfg) -> dict[str, str]:
     for kind in kinds[cfg.brains]:
         path = getattr(cfg, f"{kind}_brain")
         if not path:
-            raise ConfigError(f"config key policy.{kind}_brain: policy.brains={cfg.brains} needs the trained "
-                              f"{kind} brain's directory (brain train --out)")
+            raise ConfigError(
+                f"config key policy.{kind}_brain: policy.brains={cfg.brains} needs the trained "
+                f"{kind} brain's directory (brain train --out)"
+            )
         if not (Path(path) / "state.json").is_file():
-            raise ConfigError(f"config key policy.{kind}_brain: {path} is not a trained brain directory (no state.json)")
+            raise ConfigError(
+                f"config key policy.{kind}_brain: {path} is not a trained brain directory (no state.json)"
+            )
         out[kind] = path
     return out
 
@@ -64,8 +68,10 @@ class BrainSource:
         for kind, path in brain_dirs(cfg).items():
             brain, meta = load_brain(path)
             if int(meta["feature_dim"]) != features.dim:
-                raise ConfigError(f"{features.path}: features have dimension {features.dim} but the {kind} brain "
-                                  f"{path} was trained on dimension {meta['feature_dim']}")
+                raise ConfigError(
+                    f"{features.path}: features have dimension {features.dim} but the {kind} brain "
+                    f"{path} was trained on dimension {meta['feature_dim']}"
+                )
             for p in brain.parameters():
                 p.requires_grad_(False)
             self.brains[kind] = brain.eval()
@@ -79,8 +85,11 @@ class BrainSource:
 
     def queries(self, observations) -> list:
         from ..brains.cache import Query
-        return [Query(o.episode.extra.get(TEXT_ID, o.instr_id), o.instruction, o.scan, o.viewpoint, o.heading)
-                for o in observations]
+
+        return [
+            Query(o.episode.extra.get(TEXT_ID, o.instr_id), o.instruction, o.scan, o.viewpoint, o.heading)
+            for o in observations
+        ]
 
     @torch.no_grad()
     def _states(self, kind: str, queries: list) -> tuple[torch.Tensor, torch.Tensor]:
@@ -88,6 +97,7 @@ class BrainSource:
             hidden, mask = self.caches[kind].get_batch(queries)
             return hidden, mask.bool()
         from ..brains.inputs import Sample
+
         inp = self.observer.batch([Sample(q.instruction, q.scan, q.viewpoint, q.heading) for q in queries])
         hidden, mask = self.brains[kind].encode(inp)
         return hidden.float(), mask.bool()
@@ -104,6 +114,7 @@ class BrainSource:
     def generate(self, observations) -> dict[str, list[str]]:
         """The brains' generated texts for ``observations`` ({kind: B strings}; explain and plots)."""
         from ..brains.inputs import Sample
+
         inp = self.observer.batch([Sample(o.instruction, o.scan, o.viewpoint, o.heading) for o in observations])
         return {kind: brain.generate(inp) for kind, brain in self.brains.items()}
 

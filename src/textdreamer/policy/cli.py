@@ -1,4 +1,5 @@
 """``textdreamer policy train``: stage-2 training of the graph policy (BC + PID)."""
+
 from __future__ import annotations
 
 import json
@@ -6,11 +7,16 @@ import json
 
 def register(sub) -> None:
     """Add ``policy train`` to the top-level subparsers."""
-    p = sub.add_parser("policy", help="graph navigation policy", description="Graph navigation policy (DUET-style, GASA).")
+    p = sub.add_parser(
+        "policy", help="graph navigation policy", description="Graph navigation policy (DUET-style, GASA)."
+    )
     psub = p.add_subparsers(dest="policy_command", required=True)
-    t = psub.add_parser("train", help="train the policy with lambda * BC + PID",
-                        description="Train the graph policy: teacher-forced BC + sampled PID rollouts, "
-                                    "greedy validation with the reference scorer, best checkpoint by the SPL of train.best_split (val_seen).")
+    t = psub.add_parser(
+        "train",
+        help="train the policy with lambda * BC + PID",
+        description="Train the graph policy: teacher-forced BC + sampled PID rollouts, "
+        "greedy validation with the reference scorer, best checkpoint by the SPL of train.best_split (val_seen).",
+    )
     t.add_argument("--root", required=True, help="dataset root folder")
     t.add_argument("--dataset", default="SYN", help="annotation set (SYN, R2R, ...)")
     t.add_argument("--features", default=None, help="feature file name under ROOT/features (default: the only one)")
@@ -20,10 +26,13 @@ def register(sub) -> None:
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     t.add_argument("--quiet", action="store_true", help="no progress bars")
     t.set_defaults(func=run_train)
-    e = psub.add_parser("export", help="a run's best checkpoint as a model directory (models/NAME)",
-                        description="Copy the best checkpoint of a run (weights and meta, no optimizer state), its "
-                                    "run.json and metrics.jsonl into a directory that `textdreamer eval --agent DIR` "
-                                    "and `textdreamer explain --run DIR` load.")
+    e = psub.add_parser(
+        "export",
+        help="a run's best checkpoint as a model directory (models/NAME)",
+        description="Copy the best checkpoint of a run (weights and meta, no optimizer state), its "
+        "run.json and metrics.jsonl into a directory that `textdreamer eval --agent DIR` "
+        "and `textdreamer explain --run DIR` load.",
+    )
     e.add_argument("--run", required=True, help="policy run directory (policy train --out)")
     e.add_argument("--out", required=True, help="model directory to write (must not exist)")
     e.set_defaults(func=run_export)
@@ -45,9 +54,16 @@ def run_train(args) -> int:
     finally:
         distributed.cleanup()
     if trainer.rank == 0:  # one summary line, from rank 0
-        print(json.dumps({"out": str(args.out), "iteration": res["iteration"], "best": res["best"],
-                          "val": {k: {m: round(v[m], 2) for m in ("SR", "SPL", "NE")}
-                                  for k, v in res["last_val"].items()}}))
+        print(
+            json.dumps(
+                {
+                    "out": str(args.out),
+                    "iteration": res["iteration"],
+                    "best": res["best"],
+                    "val": {k: {m: round(v[m], 2) for m in ("SR", "SPL", "NE")} for k, v in res["last_val"].items()},
+                }
+            )
+        )
     return 0
 
 

@@ -4,6 +4,7 @@ Presets: ``configs/policy/{tiny,cpu,paper}.yaml`` and ``configs/train/{tiny,cpu,
 ``paper`` sizes are DUET's (``run_r2r.sh``: hidden 768, 4 cross-modal layers, 12 heads, 2 panorama
 layers, batch 8, lr 1e-5, 200k iterations, ml_weight 0.2, max_action_len 15).
 """
+
 from dataclasses import dataclass, field
 
 from ..errors import ConfigError
@@ -43,20 +44,34 @@ class PolicyConfig:
 
     def validate(self) -> "PolicyConfig":
         """Raise ConfigError (one line naming the key) on an impossible setting; return self."""
-        for key, choices in (("brains", BRAIN_MODES), ("brain_serve", SERVE_MODES), ("sgca_variant", SGCA_VARIANTS),
-                             ("text_encoder", TEXT_ENCODERS)):
+        for key, choices in (
+            ("brains", BRAIN_MODES),
+            ("brain_serve", SERVE_MODES),
+            ("sgca_variant", SGCA_VARIANTS),
+            ("text_encoder", TEXT_ENCODERS),
+        ):
             if getattr(self, key) not in choices:
-                raise ConfigError(f"config key policy.{key}: expected one of {', '.join(choices)}, "
-                                  f"got {getattr(self, key)!r}")
+                raise ConfigError(
+                    f"config key policy.{key}: expected one of {', '.join(choices)}, got {getattr(self, key)!r}"
+                )
         if not 1 <= self.sgca_layers <= 4:
             raise ConfigError(f"config key policy.sgca_layers: expected 1-4 (Table 5), got {self.sgca_layers}")
-        for key, least in (("hidden_size", 1), ("num_heads", 1), ("pano_layers", 0), ("graph_layers", 1),
-                           ("ffn_mult", 1), ("max_steps", 1), ("brain_tokens", 0), ("text_max_len", 2)):
+        for key, least in (
+            ("hidden_size", 1),
+            ("num_heads", 1),
+            ("pano_layers", 0),
+            ("graph_layers", 1),
+            ("ffn_mult", 1),
+            ("max_steps", 1),
+            ("brain_tokens", 0),
+            ("text_max_len", 2),
+        ):
             if getattr(self, key) < least:
                 raise ConfigError(f"config key policy.{key}: must be >= {least}, got {getattr(self, key)}")
         if self.hidden_size % self.num_heads:
-            raise ConfigError(f"config key policy.num_heads: {self.num_heads} does not divide "
-                              f"policy.hidden_size = {self.hidden_size}")
+            raise ConfigError(
+                f"config key policy.num_heads: {self.num_heads} does not divide policy.hidden_size = {self.hidden_size}"
+            )
         if self.sgca_tau <= 0:
             raise ConfigError(f"config key policy.sgca_tau: must be > 0, got {self.sgca_tau}")
         return self
@@ -76,7 +91,9 @@ class TrainConfig:
     pid_weight: float = 1.0  # weight of the PID term (1 in the paper; 0 turns it off for ablations)
     bc_warmup_iters: int = 0  # first iterations with the teacher-forced BC rollout alone (no sampled PID rollout)
     val_every: int = 200  # iterations between validations on val_seen and val_unseen (0: only at the end)
-    val_splits: list[str] = field(default_factory=lambda: ["val_seen", "val_unseen"])  # splits validated during training
+    val_splits: list[str] = field(
+        default_factory=lambda: ["val_seen", "val_unseen"]
+    )  # splits validated during training
     best_split: str = "val_seen"  # the best checkpoint is the one of the highest SPL on this split (one of val_splits; DUET: val_unseen)
     val_max_episodes: int = 0  # episodes per validation split, the first n in file order (0: all)
     eval_batch_size: int = 64  # episodes per greedy validation rollout
@@ -84,13 +101,17 @@ class TrainConfig:
     log_every: int = 10  # iterations between metrics.jsonl / TensorBoard training records
     train_max_episodes: int = 0  # use only the first n training episodes (0: all; for overfitting tests)
     threads: int = 0  # torch intra-op threads (0: leave torch's default)
-    device: str = "auto"  # "auto" (CUDA when available) | "cpu" | "cuda" (cuda:LOCAL_RANK under torchrun; bf16 autocast)
+    device: str = (
+        "auto"  # "auto" (CUDA when available) | "cpu" | "cuda" (cuda:LOCAL_RANK under torchrun; bf16 autocast)
+    )
 
     def validate(self) -> "TrainConfig":
         """Raise ConfigError (one line naming the key) on an impossible setting; return self."""
         if self.bc_warmup_iters < 0:
             raise ConfigError(f"config key train.bc_warmup_iters: must be >= 0, got {self.bc_warmup_iters}")
         if self.val_splits and self.best_split not in self.val_splits:
-            raise ConfigError(f"config key train.best_split: {self.best_split!r} is not one of train.val_splits "
-                              f"({', '.join(self.val_splits)})")
+            raise ConfigError(
+                f"config key train.best_split: {self.best_split!r} is not one of train.val_splits "
+                f"({', '.join(self.val_splits)})"
+            )
         return self

@@ -12,6 +12,7 @@ A decision is only ever made at an unvisited node (visited nodes are masked), so
 per-viewpoint STOP probabilities are per step. :func:`custom_episode` builds the episode of a custom
 instruction (no goal); :func:`format_trace` gives the CLI's lines.
 """
+
 from __future__ import annotations
 
 import math
@@ -24,7 +25,6 @@ import torch
 from ..data.annotations import Episode
 from ..data.root import DatasetRoot
 from ..errors import ConfigError, DataError
-
 
 EMPTY = "(empty)"  # shown for a brain text that generated nothing
 
@@ -92,8 +92,9 @@ def has_sgca(cfg) -> bool:
     return cfg.brains == "both" and cfg.sgca_variant != "parallel"
 
 
-def custom_episode(root: DatasetRoot, scan: str, start: str, instruction: str, heading: float = 0.0,
-                   instr_id: str = "explain_0") -> Episode:
+def custom_episode(
+    root: DatasetRoot, scan: str, start: str, instruction: str, heading: float = 0.0, instr_id: str = "explain_0"
+) -> Episode:
     """A goal-less episode of ``instruction`` from ``start``; an unknown scan or viewpoint is a DataError."""
     if scan not in root.scans:
         raise DataError(root.path / "connectivity" / "scans.txt", scan, "unknown scan")
@@ -103,12 +104,20 @@ def custom_episode(root: DatasetRoot, scan: str, start: str, instruction: str, h
         raise ConfigError("explain: --instruction is empty")
     if not math.isfinite(heading):
         raise ConfigError(f"explain: --heading {heading} is not a finite angle (radians)")
-    return Episode(instr_id=instr_id, scan=scan, path=[start], heading=float(heading), instruction=instruction.strip(),
-                   path_id=instr_id, has_goal=False)
+    return Episode(
+        instr_id=instr_id,
+        scan=scan,
+        path=[start],
+        heading=float(heading),
+        instruction=instruction.strip(),
+        path_id=instr_id,
+        has_goal=False,
+    )
 
 
-def trace_episode(agent, root: DatasetRoot, episode: Episode, texts: bool = True,
-                  max_steps: int | None = None) -> Trace:
+def trace_episode(
+    agent, root: DatasetRoot, episode: Episode, texts: bool = True, max_steps: int | None = None
+) -> Trace:
     """Run ``agent`` (a :class:`~textdreamer.policy.agent.PolicyAgent`) greedily on ``episode`` and record
     every decision; ``texts``: also generate the brains' texts (one batched ``generate`` per brain)."""
     from ..brains.directions import candidates, snap_heading
@@ -126,12 +135,21 @@ def trace_episode(agent, root: DatasetRoot, episode: Episode, texts: bool = True
     if inj is not None and has_sgca(cfg):
         inj.record = True
         hook = inj.register_forward_hook(
-            lambda m, _i, _o: attentions.append([a[0].float().cpu().numpy() for a in m.last_attentions]))
+            lambda m, _i, _o: attentions.append([a[0].float().cpu().numpy() for a in m.last_attentions])
+        )
     env = NavBatchEnv(root, agent.features, max_steps=None)
     try:
         with torch.no_grad():
-            res = rollout(agent.model.eval(), env, [episode], agent.texts, "argmax", steps_cap,
-                          stop_at_best=cfg.stop_at_best, step_tokens=rec)
+            res = rollout(
+                agent.model.eval(),
+                env,
+                [episode],
+                agent.texts,
+                "argmax",
+                steps_cap,
+                stop_at_best=cfg.stop_at_best,
+                step_tokens=rec,
+            )
     finally:
         if hook is not None:
             hook.remove()
@@ -153,22 +171,31 @@ def trace_episode(agent, root: DatasetRoot, episode: Episode, texts: bool = True
     steps = []
     for t, o in enumerate(obs):
         nxt = vps[t + 1] if t + 1 < len(vps) else None
-        steps.append(ExplainStep(
-            t=t, viewpoint=o.viewpoint, heading=o.heading, choice=nxt,
-            hops=at[t + 1] - at[t] if nxt is not None else 0, path_index=at[t], stop_prob=gm.stop_probs[o.viewpoint],
-            candidates=candidates(graph, o.viewpoint, snap_heading(o.heading)),
-            state=generated["state"][t] if "state" in generated else None,
-            imagination=generated["imagination"][t] if "imagination" in generated else None,
-            attentions=attentions[t] if attentions else None))
+        steps.append(
+            ExplainStep(
+                t=t,
+                viewpoint=o.viewpoint,
+                heading=o.heading,
+                choice=nxt,
+                hops=at[t + 1] - at[t] if nxt is not None else 0,
+                path_index=at[t],
+                stop_prob=gm.stop_probs[o.viewpoint],
+                candidates=candidates(graph, o.viewpoint, snap_heading(o.heading)),
+                state=generated["state"][t] if "state" in generated else None,
+                imagination=generated["imagination"][t] if "imagination" in generated else None,
+                attentions=attentions[t] if attentions else None,
+            )
+        )
     return Trace(episode, steps, traj, gm, cfg.brains, observations=obs)
 
 
 def format_trace(trace: Trace, run: str | Path = "") -> list[str]:
     """The lines ``textdreamer explain`` prints: a header, then per step the decision, P(STOP) and the texts."""
     ep = trace.episode
-    lines = [f"run {run} (policy.brains={trace.brains}); scan {ep.scan}, start {ep.start}, "
-             f"heading {ep.heading:.2f} rad",
-             f"instruction: {ep.instruction}"]
+    lines = [
+        f"run {run} (policy.brains={trace.brains}); scan {ep.scan}, start {ep.start}, heading {ep.heading:.2f} rad",
+        f"instruction: {ep.instruction}",
+    ]
     if trace.brains == "none":
         lines.append("this run has no brains (policy.brains=none): only nodes and STOP probabilities")
     for s in trace.steps:
@@ -176,8 +203,10 @@ def format_trace(trace: Trace, run: str | Path = "") -> list[str]:
             what = "STOP"
         else:
             what = f"-> {s.choice}" + (f" ({s.hops} hops)" if s.hops > 1 else "")
-        lines.append(f"step {s.t}: at {s.viewpoint} (heading {math.degrees(s.heading):.0f} deg): {what}   "
-                     f"P(STOP)={s.stop_prob:.3f}")
+        lines.append(
+            f"step {s.t}: at {s.viewpoint} (heading {math.degrees(s.heading):.0f} deg): {what}   "
+            f"P(STOP)={s.stop_prob:.3f}"
+        )
         if trace.brains != "none":
             cands = ", ".join(f"{w}: {vp}" for vp, w in s.candidates) or "none"
             lines.append(f"  candidates: {cands}")
@@ -186,13 +215,22 @@ def format_trace(trace: Trace, run: str | Path = "") -> list[str]:
             if s.imagination is not None:
                 lines.append(f"  imagination: {s.imagination or EMPTY}")
     moved = trace.end != (trace.steps[-1].viewpoint if trace.steps else ep.start)
-    lines.append(f"end: {trace.end} after {len(trace.steps)} decisions"
-                 + (" (STOP-at-best: back to the visited node with the highest P(STOP))" if moved else ""))
+    lines.append(
+        f"end: {trace.end} after {len(trace.steps)} decisions"
+        + (" (STOP-at-best: back to the visited node with the highest P(STOP))" if moved else "")
+    )
     return lines
 
 
-def explain(run: str | Path, root: DatasetRoot | str | Path, scan: str, start: str, instruction: str,
-            heading: float = 0.0, max_steps: int | None = None) -> Trace:
+def explain(
+    run: str | Path,
+    root: DatasetRoot | str | Path,
+    scan: str,
+    start: str,
+    instruction: str,
+    heading: float = 0.0,
+    max_steps: int | None = None,
+) -> Trace:
     """Load the run's policy on ``root`` and trace the custom instruction from ``start``."""
     from .agent import load_policy_agent
 

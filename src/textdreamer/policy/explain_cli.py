@@ -1,14 +1,18 @@
 """``textdreamer explain``: a trained policy's decisions (and its brains' texts) on a custom instruction."""
+
 from __future__ import annotations
 
 
 def register(sub) -> None:
     """Add ``explain`` to the top-level subparsers."""
-    p = sub.add_parser("explain", help="run a trained policy on a custom instruction and print its steps",
-                       description="Run a trained policy greedily (as eval does) on a custom instruction from a start "
-                                   "viewpoint and print per step the chosen node or STOP, P(STOP) and, for an ATD run, "
-                                   "the left brain's state text, the candidate directions and the right brain's "
-                                   "imagination text.")
+    p = sub.add_parser(
+        "explain",
+        help="run a trained policy on a custom instruction and print its steps",
+        description="Run a trained policy greedily (as eval does) on a custom instruction from a start "
+        "viewpoint and print per step the chosen node or STOP, P(STOP) and, for an ATD run, "
+        "the left brain's state text, the candidate directions and the right brain's "
+        "imagination text.",
+    )
     p.add_argument("--run", required=True, help="policy run directory (its best checkpoint) or a checkpoint directory")
     p.add_argument("--root", required=True, help="dataset root folder")
     p.add_argument("--scan", required=True, help="scan id")

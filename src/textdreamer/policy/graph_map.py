@@ -14,6 +14,7 @@ gathers ``bank[sources] * weights`` in one batched op (no Python loop over nodes
 
 :func:`collate_graph_maps` turns B maps into the padded tensors of the sequence ``[STOP] + nodes``.
 """
+
 from __future__ import annotations
 
 import math
@@ -125,8 +126,9 @@ class GraphMap:
         use_ij &= ~use_ji
         d[...] = np.where(use_ij, via_ij, np.where(use_ji, via_ji, d))
         h[...] = np.where(use_ij, hop_ij, np.where(use_ji, hop_ji, h))
-        nx[...] = np.where(use_ij, np.broadcast_to(first_ij, (n, n)),
-                           np.where(use_ji, np.broadcast_to(first_ji, (n, n)), nx))
+        nx[...] = np.where(
+            use_ij, np.broadcast_to(first_ij, (n, n)), np.where(use_ji, np.broadcast_to(first_ji, (n, n)), nx)
+        )
 
     def path(self, a: str, b: str) -> list[str]:
         """Viewpoints of the partial-graph shortest path a -> b, excluding a, including b."""
@@ -216,14 +218,19 @@ class GraphBatch:
         """[B, S] bool: the allowed actions (STOP and unvisited nodes)."""
         return self.mask & ~self.visited
 
-    def to(self, device) -> "GraphBatch":
-        return GraphBatch(*(getattr(self, f).to(device) for f in
-                            ("node_sources", "node_weights", "step_ids", "pos_feats", "mask", "visited", "pair_dists")),
-                          vpids=self.vpids)
+    def to(self, device) -> GraphBatch:
+        return GraphBatch(
+            *(
+                getattr(self, f).to(device)
+                for f in ("node_sources", "node_weights", "step_ids", "pos_feats", "mask", "visited", "pair_dists")
+            ),
+            vpids=self.vpids,
+        )
 
 
-def collate_graph_maps(gmaps: list[GraphMap], current: list[str], headings: list[float],
-                       elevations: list[float]) -> GraphBatch:
+def collate_graph_maps(
+    gmaps: list[GraphMap], current: list[str], headings: list[float], elevations: list[float]
+) -> GraphBatch:
     """Batch B maps seen from the agents' current poses into a :class:`GraphBatch`."""
     b = len(gmaps)
     n = max(len(g) for g in gmaps)
@@ -242,13 +249,19 @@ def collate_graph_maps(gmaps: list[GraphMap], current: list[str], headings: list
             if s:
                 src[r, i, : len(s)] = s
                 wts[r, i, : len(s)] = 1.0 / len(s)
-        steps[r, 1: 1 + m] = g.step_ids
-        pos[r, 1: 1 + m] = g.position_features(vp, h, e)
+        steps[r, 1 : 1 + m] = g.step_ids
+        pos[r, 1 : 1 + m] = g.position_features(vp, h, e)
         mask[r, : 1 + m] = True
-        visited[r, 1: 1 + m] = np.asarray(g.step_ids) > 0
-        dists[r, 1: 1 + m, 1: 1 + m] = g.dist
+        visited[r, 1 : 1 + m] = np.asarray(g.step_ids) > 0
+        dists[r, 1 : 1 + m, 1 : 1 + m] = g.dist
         vpids.append([None] + g.nodes)
-    return GraphBatch(node_sources=torch.from_numpy(src), node_weights=torch.from_numpy(wts),
-                      step_ids=torch.from_numpy(steps), pos_feats=torch.from_numpy(pos),
-                      mask=torch.from_numpy(mask), visited=torch.from_numpy(visited),
-                      pair_dists=torch.from_numpy(dists), vpids=vpids)
+    return GraphBatch(
+        node_sources=torch.from_numpy(src),
+        node_weights=torch.from_numpy(wts),
+        step_ids=torch.from_numpy(steps),
+        pos_feats=torch.from_numpy(pos),
+        mask=torch.from_numpy(mask),
+        visited=torch.from_numpy(visited),
+        pair_dists=torch.from_numpy(dists),
+        vpids=vpids,
+    )

@@ -8,12 +8,13 @@ Because the encoder is frozen, tokens are computed once per instruction and cach
 ``{root work}/instructions/{encoder fingerprint}/``) they are computed once per dataset split and
 machine, like the view features: every later run and evaluation reads them from HDF5.
 """
+
 from __future__ import annotations
 
 import hashlib
 import os
 import uuid
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -40,13 +41,15 @@ class InstructionEncoder(Protocol):
     def encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]: ...
 
 
-@lru_cache(maxsize=None)
+@cache
 def weights_fingerprint(model_dir: str, *extra: str) -> str:
     """sha256 (16 hex) of a model directory's config and weight files' bytes, plus ``extra`` settings:
     any change of the weights (even at the same size) gives another fingerprint."""
     path = Path(model_dir)
     h = hashlib.sha256("|".join(extra).encode())
-    files = sorted(f for f in path.iterdir() if f.is_file() and (f.suffix in (".safetensors", ".bin") or f.name == "config.json"))
+    files = sorted(
+        f for f in path.iterdir() if f.is_file() and (f.suffix in (".safetensors", ".bin") or f.name == "config.json")
+    )
     for f in files:
         h.update(f.name.encode())
         with open(f, "rb") as fh:
@@ -100,13 +103,16 @@ def lm_of_brains(cfg) -> str:
     """``policy.lm``, else the LM recorded by the first brain of ``cfg`` (its state.json)."""
     import json
     from pathlib import Path
+
     if cfg.lm:
         return cfg.lm
     for path in (cfg.state_brain, cfg.imagination_brain):
         if path and (Path(path) / "state.json").is_file():
             return json.loads((Path(path) / "state.json").read_text())["lm"]
-    raise ConfigError("policy.text_encoder=lm needs policy.lm (an LM checkpoint directory) or a trained brain "
-                      "(policy.state_brain / policy.imagination_brain)")
+    raise ConfigError(
+        "policy.text_encoder=lm needs policy.lm (an LM checkpoint directory) or a trained brain "
+        "(policy.state_brain / policy.imagination_brain)"
+    )
 
 
 def instruction_cache(encoder: InstructionEncoder, work_dir: str | Path | None) -> InstructionCache:
@@ -143,7 +149,7 @@ class InstructionStore:
         self.path, self.fingerprint, self.dim = Path(path), fingerprint, dim
 
     @classmethod
-    def for_root(cls, work_dir: str | Path, encoder) -> "InstructionStore":
+    def for_root(cls, work_dir: str | Path, encoder) -> InstructionStore:
         """The store of ``encoder`` under a dataset root's work directory."""
         return cls(Path(work_dir) / "instructions" / encoder.fingerprint, encoder.fingerprint, encoder.dim)
 
@@ -164,13 +170,17 @@ class InstructionStore:
                     rows = [k for k, i in enumerate(ids) if i in wanted and i not in out]
                     tokens = f["tokens"][()] if rows else None
             except (OSError, KeyError, ValueError) as e:
-                raise DataError(part, None, f"not a readable instruction store part ({type(e).__name__}); "
-                                            "delete it to rebuild") from None
+                raise DataError(
+                    part, None, f"not a readable instruction store part ({type(e).__name__}); delete it to rebuild"
+                ) from None
             if fp != self.fingerprint or dim != self.dim:
-                raise DataError(part, "fingerprint", f"written by encoder {fp} (dim {dim}), expected "
-                                                     f"{self.fingerprint} (dim {self.dim})")
+                raise DataError(
+                    part,
+                    "fingerprint",
+                    f"written by encoder {fp} (dim {dim}), expected {self.fingerprint} (dim {self.dim})",
+                )
             for k in rows:
-                out[ids[k]] = torch.from_numpy(tokens[offsets[k]: offsets[k + 1]].copy())
+                out[ids[k]] = torch.from_numpy(tokens[offsets[k] : offsets[k + 1]].copy())
         return out
 
     def write(self, entries: dict[str, torch.Tensor]) -> Path | None:
@@ -223,11 +233,12 @@ class InstructionCache:
             self._tokens.update(self.store.read(set(todo_map)))
             todo_map = {iid: text for iid, text in todo_map.items() if iid not in self._tokens}
         todo = sorted(todo_map.items(), key=lambda kv: len(kv[1]))  # similar lengths per call: less padding
-        bar = tqdm(total=len(todo), desc="encode instructions", unit="instr", disable=not progress or not todo,
-                   mininterval=2.0)
+        bar = tqdm(
+            total=len(todo), desc="encode instructions", unit="instr", disable=not progress or not todo, mininterval=2.0
+        )
         new: dict[str, torch.Tensor] = {}
         for start in range(0, len(todo), self.batch_size):
-            chunk = todo[start: start + self.batch_size]
+            chunk = todo[start : start + self.batch_size]
             with torch.no_grad():
                 tokens, mask = self.encoder.encode([text for _, text in chunk])
             for (iid, _), tok, m in zip(chunk, tokens, mask):

@@ -8,6 +8,7 @@ References: DUET (Chen et al. 2022, ``vilmodel.py``: ``GraphLXRTXLayer``, ``Glob
 All layers are pre-LN (LayerNorm before each residual branch), which trains from scratch without
 warmup tricks; DUET's BERT layers are post-LN because they start from LXMERT weights.
 """
+
 from __future__ import annotations
 
 import math
@@ -56,14 +57,20 @@ class MultiHeadAttention(nn.Module):
             logits = logits + bias
         return torch.softmax(logits, dim=-1).nan_to_num(0.0)
 
-    def forward(self, query: torch.Tensor, context: torch.Tensor | None = None, bias: torch.Tensor | None = None,
-                kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        query: torch.Tensor,
+        context: torch.Tensor | None = None,
+        bias: torch.Tensor | None = None,
+        kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
         keys, values = kv if kv is not None else self.project_kv(query if context is None else context)
         b, q, _ = query.shape
         qh = self.q(query).view(b, q, self.heads, self.head_dim).transpose(1, 2)
         # fused kernel; same maths as ``scores`` (differentiable in the bias too)
-        out = F.scaled_dot_product_attention(qh, keys, values, attn_mask=bias,
-                                             dropout_p=self.dropout if self.training else 0.0)
+        out = F.scaled_dot_product_attention(
+            qh, keys, values, attn_mask=bias, dropout_p=self.dropout if self.training else 0.0
+        )
         return self.out(out.transpose(1, 2).reshape(b, q, self.heads * self.head_dim))
 
 
@@ -179,8 +186,16 @@ class PanoramaEncoder(nn.Module):
     mask [B, P] bool)`` -> [B, P, H].
     """
 
-    def __init__(self, feat_dim: int, hidden: int, heads: int, layers: int, ffn_mult: int = 4,
-                 dropout: float = 0.0, feat_dropout: float = 0.0):
+    def __init__(
+        self,
+        feat_dim: int,
+        hidden: int,
+        heads: int,
+        layers: int,
+        ffn_mult: int = 4,
+        dropout: float = 0.0,
+        feat_dropout: float = 0.0,
+    ):
         super().__init__()
         self.feat_drop = nn.Dropout(feat_dropout)
         self.img = nn.Sequential(nn.Linear(feat_dim, hidden), nn.LayerNorm(hidden))
@@ -227,5 +242,6 @@ class NodeFusion(Protocol):
     (S = 1 + N: the STOP token is row 0; padding rows are ignored downstream).
     """
 
-    def __call__(self, node_emb: torch.Tensor, extra_tokens: torch.Tensor,
-                 extra_mask: torch.Tensor) -> torch.Tensor: ...
+    def __call__(
+        self, node_emb: torch.Tensor, extra_tokens: torch.Tensor, extra_mask: torch.Tensor
+    ) -> torch.Tensor: ...

@@ -14,6 +14,7 @@ Sec. 3.2 ("Graph-based Navigation Policy", Eq. 8-9). Per step:
 The instruction is encoded once per episode: ``prepare_text`` projects the frozen encoder's tokens
 [B, L, D_txt] to H and caches each layer's keys/values (:class:`TextContext`).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -40,7 +41,7 @@ class TextContext:
     mask: torch.Tensor
     kv: list[tuple[torch.Tensor, torch.Tensor]]
 
-    def select(self, rows: torch.Tensor) -> "TextContext":
+    def select(self, rows: torch.Tensor) -> TextContext:
         """The sub-batch of ``rows`` [B'] (long)."""
         return TextContext(self.tokens[rows], self.mask[rows], [(k[rows], v[rows]) for k, v in self.kv])
 
@@ -78,15 +79,17 @@ class GraphPolicy(nn.Module):
         h = cfg.hidden_size
         self.cfg, self.feat_dim, self.text_dim = cfg, feat_dim, text_dim
         self.text_proj = nn.Sequential(nn.Linear(text_dim, h), nn.LayerNorm(h))
-        self.panorama = PanoramaEncoder(feat_dim, h, cfg.num_heads, cfg.pano_layers, cfg.ffn_mult,
-                                        cfg.dropout, cfg.feat_dropout)
+        self.panorama = PanoramaEncoder(
+            feat_dim, h, cfg.num_heads, cfg.pano_layers, cfg.ffn_mult, cfg.dropout, cfg.feat_dropout
+        )
         self.stop_embed = nn.Parameter(torch.zeros(h))
         self.step_embed = nn.Embedding(cfg.max_step_embed, h)
         self.pos_embed = nn.Sequential(nn.Linear(POS_DIM, h), nn.LayerNorm(h))
         self.node_norm = nn.LayerNorm(h)
         self.node_drop = nn.Dropout(cfg.dropout)
-        self.layers = nn.ModuleList(CrossModalGraphLayer(h, cfg.num_heads, cfg.ffn_mult, cfg.dropout)
-                                    for _ in range(cfg.graph_layers))
+        self.layers = nn.ModuleList(
+            CrossModalGraphLayer(h, cfg.num_heads, cfg.ffn_mult, cfg.dropout) for _ in range(cfg.graph_layers)
+        )
         self.distance_bias = DistanceBias(cfg.graph_layers, cfg.num_heads, cfg.gasa_shared) if cfg.gasa else None
         self.final_norm = nn.LayerNorm(h)
         self.head = ActionHead(h)
@@ -125,11 +128,21 @@ class GraphPolicy(nn.Module):
         """``[STOP] + nodes`` input tokens [B, S, H]: image + step + position embeddings."""
         b = node_img.shape[0]
         img = torch.cat([self.stop_embed.expand(b, 1, -1), node_img], 1)
-        x = img + self.step_embed(graph.step_ids.clamp(max=self.cfg.max_step_embed - 1)) + self.pos_embed(graph.pos_feats)
+        x = (
+            img
+            + self.step_embed(graph.step_ids.clamp(max=self.cfg.max_step_embed - 1))
+            + self.pos_embed(graph.pos_feats)
+        )
         return self.node_drop(self.node_norm(x))
 
-    def navigate(self, text: TextContext, node_img: torch.Tensor, graph: GraphBatch,
-                 extra_tokens: torch.Tensor | None = None, extra_mask: torch.Tensor | None = None) -> NavOutput:
+    def navigate(
+        self,
+        text: TextContext,
+        node_img: torch.Tensor,
+        graph: GraphBatch,
+        extra_tokens: torch.Tensor | None = None,
+        extra_mask: torch.Tensor | None = None,
+    ) -> NavOutput:
         """Action logits over ``[STOP] + nodes``.
 
         Args:

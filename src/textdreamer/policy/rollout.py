@@ -17,6 +17,7 @@ at the visited node with the highest recorded STOP probability (DUET, also at ev
 Multi-hop moves step the env hop by hop with ``wait`` flags for the items that have arrived. The
 env is used without a move limit (``max_steps=None``): the decision horizon is ``max_steps`` here.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -94,10 +95,12 @@ def panorama_inputs(observations) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
     return feats, angles, types, mask, counts
 
 
-def _targets(mode: str, graphs, episodes: list[Episode], obs, gmaps: list[GraphMap], vpids) -> tuple[list[int], list[str | None]]:
+def _targets(
+    mode: str, graphs, episodes: list[Episode], obs, gmaps: list[GraphMap], vpids
+) -> tuple[list[int], list[str | None]]:
     """Per active item: target index in ``vpids`` (IGNORE when none) and the teacher's viewpoint."""
     idx, vps = [], []
-    for ep, ob, gm, ids in zip(episodes, obs, gmaps, vpids):
+    for ep, ob, gm, _ids in zip(episodes, obs, gmaps, vpids):
         g = graphs(ep.scan)
         if mode == "teacher":
             vp = gt_next_hop(g, ep, ob.viewpoint, visited=gm.visit_order)
@@ -134,9 +137,17 @@ def _execute(env, plans: dict[int, list[str]], stops: set[int]) -> None:
         env.step([None] * b, wait=[k not in stops for k in range(b)])
 
 
-def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: InstructionCache, mode: str | list[str],
-            max_steps: int, stop_at_best: bool = False, step_tokens: StepTokens | None = None,
-            device: str | torch.device = "cpu") -> RolloutResult:
+def rollout(
+    model: GraphPolicy,
+    env,
+    episodes: list[Episode],
+    texts: InstructionCache,
+    mode: str | list[str],
+    max_steps: int,
+    stop_at_best: bool = False,
+    step_tokens: StepTokens | None = None,
+    device: str | torch.device = "cpu",
+) -> RolloutResult:
     """Run ``episodes`` as one batch; see the module docstring for the modes.
 
     ``mode`` is one mode for the batch or one per episode: the trainer runs the teacher-forced and
@@ -185,8 +196,12 @@ def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: Instruction
         rows = torch.as_tensor(active, device=device)
         feats, angles, types, pmask, ncand = panorama_inputs(u_obs)
         pmask_t = torch.from_numpy(pmask).to(device)
-        pano = model.encode_panorama(torch.from_numpy(feats).to(device), torch.from_numpy(angles).to(device),
-                                     torch.from_numpy(types).to(device), pmask_t)  # [U, P, H]
+        pano = model.encode_panorama(
+            torch.from_numpy(feats).to(device),
+            torch.from_numpy(angles).to(device),
+            torch.from_numpy(types).to(device),
+            pmask_t,
+        )  # [U, P, H]
         mean = (pano * pmask_t.unsqueeze(-1)).sum(1) / pmask_t.sum(1, keepdim=True)  # [U, H]
         c = max(ncand)
         width = 1 + c
@@ -197,8 +212,12 @@ def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: Instruction
             gmaps[k].visit(obs[k].viewpoint, t, obs[k].candidates, off, range(off + 1, off + 1 + ncand[u]))
         n_slots += len(uniq) * width
         a_maps = [gmaps[k] for k in active]
-        gb = collate_graph_maps([gmaps[k] for k in uniq], [o.viewpoint for o in u_obs], [o.heading for o in u_obs],
-                                [o.elevation for o in u_obs]).to(device)
+        gb = collate_graph_maps(
+            [gmaps[k] for k in uniq],
+            [o.viewpoint for o in u_obs],
+            [o.heading for o in u_obs],
+            [o.elevation for o in u_obs],
+        ).to(device)
         node_img = model.gather_nodes(torch.cat(bank), gb)
         extra, extra_mask = step_tokens(u_obs) if step_tokens is not None else (None, None)
         if extra is not None:
@@ -218,14 +237,21 @@ def rollout(model: GraphPolicy, env, episodes: list[Episode], texts: Instruction
         for m in ("teacher", "sample"):
             sel = [r for r, am in enumerate(a_modes) if am == m]
             if sel:
-                ti, tv = _targets(m, graphs, [a_eps[r] for r in sel], [a_obs[r] for r in sel],
-                                  [a_maps[r] for r in sel], [vpids[r] for r in sel])
+                ti, tv = _targets(
+                    m,
+                    graphs,
+                    [a_eps[r] for r in sel],
+                    [a_obs[r] for r in sel],
+                    [a_maps[r] for r in sel],
+                    [vpids[r] for r in sel],
+                )
                 for r, i, v in zip(sel, ti, tv):
                     tgt[r], tgt_vps[r] = i, v
                 result.targets[m] += sum(1 for i in ti if i != IGNORE)
         if any(train[k] for k in active):
-            ce = F.cross_entropy(logits, torch.as_tensor(tgt, device=device), ignore_index=IGNORE,
-                                 reduction="none")  # [Ba], 0 where ignored
+            ce = F.cross_entropy(
+                logits, torch.as_tensor(tgt, device=device), ignore_index=IGNORE, reduction="none"
+            )  # [Ba], 0 where ignored
             item_loss = item_loss.index_add(0, rows, ce)
         choice = [0] * len(active)
         sample_rows = [r for r, am in enumerate(a_modes) if am == "sample"]
@@ -295,5 +321,9 @@ class _Histories:
 def twin_episodes(episodes: list[Episode], suffix: str) -> list[Episode]:
     """Copies of ``episodes`` with instr_id ``{id}{suffix}`` (so one env batch can hold an episode
     twice); the instruction cache still finds them under their own id."""
-    return [dataclasses.replace(ep, instr_id=ep.instr_id + suffix, extra={**ep.extra, TEXT_ID: ep.extra.get(TEXT_ID, ep.instr_id)})
-            for ep in episodes]
+    return [
+        dataclasses.replace(
+            ep, instr_id=ep.instr_id + suffix, extra={**ep.extra, TEXT_ID: ep.extra.get(TEXT_ID, ep.instr_id)}
+        )
+        for ep in episodes
+    ]

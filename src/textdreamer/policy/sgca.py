@@ -14,6 +14,7 @@ LayerNorm. Variants (supplementary Table 2):
     masked mean of the (projected) imagination tokens added, so the imagination reaches the policy
     unfiltered (uniform weights instead of state-grounded attention). Output has the state's shape.
 """
+
 from __future__ import annotations
 
 import math
@@ -74,8 +75,11 @@ class SGCA(nn.Module):
         if not 1 <= num_layers <= 4 and variant != "parallel":
             raise ValueError(f"SGCA num_layers must be 1-4, got {num_layers}")
         self.variant = variant
-        self.layers = nn.ModuleList() if variant == "parallel" else nn.ModuleList(
-            CosineCrossAttentionLayer(dim, init_tau) for _ in range(num_layers))
+        self.layers = (
+            nn.ModuleList()
+            if variant == "parallel"
+            else nn.ModuleList(CosineCrossAttentionLayer(dim, init_tau) for _ in range(num_layers))
+        )
         self.state_proj = nn.Linear(dim, dim) if variant == "parallel" else None
         self.imagine_proj = nn.Linear(dim, dim) if variant == "parallel" else None
 

@@ -16,6 +16,7 @@ Checkpoint directory (never pickle; every file written to a temporary name and r
 ``--resume`` continues from ``state.json``: the batch order is a function of (seed, epoch), so a
 resumed run sees the batches an uninterrupted one would.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -55,14 +56,18 @@ def _save_atomic(tensors: dict[str, torch.Tensor], path: Path, metadata: dict | 
 def save_optimizer(opt: torch.optim.Optimizer, path: Path) -> None:
     """AdamW state as safetensors (moments per parameter index) + torch RNG; groups in the metadata."""
     sd = opt.state_dict()
-    tensors = {f"state.{i}.{name}": (v if torch.is_tensor(v) else torch.tensor(v))
-               for i, st in sd["state"].items() for name, v in st.items()}
+    tensors = {
+        f"state.{i}.{name}": (v if torch.is_tensor(v) else torch.tensor(v))
+        for i, st in sd["state"].items()
+        for name, v in st.items()
+    }
     tensors["rng.torch"] = torch.get_rng_state()
     _save_atomic(tensors, path, {"param_groups": json.dumps(sd["param_groups"])})
 
 
 def load_optimizer(opt: torch.optim.Optimizer, path: Path) -> None:
     from safetensors import safe_open
+
     with safe_open(str(path), framework="pt") as f:
         groups = json.loads(f.metadata()["param_groups"])
         state: dict[int, dict] = {}
@@ -93,7 +98,7 @@ def validate(brain: Brain, obs: Observer, samples: list[Sample], batch_size: int
     brain.eval()
     tot = correct = n = 0
     for i in range(0, len(samples), batch_size):
-        loss, c, k = brain.loss_and_accuracy(obs.batch(samples[i:i + batch_size]))
+        loss, c, k = brain.loss_and_accuracy(obs.batch(samples[i : i + batch_size]))
         tot += loss.item() * k
         correct += c
         n += k
@@ -108,8 +113,17 @@ def _load_records(root: DatasetRoot, dataset: str, kind: str, split: str) -> lis
     return recs
 
 
-def train_brain(kind: str, root: DatasetRoot, dataset: str, lm_dir: str | Path, cfg: BrainConfig, out: str | Path,
-                features: str | None = None, resume: bool = False, log=print) -> dict:
+def train_brain(
+    kind: str,
+    root: DatasetRoot,
+    dataset: str,
+    lm_dir: str | Path,
+    cfg: BrainConfig,
+    out: str | Path,
+    features: str | None = None,
+    resume: bool = False,
+    log=print,
+) -> dict:
     """Train one brain; returns the final state (best validation metrics included)."""
     out = Path(out)
     state_file = out / STATE
@@ -121,16 +135,28 @@ def train_brain(kind: str, root: DatasetRoot, dataset: str, lm_dir: str | Path, 
     brain = make_brain(kind, backbone, cfg, feats.dim)
     train = _samples(_load_records(root, dataset, kind, "train"))
     if cfg.max_train_records:
-        train = [train[i] for i in np.random.default_rng(cfg.seed).permutation(len(train))[:cfg.max_train_records]]
+        train = [train[i] for i in np.random.default_rng(cfg.seed).permutation(len(train))[: cfg.max_train_records]]
     val_all = _samples(_load_records(root, dataset, kind, cfg.val_split))
-    val = [val_all[i] for i in sorted(np.random.default_rng(cfg.seed).permutation(len(val_all))[:cfg.max_val_records])]
+    val = [val_all[i] for i in sorted(np.random.default_rng(cfg.seed).permutation(len(val_all))[: cfg.max_val_records])]
     params = [p for p in brain.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(cfg.warmup, cfg.steps))
-    meta = {"kind": kind, "dataset": dataset, "lm": str(Path(lm_dir).resolve()), "lm_fingerprint": backbone.fingerprint,
-            "lm_kind": backbone.kind, "features": str(feats.path.resolve()), "feature_name": feats.name,
-            "feature_dim": feats.dim, "config": dataclasses.asdict(cfg), "train_records": len(train),
-            "val_records": len(val), "step": 0, "best": None, "wall_s": 0.0}
+    meta = {
+        "kind": kind,
+        "dataset": dataset,
+        "lm": str(Path(lm_dir).resolve()),
+        "lm_fingerprint": backbone.fingerprint,
+        "lm_kind": backbone.kind,
+        "features": str(feats.path.resolve()),
+        "feature_name": feats.name,
+        "feature_dim": feats.dim,
+        "config": dataclasses.asdict(cfg),
+        "train_records": len(train),
+        "val_records": len(val),
+        "step": 0,
+        "best": None,
+        "wall_s": 0.0,
+    }
     if resume and state_file.is_file():
         meta = read_json(state_file)
         if meta["config"] != dataclasses.asdict(cfg) or meta["kind"] != kind:
@@ -148,12 +174,18 @@ def train_brain(kind: str, root: DatasetRoot, dataset: str, lm_dir: str | Path, 
     t0 = time.time() - meta["wall_s"]
     brain.train()
     with open(out / "metrics.jsonl", "a") as mlog:
-        bar = tqdm(range(step0, cfg.steps), desc=f"brain {kind}", unit="step", dynamic_ncols=True,
-                   initial=step0, total=cfg.steps)
+        bar = tqdm(
+            range(step0, cfg.steps),
+            desc=f"brain {kind}",
+            unit="step",
+            dynamic_ncols=True,
+            initial=step0,
+            total=cfg.steps,
+        )
         for step in bar:
             epoch, j = divmod(step, per_epoch)
             order = np.random.default_rng([cfg.seed, epoch]).permutation(len(train))
-            batch = obs.batch([train[i] for i in order[j * bs:(j + 1) * bs]])
+            batch = obs.batch([train[i] for i in order[j * bs : (j + 1) * bs]])
             loss = brain(batch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -162,15 +194,19 @@ def train_brain(kind: str, root: DatasetRoot, dataset: str, lm_dir: str | Path, 
             sched.step()
             done = step + 1
             if done % LOG_EVERY == 0:
-                mlog.write(json.dumps({"step": done, "loss": round(loss.item(), 5), "lr": sched.get_last_lr()[0]}) + "\n")
+                mlog.write(
+                    json.dumps({"step": done, "loss": round(loss.item(), 5), "lr": sched.get_last_lr()[0]}) + "\n"
+                )
             if done % cfg.eval_every == 0 or done == cfg.steps:
                 v = validate(brain, obs, val, bs)
                 mlog.write(json.dumps({"step": done, **v}) + "\n")
                 mlog.flush()
                 bar.set_postfix(loss=f"{loss.item():.3f}", val=f"{v['val_loss']:.3f}", acc=f"{v['val_token_acc']:.3f}")
                 meta = _checkpoint(brain, opt, out, meta, done, v, time.time() - t0)
-    log(f"brain train: {kind} best val loss {meta['best']['val_loss']:.4f}, token acc {meta['best']['val_token_acc']:.4f} "
-        f"(step {meta['best']['step']}; {meta['wall_s']:.0f} s) -> {out}")
+    log(
+        f"brain train: {kind} best val loss {meta['best']['val_loss']:.4f}, token acc {meta['best']['val_token_acc']:.4f} "
+        f"(step {meta['best']['step']}; {meta['wall_s']:.0f} s) -> {out}"
+    )
     return meta
 
 
@@ -183,8 +219,12 @@ def _checkpoint(brain: Brain, opt, out: Path, meta: dict, step: int, val: dict, 
     meta = {**meta, "step": step, "weights": weights, "optimizer": optim, "wall_s": round(wall, 1), "last": val}
     if meta["best"] is None or val["val_loss"] < meta["best"]["val_loss"]:
         _save_atomic(sd, out / BEST)
-        meta["best"] = {"step": step, **val, "file": BEST,
-                        "digest": brain_digest(out / BEST, meta["lm_fingerprint"], meta["kind"])}
+        meta["best"] = {
+            "step": step,
+            **val,
+            "file": BEST,
+            "digest": brain_digest(out / BEST, meta["lm_fingerprint"], meta["kind"]),
+        }
     write_json_atomic(out / STATE, meta, indent=1)
     for f in old:
         if f and f not in (weights, optim) and (out / f).is_file():
@@ -200,7 +240,9 @@ def load_brain(brain_dir: str | Path, lm_dir: str | Path | None = None) -> tuple
         raise DataError(brain_dir / STATE, "best", "no validated checkpoint yet")
     backbone = load_backbone(lm_dir or meta["lm"])
     if backbone.fingerprint != meta["lm_fingerprint"]:
-        raise DataError(brain_dir / STATE, "lm_fingerprint", f"the LM at {backbone.path} is not the one this brain was trained on")
+        raise DataError(
+            brain_dir / STATE, "lm_fingerprint", f"the LM at {backbone.path} is not the one this brain was trained on"
+        )
     cfg = BrainConfig(**meta["config"])
     brain = make_brain(meta["kind"], backbone, cfg, meta["feature_dim"])
     brain.load_trainable_state_dict(load_file(str(brain_dir / meta["best"]["file"])))

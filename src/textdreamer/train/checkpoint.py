@@ -11,6 +11,7 @@ one filesystem), so a killed run leaves either the old or the new checkpoint, ne
 
 Loading uses ``safetensors.torch.load_file`` and ``json`` only; ``torch.load`` is never called.
 """
+
 from __future__ import annotations
 
 import json
@@ -39,9 +40,11 @@ def rng_state() -> dict:
     """torch, numpy (legacy global) and python RNG states as JSON-serialisable values."""
     kind, keys, pos, has_gauss, gauss = np.random.get_state()
     version, internal, gauss_next = random.getstate()
-    return {"torch": torch.get_rng_state().tolist(),
-            "numpy": [kind, keys.tolist(), int(pos), int(has_gauss), float(gauss)],
-            "python": [version, list(internal), gauss_next]}
+    return {
+        "torch": torch.get_rng_state().tolist(),
+        "numpy": [kind, keys.tolist(), int(pos), int(has_gauss), float(gauss)],
+        "python": [version, list(internal), gauss_next],
+    }
 
 
 def set_rng_state(state: dict) -> None:
@@ -94,9 +97,14 @@ def _model_tensors(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
 
 
-def write_checkpoint(path: str | Path, model: torch.nn.Module, meta: dict,
-                     optimizer: torch.optim.Optimizer | None = None, scheduler=None,
-                     state: dict | None = None) -> Path:
+def write_checkpoint(
+    path: str | Path,
+    model: torch.nn.Module,
+    meta: dict,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler=None,
+    state: dict | None = None,
+) -> Path:
     """Write a checkpoint directory atomically (temp dir + rename); returns ``path``.
 
     Without ``optimizer`` only the weights and ``meta`` are written (an inference checkpoint).
@@ -112,8 +120,12 @@ def write_checkpoint(path: str | Path, model: torch.nn.Module, meta: dict,
         if optimizer is not None:
             tensors, opt_js = _split_optimizer(optimizer)
             save_file(tensors, str(tmp / OPTIM_FILE))
-            full = {"optimizer": opt_js, "scheduler": scheduler.state_dict() if scheduler is not None else None,
-                    "rng": rng_state(), "trainer": state or {}}
+            full = {
+                "optimizer": opt_js,
+                "scheduler": scheduler.state_dict() if scheduler is not None else None,
+                "rng": rng_state(),
+                "trainer": state or {},
+            }
             (tmp / STATE_FILE).write_text(json.dumps(full))
         for f in tmp.iterdir():
             with open(f, "rb") as fh:
@@ -155,8 +167,13 @@ def load_weights(path: str | Path, model: torch.nn.Module) -> None:
         raise DataError(f, None, f"weights do not fit the model: {' '.join(first[:2])[:300]}") from None
 
 
-def load_checkpoint(path: str | Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer | None = None,
-                    scheduler=None, restore_rng: bool = True) -> dict:
+def load_checkpoint(
+    path: str | Path,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler=None,
+    restore_rng: bool = True,
+) -> dict:
     """Load weights (and optimizer, scheduler, RNG when given/asked); returns the trainer state dict."""
     path = Path(path)
     load_weights(path, model)

@@ -26,6 +26,7 @@ Each rank has its own RNG stream (:func:`rank_seed`; rank 0 keeps the single-pro
 sampling and dropout; checkpoints store the other ranks' CPU RNG states, so a resumed run with the
 same N continues exactly (CUDA RNG states are not checkpointed).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -118,7 +119,7 @@ def barrier() -> None:
 
 def shard(items: list) -> list:
     """This rank's items: ``items[rank::world]`` (all of them in one process)."""
-    return list(items[rank()::world_size()])
+    return list(items[rank() :: world_size()])
 
 
 def gather_objects(obj, dst: int = 0) -> list | None:
@@ -192,5 +193,5 @@ def all_reduce_grads(params) -> None:
     off = 0
     for p in live:
         n = p.numel()
-        p.grad.copy_(flat[off: off + n].view_as(p.grad))
+        p.grad.copy_(flat[off : off + n].view_as(p.grad))
         off += n

@@ -32,6 +32,7 @@ Run directory::
     ckpt/iter_N/        resumable checkpoint (weights, optimizer, scheduler, RNG, episode order)
     ckpt/best_N/        weights of the best validation
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -57,8 +58,16 @@ from ..policy.instruction import instruction_cache, make_instruction_encoder
 from ..policy.model import GraphPolicy
 from ..policy.rollout import rollout, twin_episodes
 from . import distributed
-from .checkpoint import (is_checkpoint, load_checkpoint, read_pointer, rng_state, seed_everything,
-                         set_rng_state, write_checkpoint, write_pointer)
+from .checkpoint import (
+    is_checkpoint,
+    load_checkpoint,
+    read_pointer,
+    rng_state,
+    seed_everything,
+    set_rng_state,
+    write_checkpoint,
+    write_pointer,
+)
 from .run_log import METRICS_FILE
 
 RUN_FILE = "run.json"
@@ -105,6 +114,7 @@ def lr_lambda(warmup: int, total: int, schedule: str):
             return 1.0
         frac = min(1.0, (i - warmup) / max(1, total - warmup))
         return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac))
+
     return f
 
 
@@ -126,8 +136,16 @@ class PolicyTrainer:
         progress: show tqdm bars.
     """
 
-    def __init__(self, cfg: Config, root: DatasetRoot | str | Path, dataset: str, out: str | Path,
-                 features: str | None = None, encoder=None, progress: bool = True):
+    def __init__(
+        self,
+        cfg: Config,
+        root: DatasetRoot | str | Path,
+        dataset: str,
+        out: str | Path,
+        features: str | None = None,
+        encoder=None,
+        progress: bool = True,
+    ):
         self.cfg, self.pc, self.tc = cfg, cfg.policy, cfg.train
         self.root = root if isinstance(root, DatasetRoot) else DatasetRoot(root)
         self.dataset, self.out, self.progress = dataset, Path(out), progress
@@ -146,8 +164,10 @@ class PolicyTrainer:
         if any(not ep.has_goal for ep in self.train_eps):
             raise DataError(self.root.path / "annotations", f"{dataset}_train", "training episodes need goals")
         if min(self.tc.batch_size, len(self.train_eps)) < self.world:
-            raise ConfigError(f"config key train.batch_size: {self.tc.batch_size} episodes per batch "
-                              f"({len(self.train_eps)} training episodes) cannot be split over {self.world} processes")
+            raise ConfigError(
+                f"config key train.batch_size: {self.tc.batch_size} episodes per batch "
+                f"({len(self.train_eps)} training episodes) cannot be split over {self.world} processes"
+            )
         self.val_eps = {}
         for split in self.tc.val_splits:
             eps = self.root.episodes(dataset, split)
@@ -156,8 +176,12 @@ class PolicyTrainer:
         self.texts = instruction_cache(encoder, self.root.work)
         self.brains = BrainSource(self.pc, self.root, self.features) if self.pc.brains != "none" else None
         seed_everything(self.tc.seed)
-        self.model = GraphPolicy(self.pc, self.features.dim, self.texts.dim,
-                                 injection=make_injection(self.pc, self.brains.dim if self.brains else None))
+        self.model = GraphPolicy(
+            self.pc,
+            self.features.dim,
+            self.texts.dim,
+            injection=make_injection(self.pc, self.brains.dim if self.brains else None),
+        )
         self.model.to(self.device)
         if self.world > 1:
             distributed.broadcast_module(self.model)  # rank 0's initial weights everywhere
@@ -165,10 +189,13 @@ class PolicyTrainer:
                 seed_everything(distributed.rank_seed(self.tc.seed))  # own sampling/dropout stream
         decay = [p for n, p in self.model.named_parameters() if p.ndim >= 2 and "embed" not in n]
         no_decay = [p for n, p in self.model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
-        self.optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": self.tc.weight_decay},
-                                            {"params": no_decay, "weight_decay": 0.0}], lr=self.tc.lr)
+        self.optimizer = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": self.tc.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=self.tc.lr,
+        )
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
-            self.optimizer, lr_lambda(self.tc.warmup_iters, self.tc.iterations, self.tc.schedule))
+            self.optimizer, lr_lambda(self.tc.warmup_iters, self.tc.iterations, self.tc.schedule)
+        )
         self.env = NavBatchEnv(self.root, self.features, max_steps=None)
         self.sampler = EpisodeSampler(len(self.train_eps), self.tc.seed)
         self.iteration = 0
@@ -177,15 +204,21 @@ class PolicyTrainer:
 
     def _check_config(self) -> None:
         tc, pc = self.tc, self.pc
-        for key, v in (("train.iterations", tc.iterations), ("train.batch_size", tc.batch_size),
-                       ("train.eval_batch_size", tc.eval_batch_size), ("train.ckpt_every", tc.ckpt_every),
-                       ("train.log_every", tc.log_every), ("policy.max_steps", pc.max_steps),
-                       ("policy.hidden_size", pc.hidden_size)):
+        for key, v in (
+            ("train.iterations", tc.iterations),
+            ("train.batch_size", tc.batch_size),
+            ("train.eval_batch_size", tc.eval_batch_size),
+            ("train.ckpt_every", tc.ckpt_every),
+            ("train.log_every", tc.log_every),
+            ("policy.max_steps", pc.max_steps),
+            ("policy.hidden_size", pc.hidden_size),
+        ):
             if v < 1:
                 raise ConfigError(f"config key {key}: must be >= 1, got {v}")
         if pc.hidden_size % pc.num_heads:
-            raise ConfigError(f"config key policy.hidden_size: {pc.hidden_size} is not a multiple of "
-                              f"policy.num_heads {pc.num_heads}")
+            raise ConfigError(
+                f"config key policy.hidden_size: {pc.hidden_size} is not a multiple of policy.num_heads {pc.num_heads}"
+            )
         if tc.bc_weight < 0 or tc.pid_weight < 0 or tc.bc_weight + tc.pid_weight == 0:
             raise ConfigError("config keys train.bc_weight / train.pid_weight: need non-negative weights, not both 0")
         if not tc.val_splits:
@@ -200,14 +233,28 @@ class PolicyTrainer:
     # ---- metadata --------------------------------------------------------------------------------
     def meta(self) -> dict:
         """What ``load_policy_agent`` needs to rebuild the model."""
-        return {"policy": dataclasses.asdict(self.pc), "feat_dim": self.features.dim, "text_dim": self.texts.dim,
-                "features": self.features.name, "feature_file": self.features.path.name, "dataset": self.dataset,
-                "brain_dim": self.brains.dim if self.brains else None,
-                "iteration": self.iteration, "preset": self.cfg.preset, "digest": self.cfg.digest("policy", "train")}
+        return {
+            "policy": dataclasses.asdict(self.pc),
+            "feat_dim": self.features.dim,
+            "text_dim": self.texts.dim,
+            "features": self.features.name,
+            "feature_file": self.features.path.name,
+            "dataset": self.dataset,
+            "brain_dim": self.brains.dim if self.brains else None,
+            "iteration": self.iteration,
+            "preset": self.cfg.preset,
+            "digest": self.cfg.digest("policy", "train"),
+        }
 
     def _run_record(self) -> dict:
-        return {"config": self.cfg.to_dict(), "digest": self.cfg.digest("policy", "train"), "dataset": self.dataset,
-                "root": str(self.root.path), "features": self.features.name, "feature_dim": self.features.dim}
+        return {
+            "config": self.cfg.to_dict(),
+            "digest": self.cfg.digest("policy", "train"),
+            "dataset": self.dataset,
+            "root": str(self.root.path),
+            "features": self.features.name,
+            "feature_dim": self.features.dim,
+        }
 
     # ---- one optimisation step -------------------------------------------------------------------
     def losses(self, episodes) -> dict[str, torch.Tensor]:
@@ -220,8 +267,16 @@ class PolicyTrainer:
         items = twin_episodes(episodes, "#bc") + ([] if warmup else twin_episodes(episodes, "#pid"))
         modes = ["teacher"] * b + ([] if warmup else ["sample"] * b)
         with distributed.autocast(self.device):  # bf16 on CUDA, nothing on CPU
-            res = rollout(self.model, self.env, items, self.texts, modes, self.pc.max_steps,
-                          step_tokens=self.brains, device=self.device)
+            res = rollout(
+                self.model,
+                self.env,
+                items,
+                self.texts,
+                modes,
+                self.pc.max_steps,
+                step_tokens=self.brains,
+                device=self.device,
+            )
         out = {"bc": res.losses["teacher"] / b, "pid": torch.zeros(()) if warmup else res.losses["sample"] / b}
         out["total"] = out["bc"] if warmup else self.tc.bc_weight * out["bc"] + self.tc.pid_weight * out["pid"]
         out["decisions"] = torch.tensor(float(res.decisions))
@@ -260,8 +315,11 @@ class PolicyTrainer:
         bs = self.tc.eval_batch_size
         for s in tqdm(range(0, len(episodes), bs), desc=desc, leave=False, disable=not self.progress):
             with distributed.autocast(self.device):
-                out.update(decode_batch(self.model, self.env, episodes[s: s + bs], self.texts, self.pc, self.brains,
-                                        device=self.device))
+                out.update(
+                    decode_batch(
+                        self.model, self.env, episodes[s : s + bs], self.texts, self.pc, self.brains, device=self.device
+                    )
+                )
         return out
 
     def validate(self) -> dict[str, dict]:
@@ -281,16 +339,26 @@ class PolicyTrainer:
             if self.rank == 0:
                 trajs = {k: v for part in parts for k, v in part.items()}
                 trajs = {ep.instr_id: trajs[ep.instr_id] for ep in eps if ep.instr_id in trajs}
-                summary, _ = score(self.root, self.dataset, split, {k: [s[0] for s in v] for k, v in trajs.items()},
-                                   allow_partial=True, source=f"{self.dataset}_{split} predictions")
+                summary, _ = score(
+                    self.root,
+                    self.dataset,
+                    split,
+                    {k: [s[0] for s in v] for k, v in trajs.items()},
+                    allow_partial=True,
+                    source=f"{self.dataset}_{split} predictions",
+                )
             res[split] = distributed.broadcast_object(summary)
         set_rng_state(saved)
         return res
 
     # ---- checkpoints -----------------------------------------------------------------------------
     def _trainer_state(self) -> dict:
-        return {"iteration": self.iteration, "sampler": self.sampler.state(), "best": self.best,
-                "last_val": self.last_val}
+        return {
+            "iteration": self.iteration,
+            "sampler": self.sampler.state(),
+            "best": self.best,
+            "last_val": self.last_val,
+        }
 
     def save(self, new_best: bool = False) -> None:
         """Rank 0 writes the checkpoint (with the RNG states of the other ranks under torchrun)."""
@@ -336,14 +404,22 @@ class PolicyTrainer:
         run_file = self.out / RUN_FILE
         if run_file.is_file():
             if not resume:
-                raise ConfigError(f"{self.out}: run directory already holds a run: pass --resume or choose another --out")
+                raise ConfigError(
+                    f"{self.out}: run directory already holds a run: pass --resume or choose another --out"
+                )
             old, new = read_json(run_file), self._run_record()
-            changed = [f"{sec}.{k}" for sec in ("policy", "train") for k in new["config"][sec]
-                       if k not in ("iterations", "device") and old["config"].get(sec, {}).get(k) != new["config"][sec][k]]
+            changed = [
+                f"{sec}.{k}"
+                for sec in ("policy", "train")
+                for k in new["config"][sec]
+                if k not in ("iterations", "device") and old["config"].get(sec, {}).get(k) != new["config"][sec][k]
+            ]
             changed += [k for k in ("dataset", "feature_dim") if old.get(k) != new[k]]
             if changed:
-                raise ConfigError(f"{run_file}: the run was started with other settings ({', '.join(changed)}); "
-                                  "resume with the same ones (only train.iterations and train.device may change)")
+                raise ConfigError(
+                    f"{run_file}: the run was started with other settings ({', '.join(changed)}); "
+                    "resume with the same ones (only train.iterations and train.device may change)"
+                )
         distributed.barrier()  # every rank has checked the directory before rank 0 writes to it
         if self.rank == 0:
             self.out.mkdir(parents=True, exist_ok=True)
@@ -383,8 +459,14 @@ class PolicyTrainer:
         writer = SummaryWriter(str(self.out / "tb"), purge_step=self.iteration + 1) if main else None
         metrics = open(self.out / METRICS_FILE, "a", encoding="utf-8") if main else None
         tc = self.tc
-        bar = tqdm(total=tc.iterations, initial=self.iteration, desc="policy train", unit="it",
-                   disable=not self.progress, dynamic_ncols=True)
+        bar = tqdm(
+            total=tc.iterations,
+            initial=self.iteration,
+            desc="policy train",
+            unit="it",
+            disable=not self.progress,
+            dynamic_ncols=True,
+        )
         t0, done_eps, window, train_s = time.perf_counter(), 0, {}, 0.0
         try:
             while self.iteration < tc.iterations:
@@ -399,10 +481,15 @@ class PolicyTrainer:
                     window.setdefault(k, []).append(v)
                 if self.iteration % tc.log_every == 0 or self.iteration == tc.iterations:
                     elapsed = time.perf_counter() - t0
-                    rec = {"event": "train", "iteration": self.iteration,
-                           **{k: float(np.mean(v)) for k, v in window.items()},
-                           "episodes_per_s": done_eps / max(elapsed, 1e-9), "elapsed_s": elapsed,
-                           "train_s": train_s, "time": time.time()}
+                    rec = {
+                        "event": "train",
+                        "iteration": self.iteration,
+                        **{k: float(np.mean(v)) for k, v in window.items()},
+                        "episodes_per_s": done_eps / max(elapsed, 1e-9),
+                        "elapsed_s": elapsed,
+                        "train_s": train_s,
+                        "time": time.time(),
+                    }
                     if self.brains is not None and self.brains.caches:
                         rec |= {f"cache_hit_rate_{k}": v["hit_rate"] for k, v in self.brains.stats().items()}
                     window = {}
@@ -415,8 +502,11 @@ class PolicyTrainer:
                     self.last_val = self.validate()
                     val_s = time.perf_counter() - t_val  # all validation splits together
                     for split, s in self.last_val.items():
-                        self._log(metrics, writer, {"event": "val", "iteration": self.iteration, "split": split, **s,
-                                                    "val_s": val_s})
+                        self._log(
+                            metrics,
+                            writer,
+                            {"event": "val", "iteration": self.iteration, "split": split, **s, "val_s": val_s},
+                        )
                     key = self.best_split
                     score_now = self.last_val.get(key, {}).get("SPL", -1.0)
                     if score_now > self.best["score"]:

@@ -1,4 +1,5 @@
 """The policy run's event log ``RUN/metrics.jsonl`` (written by the trainer) and its one reader."""
+
 from __future__ import annotations
 
 import json
@@ -35,6 +36,8 @@ def val_records(run: str | Path) -> dict[int, dict[str, dict]]:
         if rec.get("event") == "val":
             missing = [k for k in ("iteration", "split") if k not in rec]
             if missing:
-                raise DataError(Path(run) / METRICS_FILE, f"line {rec['_line']}", f"val record without {', '.join(missing)}")
+                raise DataError(
+                    Path(run) / METRICS_FILE, f"line {rec['_line']}", f"val record without {', '.join(missing)}"
+                )
             out.setdefault(int(rec["iteration"]), {})[rec["split"]] = rec
     return out

@@ -1,4 +1,5 @@
 """``textdreamer plot ...``: figures of houses, episodes, SGCA attention and training curves (matplotlib, Agg)."""
+
 from __future__ import annotations
 
 from ..errors import ConfigError, DataError
@@ -8,9 +9,12 @@ def register(sub) -> None:
     """Add the ``plot`` group to the top-level subparsers."""
     p = sub.add_parser("plot", help="plot houses and episodes", description="Figures of houses and episodes (PNG).")
     psub = p.add_subparsers(dest="plot_command", required=True)
-    h = psub.add_parser("house", help="a house graph by floor, rooms, objects, optionally one episode",
-                        description="Plot a scan's graph per floor with rooms coloured by type, object labels, and "
-                                    "optionally one episode's path with numbered steps and its instruction.")
+    h = psub.add_parser(
+        "house",
+        help="a house graph by floor, rooms, objects, optionally one episode",
+        description="Plot a scan's graph per floor with rooms coloured by type, object labels, and "
+        "optionally one episode's path with numbered steps and its instruction.",
+    )
     h.add_argument("--root", required=True, help="dataset root folder")
     h.add_argument("--scan", default=None, help="scan id (default: the episode's scan)")
     h.add_argument("--out", required=True, help="output PNG file")
@@ -18,10 +22,13 @@ def register(sub) -> None:
     h.add_argument("--dataset", default="SYN", help="annotation set of --instr-id")
     h.add_argument("--split", default="val_unseen", help="split of --instr-id")
     h.set_defaults(func=run_plot_house)
-    e = psub.add_parser("episode", help="a trained policy's episode: house graph, ground truth, agent path",
-                        description="Decode one episode with a trained policy run and plot the house graph, the "
-                                    "ground-truth path, the agent's path with step numbers, and the instruction; for an ATD "
-                                    "run also a panel of the brains' state and imagination texts per decision.")
+    e = psub.add_parser(
+        "episode",
+        help="a trained policy's episode: house graph, ground truth, agent path",
+        description="Decode one episode with a trained policy run and plot the house graph, the "
+        "ground-truth path, the agent's path with step numbers, and the instruction; for an ATD "
+        "run also a panel of the brains' state and imagination texts per decision.",
+    )
     e.add_argument("--run", required=True, help="policy run directory (its best checkpoint) or a checkpoint directory")
     e.add_argument("--instr-id", required=True, help="the episode")
     e.add_argument("--out", required=True, help="output PNG file")
@@ -29,10 +36,13 @@ def register(sub) -> None:
     e.add_argument("--dataset", default=None, help="annotation set (default: the run's)")
     e.add_argument("--split", default="val_unseen", help="split of --instr-id")
     e.set_defaults(func=run_plot_episode)
-    a = psub.add_parser("attention", help="SGCA attention of an ATD policy at one step (paper Fig. 3)",
-                        description="Decode one episode with an ATD run (policy.brains=both) and plot its SGCA "
-                                    "attention at one decision step: one matrix per layer, rows = state tokens, "
-                                    "columns = imagination tokens (Q-Former queries q0.. then the prompt tokens).")
+    a = psub.add_parser(
+        "attention",
+        help="SGCA attention of an ATD policy at one step (paper Fig. 3)",
+        description="Decode one episode with an ATD run (policy.brains=both) and plot its SGCA "
+        "attention at one decision step: one matrix per layer, rows = state tokens, "
+        "columns = imagination tokens (Q-Former queries q0.. then the prompt tokens).",
+    )
     a.add_argument("--run", required=True, help="ATD policy run directory or a checkpoint directory")
     a.add_argument("--root", required=True, help="dataset root folder")
     a.add_argument("--dataset", default="R2R", help="annotation set of --instr-id")
@@ -41,8 +51,11 @@ def register(sub) -> None:
     a.add_argument("--step", type=int, default=0, help="decision step (0-based)")
     a.add_argument("--out", required=True, help="output PNG file")
     a.set_defaults(func=run_plot_attention)
-    c = psub.add_parser("curves", help="SR and SPL over iterations of several runs (paper Fig. 4)",
-                        description="Plot SR and SPL of the val events in each run's metrics.jsonl over iterations.")
+    c = psub.add_parser(
+        "curves",
+        help="SR and SPL over iterations of several runs (paper Fig. 4)",
+        description="Plot SR and SPL of the val events in each run's metrics.jsonl over iterations.",
+    )
     c.add_argument("--run", action="append", required=True, help="policy run directory (repeat for several runs)")
     c.add_argument("--label", action="append", default=None, help="legend label per --run (default: run names)")
     c.add_argument("--split", default="val_unseen", help="validation split")

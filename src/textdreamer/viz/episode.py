@@ -9,6 +9,7 @@ is visible. For an ATD run (and for ``textdreamer explain --plot``) a text panel
 each decision: its step number on the map, the chosen node or STOP, P(STOP), and the brains' state and
 imagination texts. A goal-less episode (a custom instruction) has no ground truth drawn.
 """
+
 from __future__ import annotations
 
 import textwrap
@@ -52,12 +53,13 @@ def run_episode(root: DatasetRoot, run: str | Path, episode: Episode):
 
 
 def _short(vp: str | None, n: int = 10) -> str:
-    return "STOP" if vp is None else vp if len(vp) <= n else vp[:n - 1] + "~"
+    return "STOP" if vp is None else vp if len(vp) <= n else vp[: n - 1] + "~"
 
 
 def step_text_lines(steps, width: int) -> list[tuple[str, bool]]:
     """(line, is_header) of the text panel; each decision is numbered as its viewpoint on the map."""
     from ..policy.explain import EMPTY
+
     out = []
     for s in steps:
         head = f"{s.path_index}: {_short(s.viewpoint)} -> {_short(s.choice)}   P(STOP) {s.stop_prob:.2f}"
@@ -77,8 +79,11 @@ def _floors(root: DatasetRoot, scan: str, g) -> tuple[np.ndarray, list[str], int
     rooms_file = root.path / "rooms.json"
     info = read_json(rooms_file).get(scan) if rooms_file.is_file() else None
     if info is not None:
-        return (np.array([info["viewpoints"][v]["floor"] for v in g.viewpoints]),
-                [info["viewpoints"][v]["type"] for v in g.viewpoints], int(info["floors"]))
+        return (
+            np.array([info["viewpoints"][v]["floor"] for v in g.viewpoints]),
+            [info["viewpoints"][v]["type"] for v in g.viewpoints],
+            int(info["floors"]),
+        )
     fl = _floor_of_heights(g.positions[:, 2])
     return fl, [""] * g.num_nodes, int(fl.max()) + 1
 
@@ -90,13 +95,31 @@ def _step_labels(ax, pos, idx, floor, f, colour, offset, text_colour="white"):
         if floor[i] == f:
             at.setdefault(i, []).append(k)
     for i, ks in at.items():
-        ax.annotate(",".join(map(str, ks)), pos[i, :2], xytext=offset, textcoords="offset points", fontsize=6.5,
-                    ha="center", va="center", color=text_colour, fontweight="bold", zorder=9,
-                    bbox=dict(boxstyle="round,pad=0.18", fc=colour, ec="none", alpha=0.9))
+        ax.annotate(
+            ",".join(map(str, ks)),
+            pos[i, :2],
+            xytext=offset,
+            textcoords="offset points",
+            fontsize=6.5,
+            ha="center",
+            va="center",
+            color=text_colour,
+            fontweight="bold",
+            zorder=9,
+            bbox=dict(boxstyle="round,pad=0.18", fc=colour, ec="none", alpha=0.9),
+        )
 
 
-def plot_episode_figure(root: DatasetRoot, episode: Episode, trajectory, metrics: dict | None, out: str | Path,
-                        graph_map=None, title: str = "", steps=None) -> Path:
+def plot_episode_figure(
+    root: DatasetRoot,
+    episode: Episode,
+    trajectory,
+    metrics: dict | None,
+    out: str | Path,
+    graph_map=None,
+    title: str = "",
+    steps=None,
+) -> Path:
     """Draw the figure of one episode (ground truth + ``trajectory``) to ``out``; ``steps``: the
     :class:`~textdreamer.policy.explain.ExplainStep` list of a trace, drawn as a text panel on the right."""
     g = root.graph(episode.scan)
@@ -140,9 +163,16 @@ def plot_episode_figure(root: DatasetRoot, episode: Episode, trajectory, metrics
         for i in on:  # the agent's graph map at the end
             vp = g.viewpoints[i]
             if vp in known_visited or vp in known_seen:
-                ax.scatter([pos[i, 0]], [pos[i, 1]], s=70, facecolors="none", edgecolors=AGENT_COLOUR,
-                           linewidths=1.0 if vp in known_visited else 0.5,
-                           linestyles="-" if vp in known_visited else "--", zorder=3)
+                ax.scatter(
+                    [pos[i, 0]],
+                    [pos[i, 1]],
+                    s=70,
+                    facecolors="none",
+                    edgecolors=AGENT_COLOUR,
+                    linewidths=1.0 if vp in known_visited else 0.5,
+                    linestyles="-" if vp in known_visited else "--",
+                    zorder=3,
+                )
         goal = gt[-1]
         if episode.has_goal and floor[goal] == f:
             ax.add_patch(Circle(pos[goal, :2], 3.0, fill=False, ls=":", lw=1.0, ec=GOAL_COLOUR, zorder=2))
@@ -150,16 +180,33 @@ def plot_episode_figure(root: DatasetRoot, episode: Episode, trajectory, metrics
             for a, b in zip(path[:-1], path[1:]):
                 if floor[a] == f and floor[b] == f:
                     if colour == AGENT_COLOUR:
-                        ax.annotate("", xy=pos[b, :2], xytext=pos[a, :2], zorder=6,
-                                    arrowprops=dict(arrowstyle="-|>", color=colour, lw=lw, shrinkA=4, shrinkB=4))
+                        ax.annotate(
+                            "",
+                            xy=pos[b, :2],
+                            xytext=pos[a, :2],
+                            zorder=6,
+                            arrowprops=dict(arrowstyle="-|>", color=colour, lw=lw, shrinkA=4, shrinkB=4),
+                        )
                     else:
-                        ax.plot(pos[[a, b], 0], pos[[a, b], 1], color=colour, lw=lw, alpha=alpha,
-                                solid_capstyle="round", zorder=4)
+                        ax.plot(
+                            pos[[a, b], 0],
+                            pos[[a, b], 1],
+                            color=colour,
+                            lw=lw,
+                            alpha=alpha,
+                            solid_capstyle="round",
+                            zorder=4,
+                        )
         if floor[gt[0]] == f:
             ax.scatter([pos[gt[0], 0]], [pos[gt[0], 1]], s=150, marker="*", c=GT_COLOUR, edgecolors="k", zorder=7)
             h = episode.heading
-            ax.annotate("", xy=(pos[gt[0], 0] + 0.8 * np.sin(h), pos[gt[0], 1] + 0.8 * np.cos(h)), xytext=pos[gt[0], :2],
-                        zorder=7, arrowprops=dict(arrowstyle="-|>", color="k", lw=1.0))
+            ax.annotate(
+                "",
+                xy=(pos[gt[0], 0] + 0.8 * np.sin(h), pos[gt[0], 1] + 0.8 * np.cos(h)),
+                xytext=pos[gt[0], :2],
+                zorder=7,
+                arrowprops=dict(arrowstyle="-|>", color="k", lw=1.0),
+            )
         if episode.has_goal and floor[goal] == f:
             ax.scatter([pos[goal, 0]], [pos[goal, 1]], s=90, marker="o", c=GOAL_COLOUR, edgecolors="k", zorder=7)
         end = agent[-1]
@@ -169,33 +216,47 @@ def plot_episode_figure(root: DatasetRoot, episode: Episode, trajectory, metrics
             _step_labels(ax, pos, gt, floor, f, GT_COLOUR, (-9, 9))
         _step_labels(ax, pos, agent, floor, f, AGENT_COLOUR, (9, -9))
         ax.margins(0.08)
-    legend = [Line2D([], [], color=GT_COLOUR, lw=5, alpha=0.45, label="ground truth (step numbers top-left)"),
-              Line2D([], [], color=AGENT_COLOUR, lw=1.6, marker=">", label="agent (step numbers bottom-right)"),
-              Line2D([], [], ls="", marker="*", ms=10, mfc=GT_COLOUR, mec="k", label="start (arrow: heading)"),
-              Line2D([], [], ls="", marker="o", ms=7, mfc=GOAL_COLOUR, mec="k", label="goal (dotted: 3 m)"),
-              Line2D([], [], ls="", marker="X", ms=8, mfc=AGENT_COLOUR, mec="k", label="agent stops"),
-              Line2D([], [], ls="", marker="o", ms=8, mfc="none", mec=AGENT_COLOUR, label="agent's graph map")]
+    legend = [
+        Line2D([], [], color=GT_COLOUR, lw=5, alpha=0.45, label="ground truth (step numbers top-left)"),
+        Line2D([], [], color=AGENT_COLOUR, lw=1.6, marker=">", label="agent (step numbers bottom-right)"),
+        Line2D([], [], ls="", marker="*", ms=10, mfc=GT_COLOUR, mec="k", label="start (arrow: heading)"),
+        Line2D([], [], ls="", marker="o", ms=7, mfc=GOAL_COLOUR, mec="k", label="goal (dotted: 3 m)"),
+        Line2D([], [], ls="", marker="X", ms=8, mfc=AGENT_COLOUR, mec="k", label="agent stops"),
+        Line2D([], [], ls="", marker="o", ms=8, mfc="none", mec=AGENT_COLOUR, label="agent's graph map"),
+    ]
     if not episode.has_goal:  # a custom instruction: no ground truth, no goal
         legend = [legend[1], legend[2], legend[4], legend[5]]
     fig.legend(handles=legend, loc="upper center", ncol=3, fontsize=7, frameon=False, bbox_to_anchor=(0.5, 0.995))
     head = f"{episode.instr_id}" + (f"  ({title})" if title else "")
     if metrics:
-        head += "   " + "  ".join(f"{k} {metrics[k]:.2f}" if k in ("NE", "TL") else f"{k} {100 * metrics[k]:.0f}"
-                                  for k in ("SR", "SPL", "NE", "TL", "nDTW") if k in metrics)
+        head += "   " + "  ".join(
+            f"{k} {metrics[k]:.2f}" if k in ("NE", "TL") else f"{k} {100 * metrics[k]:.0f}"
+            for k in ("SR", "SPL", "NE", "TL", "nDTW")
+            if k in metrics
+        )
     lines = textwrap.wrap(head, width=int(fig_w * 15)) + textwrap.wrap(episode.instruction, width=int(fig_w * 15))
     line_h = 0.17 / fig.get_figheight()
     bottom = 0.05 + line_h * len(lines)
     fig.subplots_adjust(left=0.08, right=0.98, top=0.88, bottom=min(0.45, bottom + 0.05), wspace=0.18)
     for k, line in enumerate(lines):
-        fig.text(0.02, bottom - line_h * (k + 1), line, fontsize=7.5, va="top",
-                 fontweight="bold" if k == 0 else "normal")
+        fig.text(
+            0.02, bottom - line_h * (k + 1), line, fontsize=7.5, va="top", fontweight="bold" if k == 0 else "normal"
+        )
     if steps is not None:
         text_ax.set_title("decisions (number = agent step on the map)", fontsize=8, loc="left")
         line_ax = TEXT_FONT * 1.3 / 72 / (fig.get_figheight() * text_ax.get_position().height)
         for k, (line, header) in enumerate(text_lines or [("no decisions", True)]):
-            text_ax.text(0.0, 1.0 - line_ax * k, line, transform=text_ax.transAxes, fontsize=TEXT_FONT, va="top",
-                         family="monospace", fontweight="bold" if header else "normal",
-                         color=AGENT_COLOUR if header else "#222222")
+            text_ax.text(
+                0.0,
+                1.0 - line_ax * k,
+                line,
+                transform=text_ax.transAxes,
+                fontsize=TEXT_FONT,
+                va="top",
+                family="monospace",
+                fontweight="bold" if header else "normal",
+                color=AGENT_COLOUR if header else "#222222",
+            )
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=160)
@@ -220,13 +281,23 @@ def plot_episode(root: DatasetRoot, dataset: str, split: str, run: str | Path, i
     if episode.has_goal:
         _, per = score(root, dataset, split, {instr_id: [s[0] for s in trace.trajectory]}, allow_partial=True)
         metrics = per[instr_id]
-    return plot_trace(root, trace, out, metrics, title=f"{dataset} {split}, {Path(run).name}",
-                      texts=trace.brains != "none")
+    return plot_trace(
+        root, trace, out, metrics, title=f"{dataset} {split}, {Path(run).name}", texts=trace.brains != "none"
+    )
 
 
-def plot_trace(root: DatasetRoot, trace, out: str | Path, metrics: dict | None = None, title: str = "",
-               texts: bool = True) -> Path:
+def plot_trace(
+    root: DatasetRoot, trace, out: str | Path, metrics: dict | None = None, title: str = "", texts: bool = True
+) -> Path:
     """The episode figure of a :class:`~textdreamer.policy.explain.Trace`, with its per-step text panel
     unless ``texts`` is False."""
-    return plot_episode_figure(root, trace.episode, trace.trajectory, metrics, out, graph_map=trace.graph_map,
-                               title=title, steps=trace.steps if texts else None)
+    return plot_episode_figure(
+        root,
+        trace.episode,
+        trace.trajectory,
+        metrics,
+        out,
+        graph_map=trace.graph_map,
+        title=title,
+        steps=trace.steps if texts else None,
+    )

@@ -8,6 +8,7 @@
 * :func:`val_curves` / :func:`plot_curves` (paper Fig. 4): SR and SPL over training iterations from
   the ``val`` events of runs' ``metrics.jsonl`` (e.g. baseline vs ATD).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -21,7 +22,6 @@ import numpy as np  # noqa: E402
 
 from ..data.root import DatasetRoot  # noqa: E402
 from ..errors import ConfigError, DataError  # noqa: E402
-
 
 
 @dataclass
@@ -51,15 +51,17 @@ def prompt_token_labels(brain, observer, observation) -> list[str]:
     """Labels of a brain's encoder states at ``observation``: ``q0..q{n-1}`` then the prompt tokens."""
     from ..brains.inputs import Sample
 
-    inp = observer.batch([Sample(observation.instruction, observation.scan, observation.viewpoint,
-                                 observation.heading)])
+    inp = observer.batch(
+        [Sample(observation.instruction, observation.scan, observation.viewpoint, observation.heading)]
+    )
     ids, mask = brain._prompt_ids(inp)  # the prompt ids exactly as brain.encode builds them
     tokens = brain.tokenizer.convert_ids_to_tokens(ids[0][mask[0].bool()].tolist())
     return [f"q{i}" for i in range(brain.num_queries)] + [t.replace("\u2581", "_") for t in tokens]
 
 
-def attention_maps(run: str | Path, root: DatasetRoot | str | Path, dataset: str, split: str, instr_id: str,
-                   step: int) -> AttentionMaps:
+def attention_maps(
+    run: str | Path, root: DatasetRoot | str | Path, dataset: str, split: str, instr_id: str, step: int
+) -> AttentionMaps:
     """Decode ``instr_id`` greedily with the ATD run's policy and return the SGCA attention of decision ``step``.
 
     A run without SGCA attention (``policy.brains`` other than both, or ``sgca_variant=parallel``) or a
@@ -75,8 +77,10 @@ def attention_maps(run: str | Path, root: DatasetRoot | str | Path, dataset: str
     try:
         cfg = agent.cfg
         if not has_sgca(cfg):
-            raise ConfigError(f"{run}: no SGCA attention to plot (policy.brains={cfg.brains}, "
-                              f"sgca_variant={cfg.sgca_variant}; needs brains=both and a non-parallel variant)")
+            raise ConfigError(
+                f"{run}: no SGCA attention to plot (policy.brains={cfg.brains}, "
+                f"sgca_variant={cfg.sgca_variant}; needs brains=both and a non-parallel variant)"
+            )
         trace = trace_episode(agent, root, episode, texts=False)
         if not 0 <= step < len(trace.steps):
             raise ConfigError(f"--step {step}: episode {instr_id} has decision steps 0..{len(trace.steps) - 1}")
@@ -91,8 +95,19 @@ def attention_maps(run: str | Path, root: DatasetRoot | str | Path, dataset: str
     nq, mk = s.attentions[0].shape
     rows = labels[query_kind] if len(labels[query_kind]) == nq else [str(i) for i in range(nq)]
     cols = labels[key_kind] if len(labels[key_kind]) == mk else [str(i) for i in range(mk)]
-    return AttentionMaps(s.attentions, rows, cols, query_kind, key_kind, instr_id, episode.instruction, step,
-                         s.viewpoint, s.choice, s.stop_prob)
+    return AttentionMaps(
+        s.attentions,
+        rows,
+        cols,
+        query_kind,
+        key_kind,
+        instr_id,
+        episode.instruction,
+        step,
+        s.viewpoint,
+        s.choice,
+        s.stop_prob,
+    )
 
 
 def plot_attention(maps: AttentionMaps, out: str | Path) -> Path:
@@ -116,8 +131,11 @@ def plot_attention(maps: AttentionMaps, out: str | Path) -> Path:
         bar.ax.tick_params(labelsize=6)
         bar.set_label("attention", fontsize=7)
     choice = "STOP" if maps.choice is None else f"-> {maps.choice}"
-    fig.suptitle(f"{maps.instr_id} step {maps.step} at {maps.viewpoint} ({choice}, P(STOP) {maps.stop_prob:.2f}): "
-                 f"{maps.instruction}"[:220], fontsize=8)
+    fig.suptitle(
+        f"{maps.instr_id} step {maps.step} at {maps.viewpoint} ({choice}, P(STOP) {maps.stop_prob:.2f}): "
+        f"{maps.instruction}"[:220],
+        fontsize=8,
+    )
     fig.tight_layout()
     return _save(fig, out, dpi=200)
 
@@ -136,8 +154,11 @@ def val_curves(run: str | Path, split: str) -> dict[str, list[float]]:
     if not by_iter:
         raise DataError(path, split, "no val events for this split")
     its = sorted(by_iter)
-    return {"iteration": its, "SR": [float(by_iter[i]["SR"]) for i in its],
-            "SPL": [float(by_iter[i]["SPL"]) for i in its]}
+    return {
+        "iteration": its,
+        "SR": [float(by_iter[i]["SR"]) for i in its],
+        "SPL": [float(by_iter[i]["SPL"]) for i in its],
+    }
 
 
 def plot_curves(runs: list[str | Path], split: str, out: str | Path, labels: list[str] | None = None) -> Path:

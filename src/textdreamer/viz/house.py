@@ -9,6 +9,7 @@ split into its sub-instructions with their spans, is wrapped under the panels.
 SYN roots carry ``rooms.json``; for other roots (real MP3D) only the graph is drawn, with floors
 split by camera height.
 """
+
 from __future__ import annotations
 
 import textwrap
@@ -27,9 +28,19 @@ from ..data.root import DatasetRoot  # noqa: E402
 from ..errors import DataError  # noqa: E402
 
 ROOM_COLOURS = {
-    "entryway": "#8dd3c7", "hallway": "#d9d9d9", "living room": "#fdb462", "kitchen": "#fb8072",
-    "dining room": "#ffed6f", "bedroom": "#80b1d3", "bathroom": "#bebada", "office": "#b3de69",
-    "laundry room": "#ccebc5", "garage": "#bc80bd", "closet": "#fccde5", "gym": "#e5c494", "stairs": "#a6761d",
+    "entryway": "#8dd3c7",
+    "hallway": "#d9d9d9",
+    "living room": "#fdb462",
+    "kitchen": "#fb8072",
+    "dining room": "#ffed6f",
+    "bedroom": "#80b1d3",
+    "bathroom": "#bebada",
+    "office": "#b3de69",
+    "laundry room": "#ccebc5",
+    "garage": "#bc80bd",
+    "closet": "#fccde5",
+    "gym": "#e5c494",
+    "stairs": "#a6761d",
     "outside": "#ffffff",
 }
 
@@ -108,15 +119,37 @@ def plot_house(root: DatasetRoot, scan: str, out: str | Path, episode: Episode |
                 x0, y0, x1, y1 = r["bounds"]
                 col = ROOM_COLOURS.get(r["type"], "#eeeeee")
                 types_used.add(r["type"])
-                ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor=col, alpha=0.35, edgecolor="#555555", lw=0.8))
+                ax.add_patch(
+                    Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor=col, alpha=0.35, edgecolor="#555555", lw=0.8)
+                )
                 name = r["type"].replace(" ", "\n") if x1 - x0 < 3 else r["type"]
-                labels.append(ax.text(x0 + 0.08, y1 - 0.08, f"{name}\n({rid})", fontsize=5.5, va="top", ha="left",
-                                      color="#222222", fontweight="bold", zorder=4))
+                labels.append(
+                    ax.text(
+                        x0 + 0.08,
+                        y1 - 0.08,
+                        f"{name}\n({rid})",
+                        fontsize=5.5,
+                        va="top",
+                        ha="left",
+                        color="#222222",
+                        fontweight="bold",
+                        zorder=4,
+                    )
+                )
                 for o in sorted(r["objects"].values(), key=lambda o: (o["position"][1], o["position"][0])):
                     ox, oy = o["position"][:2]
                     ax.plot(ox, oy, marker="s", ms=2.5, color="#444444", zorder=3)
-                    obj_labels.append(ax.annotate(o["label"], (ox, oy), xytext=(3, 2), textcoords="offset points",
-                                                  fontsize=4.5, color="#333333", zorder=4))
+                    obj_labels.append(
+                        ax.annotate(
+                            o["label"],
+                            (ox, oy),
+                            xytext=(3, 2),
+                            textcoords="offset points",
+                            fontsize=4.5,
+                            color="#333333",
+                            zorder=4,
+                        )
+                    )
         on = np.nonzero(vp_floor == f)[0]
         for i in on:
             for j in g.neighbors[i]:
@@ -130,36 +163,68 @@ def plot_house(root: DatasetRoot, scan: str, out: str | Path, episode: Episode |
             conn = read_json(root.graph_file(scan))
             for e in conn:
                 if not e["included"] and info["viewpoints"].get(e["image_id"], {}).get("floor", 0) == f:
-                    ax.scatter([e["pose"][3]], [e["pose"][7]], s=18, facecolors="none", edgecolors="#888888",
-                               linewidths=0.6, zorder=5)
+                    ax.scatter(
+                        [e["pose"][3]],
+                        [e["pose"][7]],
+                        s=18,
+                        facecolors="none",
+                        edgecolors="#888888",
+                        linewidths=0.6,
+                        zorder=5,
+                    )
         ax.autoscale_view()
         ax.margins(0.06)
     text_lines = []
     if episode is not None:
         idx = [g.idx(v) for v in episode.path]
         for f, ax in enumerate(axes):
-            for k, (a, b) in enumerate(zip(idx[:-1], idx[1:])):
+            for a, b in zip(idx[:-1], idx[1:]):
                 if vp_floor[a] == f and vp_floor[b] == f:
-                    ax.annotate("", xy=pos[b, :2], xytext=pos[a, :2], zorder=6,
-                                arrowprops=dict(arrowstyle="->", color="#d62728", lw=1.6))
+                    ax.annotate(
+                        "",
+                        xy=pos[b, :2],
+                        xytext=pos[a, :2],
+                        zorder=6,
+                        arrowprops=dict(arrowstyle="->", color="#d62728", lw=1.6),
+                    )
             for k, i in enumerate(idx):
                 if vp_floor[i] != f:
                     continue
                 col = "#2ca02c" if k == 0 else "#d62728" if k == len(idx) - 1 else "#ffffff"
                 ax.scatter([pos[i, 0]], [pos[i, 1]], s=95, c=col, edgecolors="#d62728", linewidths=1.2, zorder=7)
-                ax.text(pos[i, 0], pos[i, 1], str(k), fontsize=6, ha="center", va="center", zorder=8,
-                        color="#000000", fontweight="bold")
+                ax.text(
+                    pos[i, 0],
+                    pos[i, 1],
+                    str(k),
+                    fontsize=6,
+                    ha="center",
+                    va="center",
+                    zorder=8,
+                    color="#000000",
+                    fontweight="bold",
+                )
             if vp_floor[idx[0]] == f:  # the start heading
                 h = episode.heading
-                ax.annotate("", xy=(pos[idx[0], 0] + 0.9 * np.sin(h), pos[idx[0], 1] + 0.9 * np.cos(h)),
-                            xytext=pos[idx[0], :2], zorder=7, arrowprops=dict(arrowstyle="-|>", color="#2ca02c", lw=1.4))
+                ax.annotate(
+                    "",
+                    xy=(pos[idx[0], 0] + 0.9 * np.sin(h), pos[idx[0], 1] + 0.9 * np.cos(h)),
+                    xytext=pos[idx[0], :2],
+                    zorder=7,
+                    arrowprops=dict(arrowstyle="-|>", color="#2ca02c", lw=1.4),
+                )
         text_lines.append(f"{episode.instr_id}: " + episode.instruction)
         for s in episode.sub_instructions or []:
             text_lines.append(f"  steps {s['span'][0]}-{s['span'][1]}: {s['text']}")
     handles = [Patch(facecolor=ROOM_COLOURS.get(t, "#eee"), edgecolor="#555", label=t) for t in sorted(types_used)]
     if handles:
-        fig.legend(handles=handles, loc="upper center", ncol=min(7, len(handles)), fontsize=6.5, frameon=False,
-                   bbox_to_anchor=(0.5, 0.995))
+        fig.legend(
+            handles=handles,
+            loc="upper center",
+            ncol=min(7, len(handles)),
+            fontsize=6.5,
+            frameon=False,
+            bbox_to_anchor=(0.5, 0.995),
+        )
     wrapped = []
     for line in text_lines:
         wrapped.extend(textwrap.wrap(line, width=int(fig_w * 17), subsequent_indent="      "))

@@ -11,6 +11,7 @@ room word (``caption_room_error_rate``, a confusable type: kitchen -> dining roo
 dense captions (``caption_hallucination_rate``), attributes named only sometimes
 (``caption_attribute_prob``), and the captioner's own words (detector classes such as "couch").
 """
+
 from __future__ import annotations
 
 import math
@@ -23,27 +24,61 @@ from .config import WorldConfig
 from .layout import House
 from .objects import IMAGE_H, IMAGE_W, Detection
 
-GLOBAL_ONE = ["a {room} with a {o1}", "a photo of a {room} with a {o1}", "there is a {o1} in the {room}",
-              "a {o1} in a {room}", "a {room} filled with furniture and a {o1}", "a view of a {room} with a {o1}",
-              "a blurry photo of a {o1} in a {room}"]
-GLOBAL_TWO = ["a {room} with a {o1} and a {o2}", "a {room} with a {o1} next to a {o2}",
-              "a photo of a {room} with a {o1} and a {o2}", "there is a {o1} and a {o2} in the {room}",
-              "a {o1} and a {o2} in a {room}", "a view of a {o1} and a {o2}"]
-GLOBAL_DOOR = ["a {room} seen through a doorway", "a doorway leading to a {room}", "an open door to a {room}",
-               "a view into a {room} through a door", "a door leading into a {room}"]
-GLOBAL_DOOR_OBJ = ["a doorway leading to a {room} with a {o1}", "a {o1} in a {room} seen through a doorway",
-                   "an open door to a {room} with a {o1}"]
+GLOBAL_ONE = [
+    "a {room} with a {o1}",
+    "a photo of a {room} with a {o1}",
+    "there is a {o1} in the {room}",
+    "a {o1} in a {room}",
+    "a {room} filled with furniture and a {o1}",
+    "a view of a {room} with a {o1}",
+    "a blurry photo of a {o1} in a {room}",
+]
+GLOBAL_TWO = [
+    "a {room} with a {o1} and a {o2}",
+    "a {room} with a {o1} next to a {o2}",
+    "a photo of a {room} with a {o1} and a {o2}",
+    "there is a {o1} and a {o2} in the {room}",
+    "a {o1} and a {o2} in a {room}",
+    "a view of a {o1} and a {o2}",
+]
+GLOBAL_DOOR = [
+    "a {room} seen through a doorway",
+    "a doorway leading to a {room}",
+    "an open door to a {room}",
+    "a view into a {room} through a door",
+    "a door leading into a {room}",
+]
+GLOBAL_DOOR_OBJ = [
+    "a doorway leading to a {room} with a {o1}",
+    "a {o1} in a {room} seen through a doorway",
+    "an open door to a {room} with a {o1}",
+]
 GLOBAL_STAIRS = ["a staircase leading {dir}", "a set of stairs going {dir}", "a view of the stairs going {dir}"]
 GLOBAL_EMPTY = {
     0: ["a {floor} floor in a {room}", "a close up of a {floor} floor", "the floor of a {room}"],
-    1: ["a {room} with white walls", "an empty {room}", "a wall in a {room}", "a white wall with a door",
-        "a {room} with a window"],
-    2: ["a white ceiling in a {room}", "a ceiling with a light", "the ceiling of a {room}",
-        "a ceiling with recessed lights"],
+    1: [
+        "a {room} with white walls",
+        "an empty {room}",
+        "a wall in a {room}",
+        "a white wall with a door",
+        "a {room} with a window",
+    ],
+    2: [
+        "a white ceiling in a {room}",
+        "a ceiling with a light",
+        "the ceiling of a {room}",
+        "a ceiling with recessed lights",
+    ],
 }
 FLOORS = ["wooden", "tiled", "carpeted", "white"]
-DENSE = ["a {o} in a {room}", "a close up of a {o}", "a {o} next to a {o2}", "a blurry photo of a {o}",
-         "a {o} against a wall", "a {o} in a room"]
+DENSE = [
+    "a {o} in a {room}",
+    "a close up of a {o}",
+    "a {o} next to a {o2}",
+    "a blurry photo of a {o}",
+    "a {o} against a wall",
+    "a {o} in a room",
+]
 
 
 def article(phrase: str) -> str:
@@ -98,10 +133,15 @@ class Captioner:
         doors = self._door_views(vp)
         out = {}
         for ix in range(NUM_VIEWS):
-            dets = [d for d in views[ix] if not (d.area < self.cfg.caption_small_px
-                                                  and self.rng.random() < self.cfg.caption_miss_small_rate)]
-            out[str(ix)] = {"global_cap": _fix_articles(self._global(ix, dets, own_type, doors.get(ix))),
-                            "dense_cap": self._dense(dets, own_type)}
+            dets = [
+                d
+                for d in views[ix]
+                if not (d.area < self.cfg.caption_small_px and self.rng.random() < self.cfg.caption_miss_small_rate)
+            ]
+            out[str(ix)] = {
+                "global_cap": _fix_articles(self._global(ix, dets, own_type, doors.get(ix))),
+                "dense_cap": self._dense(dets, own_type),
+            }
         return out
 
     def _global(self, ix: int, dets: list[Detection], own_type: str, door) -> str:
@@ -125,22 +165,36 @@ class Captioner:
 
     def _dense(self, dets: list[Detection], own_type: str) -> list[dict]:
         out = []
-        for k, det in enumerate(dets[: self.cfg.max_dense_caps]):
+        for _k, det in enumerate(dets[: self.cfg.max_dense_caps]):
             x, y, w, h = det.box
             frac = det.area / (IMAGE_W * IMAGE_H)
             conf = float(np.clip(0.3 + 0.62 * (1 - math.exp(-8 * frac)) + self.rng.normal(0, 0.05), 0.30, 0.95))
             others = [d for d in dets if d.obj.id != det.obj.id]
             rtype = self.house.room(det.obj.room).type
             tmpl = self._pick(DENSE if others else DENSE[:2] + DENSE[3:])
-            cap = tmpl.format(o=self.object_word(det), room=catalog.CAPTION_ROOM_WORD[rtype],
-                              o2=self.object_word(others[0]) if others else "")
-            out.append({"obj_class": det.obj.kind.detector, "coordinates": f"{x} {y} {x + w - 1} {y + h - 1}",
-                        "confidence": f"{conf:.2f}", "caption": _fix_articles(cap)})
+            cap = tmpl.format(
+                o=self.object_word(det),
+                room=catalog.CAPTION_ROOM_WORD[rtype],
+                o2=self.object_word(others[0]) if others else "",
+            )
+            out.append(
+                {
+                    "obj_class": det.obj.kind.detector,
+                    "coordinates": f"{x} {y} {x + w - 1} {y + h - 1}",
+                    "confidence": f"{conf:.2f}",
+                    "caption": _fix_articles(cap),
+                }
+            )
         if self.rng.random() < self.cfg.caption_hallucination_rate:
             cls = self._pick(catalog.HALLUCINATED)
             w, h = int(self.rng.integers(40, 300)), int(self.rng.integers(40, 300))
             x, y = int(self.rng.integers(0, IMAGE_W - w)), int(self.rng.integers(0, IMAGE_H - h))
-            out.append({"obj_class": cls, "coordinates": f"{x} {y} {x + w - 1} {y + h - 1}",
-                        "confidence": f"{self.rng.uniform(0.30, 0.45):.2f}",
-                        "caption": _fix_articles(f"a blurry photo of a {cls}")})
+            out.append(
+                {
+                    "obj_class": cls,
+                    "coordinates": f"{x} {y} {x + w - 1} {y + h - 1}",
+                    "confidence": f"{self.rng.uniform(0.30, 0.45):.2f}",
+                    "caption": _fix_articles(f"a blurry photo of a {cls}"),
+                }
+            )
         return out

@@ -1,4 +1,5 @@
 """``textdreamer world generate`` (write a SYN root) and ``textdreamer world stats`` (measure one)."""
+
 from __future__ import annotations
 
 import json
@@ -12,12 +13,18 @@ WORLD_PRESETS = ("tiny", "cpu", "large", "paper")
 
 def register(sub) -> None:
     """Add the ``world`` group to the top-level subparsers."""
-    p = sub.add_parser("world", help="the embedded synthetic world SYN: generate a dataset root, measure it",
-                       description="SYN, the embedded synthetic world: procedural houses written in the real formats.")
+    p = sub.add_parser(
+        "world",
+        help="the embedded synthetic world SYN: generate a dataset root, measure it",
+        description="SYN, the embedded synthetic world: procedural houses written in the real formats.",
+    )
     wsub = p.add_subparsers(dest="world_command", required=True)
-    g = wsub.add_parser("generate", help="write a SYN dataset root",
-                        description="Write a complete SYN dataset root (connectivity, annotations, objects, captions, "
-                                    "rooms.json), deterministically for a seed.")
+    g = wsub.add_parser(
+        "generate",
+        help="write a SYN dataset root",
+        description="Write a complete SYN dataset root (connectivity, annotations, objects, captions, "
+        "rooms.json), deterministically for a seed.",
+    )
     g.add_argument("--out", required=True, help="output dataset root folder")
     g.add_argument("--preset", default="cpu", choices=WORLD_PRESETS, help="world size (large = paper = R2R-sized)")
     g.add_argument("--seed", type=int, default=None, help="generator seed (default: the preset's, 0)")
@@ -25,9 +32,12 @@ def register(sub) -> None:
     g.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     g.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="world config overrides, e.g. train_houses=8")
     g.set_defaults(func=run_generate)
-    s = wsub.add_parser("stats", help="print statistics of a SYN root as JSON",
-                        description="Houses, nodes, degree, edge length, path hops and metres, words per instruction, "
-                                    "and how often the goal landmark is visible from the start, per split.")
+    s = wsub.add_parser(
+        "stats",
+        help="print statistics of a SYN root as JSON",
+        description="Houses, nodes, degree, edge length, path hops and metres, words per instruction, "
+        "and how often the goal landmark is visible from the start, per split.",
+    )
     s.add_argument("--root", required=True, help="a SYN dataset root")
     s.set_defaults(func=run_stats)
 
@@ -61,8 +71,11 @@ def run_generate(args) -> int:
         with open(out / "annotations" / f"SYN_{split}.json", encoding="utf-8") as f:
             counts.append(sum(len(r["instructions"]) for r in json.load(f)))
     n_houses = cfg.train_houses + cfg.val_unseen_houses + cfg.test_houses
-    print(f"wrote SYN root {out} (preset {args.preset}, seed {cfg.seed}): {n_houses} houses, instructions "
-          + "/".join(map(str, counts)) + f" ({'/'.join(SPLITS)}) in {time.perf_counter() - t0:.1f} s")
+    print(
+        f"wrote SYN root {out} (preset {args.preset}, seed {cfg.seed}): {n_houses} houses, instructions "
+        + "/".join(map(str, counts))
+        + f" ({'/'.join(SPLITS)}) in {time.perf_counter() - t0:.1f} s"
+    )
     return 0
 
 

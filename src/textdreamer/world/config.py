@@ -1,4 +1,5 @@
 """World generation config (section ``world``): sizes of the SYN benchmark and its imperfections."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -56,7 +57,7 @@ class WorldConfig:
     caption_attribute_prob: float = 0.6  # a caption names an object's attribute ("red sofa" vs "sofa")
     max_dense_caps: int = 5  # dense captions per view, at most (largest boxes first)
 
-    def validate(self) -> "WorldConfig":
+    def validate(self) -> WorldConfig:
         """Raise ConfigError (one line naming the key) on an impossible setting; return self."""
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
@@ -64,13 +65,24 @@ class WorldConfig:
                 raise ConfigError(f"world.{f.name}: must be >= 0, got {v}")
             if (f.name.endswith("_prob") or f.name.endswith("_rate")) and v > 1:
                 raise ConfigError(f"world.{f.name}: must be a probability in [0, 1], got {v}")
-        for lo, hi in (("rooms_per_floor_min", "rooms_per_floor_max"), ("objects_per_room_min", "objects_per_room_max"),
-                       ("min_hops", "max_hops"), ("min_segments", "max_segments")):
+        for lo, hi in (
+            ("rooms_per_floor_min", "rooms_per_floor_max"),
+            ("objects_per_room_min", "objects_per_room_max"),
+            ("min_hops", "max_hops"),
+            ("min_segments", "max_segments"),
+        ):
             if getattr(self, lo) > getattr(self, hi):
                 raise ConfigError(f"world.{lo}: {getattr(self, lo)} is above world.{hi} = {getattr(self, hi)}")
-        for key, least in (("train_houses", 1), ("val_unseen_houses", 1), ("rooms_per_floor_min", 4),
-                           ("max_room_cells", 2), ("min_hops", 1), ("instructions_per_path", 1), ("min_segments", 1),
-                           ("max_dense_caps", 1)):
+        for key, least in (
+            ("train_houses", 1),
+            ("val_unseen_houses", 1),
+            ("rooms_per_floor_min", 4),
+            ("max_room_cells", 2),
+            ("min_hops", 1),
+            ("instructions_per_path", 1),
+            ("min_segments", 1),
+            ("max_dense_caps", 1),
+        ):
             if getattr(self, key) < least:
                 raise ConfigError(f"world.{key}: must be >= {least}, got {getattr(self, key)}")
         for key in ("cell_m", "camera_height_m", "floor_height_m", "max_view_m"):

@@ -15,6 +15,7 @@ Everything is written into a temporary folder next to the output and renamed at 
 random draw comes from a generator seeded by ``(seed, house index, stream)``, JSON is written with
 sorted keys and rounded floats, gzip with ``mtime=0``: the same seed gives the same bytes.
 """
+
 from __future__ import annotations
 
 import gzip
@@ -129,10 +130,17 @@ class HouseData:
                 pid = first_path_id[split] + k
                 instrs = [self.speaker.describe(path, heading, srng) for _ in range(self.cfg.instructions_per_path)]
                 vps = [self.house.viewpoints[i].id for i in path]
-                records[split].append({
-                    "distance": round(self.graph.path_length(vps), 2), "scan": self.house.scan, "path_id": pid,
-                    "path": vps, "heading": heading, "instructions": [d["text"] for d in instrs],
-                    "sub_instructions": [d["sub_instructions"] for d in instrs]})
+                records[split].append(
+                    {
+                        "distance": round(self.graph.path_length(vps), 2),
+                        "scan": self.house.scan,
+                        "path_id": pid,
+                        "path": vps,
+                        "heading": heading,
+                        "instructions": [d["text"] for d in instrs],
+                        "sub_instructions": [d["sub_instructions"] for d in instrs],
+                    }
+                )
                 for j, d in enumerate(instrs):
                     meta[f"{pid}_{j}"] = {"split": split, "goal_obj": d["goal_obj"], "landmarks": d["landmarks"]}
         return records, meta
@@ -143,14 +151,40 @@ class HouseData:
         rooms = {}
         for r in h.rooms:
             rooms[r.id] = {
-                "type": r.type, "floor": r.floor, "parent": r.parent, "bounds": r3(r.bounds_m(c.cell_m)),
-                "viewpoints": [h.viewpoints[i].id for i in r.vps], "doors": sorted(h.adjacent_rooms(r.id)),
-                "objects": {o.id: {"name": o.name, "category": o.kind.category, "attribute": o.attribute,
-                                   "label": o.label, "position": r3(o.pos)} for o in r.objects}}
-        vps = {v.id: {"room": v.room, "type": h.room(v.room).type if v.room else "outside", "floor": v.floor,
-                      "included": v.included} for v in h.viewpoints}
-        doors = [{"rooms": list(d.rooms), "kind": d.kind,
-                  "edges": [[h.viewpoints[a].id, h.viewpoints[b].id] for a, b in d.edges]} for d in h.doors]
+                "type": r.type,
+                "floor": r.floor,
+                "parent": r.parent,
+                "bounds": r3(r.bounds_m(c.cell_m)),
+                "viewpoints": [h.viewpoints[i].id for i in r.vps],
+                "doors": sorted(h.adjacent_rooms(r.id)),
+                "objects": {
+                    o.id: {
+                        "name": o.name,
+                        "category": o.kind.category,
+                        "attribute": o.attribute,
+                        "label": o.label,
+                        "position": r3(o.pos),
+                    }
+                    for o in r.objects
+                },
+            }
+        vps = {
+            v.id: {
+                "room": v.room,
+                "type": h.room(v.room).type if v.room else "outside",
+                "floor": v.floor,
+                "included": v.included,
+            }
+            for v in h.viewpoints
+        }
+        doors = [
+            {
+                "rooms": list(d.rooms),
+                "kind": d.kind,
+                "edges": [[h.viewpoints[a].id, h.viewpoints[b].id] for a, b in d.edges],
+            }
+            for d in h.doors
+        ]
         return {"floors": h.floors, "rooms": rooms, "viewpoints": vps, "doors": doors}
 
 
@@ -196,8 +230,12 @@ def _write_root(root: Path, cfg: WorldConfig, progress: bool) -> None:
     n_houses = cfg.train_houses + cfg.val_unseen_houses + cfg.test_houses
     conn = root / "connectivity"
     conn.mkdir(parents=True)
-    per_split = {"train": cfg.train_paths_per_house, "val_seen": cfg.val_seen_paths_per_house,
-                 "val_unseen": cfg.val_unseen_paths_per_house, "test": cfg.test_paths_per_house}
+    per_split = {
+        "train": cfg.train_paths_per_house,
+        "val_seen": cfg.val_seen_paths_per_house,
+        "val_unseen": cfg.val_unseen_paths_per_house,
+        "test": cfg.test_paths_per_house,
+    }
     next_id = 1  # path ids: unique over the dataset, in house order
     records: dict[str, list] = {s: [] for s in SPLITS}
     landmarks, rooms, bboxes, scans = {}, {}, {}, []
@@ -205,8 +243,11 @@ def _write_root(root: Path, cfg: WorldConfig, progress: bool) -> None:
         hd = build_house(cfg, seed, h, conn)
         scans.append(hd.house.scan)
         split = split_of_house(cfg, h)
-        counts = ({"train": per_split["train"], "val_seen": per_split["val_seen"]} if split == "train"
-                  else {split: per_split[split]})
+        counts = (
+            {"train": per_split["train"], "val_seen": per_split["val_seen"]}
+            if split == "train"
+            else {split: per_split[split]}
+        )
         first = {}
         for s, c in counts.items():
             first[s], next_id = next_id, next_id + c

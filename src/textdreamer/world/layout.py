@@ -9,6 +9,7 @@ get extra doors with a type prior (open-plan pairs get wide openings). Inside a 
 staircase: a ``stairs`` room on the ground floor (bottom viewpoint + mid landing) and one on the upper
 floor (top viewpoint) over the same footprint.
 """
+
 from __future__ import annotations
 
 import math
@@ -103,8 +104,12 @@ def _rect_cells(x0, y0, w, h) -> list[Cell]:
 
 def _touching_pairs(a: list[Cell], b: set[Cell]) -> list[tuple[Cell, Cell]]:
     """4-adjacent cell pairs (ca in a, cb in b)."""
-    return [(c, (c[0] + dx, c[1] + dy)) for c in a for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
-            if (c[0] + dx, c[1] + dy) in b]
+    return [
+        (c, (c[0] + dx, c[1] + dy))
+        for c in a
+        for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
+        if (c[0] + dx, c[1] + dy) in b
+    ]
 
 
 def floor_program(cfg: WorldConfig, rng: np.random.Generator, floor: int, two_floors: bool) -> list[str]:
@@ -115,7 +120,7 @@ def floor_program(cfg: WorldConfig, rng: np.random.Generator, floor: int, two_fl
         extra = catalog.GROUND_EXTRA
     else:
         req, extra = list(catalog.UPPER_REQUIRED), catalog.UPPER_EXTRA
-    req = req[:max(n, 4)]
+    req = req[: max(n, 4)]
     if floor == 0 and two_floors:
         req.insert(2, "stairs")
     prog = req + [_choice(rng, extra) for _ in range(max(0, n - len(req)))]
@@ -243,7 +248,7 @@ def generate_layout(scan: str, cfg: WorldConfig, rng: np.random.Generator) -> Ho
     connected = {frozenset((a, b)) for a, b, *_ in door_cells}
     for fl in floors:
         for i, ra in enumerate(fl.rooms):
-            for rb in fl.rooms[i + 1:]:
+            for rb in fl.rooms[i + 1 :]:
                 if frozenset((ra.id, rb.id)) in connected or {ra.type, rb.type} & catalog.SINGLE_DOOR:
                     continue
                 pairs = _touching_pairs(sorted(ra.door_cells), rb.door_cells)
@@ -279,7 +284,7 @@ def generate_layout(scan: str, cfg: WorldConfig, rng: np.random.Generator) -> Ho
 
     for room in rooms:
         cs = set(room.cells)
-        for (x, y) in room.cells:
+        for x, y in room.cells:
             a = at[(room.floor, (x, y))]
             for nb in ((x + 1, y), (x, y + 1)):
                 if nb in cs:
@@ -318,15 +323,33 @@ def generate_layout(scan: str, cfg: WorldConfig, rng: np.random.Generator) -> Ho
     # non-included viewpoints outside the house (as the few excluded ones of real scans)
     if rng.random() < cfg.excluded_vp_prob:
         fl = floors[0]
-        outside = sorted({(c[0] + dx, c[1] + dy) for c in fl.owner for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
-                          if (c[0] + dx, c[1] + dy) not in fl.owner})
+        outside = sorted(
+            {
+                (c[0] + dx, c[1] + dy)
+                for c in fl.owner
+                for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
+                if (c[0] + dx, c[1] + dy) not in fl.owner
+            }
+        )
         for k in rng.permutation(len(outside))[: int(rng.integers(1, 4))]:
             c = outside[int(k)]
             xy = (np.array(c, dtype=float) + 0.5) * cfg.cell_m
-            vps.append(Viewpoint(rng.bytes(16).hex(), np.array([xy[0], xy[1], cfg.camera_height_m]),
-                                 cfg.camera_height_m, None, 0, c, included=False))
-            inside = [at[(0, n)] for n in ((c[0] + 1, c[1]), (c[0] - 1, c[1]), (c[0], c[1] + 1), (c[0], c[1] - 1))
-                      if (0, n) in at]
+            vps.append(
+                Viewpoint(
+                    rng.bytes(16).hex(),
+                    np.array([xy[0], xy[1], cfg.camera_height_m]),
+                    cfg.camera_height_m,
+                    None,
+                    0,
+                    c,
+                    included=False,
+                )
+            )
+            inside = [
+                at[(0, n)]
+                for n in ((c[0] + 1, c[1]), (c[0] - 1, c[1]), (c[0], c[1] + 1), (c[0], c[1] - 1))
+                if (0, n) in at
+            ]
             for j in inside:
                 link(j, len(vps) - 1)
     return House(scan, len(floors), rooms, vps, edges, list(doors.values()))
@@ -364,7 +387,14 @@ def connectivity_entries(house: House, cfg: WorldConfig, rng: np.random.Generato
         yaw = float(rng.uniform(-math.pi, math.pi))
         c, s = round(math.cos(yaw), 6), round(math.sin(yaw), 6)
         x, y, z = (round(float(t), 5) for t in v.pos)
-        out.append({"image_id": v.id, "pose": [c, -s, 0.0, x, s, c, 0.0, y, 0.0, 0.0, 1.0, z, 0.0, 0.0, 0.0, 1.0],
-                    "included": v.included, "visible": [bool(vis[i, j]) for j in order],
-                    "unobstructed": [bool(unob[i, j]) for j in order], "height": round(v.height, 5)})
+        out.append(
+            {
+                "image_id": v.id,
+                "pose": [c, -s, 0.0, x, s, c, 0.0, y, 0.0, 0.0, 1.0, z, 0.0, 0.0, 0.0, 1.0],
+                "included": v.included,
+                "visible": [bool(vis[i, j]) for j in order],
+                "unobstructed": [bool(unob[i, j]) for j in order],
+                "height": round(v.height, 5),
+            }
+        )
     return out

@@ -10,6 +10,7 @@ Partial observability: a viewpoint sees the objects of its own room and, standin
 of a door edge), the objects of the room behind it inside a cone through the doorway (optionally
 also from across the room, through a narrower cone). Nothing two rooms away is ever visible.
 """
+
 from __future__ import annotations
 
 import math
@@ -130,8 +131,11 @@ def candidate_objects(house: House, vp: int, cfg: WorldConfig) -> list[tuple[Wor
             axis = axis / max(float(np.linalg.norm(axis)), 1e-9)
             for o in house.room(other).objects:
                 off = o.pos[:2] - v.pos[:2]
-                if o.id not in seen and float(off @ axis) >= math.cos(half) * float(np.linalg.norm(off)) \
-                        and float(off @ axis) > dist:
+                if (
+                    o.id not in seen
+                    and float(off @ axis) >= math.cos(half) * float(np.linalg.norm(off))
+                    and float(off @ axis) > dist
+                ):
                     out.append((o, True))
                     seen.add(o.id)
     return out

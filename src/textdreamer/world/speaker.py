@@ -14,6 +14,7 @@ synonyms of rooms and objects; a terse, normal or verbose speaker style per inst
 Alignment: segment k covers path steps ``[first, last]`` (the steps where the agent acts on it);
 spans are contiguous and cover ``0..n-1``; the last segment holds the final (stop) step.
 """
+
 from __future__ import annotations
 
 import math
@@ -43,17 +44,25 @@ PASS = ["past the {o}", "passing the {o}", "by the {o}"]
 PASS_SIDE = ["with the {o} on your {s}", "keeping the {o} on your {s}"]
 UP = ["go up the {st}", "walk up the {st}", "climb the {st}", "take the {st} up", "head upstairs"]
 DOWN = ["go down the {st}", "walk down the {st}", "take the {st} down", "head downstairs", "descend the {st}"]
-STOP_AT = ["stop next to the {o}", "wait by the {o}", "stop in front of the {o}", "stop near the {o}",
-           "stop when you reach the {o}", "wait next to the {o}"]
+STOP_AT = [
+    "stop next to the {o}",
+    "wait by the {o}",
+    "stop in front of the {o}",
+    "stop near the {o}",
+    "stop when you reach the {o}",
+    "wait next to the {o}",
+]
 STOP_ROOM_AT = ["stop in the {r} next to the {o}", "wait in the {r} by the {o}", "stop in the {r} near the {o}"]
 STOP_ROOM = ["stop in the {r}", "stop just inside the {r}", "wait in the {r}", "stop once you are in the {r}"]
 THEN = ["Then", "Next,", "After that,", "Now", "", "", "", "", ""]
 # Speaker styles, one drawn per instruction (terse, normal, verbose): (weight, {"landmark": multiplier
 # of WorldConfig.landmark_prob, "through": chance of describing the walk through a room when the
 # segment also crosses a door, "max_landmarks": landmarks passed per instruction, at most}).
-STYLES = [(0.4, {"landmark": 0.6, "through": 0.1, "max_landmarks": 1}),
-          (0.4, {"landmark": 1.0, "through": 0.35, "max_landmarks": 1}),
-          (0.2, {"landmark": 1.4, "through": 0.7, "max_landmarks": 2})]
+STYLES = [
+    (0.4, {"landmark": 0.6, "through": 0.1, "max_landmarks": 1}),
+    (0.4, {"landmark": 1.0, "through": 0.35, "max_landmarks": 1}),
+    (0.2, {"landmark": 1.4, "through": 0.7, "max_landmarks": 2}),
+]
 
 
 def wrap(a: float) -> float:
@@ -111,8 +120,9 @@ class Speaker:
             heads.append(h)
             rels.append(wrap(h - cur))
             cur = h
-            kinds.append("up" if d[2] > 0.5 else "down" if d[2] < -0.5 else
-                         "door" if vps[a].room != vps[b].room else "walk")
+            kinds.append(
+                "up" if d[2] > 0.5 else "down" if d[2] < -0.5 else "door" if vps[a].room != vps[b].room else "walk"
+            )
         return heads, rels, kinds
 
     def _room_type(self, vp: int) -> str:
@@ -127,8 +137,13 @@ class Speaker:
             room = self.house.viewpoints[path[i]].room
             both_stairs = i and self._room_type(path[i]) == "stairs" == self._room_type(path[i - 1])
             new_room = i == 0 or (room != prev_room and not both_stairs)
-            sharp = i > 0 and kinds[i] == "walk" and turn_class(rels[i]) in ("left", "right", "around") \
-                and len(segs[-1]) >= 1 and kinds[i - 1] == "walk"
+            sharp = (
+                i > 0
+                and kinds[i] == "walk"
+                and turn_class(rels[i]) in ("left", "right", "around")
+                and len(segs[-1]) >= 1
+                and kinds[i - 1] == "walk"
+            )
             if new_room or sharp:
                 segs.append([i])
             else:
@@ -151,7 +166,7 @@ class Speaker:
             k = max(cands, key=lambda j: (len(out[j].moves), -j))
             m = out[k].moves
             cut = len(m) // 2 if len(m) > 2 else 1
-            out[k:k + 1] = [Segment(m[:cut]), Segment(m[cut:], stop=out[k].stop)]
+            out[k : k + 1] = [Segment(m[:cut]), Segment(m[cut:], stop=out[k].stop)]
         return out
 
     # ---- words -------------------------------------------------------------------------------------
@@ -180,15 +195,19 @@ class Speaker:
         vps = [path[i] for i in seg.moves]
         rooms = {self.house.viewpoints[v].room for v in vps}
         seen = set().union(*(self.visible[v] for v in vps)) if vps else set()
-        cands = [self.objects[i] for i in sorted(seen, key=int)
-                 if i not in exclude and self.objects[i].room in rooms and self.objects[i].kind.mount != "ceiling"]
+        cands = [
+            self.objects[i]
+            for i in sorted(seen, key=int)
+            if i not in exclude and self.objects[i].room in rooms and self.objects[i].kind.mount != "ceiling"
+        ]
         if not cands:
             return None
         w = np.array([o.kind.width * o.kind.height for o in cands]) + 0.3
         return cands[int(rng.choice(len(cands), p=w / w.sum()))]
 
-    def _segment_text(self, seg: Segment, k: int, path, heads, rels, kinds, goal_obj, used: set[str], style: dict,
-                      rng) -> str:
+    def _segment_text(
+        self, seg: Segment, k: int, path, heads, rels, kinds, goal_obj, used: set[str], style: dict, rng
+    ) -> str:
         vps = self.house.viewpoints
         clauses: list[str] = []  # verb phrases, joined with commas and a final "and"
         moved = False  # a clause says where to walk
@@ -276,9 +295,14 @@ class Speaker:
         used: set[str] = set()
         style = STYLES[int(rng.choice(len(STYLES), p=[w for w, _ in STYLES]))][1]
         style = {**style, "landmark": min(1.0, style["landmark"] * self.cfg.landmark_prob)}
-        texts = [self._segment_text(s, k, path, heads, rels, kinds, goal_obj, used, style, rng)
-                 for k, s in enumerate(segs)]
+        texts = [
+            self._segment_text(s, k, path, heads, rels, kinds, goal_obj, used, style, rng) for k, s in enumerate(segs)
+        ]
         n = len(path)
         subs = [{"text": t, "span": s.span(n)} for t, s in zip(texts, segs)]
-        return {"text": " ".join(texts), "sub_instructions": subs, "landmarks": [s.landmarks for s in segs],
-                "goal_obj": goal_obj.id if goal_obj else None}
+        return {
+            "text": " ".join(texts),
+            "sub_instructions": subs,
+            "landmarks": [s.landmarks for s in segs],
+            "goal_obj": goal_obj.id if goal_obj else None,
+        }

@@ -9,6 +9,7 @@ Ambiguity measures (per split):
   being left has a door to another room of the same type as the one entered (two doors to bedrooms,
   say: "go into the bedroom" alone does not tell which).
 """
+
 from __future__ import annotations
 
 import json
@@ -33,11 +34,21 @@ def graph_stats(root: DatasetRoot, scans: list[str]) -> dict:
         nodes.append(g.num_nodes)
         excluded.append(len(g.excluded))
         degree.extend(len(n) for n in g.neighbors)
-        edges.extend(float(np.linalg.norm(g.positions[i] - g.positions[j])) for i, ns in enumerate(g.neighbors)
-                     for j in ns if i < j)
-    return {"houses": len(scans), "nodes_mean": _mean(nodes), "nodes_min": int(min(nodes, default=0)),
-            "nodes_max": int(max(nodes, default=0)), "degree_mean": _mean(degree), "edge_m_mean": _mean(edges),
-            "excluded_viewpoints": int(sum(excluded))}
+        edges.extend(
+            float(np.linalg.norm(g.positions[i] - g.positions[j]))
+            for i, ns in enumerate(g.neighbors)
+            for j in ns
+            if i < j
+        )
+    return {
+        "houses": len(scans),
+        "nodes_mean": _mean(nodes),
+        "nodes_min": int(min(nodes, default=0)),
+        "nodes_max": int(max(nodes, default=0)),
+        "degree_mean": _mean(degree),
+        "edge_m_mean": _mean(edges),
+        "excluded_viewpoints": int(sum(excluded)),
+    }
 
 
 def world_stats(path: str | Path) -> dict:
@@ -82,14 +93,19 @@ def world_stats(path: str | Path) -> dict:
                 door_steps += 1
                 others = set(rooms[e.scan]["rooms"][ra]["doors"]) - {rb}
                 lookalike += any(rooms[e.scan]["rooms"][r]["type"] == vps[b]["type"] for r in others)
-        s_out.update({
-            "hops_mean": _mean(hops), "path_m_mean": _mean(metres), "words_mean": _mean(words),
-            "words_p10": float(np.percentile(words, 10)) if words else 0.0,
-            "words_p90": float(np.percentile(words, 90)) if words else 0.0,
-            "sub_instructions_mean": _mean(subs),
-            "goal_landmark_visible_from_start": _mean(lm_vis),
-            "goal_room_visible_from_start": _mean(room_vis),
-            "door_steps_with_lookalike": round(lookalike / door_steps, 3) if door_steps else 0.0})
+        s_out.update(
+            {
+                "hops_mean": _mean(hops),
+                "path_m_mean": _mean(metres),
+                "words_mean": _mean(words),
+                "words_p10": float(np.percentile(words, 10)) if words else 0.0,
+                "words_p90": float(np.percentile(words, 90)) if words else 0.0,
+                "sub_instructions_mean": _mean(subs),
+                "goal_landmark_visible_from_start": _mean(lm_vis),
+                "goal_room_visible_from_start": _mean(room_vis),
+                "door_steps_with_lookalike": round(lookalike / door_steps, 3) if door_steps else 0.0,
+            }
+        )
         out[split] = s_out
     return out
 
