@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -372,3 +373,42 @@ def test_embedding_cache_memory_is_bounded(setup, tmp_path):
     with EmbeddingCache(tmp_path / "w.h5", brain, obs, mode="a") as writer:  # the writer keeps nothing it wrote
         wrote = writer.get(qs)
         assert len(writer.mem) == 0 and all(torch.equal(a, b) for a, b in zip(wrote, first))
+
+
+def test_embedding_cache_packed_parts_legacy_and_two_brains(setup, tmp_path):
+    """Reads the per-key layout of earlier files; an interrupted part (no keys) is never read and the
+    writer drops it; two brains in one file never read each other's entries."""
+    root, lm = setup
+    for kind in ("state", "imagination"):
+        train_brain(kind, root, "R2R", lm, _cfg("brain.steps=2", "brain.eval_every=2"), tmp_path / kind, log=_quiet)
+    state, _ = load_brain(tmp_path / "state")
+    imagine, _ = load_brain(tmp_path / "imagination")
+    obs = Observer(root, FeatureFile(root.feature_file()))
+    ep = root.episodes("R2R", "train")[0]
+    qs = [Query(ep.instr_id, ep.instruction, ep.scan, vp, 0.1) for vp in ep.path]
+    path = tmp_path / "shared.h5"
+    with EmbeddingCache(path, state, obs, mode="a") as w:
+        want = w.get(qs)
+    with h5py.File(path, "a") as f:  # an entry in the per-key layout, and a part cut before its keys
+        f.create_dataset(
+            Query(ep.instr_id, ep.instruction, ep.scan, ep.path[0], 3.0).path(state.digest),
+            data=np.ones((3, want[0].shape[1]), np.float16),
+        )
+        f[f"{state.digest}/@packed/000001/rows"] = np.zeros((2, want[0].shape[1]), np.float16)
+    old = Query(ep.instr_id, ep.instruction, ep.scan, ep.path[0], 3.0)
+    with EmbeddingCache(path, state, obs, mode="r") as r:
+        got = r.get(qs + [old])
+        assert (r.hits, r.misses) == (len(qs) + 1, 0) and len(r) == len(qs) + 1
+        assert all(torch.equal(a, b) for a, b in zip(got, want)) and torch.equal(
+            got[-1], torch.ones(3, want[0].shape[1])
+        )
+    with EmbeddingCache(path, imagine, obs, mode="a") as w:  # the other brain: its own entries only
+        assert len(w) == 0
+        other = w.get(qs)
+        assert (w.hits, w.misses) == (0, len(qs)) and not torch.equal(other[0], want[0])
+    with EmbeddingCache(path, state, obs, mode="a") as w:  # the writer drops the incomplete part
+        assert len(w) == len(qs) + 1
+    with h5py.File(path, "r") as f:
+        assert list(f[f"{state.digest}/@packed"]) == ["000000"] and list(f[f"{imagine.digest}/@packed"]) == ["000000"]
+    with EmbeddingCache(path, state, obs, mode="r") as r:
+        assert all(torch.equal(a, b) for a, b in zip(r.get(qs), want)) and r.misses == 0

@@ -1,13 +1,20 @@
 """Persistent cache of brain encoder states (State E_t / Imagine E_t) for stage 2.
 
 A brain's ``encode`` depends only on (instruction, viewpoint, heading bin) (see :mod:`inputs`), so its
-output is stored once per key::
+output is stored once per key ``{instr_id}/{scan}_{viewpoint}_{heading bin}``, packed: every write of
+the one writer adds a *part*, three contiguous datasets::
 
-    HDF5 file:  /{brain digest}/{instr_id}/{scan}_{viewpoint}_{heading bin}  ->  [m, d_lm] (float16)
+    /{brain digest}/@packed/{part:06d}/rows     [R, d_lm] float16   the entries' rows, one after another
+    /{brain digest}/@packed/{part:06d}/offsets  [N + 1] int64       entry i is rows[offsets[i]:offsets[i+1]]
+    /{brain digest}/@packed/{part:06d}/keys     [N] str             written last: a part without keys is incomplete
 
-Only the unpadded rows (mask = 1) are kept; :meth:`EmbeddingCache.get_batch` pads again. A miss is
-encoded in batches and returned as stored (rounded to the storage dtype), so a miss and every later
-hit of the same key return identical tensors.
+Opening the file reads every part's keys and offsets into one in-memory index; a reader maps the rows
+(``np.memmap`` of the contiguous dataset), so a hit is a dict lookup and a slice, not an HDF5 group
+traversal (about 1 ms a key in the per-key layout of earlier versions, still read:
+``/{digest}/{instr_id}/{key}`` datasets). A key written twice reads its newest part. Only the unpadded
+rows (mask = 1) are kept; :meth:`EmbeddingCache.get_batch` pads again. A miss is encoded in batches and
+returned as stored (rounded to the storage dtype), so a miss and every later hit of the same key return
+identical tensors.
 
 Sharing between processes (read-mostly): one writer, any number of readers.
 - ``mode="a"`` (writer, e.g. ``fill`` ahead of training): takes an exclusive ``flock`` on
@@ -18,9 +25,8 @@ Sharing between processes (read-mostly): one writer, any number of readers.
 Hits and misses are counted (``hits``, ``misses``). The in-memory layer keeps at most ``mem_limit``
 entries (least recently used out first, stored float16 as in the file), so a long training run's
 memory stays bounded (an entry of [120, 128] is 30 KB). Its entries live in slots of a few large
-pages (:class:`SlotStore`), not in one small allocation each: tens of thousands of 30 KB tensors,
-evicted and replaced all run long, fragmented the C heap to about 3x their size (a hops-1 fill of the
-SYN cpu train split reached 9.7 GB). The writer keeps nothing it has written (a later hit reads it once).
+pages (:class:`SlotStore`): one allocation per entry, evicted and replaced all run long, fragments the
+C heap to several times the entries' size.
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ import numpy as np
 import torch
 
 from ..data.annotations import Episode
-from ..errors import ConfigError
+from ..errors import ConfigError, DataError
 from .brain import Brain
 from .directions import heading_bin, snap_heading
 from .inputs import Observer, Sample
@@ -79,9 +85,17 @@ class Query:
     viewpoint: str
     heading: float
 
-    def path(self, digest: str) -> str:
+    def key(self) -> str:
+        """The entry's key within one brain's entries: ``{instr_id}/{scan}_{viewpoint}_{heading bin}``."""
         iid = self.instr_id.replace("/", "|")
-        return f"{digest}/{iid}/{self.scan}_{self.viewpoint}_{heading_bin(self.heading)}"
+        return f"{iid}/{self.scan}_{self.viewpoint}_{heading_bin(self.heading)}"
+
+    def path(self, digest: str) -> str:
+        """The entry's name in the file's per-key layout (read for files of earlier versions)."""
+        return f"{digest}/{self.key()}"
+
+
+PACKED = "@packed"  # the group of the packed parts, beside the per-key groups (no instr_id has an '@')
 
 
 class EmbeddingCache:
@@ -110,6 +124,9 @@ class EmbeddingCache:
             brain.num_queries + brain.cfg.max_prompt_tokens, brain.lm.config.d_model, getattr(torch, self.dtype.name)
         )
         self._h5: h5py.File | None = None
+        self.index: dict[str, tuple[int, int, int]] = {}  # key -> (part, first row, end row)
+        self.parts: list = []  # each part's rows: np.memmap (reader) or h5py.Dataset (writer)
+        self.legacy = False  # the file holds per-key datasets of this brain (earlier versions)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = open(f"{self.path}.lock", "a+")
         try:
@@ -122,6 +139,7 @@ class EmbeddingCache:
                 self._lock.close()
                 raise ConfigError(f"{self.path}: the embedding cache is being written by another process")
             self._h5 = h5py.File(self.path, "a")
+            self._read_index()
         elif not locked:
             print(
                 f"textdreamer: {self.path} is being written by another process; using an in-memory cache",
@@ -129,8 +147,56 @@ class EmbeddingCache:
             )
         elif self.path.is_file():
             self._h5 = h5py.File(self.path, "r")
+            self._read_index()
+
+    def _read_index(self) -> None:
+        """Index every complete part of this brain; note whether per-key entries exist too."""
+        group = self._h5.get(self.brain.digest)
+        if group is None:
+            return
+        self.legacy = any(name != PACKED for name in group)
+        packed = group.get(PACKED)
+        for name in sorted(packed) if packed is not None else ():
+            part = packed[name]
+            if "keys" not in part:  # interrupted before its keys: never indexed, the writer drops it
+                if self.mode == "a":
+                    del packed[name]
+                continue
+            self._add_part(part)
+
+    def _add_part(self, part: h5py.Group) -> None:
+        try:
+            keys = part["keys"].asstr()[()]
+            offsets = part["offsets"][()]
+            rows = part["rows"]
+        except (KeyError, OSError) as e:
+            raise DataError(f"{self.path}: damaged cache part {part.name} ({e})") from None
+        if len(offsets) != len(keys) + 1 or offsets[-1] != rows.shape[0]:
+            raise DataError(f"{self.path}: cache part {part.name} has {len(keys)} keys for {len(offsets)} offsets")
+        at = rows.id.get_offset() if self.mode == "r" else None
+        if at is not None:  # contiguous: map it, the OS page cache is shared by every reader
+            rows = np.memmap(self.path, dtype=rows.dtype, mode="r", offset=at, shape=rows.shape)
+        ix = len(self.parts)
+        self.parts.append(rows)
+        prefix = f"{self.brain.digest}/"
+        for k, a, b in zip(keys, offsets[:-1].tolist(), offsets[1:].tolist()):
+            self.index[prefix + k] = (ix, a, b)
+
+    def _write_part(self, entries: dict[str, np.ndarray]) -> None:
+        """Append ``entries`` ({full key: [m, d] array}) as one part (the writer)."""
+        packed = self._h5.require_group(f"{self.brain.digest}/{PACKED}")
+        part = packed.create_group(f"{len(packed):06d}")
+        arrays = list(entries.values())
+        offsets = np.zeros(len(arrays) + 1, dtype=np.int64)
+        offsets[1:] = np.cumsum([len(a) for a in arrays])
+        part.create_dataset("rows", data=np.concatenate(arrays).astype(self.dtype))
+        part.create_dataset("offsets", data=offsets)
+        cut = len(self.brain.digest) + 1
+        part.create_dataset("keys", data=np.array([k[cut:] for k in entries], dtype=h5py.string_dtype()))
+        self._add_part(part)
 
     def close(self) -> None:
+        self.parts, self.index = [], {}  # (drops the row maps before the file closes)
         if self._h5 is not None:
             self._h5.close()
             self._h5 = None
@@ -146,9 +212,15 @@ class EmbeddingCache:
 
     def __len__(self) -> int:
         """Entries of this brain in the file (not counting the in-memory layer)."""
-        if self._h5 is None or self.brain.digest not in self._h5:
-            return 0
-        return sum(len(g) for g in self._h5[self.brain.digest].values())
+        if not self.legacy:
+            return len(self.index)
+        old = {
+            f"{self.brain.digest}/{iid}/{name}"
+            for iid, g in self._h5[self.brain.digest].items()
+            if iid != PACKED
+            for name in g
+        }
+        return len(self.index) + len(old - self.index.keys())
 
     def _remember(self, key: str, value: torch.Tensor) -> torch.Tensor:
         """Keep ``value`` (storage dtype) in the memory layer; returns the kept copy."""
@@ -170,7 +242,11 @@ class EmbeddingCache:
         if got is not None:
             self.mem.move_to_end(key)
             return got[1].to(torch.float32, copy=True)
-        if self._h5 is not None:
+        at = self.index.get(key)
+        if at is not None:
+            part, a, b = at
+            return torch.from_numpy(np.asarray(self.parts[part][a:b], dtype=np.float32))
+        if self.legacy:
             ds = self._h5.get(key)  # one traversal of the file's groups (``in`` then ``[]`` is two)
             if ds is not None:
                 value = torch.from_numpy(ds[()])
@@ -180,7 +256,7 @@ class EmbeddingCache:
 
     def _present(self, key: str) -> bool:
         """Whether the key is cached (memory or file), without reading the entry."""
-        return key in self.mem or (self._h5 is not None and self._h5.get(key) is not None)
+        return key in self.mem or key in self.index or (self.legacy and self._h5.get(key) is not None)
 
     @torch.no_grad()
     def get(self, queries: list[Query]) -> list[torch.Tensor]:
@@ -213,6 +289,7 @@ class EmbeddingCache:
         was = self.brain.training
         if was:  # Module.train/eval walks every submodule: skip it when the brain is already frozen in eval
             self.brain.eval()
+        written: dict[str, np.ndarray] = {}
         for i in range(0, len(items), self.batch_size):
             chunk = items[i : i + self.batch_size]
             inp = self.obs.batch([Sample(q.instruction, q.scan, q.viewpoint, q.heading) for _, q in chunk])
@@ -220,13 +297,12 @@ class EmbeddingCache:
             for (key, _), h, m in zip(chunk, hidden, mask):
                 arr = h[m.bool()].cpu().numpy().astype(self.dtype)
                 done[key] = torch.from_numpy(arr)  # its own memory: what this call returns
-                if self.mode == "a":  # written to the file, not kept: a later hit reads it once
-                    if key in self._h5:
-                        del self._h5[key]
-                    self._h5.create_dataset(key, data=arr)
+                if self.mode == "a":  # written to the file, not kept: a later hit reads it from there
+                    written[key] = arr
                 else:
                     self._remember(key, done[key])
-        if self.mode == "a":
+        if written:
+            self._write_part(written)
             self._h5.flush()
         if was:
             self.brain.train()
