@@ -129,12 +129,14 @@ def plan_rows(table: str, rows: str | None, seeds: int, preset: str, overrides: 
 
 
 def _last_iteration(run_dir: Path) -> int | None:
-    """Iteration of the run's last resumable checkpoint (None: no checkpoint yet)."""
-    from .train.checkpoint import read_pointer
+    """Iteration of the run's last intact resumable checkpoint (None: no checkpoint yet)."""
+    from .train.checkpoint import first_intact, read_pointer
 
-    last = read_pointer(run_dir).get("last")
-    state = run_dir / last / "state.json" if last else None
-    return int(read_json(state)["trainer"]["iteration"]) if state and state.is_file() else None
+    pointer = read_pointer(run_dir)
+    if not pointer.get("last"):
+        return None
+    ck, _ = first_intact(run_dir, [pointer["last"], pointer.get("previous")])
+    return int(ck.state["trainer"]["iteration"])
 
 
 def _train(cfg, root: Path, dataset: str, features: str | None, run_dir: Path, digest: str) -> str:

@@ -17,7 +17,7 @@ from ..data.annotations import Episode
 from ..data.features import FeatureFile
 from ..data.root import DatasetRoot
 from ..errors import ConfigError, DataError
-from ..train.checkpoint import is_checkpoint, load_weights, read_meta, read_pointer
+from ..train.checkpoint import is_checkpoint, load_into, read_checkpoint, read_pointer
 from .atd import make_injection
 from .brain_source import BrainSource
 from .config import PolicyConfig
@@ -53,15 +53,17 @@ def decode_batch(
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
-    """A checkpoint directory from a run directory (best, else last) or a checkpoint directory."""
+    """A checkpoint directory from a run directory (best, else last) or a checkpoint directory.
+
+    The checkpoint the pointer names is returned even when it is missing or damaged: loading it then
+    fails with a one-line DataError naming the file (evaluating another checkpoint would mislead)."""
     path = Path(path)
     if is_checkpoint(path):
         return path
     pointer = read_pointer(path)
     for key in ("best", "last"):
-        rel = pointer.get(key)
-        if rel and is_checkpoint(path / rel):
-            return path / rel
+        if pointer.get(key):
+            return path / pointer[key]
     raise ConfigError(f"{path}: not a checkpoint and not a run directory with checkpoints (checkpoints.json)")
 
 
@@ -103,7 +105,8 @@ def load_policy_agent(
     """
     root = root if isinstance(root, DatasetRoot) else DatasetRoot(root)
     ckpt = resolve_checkpoint(path)
-    meta = read_meta(ckpt)
+    ck = read_checkpoint(ckpt)  # every file checked before the features load
+    meta = ck.meta
     try:
         cfg = PolicyConfig(**meta["policy"])
     except TypeError as e:
@@ -121,7 +124,7 @@ def load_policy_agent(
     brains = BrainSource(cfg, root, ff) if cfg.brains != "none" else None
     torch.manual_seed(seed)
     model = GraphPolicy(cfg, ff.dim, enc.dim, injection=make_injection(cfg, brains.dim if brains else None))
-    load_weights(ckpt, model)
+    load_into(model, ck)
     return PolicyAgent(
         model, cfg, ff, instruction_cache(enc, root.work), name=f"policy {Path(path).name}", brains=brains
     )

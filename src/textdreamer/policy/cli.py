@@ -72,14 +72,14 @@ def run_export(args) -> int:
     from pathlib import Path
 
     from ..errors import ConfigError
-    from ..train.checkpoint import read_meta, write_pointer
+    from ..train.checkpoint import read_checkpoint, write_pointer
     from .agent import resolve_checkpoint
 
     run, out = Path(args.run), Path(args.out)
     if out.exists():
         raise ConfigError(f"{out}: already exists (export writes a new directory)")
     ckpt = resolve_checkpoint(run)
-    if read_meta(ckpt)["policy"].get("brains", "none") != "none":
+    if read_checkpoint(ckpt).meta["policy"].get("brains", "none") != "none":  # a damaged one is not shipped
         raise ConfigError(f"{run}: an ATD policy names its brains by path; export ships baseline policies only")
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)

@@ -5,15 +5,20 @@ one filesystem), so a killed run leaves either the old or the new checkpoint, ne
 
     model.safetensors       the model's state_dict
     meta.json               what is needed to rebuild the model (configs, feature/text widths, ...)
+                            and the sha256 of the other files ("sha256"; absent in older checkpoints)
     optimizer.safetensors   optimizer state tensors, keys "{param_index}.{name}"   (resumable only)
     state.json              optimizer param groups and scalar state, scheduler, RNG states
                             (torch / numpy / python, as JSON lists), iteration and trainer state
 
-Loading uses ``safetensors.torch.load_file`` and ``json`` only; ``torch.load`` is never called.
+Loading uses ``safetensors.torch.load`` and ``json`` only; ``torch.load`` is never called. Every file
+is read and checked (present, whole, digest) before anything is applied; a bad one is a one-line
+DataError naming it (``ckpt/iter_0000200/model.safetensors: truncated or damaged safetensors file``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import os
 import random
@@ -22,8 +27,10 @@ import uuid
 from pathlib import Path
 
 import numpy as np
+import safetensors.torch
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError
+from safetensors.torch import save_file
 
 from ..data.jsonio import read_json, write_json_atomic
 from ..errors import DataError
@@ -32,6 +39,7 @@ MODEL_FILE = "model.safetensors"
 OPTIM_FILE = "optimizer.safetensors"
 META_FILE = "meta.json"
 STATE_FILE = "state.json"
+SUMS = "sha256"  # meta.json key: {file name: hex sha256} of the other files (absent in older checkpoints)
 FORMAT = 1
 
 
@@ -92,14 +100,72 @@ def _join_optimizer(tensors: dict[str, torch.Tensor], js: dict) -> dict:
     return {"state": state, "param_groups": groups}
 
 
+# ---- reading files -------------------------------------------------------------------------------
+def file_sha256(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _read_bytes(f: Path) -> bytes:
+    if not f.is_file():
+        raise DataError(f, None, "checkpoint file missing")
+    try:
+        return f.read_bytes()
+    except OSError as e:
+        raise DataError(f, None, f"unreadable ({type(e).__name__}: {e})") from None
+
+
+def _check_sum(f: Path, data: bytes, sha256: str | None) -> None:
+    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
+        raise DataError(f, None, f"damaged file (its sha256 differs from the one in {META_FILE})")
+
+
+def read_tensors(file: str | Path, sha256: str | None = None) -> dict[str, torch.Tensor]:
+    """Every tensor of a safetensors file; one-line DataError naming it when it is missing, truncated,
+    damaged, or its bytes differ from ``sha256``."""
+    f = Path(file)
+    data = _read_bytes(f)
+    try:
+        tensors = safetensors.torch.load(data)
+    except (SafetensorError, ValueError, RuntimeError) as e:
+        msg = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+        raise DataError(f, None, f"truncated or damaged safetensors file ({msg})") from None
+    _check_sum(f, data, sha256)
+    return tensors
+
+
+def safetensors_metadata(file: str | Path) -> dict[str, str]:
+    """The ``__metadata__`` of a safetensors file (after :func:`read_tensors` has checked it)."""
+    f = Path(file)
+    with open(f, "rb") as fh:
+        n = int.from_bytes(fh.read(8), "little")
+        try:
+            return json.loads(fh.read(n)).get("__metadata__") or {}
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+            raise DataError(f, None, "truncated or damaged safetensors header") from None
+
+
+def _read_state(f: Path, sha256: str | None) -> dict:
+    full = read_json(f)
+    if not isinstance(full, dict):
+        raise DataError(f, None, "expected a JSON object")
+    _check_sum(f, _read_bytes(f), sha256)
+    return full
+
+
 # ---- directories --------------------------------------------------------------------------------
-def _model_tensors(model: torch.nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+def _model_tensors(model: torch.nn.Module | dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    sd = model if isinstance(model, dict) else model.state_dict()
+    return {k: v.detach().contiguous().cpu() for k, v in sd.items()}
 
 
 def write_checkpoint(
     path: str | Path,
-    model: torch.nn.Module,
+    model: torch.nn.Module | dict[str, torch.Tensor],
     meta: dict,
     optimizer: torch.optim.Optimizer | None = None,
     scheduler=None,
@@ -107,8 +173,10 @@ def write_checkpoint(
 ) -> Path:
     """Write a checkpoint directory atomically (temp dir + rename); returns ``path``.
 
-    Without ``optimizer`` only the weights and ``meta`` are written (an inference checkpoint).
-    ``state`` holds JSON-serialisable trainer state; RNG states are added automatically.
+    ``model``: a module (its state_dict) or the tensors themselves. Without ``optimizer`` only the
+    weights and ``meta`` are written (an inference checkpoint). ``state`` holds JSON-serialisable
+    trainer state; RNG states are added automatically. ``meta.json`` records the sha256 of every other
+    file, so that reading finds a damaged one.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -116,7 +184,6 @@ def write_checkpoint(
     tmp.mkdir()
     try:
         save_file(_model_tensors(model), str(tmp / MODEL_FILE))
-        (tmp / META_FILE).write_text(json.dumps({"format": FORMAT, **meta}, indent=1, sort_keys=True))
         if optimizer is not None:
             tensors, opt_js = _split_optimizer(optimizer)
             save_file(tensors, str(tmp / OPTIM_FILE))
@@ -127,6 +194,8 @@ def write_checkpoint(
                 "trainer": state or {},
             }
             (tmp / STATE_FILE).write_text(json.dumps(full))
+        sums = {f.name: file_sha256(f) for f in sorted(tmp.iterdir())}
+        (tmp / META_FILE).write_text(json.dumps({"format": FORMAT, **meta, SUMS: sums}, indent=1, sort_keys=True))
         for f in tmp.iterdir():
             with open(f, "rb") as fh:
                 os.fsync(fh.fileno())
@@ -140,31 +209,94 @@ def write_checkpoint(
 
 
 def is_checkpoint(path: str | Path) -> bool:
+    """Whether ``path`` looks like a checkpoint directory (its files may still be damaged)."""
     path = Path(path)
-    return (path / MODEL_FILE).is_file() and (path / META_FILE).is_file()
+    return (path / MODEL_FILE).is_file() or (path / META_FILE).is_file()
 
 
 def read_meta(path: str | Path) -> dict:
-    """The checkpoint's ``meta.json``."""
+    """The checkpoint's ``meta.json`` (with the files' sha256 under ``"sha256"`` when it records them)."""
     f = Path(path) / META_FILE
     if not f.is_file():
         raise DataError(f, None, "not a checkpoint (meta.json missing)")
     meta = read_json(f)
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise DataError(f, "format", f"unsupported checkpoint format (expected {FORMAT})")
+    if not isinstance(meta.get(SUMS, {}), dict):
+        raise DataError(f, SUMS, "expected a JSON object of file digests")
     return meta
 
 
-def load_weights(path: str | Path, model: torch.nn.Module) -> None:
-    """Load ``model.safetensors`` into ``model`` (strict); DataError on missing or mismatched keys."""
-    f = Path(path) / MODEL_FILE
-    if not f.is_file():
-        raise DataError(f, None, "checkpoint weights not found")
+@dataclasses.dataclass
+class Checkpoint:
+    """A checkpoint read whole and checked, nothing applied yet (:func:`read_checkpoint`).
+
+    ``state``: state.json (``optimizer`` joined back into a state_dict), None unless resumable."""
+
+    path: Path
+    meta: dict
+    weights: dict[str, torch.Tensor]
+    state: dict | None = None
+
+
+def read_checkpoint(path: str | Path, resumable: bool = False) -> Checkpoint:
+    """Read and check every file of a checkpoint (the optimizer and state too when ``resumable``).
+
+    A missing, truncated or damaged file (size, safetensors header, sha256 recorded in meta.json,
+    JSON, keys) is a one-line DataError naming it. Checkpoints written before the digests existed are
+    checked for everything but the digests.
+    """
+    path = Path(path)
+    meta = read_meta(path)
+    sums = meta.get(SUMS, {})
+    weights = read_tensors(path / MODEL_FILE, sums.get(MODEL_FILE))
+    if not resumable:
+        return Checkpoint(path, meta, weights)
+    sf = path / STATE_FILE
+    if not sf.is_file():
+        raise DataError(sf, None, "not a resumable checkpoint (state.json missing)")
+    full = _read_state(sf, sums.get(STATE_FILE))
+    tensors = read_tensors(path / OPTIM_FILE, sums.get(OPTIM_FILE))
     try:
-        model.load_state_dict(load_file(str(f)), strict=True)
+        full["optimizer"] = _join_optimizer(tensors, full["optimizer"])
+        if not isinstance(full["rng"], dict) or not {"torch", "numpy", "python"} <= set(full["rng"]):
+            raise KeyError("rng")
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise DataError(sf, None, f"incomplete resumable state ({type(e).__name__}: {e})") from None
+    return Checkpoint(path, meta, weights, full)
+
+
+def restore(ck: Checkpoint, optimizer=None, scheduler=None, restore_rng: bool = True) -> dict:
+    """Apply a resumable checkpoint's optimizer, scheduler and RNG states; returns the trainer state."""
+    if ck.state is None:
+        raise DataError(ck.path / STATE_FILE, None, "not a resumable checkpoint (state.json missing)")
+    if optimizer is not None:
+        try:
+            optimizer.load_state_dict(ck.state["optimizer"])
+        except (ValueError, KeyError, RuntimeError) as e:
+            raise DataError(ck.path / OPTIM_FILE, None, f"does not fit the optimizer ({e})") from None
+    if scheduler is not None and ck.state.get("scheduler") is not None:
+        scheduler.load_state_dict(ck.state["scheduler"])
+    if restore_rng:
+        set_rng_state(ck.state["rng"])
+    return ck.state.get("trainer", {})
+
+
+def load_into(model: torch.nn.Module, ck: Checkpoint) -> None:
+    """Load a read checkpoint's weights into ``model`` (strict); DataError naming the file on a mismatch."""
+    try:
+        model.load_state_dict(ck.weights, strict=True)
     except RuntimeError as e:
         first = str(e).strip().splitlines()
-        raise DataError(f, None, f"weights do not fit the model: {' '.join(first[:2])[:300]}") from None
+        raise DataError(
+            ck.path / MODEL_FILE, None, f"weights do not fit the model: {' '.join(first[:2])[:300]}"
+        ) from None
+
+
+def load_weights(path: str | Path, model: torch.nn.Module) -> None:
+    """Load ``model.safetensors`` into ``model`` (strict); DataError on a missing or damaged file or
+    mismatched keys."""
+    load_into(model, read_checkpoint(path))
 
 
 def load_checkpoint(
@@ -174,41 +306,53 @@ def load_checkpoint(
     scheduler=None,
     restore_rng: bool = True,
 ) -> dict:
-    """Load weights (and optimizer, scheduler, RNG when given/asked); returns the trainer state dict."""
-    path = Path(path)
-    load_weights(path, model)
-    if optimizer is None and scheduler is None and not restore_rng:
-        return {}
-    sf = path / STATE_FILE
-    if not sf.is_file():
-        raise DataError(sf, None, "not a resumable checkpoint (state.json missing)")
-    full = read_json(sf)
-    if optimizer is not None:
-        optimizer.load_state_dict(_join_optimizer(load_file(str(path / OPTIM_FILE)), full["optimizer"]))
-    if scheduler is not None and full.get("scheduler") is not None:
-        scheduler.load_state_dict(full["scheduler"])
-    if restore_rng:
-        set_rng_state(full["rng"])
-    return full.get("trainer", {})
+    """Load weights (and optimizer, scheduler, RNG when given/asked); returns the trainer state dict.
+    Every file is read and checked before anything is applied."""
+    resumable = optimizer is not None or scheduler is not None or restore_rng
+    ck = read_checkpoint(path, resumable=resumable)
+    load_into(model, ck)
+    return restore(ck, optimizer, scheduler, restore_rng) if resumable else {}
 
 
 # ---- the run's pointer file -----------------------------------------------------------------------
 POINTER = "checkpoints.json"
+KEPT = ("last", "previous", "best")  # pointer keys naming the checkpoint dirs that are kept
 
 
 def read_pointer(run_dir: str | Path) -> dict:
-    """``{"last": rel path | None, "best": rel path | None, ...}`` of a run directory ({} when absent)."""
+    """``{"last": rel path | None, "previous": rel path | None, "best": rel path | None, ...}`` of a run
+    directory ({} when absent). ``previous``, the periodic checkpoint before ``last``, is absent in
+    pointers written before it existed."""
     f = Path(run_dir) / POINTER
-    return read_json(f) if f.is_file() else {}
+    ptr = read_json(f) if f.is_file() else {}
+    if not isinstance(ptr, dict):
+        raise DataError(f, None, "expected a JSON object")
+    return ptr
+
+
+def prune_checkpoints(run_dir: str | Path, keep) -> None:
+    """Delete the directories under ``run_dir/ckpt`` whose ``ckpt/NAME`` is not in ``keep``."""
+    ck = Path(run_dir) / "ckpt"
+    if ck.is_dir():
+        for d in ck.iterdir():
+            if d.is_dir() and f"ckpt/{d.name}" not in keep:
+                shutil.rmtree(d, ignore_errors=True)
 
 
 def write_pointer(run_dir: str | Path, pointer: dict) -> None:
     """Atomically replace the pointer file, then delete checkpoint dirs it no longer names."""
     run_dir = Path(run_dir)
     write_json_atomic(run_dir / POINTER, pointer)
-    keep = {v for k, v in pointer.items() if k in ("last", "best") and v}
-    ck = run_dir / "ckpt"
-    if ck.is_dir():
-        for d in ck.iterdir():
-            if d.is_dir() and f"ckpt/{d.name}" not in keep:
-                shutil.rmtree(d, ignore_errors=True)
+    prune_checkpoints(run_dir, {v for k, v in pointer.items() if k in KEPT and v})
+
+
+def first_intact(run_dir: str | Path, candidates, resumable: bool = True) -> tuple[Checkpoint, list[str]]:
+    """The first of ``candidates`` (paths relative to ``run_dir``) that reads whole, and the one-line
+    errors of those before it; DataError naming every damaged file when none does."""
+    run_dir, errors = Path(run_dir), []
+    for rel in dict.fromkeys(c for c in candidates if c):
+        try:
+            return read_checkpoint(run_dir / rel, resumable=resumable), errors
+        except DataError as e:
+            errors.append(str(e))
+    raise DataError(run_dir, None, f"no intact checkpoint to resume from ({'; '.join(errors) or 'none recorded'})")

@@ -28,8 +28,10 @@ Run directory::
                         started), elapsed_s (wall time incl. validation), time (Unix seconds), ...}
                         or {"event": "val", iteration, split, TL, NE, SR, OSR, SPL, ..., val_s}
     tb/                 TensorBoard events
-    checkpoints.json    {"last": "ckpt/iter_0000100", "best": "ckpt/best_0000100", best score, ...}
-    ckpt/iter_N/        resumable checkpoint (weights, optimizer, scheduler, RNG, episode order)
+    checkpoints.json    {"last": "ckpt/iter_0000200", "previous": "ckpt/iter_0000100", "best": "ckpt/best_0000100",
+                        best score, ...}
+    ckpt/iter_N/        resumable checkpoints, the last two (weights, optimizer, scheduler, RNG, episode order);
+                        ``--resume`` falls back to the previous one when the last is damaged
     ckpt/best_N/        weights of the best validation
 """
 
@@ -39,6 +41,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -59,9 +62,10 @@ from ..policy.model import GraphPolicy
 from ..policy.rollout import rollout, twin_episodes
 from . import distributed
 from .checkpoint import (
-    is_checkpoint,
-    load_checkpoint,
+    first_intact,
+    load_into,
     read_pointer,
+    restore,
     rng_state,
     seed_everything,
     set_rng_state,
@@ -199,6 +203,7 @@ class PolicyTrainer:
         self.env = NavBatchEnv(self.root, self.features, max_steps=None)
         self.sampler = EpisodeSampler(len(self.train_eps), self.tc.seed)
         self.iteration = 0
+        self._last_ckpt: str | None = None  # the last checkpoint written or resumed from (ckpt/iter_N)
         self.best = {"score": -1.0, "iteration": None}
         self.last_val: dict[str, dict] = {}
 
@@ -372,7 +377,9 @@ class PolicyTrainer:
         pointer = read_pointer(self.out)
         name = f"ckpt/iter_{self.iteration:07d}"
         write_checkpoint(self.out / name, self.model, self.meta(), self.optimizer, self.scheduler, state)
-        pointer["last"] = name
+        if self._last_ckpt != name:  # keep the one before: resume falls back to it when the last is damaged
+            pointer["previous"] = self._last_ckpt
+        pointer["last"] = self._last_ckpt = name
         if new_best:
             best = f"ckpt/best_{self.iteration:07d}"
             write_checkpoint(self.out / best, self.model, self.meta())
@@ -380,15 +387,23 @@ class PolicyTrainer:
             pointer["best_score"] = self.best["score"]
             pointer["best_iteration"] = self.iteration
             pointer["best_metric"] = f"{self.best_split} SPL"
-        write_pointer(self.out, pointer)
+        write_pointer(self.out, pointer)  # deletes the periodic checkpoints before "previous"
         distributed.barrier()
 
     def _resume(self) -> bool:
-        """Restore the last checkpoint of ``out``; False when there is none (fresh start)."""
-        last = read_pointer(self.out).get("last")
-        if not last or not is_checkpoint(self.out / last):
+        """Restore the last intact checkpoint of ``out`` ("last", else "previous", with a one-line
+        warning naming the damaged file); False when the run has none yet (fresh start), DataError
+        when every one it records is damaged."""
+        pointer = read_pointer(self.out)
+        if not pointer.get("last"):
             return False
-        st = load_checkpoint(self.out / last, self.model, self.optimizer, self.scheduler)
+        ck, damaged = first_intact(self.out, [pointer["last"], pointer.get("previous")])
+        if damaged and self.rank == 0:
+            rel = ck.path.relative_to(self.out).as_posix()
+            print(f"textdreamer: warning: {damaged[0]}; resuming from {rel}", file=sys.stderr)
+        load_into(self.model, ck)
+        st = restore(ck, self.optimizer, self.scheduler)
+        self._last_ckpt = ck.path.relative_to(self.out).as_posix()
         self.iteration = int(st["iteration"])
         self.sampler = EpisodeSampler(len(self.train_eps), self.tc.seed, **st["sampler"])
         self.best, self.last_val = st["best"], st.get("last_val", {})
