@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -213,9 +214,9 @@ def test_train_cli_lm_bit_identical_and_checkpoint(setup, tmp_path):
         if key is not None:
             assert torch.equal(v, before[key]), k
     assert load_file(str(lm / "model.safetensors")).keys() == before.keys()
-    saved = load_file(str(out / "best.safetensors"))
+    saved = load_file(str(out / meta["best"]["file"]))
     assert saved and all(k.startswith(TRAINABLE) for k in saved)
-    assert {p.suffix for p in out.iterdir()} <= {".json", ".safetensors", ".jsonl", ".lock"}
+    assert {p.suffix for p in out.rglob("*") if p.is_file()} <= {".json", ".safetensors", ".jsonl", ".lock"}
     assert meta["step"] == 20 and meta["best"]["val_tokens"] > 0 and 0 <= meta["best"]["val_token_acc"] <= 1
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in lines if "val_loss" in r] == [10, 20]
@@ -245,8 +246,8 @@ def test_resume_matches_uninterrupted(setup, tmp_path):
     res = train_brain(
         "imagination", root, "R2R", lm, _cfg("brain.steps=20"), tmp_path / "part", resume=True, log=_quiet
     )
-    a = load_file(str(tmp_path / "full" / full["weights"]))
-    b = load_file(str(tmp_path / "part" / res["weights"]))
+    a = load_file(str(tmp_path / "full" / full["checkpoint"] / "model.safetensors"))
+    b = load_file(str(tmp_path / "part" / res["checkpoint"] / "model.safetensors"))
     assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
 
 
@@ -372,3 +373,84 @@ def test_embedding_cache_memory_is_bounded(setup, tmp_path):
     with EmbeddingCache(tmp_path / "w.h5", brain, obs, mode="a") as writer:  # the writer keeps nothing it wrote
         wrote = writer.get(qs)
         assert len(writer.mem) == 0 and all(torch.equal(a, b) for a, b in zip(wrote, first))
+
+
+def _write_legacy_brain(new: Path, old: Path, step: int) -> None:
+    """The brain directory ``new`` as the flat format before train/checkpoint.py wrote it, at ``step``."""
+    from safetensors.torch import save_file
+
+    from textdreamer.train.brain_trainer import brain_digest
+    from textdreamer.train.checkpoint import read_checkpoint
+
+    old.mkdir()
+    meta = json.loads((new / "state.json").read_text())
+    ck = read_checkpoint(new / f"ckpt/step_{step:07d}", resumable=True)
+    save_file(ck.weights, str(old / f"weights-{step}.safetensors"))
+    save_file(ck.weights, str(old / "best.safetensors"))
+    opt = ck.state["optimizer"]
+    tensors = {f"state.{i}.{k}": v for i, st in opt["state"].items() for k, v in st.items()}
+    tensors["rng.torch"] = torch.tensor(ck.state["rng"]["torch"], dtype=torch.uint8)
+    save_file(tensors, str(old / f"optim-{step}.safetensors"), {"param_groups": json.dumps(opt["param_groups"])})
+    last = ck.state["trainer"]["last"]
+    digest = brain_digest(old / "best.safetensors", meta["lm_fingerprint"], meta["kind"])
+    for k in ("checkpoint", "previous"):
+        meta.pop(k)
+    meta |= {
+        "step": step,
+        "last": last,
+        "weights": f"weights-{step}.safetensors",
+        "optimizer": f"optim-{step}.safetensors",
+    }
+    meta["best"] = {"step": step, **last, "file": "best.safetensors", "digest": digest}
+    (old / "state.json").write_text(json.dumps(meta))
+
+
+def test_damaged_brain_checkpoint_falls_back_and_the_old_format_still_resumes(setup, tmp_path, capsys):
+    """The last checkpoint damaged: resume from the one before gives the uninterrupted run's weights;
+    a directory of the old flat format loads and resumes; a damaged best or every checkpoint damaged is
+    a one-line DataError."""
+    import shutil
+
+    from textdreamer.errors import DataError
+
+    root, lm = setup
+    cfg = _cfg("brain.steps=20")
+    full = train_brain("state", root, "R2R", lm, cfg, tmp_path / "full", log=_quiet)
+    assert sorted(p.name for p in (tmp_path / "full" / "ckpt").iterdir() if p.name.startswith("step_")) == [
+        "step_0000010",
+        "step_0000020",
+    ]
+    assert (full["checkpoint"], full["previous"]) == ("ckpt/step_0000020", "ckpt/step_0000010")
+    want = load_file(str(tmp_path / "full" / "ckpt/step_0000020/model.safetensors"))
+
+    def same_as_full(res: dict, out: Path) -> None:
+        got = load_file(str(out / res["checkpoint"] / "model.safetensors"))
+        assert res["step"] == 20 and got.keys() == want.keys()
+        assert all(torch.allclose(got[k], want[k], atol=1e-6) for k in want)
+        assert load_brain(out)[1]["best"]["val_loss"] == pytest.approx(full["best"]["val_loss"], abs=1e-5)
+
+    cut = tmp_path / "cut"
+    shutil.copytree(tmp_path / "full", cut)
+    f = cut / "ckpt/step_0000020/optimizer.safetensors"
+    f.write_bytes(f.read_bytes()[:100])
+    capsys.readouterr()
+    same_as_full(train_brain("state", root, "R2R", lm, cfg, cut, resume=True, log=_quiet), cut)
+    err = [x for x in capsys.readouterr().err.splitlines() if x.startswith("textdreamer")]  # no progress bars
+    assert len(err) == 1 and "step_0000020/optimizer.safetensors: truncated or damaged safetensors file" in err[0]
+    assert err[0].endswith("resuming from ckpt/step_0000010")
+
+    legacy = tmp_path / "legacy"
+    _write_legacy_brain(tmp_path / "full", legacy, 10)
+    assert load_brain(legacy)[1]["best"]["file"] == "best.safetensors"
+    res = train_brain("state", root, "R2R", lm, cfg, legacy, resume=True, log=_quiet)
+    same_as_full(res, legacy)
+    assert not list(legacy.glob("weights-*")) and not list(legacy.glob("optim-*"))
+
+    best = cut / json.loads((cut / "state.json").read_text())["best"]["file"]
+    best.write_bytes(best.read_bytes()[:-8])
+    with pytest.raises(DataError, match="model.safetensors: truncated or damaged safetensors file"):
+        load_brain(cut)
+    for d in ("step_0000010", "step_0000020"):
+        (cut / "ckpt" / d / "state.json").write_text("{")
+    with pytest.raises(DataError, match="no intact checkpoint to resume from .*step_0000020/state.json: line 1"):
+        train_brain("state", root, "R2R", lm, cfg, cut, resume=True, log=_quiet)

@@ -29,6 +29,7 @@ from transformers import (
 )
 
 from ..errors import DataError
+from ..train.checkpoint import check_safetensors
 
 
 @dataclass
@@ -77,11 +78,14 @@ def _weight_files(path: Path) -> list[Path]:
             names = sorted(set(json.loads(index.read_text())["weight_map"].values()))
         except (json.JSONDecodeError, KeyError):
             raise DataError(index, "weight_map", "malformed safetensors index") from None
-        return [path / n for n in names]
-    single = path / "model.safetensors"
-    if single.is_file():
-        return [single]
-    raise DataError(path, "model.safetensors", "no safetensors weights (pickle checkpoints are not loaded)")
+        files = [path / n for n in names]
+    elif (path / "model.safetensors").is_file():
+        files = [path / "model.safetensors"]
+    else:
+        raise DataError(path, "model.safetensors", "no safetensors weights (pickle checkpoints are not loaded)")
+    for f in files:
+        check_safetensors(f)
+    return files
 
 
 def _read_prefixed(files: list[Path], prefixes: tuple[str, ...]) -> dict[str, torch.Tensor]:

@@ -5,16 +5,19 @@ the root's view features, and the frozen LM from ``--lm``. AdamW with linear war
 gradient clipping; every ``eval_every`` steps: validation loss and teacher-forced token accuracy on a
 fixed, seeded subset of the validation labels, then a checkpoint.
 
-Checkpoint directory (never pickle; every file written to a temporary name and renamed):
+Brain directory (never pickle; checkpoints written by :mod:`textdreamer.train.checkpoint`):
 
-    state.json                 step, config, LM path + fingerprint, features, file names, best metrics
-    weights-{step}.safetensors trainable weights only (query tokens, Q-Former, projections)
-    optim-{step}.safetensors   AdamW moments + torch RNG state; param groups in the metadata
-    best.safetensors           the weights with the lowest validation loss (what :func:`load_brain` loads)
-    metrics.jsonl              one line per logged step / validation
+    state.json            step, config, LM path + fingerprint, features, best metrics, and the checkpoints:
+                          "checkpoint" (the last), "previous" (the one before), best["file"]
+    ckpt/step_N/          resumable checkpoint: trainable weights only (query tokens, Q-Former,
+                          projections), AdamW state, scheduler, RNG; the last two are kept
+    ckpt/best_N/          the weights with the lowest validation loss (what :func:`load_brain` loads)
+    metrics.jsonl         one line per logged step / validation
 
-``--resume`` continues from ``state.json``: the batch order is a function of (seed, epoch), so a
-resumed run sees the batches an uninterrupted one would.
+``--resume`` continues from the last checkpoint, or from the previous one (a one-line warning naming
+the damaged file) when the last does not read whole; the batch order is a function of (seed, epoch),
+so a resumed run sees the batches an uninterrupted one would. Directories written before (flat
+``weights-{step}.safetensors``, ``optim-{step}.safetensors``, ``best.safetensors``) still load and resume.
 """
 
 from __future__ import annotations
@@ -22,13 +25,13 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import sys
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from ..brains.backbone import load_backbone
@@ -41,43 +44,46 @@ from ..data.features import FeatureFile
 from ..data.jsonio import read_json, write_json_atomic
 from ..data.root import DatasetRoot
 from ..errors import ConfigError, DataError
+from .checkpoint import (
+    MODEL_FILE,
+    STATE_FILE,
+    first_intact,
+    prune_checkpoints,
+    read_checkpoint,
+    read_tensors,
+    restore,
+    safetensors_metadata,
+    write_checkpoint,
+)
 
 STATE = "state.json"
-BEST = "best.safetensors"
+LEGACY_BEST = "best.safetensors"  # the best weights of directories written before ckpt/best_N
 LOG_EVERY = 10  # steps between training-loss lines in metrics.jsonl
 
 
-def _save_atomic(tensors: dict[str, torch.Tensor], path: Path, metadata: dict | None = None) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp), metadata=metadata)
-    tmp.replace(path)
-
-
-def save_optimizer(opt: torch.optim.Optimizer, path: Path) -> None:
-    """AdamW state as safetensors (moments per parameter index) + torch RNG; groups in the metadata."""
-    sd = opt.state_dict()
-    tensors = {
-        f"state.{i}.{name}": (v if torch.is_tensor(v) else torch.tensor(v))
-        for i, st in sd["state"].items()
-        for name, v in st.items()
-    }
-    tensors["rng.torch"] = torch.get_rng_state()
-    _save_atomic(tensors, path, {"param_groups": json.dumps(sd["param_groups"])})
-
-
 def load_optimizer(opt: torch.optim.Optimizer, path: Path) -> None:
-    from safetensors import safe_open
-
-    with safe_open(str(path), framework="pt") as f:
-        groups = json.loads(f.metadata()["param_groups"])
+    """Restore an ``optim-{step}.safetensors`` of the format before :mod:`~textdreamer.train.checkpoint`
+    (moments per parameter index + torch RNG, param groups in the metadata)."""
+    tensors = read_tensors(path)
+    try:
+        groups = json.loads(safetensors_metadata(path)["param_groups"])
         state: dict[int, dict] = {}
-        for k in f.keys():
-            if k == "rng.torch":
-                torch.set_rng_state(f.get_tensor(k))
-                continue
-            _, i, name = k.split(".", 2)
-            state.setdefault(int(i), {})[name] = f.get_tensor(k)
-    opt.load_state_dict({"state": state, "param_groups": groups})
+        for k, v in tensors.items():
+            if k != "rng.torch":
+                _, i, name = k.split(".", 2)
+                state.setdefault(int(i), {})[name] = v
+        opt.load_state_dict({"state": state, "param_groups": groups})
+    except (KeyError, ValueError, json.JSONDecodeError) as e:
+        raise DataError(path, None, f"damaged or foreign optimizer state ({type(e).__name__}: {e})") from None
+    if "rng.torch" in tensors:
+        torch.set_rng_state(tensors["rng.torch"])
+
+
+def _load_trainable(brain: Brain, tensors: dict[str, torch.Tensor], f: Path) -> None:
+    try:
+        brain.load_trainable_state_dict(tensors)
+    except ValueError as e:
+        raise DataError(f, None, str(e)) from None
 
 
 def brain_digest(weights_file: Path, lm_fingerprint: str, kind: str) -> str:
@@ -157,16 +163,12 @@ def train_brain(
         "best": None,
         "wall_s": 0.0,
     }
+    last_good = None
     if resume and state_file.is_file():
         meta = read_json(state_file)
-        if meta["config"] != dataclasses.asdict(cfg) or meta["kind"] != kind:
+        if meta.get("config") != dataclasses.asdict(cfg) or meta.get("kind") != kind:
             raise ConfigError(f"{state_file}: --resume with a different brain or config than the checkpoint's")
-        brain.load_trainable_state_dict(load_file(str(out / meta["weights"])))
-        load_optimizer(opt, out / meta["optimizer"])
-        with warnings.catch_warnings():  # replay the schedule to the resumed step
-            warnings.simplefilter("ignore")
-            for _ in range(meta["step"]):
-                sched.step()
+        meta, last_good = _resume(brain, opt, sched, out, meta)
         log(f"brain train: resuming {kind} at step {meta['step']}")
     out.mkdir(parents=True, exist_ok=True)
     bs, step0 = cfg.batch_size, meta["step"]
@@ -202,7 +204,8 @@ def train_brain(
                 mlog.write(json.dumps({"step": done, **v}) + "\n")
                 mlog.flush()
                 bar.set_postfix(loss=f"{loss.item():.3f}", val=f"{v['val_loss']:.3f}", acc=f"{v['val_token_acc']:.3f}")
-                meta = _checkpoint(brain, opt, out, meta, done, v, time.time() - t0)
+                meta = _checkpoint(brain, opt, sched, out, meta, done, v, time.time() - t0, last_good)
+                last_good = meta["checkpoint"]
     log(
         f"brain train: {kind} best val loss {meta['best']['val_loss']:.4f}, token acc {meta['best']['val_token_acc']:.4f} "
         f"(step {meta['best']['step']}; {meta['wall_s']:.0f} s) -> {out}"
@@ -210,24 +213,57 @@ def train_brain(
     return meta
 
 
-def _checkpoint(brain: Brain, opt, out: Path, meta: dict, step: int, val: dict, wall: float) -> dict:
-    old = (meta.get("weights"), meta.get("optimizer"))
-    weights, optim = f"weights-{step}.safetensors", f"optim-{step}.safetensors"
+def _resume(brain: Brain, opt, sched, out: Path, meta: dict) -> tuple[dict, str | None]:
+    """Restore the last intact checkpoint that ``meta`` (state.json) records; returns the state at its
+    step and its path relative to ``out`` (None for a directory of the older flat format)."""
+    if "checkpoint" not in meta:  # written before train/checkpoint.py: flat weights-/optim- files
+        for key in ("weights", "optimizer"):
+            if not meta.get(key):
+                raise DataError(out / STATE, key, "no checkpoint recorded")
+        _load_trainable(brain, read_tensors(out / meta["weights"]), out / meta["weights"])
+        load_optimizer(opt, out / meta["optimizer"])
+        with warnings.catch_warnings():  # replay the schedule to the resumed step
+            warnings.simplefilter("ignore")
+            for _ in range(meta["step"]):
+                sched.step()
+        return meta, None
+    ck, damaged = first_intact(out, [meta["checkpoint"], meta.get("previous")])
+    rel = ck.path.relative_to(out).as_posix()
+    if damaged:
+        print(f"textdreamer: warning: {damaged[0]}; resuming from {rel}", file=sys.stderr)
+    _load_trainable(brain, ck.weights, ck.path / MODEL_FILE)
+    st = restore(ck, opt, sched)
+    try:
+        return {**meta, **{k: st[k] for k in ("step", "wall_s", "last")}}, rel
+    except KeyError as e:
+        raise DataError(ck.path / STATE_FILE, "trainer", f"no {e} recorded") from None
+
+
+def _checkpoint(
+    brain: Brain, opt, sched, out: Path, meta: dict, step: int, val: dict, wall: float, last_good: str | None
+) -> dict:
+    """Write the step's checkpoint (and the best one), then state.json; keep the last two checkpoints."""
+    name = f"ckpt/step_{step:07d}"
     sd = brain.trainable_state_dict()
-    _save_atomic(sd, out / weights)
-    save_optimizer(opt, out / optim)
-    meta = {**meta, "step": step, "weights": weights, "optimizer": optim, "wall_s": round(wall, 1), "last": val}
+    legacy = [meta.pop(k, None) for k in ("weights", "optimizer")]
+    ck_meta = {"kind": meta["kind"], "step": step, "lm_fingerprint": meta["lm_fingerprint"]}
+    meta = {**meta, "step": step, "wall_s": round(wall, 1), "last": val}
+    write_checkpoint(out / name, sd, ck_meta, opt, sched, {k: meta[k] for k in ("step", "wall_s", "last")})
     if meta["best"] is None or val["val_loss"] < meta["best"]["val_loss"]:
-        _save_atomic(sd, out / BEST)
+        best = write_checkpoint(out / f"ckpt/best_{step:07d}", sd, ck_meta) / MODEL_FILE
         meta["best"] = {
             "step": step,
             **val,
-            "file": BEST,
-            "digest": brain_digest(out / BEST, meta["lm_fingerprint"], meta["kind"]),
+            "file": best.relative_to(out).as_posix(),
+            "digest": brain_digest(best, meta["lm_fingerprint"], meta["kind"]),
         }
+    if last_good != name:
+        meta["previous"] = last_good
+    meta["checkpoint"] = name
     write_json_atomic(out / STATE, meta, indent=1)
-    for f in old:
-        if f and f not in (weights, optim) and (out / f).is_file():
+    prune_checkpoints(out, {meta["checkpoint"], meta.get("previous"), str(Path(meta["best"]["file"]).parent)})
+    for f in legacy + ([LEGACY_BEST] if meta["best"]["file"] != LEGACY_BEST else []):
+        if f and (out / f).is_file():
             (out / f).unlink()
     return meta
 
@@ -245,7 +281,11 @@ def load_brain(brain_dir: str | Path, lm_dir: str | Path | None = None) -> tuple
         )
     cfg = BrainConfig(**meta["config"])
     brain = make_brain(meta["kind"], backbone, cfg, meta["feature_dim"])
-    brain.load_trainable_state_dict(load_file(str(brain_dir / meta["best"]["file"])))
+    best = brain_dir / meta["best"]["file"]
+    tensors = read_checkpoint(best.parent).weights if best.name == MODEL_FILE else read_tensors(best)
+    if brain_digest(best, meta["lm_fingerprint"], meta["kind"]) != meta["best"].get("digest"):
+        raise DataError(best, None, f"damaged file (its digest differs from best.digest in {brain_dir / STATE})")
+    _load_trainable(brain, tensors, best)
     brain.eval()
     brain.digest = meta["best"]["digest"]
     return brain, meta

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import safetensors.torch
 import torch
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from ..data.jsonio import read_json, write_json_atomic
@@ -124,6 +124,24 @@ def _check_sum(f: Path, data: bytes, sha256: str | None) -> None:
         raise DataError(f, None, f"damaged file (its sha256 differs from the one in {META_FILE})")
 
 
+def _damaged(f: Path, e: Exception) -> DataError:
+    msg = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+    return DataError(f, None, f"truncated or damaged safetensors file ({msg})")
+
+
+def check_safetensors(file: str | Path) -> None:
+    """A safetensors file's header and size, without reading its tensors (large LM weights); a
+    missing, truncated or damaged file is a one-line DataError naming it."""
+    f = Path(file)
+    if not f.is_file():
+        raise DataError(f, None, "checkpoint file missing")
+    try:
+        with safe_open(str(f), framework="pt"):
+            pass
+    except (SafetensorError, OSError) as e:
+        raise _damaged(f, e) from None
+
+
 def read_tensors(file: str | Path, sha256: str | None = None) -> dict[str, torch.Tensor]:
     """Every tensor of a safetensors file; one-line DataError naming it when it is missing, truncated,
     damaged, or its bytes differ from ``sha256``."""
@@ -132,8 +150,7 @@ def read_tensors(file: str | Path, sha256: str | None = None) -> dict[str, torch
     try:
         tensors = safetensors.torch.load(data)
     except (SafetensorError, ValueError, RuntimeError) as e:
-        msg = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
-        raise DataError(f, None, f"truncated or damaged safetensors file ({msg})") from None
+        raise _damaged(f, e) from None
     _check_sum(f, data, sha256)
     return tensors
 
