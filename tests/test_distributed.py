@@ -95,7 +95,7 @@ def test_two_process_training_matches_one_process_step(root, tmp_path):
     assert [r["iteration"] for r in recs if r["event"] == "train"] == [1, 2]
     assert sorted(r["split"] for r in recs if r["event"] == "val") == ["val_seen", "val_unseen"]
     assert len(list((run / "tb").glob("events.out.tfevents.*"))) == 1
-    assert sorted(p.name for p in (run / "ckpt").iterdir()) == ["best_0000002", "iter_0000002"]
+    assert sorted(p.name for p in (run / "ckpt").iterdir()) == ["best_0000002", "iter_0000001", "iter_0000002"]
     state = json.loads((run / read_pointer(run)["last"] / "state.json").read_text())
     assert len(state["trainer"]["rank_rng"]) == 1  # rank 1's RNG state, for an exact resume
     # the same update in one process

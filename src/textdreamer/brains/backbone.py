@@ -83,8 +83,6 @@ def _weight_files(path: Path) -> list[Path]:
         files = [path / "model.safetensors"]
     else:
         raise DataError(path, "model.safetensors", "no safetensors weights (pickle checkpoints are not loaded)")
-    for f in files:
-        check_safetensors(f)
     return files
 
 
@@ -137,6 +135,9 @@ def load_backbone(path: str | Path) -> Backbone:
     kind = raw.get("model_type")
     files = _weight_files(path)
     tokenizer = _load_tokenizer(path, "tokenizer")
+    if kind in ("t5", "instructblip"):
+        for f in files:  # a truncated or damaged weight file: one line naming it
+            check_safetensors(f)
     if kind == "t5":
         lm = T5ForConditionalGeneration.from_pretrained(str(path), dtype=torch.float32)
         qinit, qtok = None, tokenizer
