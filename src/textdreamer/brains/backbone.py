@@ -29,6 +29,7 @@ from transformers import (
 )
 
 from ..errors import DataError
+from ..train.checkpoint import check_safetensors
 
 
 @dataclass
@@ -77,11 +78,12 @@ def _weight_files(path: Path) -> list[Path]:
             names = sorted(set(json.loads(index.read_text())["weight_map"].values()))
         except (json.JSONDecodeError, KeyError):
             raise DataError(index, "weight_map", "malformed safetensors index") from None
-        return [path / n for n in names]
-    single = path / "model.safetensors"
-    if single.is_file():
-        return [single]
-    raise DataError(path, "model.safetensors", "no safetensors weights (pickle checkpoints are not loaded)")
+        files = [path / n for n in names]
+    elif (path / "model.safetensors").is_file():
+        files = [path / "model.safetensors"]
+    else:
+        raise DataError(path, "model.safetensors", "no safetensors weights (pickle checkpoints are not loaded)")
+    return files
 
 
 def _read_prefixed(files: list[Path], prefixes: tuple[str, ...]) -> dict[str, torch.Tensor]:
@@ -133,6 +135,9 @@ def load_backbone(path: str | Path) -> Backbone:
     kind = raw.get("model_type")
     files = _weight_files(path)
     tokenizer = _load_tokenizer(path, "tokenizer")
+    if kind in ("t5", "instructblip"):
+        for f in files:  # a truncated or damaged weight file: one line naming it
+            check_safetensors(f)
     if kind == "t5":
         lm = T5ForConditionalGeneration.from_pretrained(str(path), dtype=torch.float32)
         qinit, qtok = None, tokenizer
