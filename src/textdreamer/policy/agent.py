@@ -105,7 +105,7 @@ def load_policy_agent(
     ckpt = resolve_checkpoint(path)
     meta = read_meta(ckpt)
     try:
-        cfg = PolicyConfig(**meta["policy"])
+        cfg = PolicyConfig.from_stored(meta["policy"])  # a key the run predates keeps the run's old form
     except TypeError as e:
         raise DataError(ckpt / "meta.json", "policy", f"does not match this version's PolicyConfig ({e})") from None
     ff = FeatureFile(root.feature_file(features or meta.get("features")))

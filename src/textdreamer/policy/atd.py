@@ -11,8 +11,9 @@ Per decision step, the two frozen brains give their LM-encoder states (served by
     V_fusion = V + Drop(MCA(LN(V), T))                                 (Eq. 8; V = [STOP] + node tokens)
 
 ``policy.brains`` switches the rows of Table 4: ``none`` (no injection: the baseline), ``state``,
-``imagination``, ``both`` (SGCA). ``policy.sgca_variant`` picks supplementary Table 2's structure and
-``policy.sgca_layers`` Table 5's depth.
+``imagination``, ``both`` (SGCA). ``policy.sgca_variant`` picks supplementary Table 2's structure,
+``policy.sgca_layers`` Table 5's depth and ``policy.sgca_form`` the layer (``paper`` Eq. 6-8 or
+``residual_ln``, see :mod:`~textdreamer.policy.sgca`).
 """
 
 from __future__ import annotations
@@ -74,7 +75,8 @@ class ATDInjection(nn.Module):
         mode: ``state``, ``imagination`` or ``both``.
         brain_dim: d_lm, width of the brains' encoder states.
         hidden: H, the policy width; heads: MCA heads.
-        sgca_layers, sgca_variant, sgca_tau: SGCA depth, structure and initial temperature (``both``).
+        sgca_layers, sgca_variant, sgca_tau, sgca_form: SGCA depth, structure, initial temperature
+            (``residual_ln`` only) and layer form (``both``).
         dropout: on the MCA residual branch.
         brain_tokens: P > 0 mean-pools each brain's states into P segments first (:func:`pool_tokens`).
     ``forward(node_emb [B, S, H], tokens: BrainTokens, mask=None)`` -> [B, S, H]. With ``record = True``
@@ -87,11 +89,12 @@ class ATDInjection(nn.Module):
         brain_dim: int,
         hidden: int,
         heads: int,
-        sgca_layers: int = 1,
+        sgca_layers: int = 4,
         sgca_variant: str = "left_to_right",
         sgca_tau: float = 0.1,
         dropout: float = 0.0,
         brain_tokens: int = 0,
+        sgca_form: str = "paper",
     ):
         super().__init__()
         if brain_tokens < 0:
@@ -103,7 +106,7 @@ class ATDInjection(nn.Module):
         uses_state, uses_imagine = mode in ("state", "both"), mode in ("imagination", "both")
         self.state_in = nn.Sequential(nn.Linear(brain_dim, hidden), nn.LayerNorm(hidden)) if uses_state else None
         self.imagine_in = nn.Sequential(nn.Linear(brain_dim, hidden), nn.LayerNorm(hidden)) if uses_imagine else None
-        self.sgca = SGCA(hidden, sgca_layers, sgca_variant, sgca_tau) if mode == "both" else None
+        self.sgca = SGCA(hidden, sgca_layers, sgca_variant, sgca_tau, sgca_form) if mode == "both" else None
         self.norm_q = nn.LayerNorm(hidden)
         self.mca = MultiHeadAttention(hidden, heads)
         self.drop = nn.Dropout(dropout)
@@ -151,4 +154,5 @@ def make_injection(cfg, brain_dim: int | None) -> ATDInjection | None:
         cfg.sgca_tau,
         cfg.dropout,
         cfg.brain_tokens,
+        cfg.sgca_form,
     )

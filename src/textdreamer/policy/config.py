@@ -12,6 +12,9 @@ from ..errors import ConfigError
 BRAIN_MODES = ("none", "state", "imagination", "both")
 SERVE_MODES = ("cache", "recompute")
 SGCA_VARIANTS = ("left_to_right", "right_to_left", "parallel")
+SGCA_FORMS = ("paper", "residual_ln")
+# Values of keys added after runs were stored: a stored policy config without the key was trained so.
+STORED_LEGACY = {"sgca_form": "residual_ln"}
 TEXT_ENCODERS = ("minilm", "lm")
 
 
@@ -36,9 +39,10 @@ class PolicyConfig:
     imagination_brain: str = ""  # trained imagination brain directory for brains=imagination|both
     brain_cache: str = ""  # HDF5 embedding cache shared by the brains (default: cache.h5 in each brain directory)
     brain_serve: str = "cache"  # brain states from the embedding "cache" or "recompute"d every step (NavGPT-2 style)
-    sgca_layers: int = 1  # stacked SGCA layers, 1-4 (Table 5)
+    sgca_layers: int = 4  # stacked SGCA layers, 1-4 (Table 5; 4 gives the paper's headline numbers, Tables 1 and 4)
     sgca_variant: str = "left_to_right"  # SGCA structure (supp. Table 2): left_to_right | right_to_left | parallel
-    sgca_tau: float = 0.1  # initial SGCA temperature (learnable)
+    sgca_form: str = "paper"  # paper: softmax(cos) A.V (Eq. 6-8) | residual_ln: softmax(cos / tau), LN(query + A.V)
+    sgca_tau: float = 0.1  # initial SGCA temperature (learnable; sgca_form=residual_ln only)
     brain_tokens: int = 0  # 0: every prompt state of a brain enters SGCA/MCA; P > 0: mean-pooled into P segments
     stop_at_best: bool = True  # at episode end move to the visited node with the highest STOP prob (DUET)
 
@@ -48,6 +52,7 @@ class PolicyConfig:
             ("brains", BRAIN_MODES),
             ("brain_serve", SERVE_MODES),
             ("sgca_variant", SGCA_VARIANTS),
+            ("sgca_form", SGCA_FORMS),
             ("text_encoder", TEXT_ENCODERS),
         ):
             if getattr(self, key) not in choices:
@@ -75,6 +80,23 @@ class PolicyConfig:
         if self.sgca_tau <= 0:
             raise ConfigError(f"config key policy.sgca_tau: must be > 0, got {self.sgca_tau}")
         return self
+
+    @classmethod
+    def from_stored(cls, stored: dict) -> "PolicyConfig":
+        """The config a run stored (``meta.json`` / ``run.json``); keys it predates get their old values
+        (:data:`STORED_LEGACY`), so e.g. a run without ``sgca_form`` rebuilds the ``residual_ln`` SGCA."""
+        return cls(**stored_policy(stored))
+
+    def inert_keys(self) -> tuple[str, ...]:
+        """Keys that do not change this config's model (SGCA keys without SGCA, tau of the paper form)."""
+        if self.brains != "both" or self.sgca_variant == "parallel":
+            return ("sgca_layers", "sgca_form", "sgca_tau")
+        return ("sgca_tau",) if self.sgca_form == "paper" else ()
+
+
+def stored_policy(stored: dict) -> dict:
+    """A stored policy config dict with :data:`STORED_LEGACY` filled in where the key is absent."""
+    return {**STORED_LEGACY, **stored}
 
 
 @dataclass

@@ -1,13 +1,18 @@
-"""State-Grounded Cross-Attention (SGCA, paper Sec. 3.2 "State Grounded Imagination", Eq. 5-7).
+"""State-Grounded Cross-Attention (SGCA, paper Sec. 3.2 "State Grounded Imagination", Eq. 6-8).
 
-The left brain's state embedding grounds the right brain's imagination:
+The left brain's state embedding grounds the right brain's imagination. ``policy.sgca_form``:
 
-    Q = State_E W_q,  K = Imagine_E W_k,  V = Imagine_E W_v
-    A = softmax(cos(Q, K) / tau)          (tau learnable, one per layer)
-    SGCA(State_E, Imagine_E) = A V
+* ``paper`` (default), the paper's equations as written (:class:`PaperCrossAttentionLayer`)::
 
-Stacked 1-4 layers (Table 5): layer l+1 uses the output of layer l as its query, with a residual and
-LayerNorm. Variants (supplementary Table 2):
+      Q = State_E W_q,  K = Imagine_E W_k,  V = Imagine_E W_v        (no biases)
+      A = softmax(cos(Q, K))                                          (no temperature)
+      SGCA(State_E, Imagine_E) = A V                                  (no residual, no LayerNorm)
+
+* ``residual_ln`` (the form of runs before ``sgca_form`` existed, :class:`CosineCrossAttentionLayer`):
+  ``A = softmax(cos(Q, K) / tau)`` with a learnable tau per layer and output ``LN(query + A V)``.
+
+Stacked 1-4 layers (Table 5): layer l+1 takes layer l's output as its query, the key/value stay the
+same tokens. Structures (supplementary Table 2, ``policy.sgca_variant``):
   * ``left_to_right`` (default): state is the query, imagination the key/value.
   * ``right_to_left``: roles swapped (imagination queries the state).
   * ``parallel``: no SGCA; state and imagination are summed: each (projected) state token gets the
@@ -23,11 +28,40 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .config import SGCA_FORMS as FORMS
 from .config import SGCA_VARIANTS as VARIANTS
 
 
+def cosine_attention(q: torch.Tensor, k: torch.Tensor, kv_mask: torch.Tensor | None, tau=None) -> torch.Tensor:
+    """softmax(cos(q, k) [/ tau]) over the real keys: q [B, Nq, D], k [B, Mkv, D], kv_mask [B, Mkv] -> [B, Nq, Mkv]."""
+    logits = F.normalize(q, dim=-1) @ F.normalize(k, dim=-1).transpose(1, 2)
+    if tau is not None:
+        logits = logits / tau
+    if kv_mask is not None:
+        logits = logits.masked_fill(~kv_mask[:, None, :], torch.finfo(logits.dtype).min)
+    return logits.softmax(dim=-1)
+
+
+class PaperCrossAttentionLayer(nn.Module):
+    """One SGCA layer as the paper writes it: ``A = softmax(cos(Q W_q, K W_k))``, output ``A (V W_v)``.
+
+    ``forward(query [B, Nq, D], kv [B, Mkv, D], kv_mask [B, Mkv] (True = real token))`` ->
+    (out [B, Nq, D], A [B, Nq, Mkv]; each row sums to 1 over the real tokens).
+    """
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.w_q = nn.Linear(dim, dim, bias=False)
+        self.w_k = nn.Linear(dim, dim, bias=False)
+        self.w_v = nn.Linear(dim, dim, bias=False)
+
+    def forward(self, query: torch.Tensor, kv: torch.Tensor, kv_mask: torch.Tensor | None = None):
+        attn = cosine_attention(self.w_q(query), self.w_k(kv), kv_mask)
+        return attn @ self.w_v(kv), attn
+
+
 class CosineCrossAttentionLayer(nn.Module):
-    """One SGCA layer: cosine-similarity attention with a learnable temperature.
+    """One ``residual_ln`` SGCA layer: cosine attention with a learnable temperature, ``LN(query + A V)``.
 
     Args:
         dim: width of query and key/value tokens (both already in the policy's width).
@@ -51,12 +85,7 @@ class CosineCrossAttentionLayer(nn.Module):
 
         Returns (out [B, Nq, D], attention A [B, Nq, Mkv]; each row sums to 1 over real tokens).
         """
-        q = F.normalize(self.w_q(query), dim=-1)
-        k = F.normalize(self.w_k(kv), dim=-1)
-        logits = q @ k.transpose(1, 2) / self.tau  # [B, Nq, Mkv], cosine / tau
-        if kv_mask is not None:
-            logits = logits.masked_fill(~kv_mask[:, None, :], torch.finfo(logits.dtype).min)
-        attn = logits.softmax(dim=-1)
+        attn = cosine_attention(self.w_q(query), self.w_k(kv), kv_mask, self.tau)
         out = attn @ self.w_v(kv)
         return self.norm(query + out), attn
 
@@ -68,18 +97,27 @@ class SGCA(nn.Module):
       -> (tokens [B, T, D], mask [B, T], attentions: list of [B, Nq, Mkv] per layer)
     """
 
-    def __init__(self, dim: int, num_layers: int = 1, variant: str = "left_to_right", init_tau: float = 0.1):
+    def __init__(
+        self,
+        dim: int,
+        num_layers: int = 4,
+        variant: str = "left_to_right",
+        init_tau: float = 0.1,
+        form: str = "paper",
+    ):
         super().__init__()
         if variant not in VARIANTS:
             raise ValueError(f"unknown SGCA variant {variant!r} (choose from {', '.join(VARIANTS)})")
+        if form not in FORMS:
+            raise ValueError(f"unknown SGCA form {form!r} (choose from {', '.join(FORMS)})")
         if not 1 <= num_layers <= 4 and variant != "parallel":
             raise ValueError(f"SGCA num_layers must be 1-4, got {num_layers}")
-        self.variant = variant
-        self.layers = (
-            nn.ModuleList()
-            if variant == "parallel"
-            else nn.ModuleList(CosineCrossAttentionLayer(dim, init_tau) for _ in range(num_layers))
-        )
+        self.variant, self.form = variant, form
+
+        def layer():
+            return PaperCrossAttentionLayer(dim) if form == "paper" else CosineCrossAttentionLayer(dim, init_tau)
+
+        self.layers = nn.ModuleList() if variant == "parallel" else nn.ModuleList(layer() for _ in range(num_layers))
         self.state_proj = nn.Linear(dim, dim) if variant == "parallel" else None
         self.imagine_proj = nn.Linear(dim, dim) if variant == "parallel" else None
 

@@ -54,6 +54,7 @@ from ..env.graph_env import NavBatchEnv
 from ..errors import ConfigError, DataError
 from ..policy.atd import make_injection
 from ..policy.brain_source import BrainSource
+from ..policy.config import stored_policy
 from ..policy.instruction import instruction_cache, make_instruction_encoder
 from ..policy.model import GraphPolicy
 from ..policy.rollout import rollout, twin_episodes
@@ -408,11 +409,13 @@ class PolicyTrainer:
                     f"{self.out}: run directory already holds a run: pass --resume or choose another --out"
                 )
             old, new = read_json(run_file), self._run_record()
+            old["config"]["policy"] = stored_policy(old["config"].get("policy", {}))  # keys the run predates
+            same = ("iterations", "device", *self.pc.inert_keys())
             changed = [
                 f"{sec}.{k}"
                 for sec in ("policy", "train")
                 for k in new["config"][sec]
-                if k not in ("iterations", "device") and old["config"].get(sec, {}).get(k) != new["config"][sec][k]
+                if k not in same and old["config"].get(sec, {}).get(k) != new["config"][sec][k]
             ]
             changed += [k for k in ("dataset", "feature_dim") if old.get(k) != new[k]]
             if changed:
