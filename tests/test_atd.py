@@ -78,7 +78,8 @@ def test_stage2_gradients_reach_policy_sgca_mca_never_brains(brains, tmp_path):
     ):
         grads = [p.grad for n, p in named.items() if n.startswith(prefix)]
         assert grads and any(g is not None and g.abs().sum() > 0 for g in grads), prefix
-    assert named["injection.sgca.layers.0.log_tau"].grad is not None  # tau is learned
+    assert named["injection.sgca.layers.3.w_q.weight"].grad.abs().sum() > 0  # 4 paper-form layers by default
+    assert not any("log_tau" in n or "sgca.layers.0.norm" in n for n in named)  # no temperature, no LN
     for kind, brain in trainer.brains.brains.items():
         assert not brain.training
         for n, p in brain.named_parameters():
@@ -142,6 +143,30 @@ def test_atd_run_hits_cache_and_evaluates(brains, tmp_path, capsys):
     assert rc == 0
     rev = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rev["episodes"] == len(root.episodes("REVERIE", "val_unseen")) and 0 <= rev["SR"] <= 100
+
+
+def test_run_before_sgca_form_loads_and_resumes_as_residual_ln(brains, tmp_path):
+    """A run stored without policy.sgca_form (trained with LN(query + A V), learnable tau) rebuilds that
+    SGCA on load; resuming it with today's defaults names the keys that differ, with them it resumes."""
+    from textdreamer.policy.agent import load_policy_agent
+    from textdreamer.policy.sgca import CosineCrossAttentionLayer
+
+    root, run = brains[0], tmp_path / "run"
+    old = ["policy.sgca_form=residual_ln", "policy.sgca_layers=1"]
+    PolicyTrainer(_cfg(brains, *old, "train.val_every=0"), root, "R2R", run, progress=False).run()
+    for f in [run / "run.json", *run.glob("ckpt/*/meta.json")]:  # as written before the key existed
+        d = json.loads(f.read_text())
+        (d["config"] if "config" in d else d)["policy"].pop("sgca_form")
+        f.write_text(json.dumps(d))
+    agent = load_policy_agent(run, root)
+    assert agent.cfg.sgca_form == "residual_ln" and agent.cfg.sgca_layers == 1
+    layers = agent.model.injection.sgca.layers
+    assert len(layers) == 1 and isinstance(layers[0], CosineCrossAttentionLayer)
+    agent.brains.close()
+    with pytest.raises(ConfigError, match=r"policy\.sgca_layers, policy\.sgca_form"):
+        PolicyTrainer(_cfg(brains, "train.iterations=3"), root, "R2R", run, progress=False).run(resume=True)
+    res = PolicyTrainer(_cfg(brains, *old, "train.iterations=3", "train.val_every=0"), root, "R2R", run, progress=False)
+    assert res.run(resume=True)["iteration"] == 3
 
 
 def test_recompute_serving_matches_cache(brains, tmp_path):

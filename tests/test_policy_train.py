@@ -21,6 +21,7 @@ from textdreamer.cli import main
 from textdreamer.config import load_config
 from textdreamer.data.features import write_features
 from textdreamer.data.root import DatasetRoot
+from textdreamer.errors import ConfigError
 from textdreamer.train.checkpoint import read_pointer
 from textdreamer.train.policy_trainer import PolicyTrainer
 from tinyroot import EXCLUDED, SCANS, make_tiny_root
@@ -210,6 +211,23 @@ def test_loading_never_unpickles(trained_run, monkeypatch, tmp_path):
     shutil.copytree(run, copy)
     cfg = load_config("tiny", ["train.iterations=14", "train.ckpt_every=6"])
     assert PolicyTrainer(cfg, root, "R2R", copy, progress=False).run(resume=True)["iteration"] == 14
+
+
+def test_baseline_run_before_sgca_form_resumes_with_todays_defaults(trained_run, tmp_path):
+    """SGCA keys do not block the resume of a run without SGCA (brains=none) stored with older defaults."""
+    root, run = trained_run
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    rec = json.loads((copy / "run.json").read_text())
+    rec["config"]["policy"].pop("sgca_form")
+    rec["config"]["policy"]["sgca_layers"] = 1
+    (copy / "run.json").write_text(json.dumps(rec))
+    cfg = load_config("tiny", ["train.iterations=14", "train.ckpt_every=6"])
+    assert PolicyTrainer(cfg, root, "R2R", copy, progress=False).run(resume=True)["iteration"] == 14
+    with pytest.raises(ConfigError, match="policy.hidden_size"):
+        PolicyTrainer(load_config("tiny", ["policy.hidden_size=64"]), root, "R2R", copy, progress=False).run(
+            resume=True
+        )
 
 
 # ---- eval of a run directory ---------------------------------------------------------------------------
