@@ -105,6 +105,41 @@ def test_structure_table_two_seeds_and_rerun_skips(brains, tmp_path, capsys):
     assert all(p.stat().st_mtime_ns == t for p, t in stamp.items() if "report" not in p.name)
 
 
+def test_layers_and_structure_rows_in_both_sgca_forms(tmp_path):
+    from textdreamer.ablate import plan_rows
+    from textdreamer.policy.atd import make_injection
+    from textdreamer.policy.sgca import CosineCrossAttentionLayer, PaperCrossAttentionLayer
+
+    dirs = [f"policy.{k}_brain={tmp_path}" for k in ("state", "imagination")]
+    _, cfgs, _ = plan_rows("layers", None, 1, "tiny", tuple(dirs))
+    assert list(cfgs) == ["1", "2", "3", "4", "1-residual_ln", "2-residual_ln", "3-residual_ln", "4-residual_ln"]
+    for name, cfg in cfgs.items():
+        want = (
+            ("residual_ln", CosineCrossAttentionLayer)
+            if name.endswith("residual_ln")
+            else ("paper", PaperCrossAttentionLayer)
+        )
+        layers = make_injection(cfg.policy, 8).sgca.layers
+        assert cfg.policy.sgca_form == want[0] and len(layers) == int(name[0])
+        assert all(isinstance(layer, want[1]) for layer in layers)
+    _, cfgs, _ = plan_rows("structure", None, 1, "tiny", tuple(dirs))
+    assert list(cfgs) == [
+        "left_to_right",
+        "right_to_left",
+        "parallel",
+        "left_to_right-residual_ln",
+        "right_to_left-residual_ln",
+    ]
+    assert [c.policy.sgca_variant for c in cfgs.values()] == [
+        "left_to_right",
+        "right_to_left",
+        "parallel",
+        "left_to_right",
+        "right_to_left",
+    ]
+    assert cfgs["right_to_left-residual_ln"].policy.sgca_form == "residual_ln"
+
+
 @pytest.mark.parametrize(
     "extra,match",
     [
@@ -112,6 +147,7 @@ def test_structure_table_two_seeds_and_rerun_skips(brains, tmp_path, capsys):
         (["--table", "layers", "--rows", "1,7"], "unknown row '7'"),
         (["--table", "structure", "--seeds", "0"], "at least 1 seed"),
         (["--table", "layers", "policy.sgca_layers=2"], "policy.sgca_layers"),
+        (["--table", "structure", "policy.sgca_form=residual_ln"], "policy.sgca_form"),
         (["--table", "brains", "train.seed=3"], "train.seed"),
     ],
 )

@@ -6,6 +6,11 @@ Tables (rows differ only by the policy keys the table names; everything else is 
     layers     paper Table 5        policy.brains=both, policy.sgca_layers = 1 | 2 | 3 | 4
     structure  supplementary Tab. 2 policy.brains=both, policy.sgca_variant = left_to_right | right_to_left | parallel
 
+The layers and structure tables have each row in both SGCA forms: ``1`` ... ``4`` and ``left_to_right``,
+``right_to_left`` are the paper form (``policy.sgca_form=paper``, Eq. 6-8), ``1-residual_ln`` ... and
+``left_to_right-residual_ln``, ``right_to_left-residual_ln`` the residual_ln variant (``parallel`` has no
+SGCA layer, so no form); ``--rows`` picks a subset (e.g. ``--rows 1,2,3,4`` for the paper's table).
+
 All rows share the features, iterations, seeds (``train.seed`` = 0..N-1) and one instruction encoder
 (``policy.text_encoder=lm`` by default when a brain is given, so the none row reads the instruction
 the same way as the ATD rows). Runs go to ``DIR/{table}/{row}/seed{s}``; a finished run is skipped, an
@@ -49,6 +54,13 @@ class Table:
     keys: tuple[str, ...]
 
 
+def _both_forms(rows: dict[str, tuple[str, ...]], formless: dict | None = None) -> dict[str, tuple[str, ...]]:
+    """Each row in the paper SGCA form (its own name) and as ``{name}-residual_ln``; ``formless`` rows once."""
+    paper = {k: (*v, "policy.sgca_form=paper") for k, v in rows.items()}
+    variant = {f"{k}-residual_ln": (*v, "policy.sgca_form=residual_ln") for k, v in rows.items()}
+    return {**paper, **(formless or {}), **variant}
+
+
 TABLES = {
     "brains": Table(
         "Table 4: effect of the state and imagination brains",
@@ -59,14 +71,17 @@ TABLES = {
     "layers": Table(
         "Table 5: number of SGCA layers",
         "SGCA layers",
-        {str(k): ("policy.brains=both", f"policy.sgca_layers={k}") for k in (1, 2, 3, 4)},
-        ("policy.brains", "policy.sgca_layers"),
+        _both_forms({str(k): ("policy.brains=both", f"policy.sgca_layers={k}") for k in (1, 2, 3, 4)}),
+        ("policy.brains", "policy.sgca_layers", "policy.sgca_form"),
     ),
     "structure": Table(
         "Supplementary Table 2: SGCA structure",
         "SGCA structure",
-        {v: ("policy.brains=both", f"policy.sgca_variant={v}") for v in ("left_to_right", "right_to_left", "parallel")},
-        ("policy.brains", "policy.sgca_variant"),
+        _both_forms(
+            {v: ("policy.brains=both", f"policy.sgca_variant={v}") for v in ("left_to_right", "right_to_left")},
+            {"parallel": ("policy.brains=both", "policy.sgca_variant=parallel")},
+        ),
+        ("policy.brains", "policy.sgca_variant", "policy.sgca_form"),
     ),
 }
 
