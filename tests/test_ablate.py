@@ -140,6 +140,34 @@ def test_layers_and_structure_rows_in_both_sgca_forms(tmp_path):
     assert cfgs["right_to_left-residual_ln"].policy.sgca_form == "residual_ln"
 
 
+def test_blind_row_trains_blind_twins_of_the_brains(brains, tmp_path):
+    _, dirs = brains
+    out = tmp_path / "abl"
+    argv = _argv(brains, out, "--table", "brains", "--rows", "blind", "--seeds", "1", "train.iterations=1")
+    assert main([*argv, "train.threads=1"]) == 0
+    row = json.loads((out / "brains" / "report.json").read_text())["rows"]["blind"]
+    assert row["blind_brains"] == {"state": "trained", "imagination": "trained"} and row["policy_brains"] == "both"
+    policy = json.loads((out / "brains" / "blind" / "seed0" / "run.json").read_text())["config"]["policy"]
+    for kind in ("state", "imagination"):
+        twin, sighted = (
+            json.loads((d / "state.json").read_text()) for d in (out / "brains" / f"blind_{kind}", dirs[kind])
+        )
+        assert twin["config"] == {**sighted["config"], "zero_visual": True} and not sighted["config"]["zero_visual"]
+        assert (twin["kind"], twin["lm_fingerprint"], twin["features"]) == (
+            sighted["kind"],
+            sighted["lm_fingerprint"],
+            sighted["features"],
+        )
+        assert twin["best"]["digest"] != sighted["best"]["digest"]
+        assert policy[f"{kind}_brain"] == str(out / "brains" / f"blind_{kind}")
+        assert (out / "brains" / f"blind_{kind}" / "cache.h5").is_file()
+    assert policy["brain_cache"] == ""  # each twin's own cache
+    assert main([*argv, "train.threads=1"]) == 0  # rerun: twins and run skipped
+    row = json.loads((out / "brains" / "report.json").read_text())["rows"]["blind"]
+    assert row["blind_brains"] == {"state": "skipped", "imagination": "skipped"}
+    assert row["seeds"]["0"]["status"] == "skipped"
+
+
 @pytest.mark.parametrize(
     "extra,match",
     [

@@ -2,7 +2,8 @@
 
 Tables (rows differ only by the policy keys the table names; everything else is one shared config):
 
-    brains     paper Table 4        policy.brains = none | state | imagination | both
+    brains     paper Table 4        policy.brains = none | state | imagination | both, and the control
+                                    blind (both brains' blind twins, see below)
     layers     paper Table 5        policy.brains=both, policy.sgca_layers = 1 | 2 | 3 | 4
     structure  supplementary Tab. 2 policy.brains=both, policy.sgca_variant = left_to_right | right_to_left | parallel
 
@@ -10,6 +11,11 @@ The layers and structure tables have each row in both SGCA forms: ``1`` ... ``4`
 ``right_to_left`` are the paper form (``policy.sgca_form=paper``, Eq. 6-8), ``1-residual_ln`` ... and
 ``left_to_right-residual_ln``, ``right_to_left-residual_ln`` the residual_ln variant (``parallel`` has no
 SGCA layer, so no form); ``--rows`` picks a subset (e.g. ``--rows 1,2,3,4`` for the paper's table).
+
+The ``blind`` row of the brains table is ``both`` on the given brains' blind twins: each trained as its
+brain was (the brain's stored config, LM, labels and features) with ``brain.zero_visual=true`` (no view
+input), into ``DIR/brains/blind_{kind}`` with its own ``cache.h5`` (filled 1 hop around every path of the
+dataset); a twin of other inputs is moved aside and retrained, an interrupted one resumes.
 
 All rows share the features, iterations, seeds (``train.seed`` = 0..N-1) and one instruction encoder
 (``policy.text_encoder=lm`` by default when a brain is given, so the none row reads the instruction
@@ -23,7 +29,10 @@ scorer (``pipeline._evaluate``); scores are cached per checkpoint in ``DIR/{tabl
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import hashlib
 import importlib.util
+import json
 import math
 import time
 from dataclasses import dataclass
@@ -36,6 +45,7 @@ from .data.jsonio import read_json, write_json_atomic
 from .errors import ConfigError
 from .pipeline import SPLITS, TABLE_METRICS, _evaluate, _fresh_or_resume
 
+BLIND = "blind"  # brains-table row on the blind twins of the given brains (policy.brains=both)
 BRAIN_KEYS = {
     "state": ("state_brain",),
     "imagination": ("imagination_brain",),
@@ -65,7 +75,10 @@ TABLES = {
     "brains": Table(
         "Table 4: effect of the state and imagination brains",
         "brains",
-        {b: (f"policy.brains={b}",) for b in ("none", "state", "imagination", "both")},
+        {
+            **{b: (f"policy.brains={b}",) for b in ("none", "state", "imagination", "both")},
+            BLIND: ("policy.brains=both",),
+        },
         ("policy.brains",),
     ),
     "layers": Table(
@@ -106,8 +119,17 @@ def _sets(overrides, key: str) -> bool:
     return any(ov.split("=", 1)[0] in (key, key.split(".", 1)[1]) for ov in overrides)
 
 
-def plan_rows(table: str, rows: str | None, seeds: int, preset: str, overrides: tuple[str, ...]) -> tuple:
-    """Validate the arguments; ``(Table, {row: Config}, shared overrides)`` before anything runs."""
+def blind_dir(out: Path, kind: str) -> Path:
+    """Where the ablation trains the blind twin of its ``kind`` brain."""
+    return out / "brains" / f"blind_{kind}"
+
+
+def plan_rows(
+    table: str, rows: str | None, seeds: int, preset: str, overrides: tuple[str, ...], out: Path | None = None
+) -> tuple:
+    """Validate the arguments; ``(Table, {row: Config}, shared overrides)`` before anything runs.
+
+    The returned Table's ``blind`` row names the twins' directories under ``out`` (:func:`blind_dir`)."""
     if table not in TABLES:
         raise ConfigError(f"--table {table!r}: unknown table (choose from {', '.join(TABLES)})")
     tab = TABLES[table]
@@ -139,8 +161,60 @@ def plan_rows(table: str, rows: str | None, seeds: int, preset: str, overrides: 
                 )
             if not Path(path).is_dir():
                 raise ConfigError(f"policy.{key}={path}: not a brain directory")
+        if table == "brains" and name == BLIND:
+            twins = tuple(f"policy.{k}_brain={blind_dir(out or Path('.'), k)}" for k in ("state", "imagination"))
+            tab = dataclasses.replace(
+                tab, rows={**tab.rows, BLIND: (*tab.rows[BLIND], *twins, "policy.brain_cache=''")}
+            )
+            cfg = load_config(preset, [*shared, *tab.rows[name]])
         cfgs[name] = cfg
     return tab, cfgs, shared
+
+
+def train_blind_twin(sighted: Path, twin: Path, root: Path, dataset: str) -> str:
+    """Train (or resume, or skip) the blind twin of brain ``sighted`` into ``twin`` and fill its cache.
+
+    Returns "skipped", "resumed" or "trained". The twin's inputs are the sighted brain's (stored config
+    with ``zero_visual=true``, LM, labels, features); a twin of other inputs is moved aside."""
+    from .brains.cache import EmbeddingCache
+    from .brains.config import BrainConfig
+    from .brains.inputs import Observer
+    from .data.features import FeatureFile
+    from .data.root import DatasetRoot
+    from .train.brain_trainer import STATE, load_brain, train_brain
+
+    meta = read_json(sighted / STATE)
+    cfg = BrainConfig(**{**meta["config"], "zero_visual": True})
+    inputs = {k: meta[k] for k in ("kind", "dataset", "lm_fingerprint", "features")} | {"config": meta["config"]}
+    _fresh_or_resume(twin, hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16])
+    state = read_json(twin / STATE) if (twin / STATE).is_file() else None
+    status = "skipped" if state and state["step"] >= cfg.steps else "resumed" if state else "trained"
+    droot = DatasetRoot(root)
+    if status != "skipped":
+        train_brain(
+            meta["kind"],
+            droot,
+            meta["dataset"],
+            meta["lm"],
+            cfg,
+            twin,
+            meta["features"],
+            bool(state),
+            log=lambda *_: None,
+        )
+    brain, _ = load_brain(twin)
+    with EmbeddingCache(twin / "cache.h5", brain, Observer(droot, FeatureFile(meta["features"])), mode="a") as cache:
+        for split in droot.datasets().get(dataset, []):
+            cache.fill(droot.episodes(dataset, split), k_hops=1, progress=False)
+    return status
+
+
+def _brain_digests(cfg) -> str:
+    """The best-checkpoint digests of the row's brains (a retrained brain changes the run's inputs)."""
+    from .train.brain_trainer import STATE
+
+    dirs = [getattr(cfg.policy, k) for k in BRAIN_KEYS.get(cfg.policy.brains, ())]
+    return ",".join(str((read_json(Path(d) / STATE).get("best") or {}).get("digest")) for d in dirs)
 
 
 def _last_iteration(run_dir: Path) -> int | None:
@@ -254,17 +328,27 @@ def run_ablation(
     progress: bool = True,
 ) -> dict:
     """Train and score every (row, seed) run; write ``out/{table}/report.{md,json}``; return the report."""
-    tab, cfgs, shared = plan_rows(table, rows, seeds, preset, tuple(overrides))
+    tab, cfgs, shared = plan_rows(table, rows, seeds, preset, tuple(overrides), out)
     tdir = out / table
     report_rows: dict[str, dict] = {}
     with _quiet_hf(), tqdm(total=len(cfgs) * seeds, desc=f"ablate {table}", unit="run", disable=not progress) as bar:
         for name, row_cfg in cfgs.items():
-            per_seed, runs = {}, {}
+            per_seed, runs, twins = {}, {}, {}
+            if table == "brains" and name == BLIND:
+                base = load_config(preset, shared).policy
+                for kind in ("state", "imagination"):
+                    bar.set_postfix_str(f"blind {kind} brain")
+                    twins[kind] = train_blind_twin(
+                        Path(getattr(base, f"{kind}_brain")), blind_dir(out, kind), root, dataset
+                    )
+                    bar.write(f"[blind {kind} brain] {twins[kind]} -> {blind_dir(out, kind)}")
             for s in range(seeds):
                 bar.set_postfix_str(f"{name} seed{s}")
                 cfg = load_config(preset, [*shared, *tab.rows[name], f"train.seed={s}"])
                 run_dir = tdir / name / f"seed{s}"
-                digest = f"{cfg.digest('policy', 'train')}:{dataset}:{root.resolve()}:{features or ''}"
+                digest = (
+                    f"{cfg.digest('policy', 'train')}:{dataset}:{root.resolve()}:{features or ''}:{_brain_digests(cfg)}"
+                )
                 t0 = time.perf_counter()
                 status = _train(cfg, root, dataset, features, run_dir, digest)
                 t1 = time.perf_counter()
@@ -288,6 +372,7 @@ def run_ablation(
                 "n": seeds,
                 "metrics": aggregate(per_seed),
                 "seeds": runs,
+                **({"blind_brains": twins} if twins else {}),
             }
     preset_name = next(iter(cfgs.values())).preset
     title = f"{tab.title} ({dataset}, preset {preset_name}, {seeds} seed{'s' if seeds > 1 else ''})"
