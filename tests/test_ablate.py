@@ -237,3 +237,14 @@ def test_interrupted_run_resumes(brains, tmp_path, monkeypatch, capsys):
     assert rep["rows"]["2"]["seeds"]["0"]["status"] == "resumed"
     assert json.loads((run / "checkpoints.json").read_text())["last"] == "ckpt/iter_0000002"
     assert "| 2 | " in capsys.readouterr().out and "(n=1)" in (out / "layers" / "report.md").read_text()
+
+
+def test_oracle_row_trains_and_evaluates_on_label_texts(brains, tmp_path):
+    out = tmp_path / "abl"
+    argv = _argv(brains, out, "--table", "brains", "--rows", "oracle", "--seeds", "1", "train.iterations=1")
+    assert main([*argv, "train.threads=1"]) == 0
+    row = json.loads((out / "brains" / "report.json").read_text())["rows"]["oracle"]
+    assert row["policy_brains"] == "both" and row["seeds"]["0"]["status"] == "trained"
+    assert {"val_seen", "val_unseen"} <= set(row["metrics"])
+    policy = json.loads((out / "brains" / "oracle" / "seed0" / "run.json").read_text())["config"]["policy"]
+    assert policy["brain_serve"] == "oracle"

@@ -218,3 +218,58 @@ def test_pooled_brain_tokens_are_segment_means():
     assert inj.last_attentions[0].shape == (3, 4, 4)
     with pytest.raises(ValueError, match="brain_tokens"):
         ATDInjection("both", 8, 16, 2, brain_tokens=-1)
+
+
+def test_oracle_step_nearest_path_step_in_hops_later_on_ties(tmp_path):
+    from textdreamer.data.root import DatasetRoot
+    from textdreamer.policy.oracle_source import oracle_step
+    from tinyroot import make_tiny_root
+
+    g = DatasetRoot(make_tiny_root(tmp_path / "root")).graph("scanA")  # 3x2 grid a0..a5
+    path = [g.idx(v) for v in ("a0", "a1", "a2", "a5")]
+    assert [oracle_step(g.hops, path, g.idx(v)) for v in ("a0", "a1", "a2", "a5")] == [0, 1, 2, 3]  # on the path
+    assert oracle_step(g.hops, path, g.idx("a3")) == 0  # 1 hop from a0, 2 from a1
+    assert oracle_step(g.hops, path, g.idx("a4")) == 3  # 1 hop from a1 and a5: the later step
+    assert oracle_step(g.hops, [g.idx("a0"), g.idx("a1"), g.idx("a0")], g.idx("a0")) == 2  # passed twice
+
+
+def test_oracle_serving_encodes_the_label_texts(brains, tmp_path):
+    from textdreamer.brains.backbone import load_backbone
+    from textdreamer.brains.labels import labels_path, read_labels
+    from textdreamer.policy.oracle_source import StateTexts
+
+    root, lm, _, _ = brains
+    tr = PolicyTrainer(_cfg(brains, "policy.brain_serve=oracle"), root, "R2R", tmp_path / "o", progress=False)
+    src = tr.brains.oracle
+    assert tr.brains.dim == src.dim and not tr.brains.brains  # no brain weights are loaded
+    backbone = load_backbone(lm)
+
+    def direct(text):  # the frozen LM encoder on the text alone: [L, d_lm]
+        enc = backbone.tokenizer([text], return_tensors="pt")
+        return backbone.lm.get_encoder()(**enc).last_hidden_state[0]
+
+    labels = {
+        kind: {r["key"]: r["target"] for r in read_labels(labels_path(root, kind, "train"))}
+        for kind in ("state", "imagination")
+    }
+    ep = next(e for e in tr.train_eps if e.path[:3] == ["a0", "a1", "a2"])
+    obs = tr.env.reset([ep])  # step 0: on the path, heading = the label's
+    tok, _ = tr.brains(obs)
+    for kind, hidden, mask in (("state", tok.state, tok.state_mask), ("imagination", tok.imagine, tok.imagine_mask)):
+        want = direct(labels[kind][f"R2R:{ep.instr_id}:0"])
+        assert hidden.shape == (1, want.shape[0], src.dim) and mask.all()
+        assert torch.allclose(hidden[0], want, atol=1e-5)
+    assert tr.brains.generate(obs)["state"] == [labels["state"][f"R2R:{ep.instr_id}:0"]]
+    obs = tr.env.step(["a3"])
+    obs = tr.env.step(["a4"])  # off the path: 1 hop from steps 1 (a1) and 3 (a5): step 3's label
+    both, _ = tr.brains([obs[0], tr.env.reset([ep])[0]])
+    assert labels["state"][f"R2R:{ep.instr_id}:3"] != labels["state"][f"R2R:{ep.instr_id}:1"]
+    want = direct(labels["state"][f"R2R:{ep.instr_id}:3"])
+    assert torch.allclose(both.state[0, : want.shape[0]], want, atol=1e-5) and both.state_mask[0].sum() == len(want)
+    assert src.encoders["state"].hits >= 1  # step 0's state text came from the memo
+    # a step without a labels record (val_seen is not collected) is made by the teacher that wrote them
+    made = StateTexts(root, "R2R", src.state_texts.views)
+    made.labels = {}
+    assert [made(ep, t) for t in range(len(ep.path))] == [
+        labels["state"][f"R2R:{ep.instr_id}:{t}"] for t in range(len(ep.path))
+    ]

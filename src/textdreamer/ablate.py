@@ -2,8 +2,10 @@
 
 Tables (rows differ only by the policy keys the table names; everything else is one shared config):
 
-    brains     paper Table 4        policy.brains = none | state | imagination | both, and the control
-                                    blind (both brains' blind twins, see below)
+    brains     paper Table 4        policy.brains = none | state | imagination | both, the control
+                                    blind (both brains' blind twins, see below) and the upper bound
+                                    oracle (both, policy.brain_serve=oracle: the LM encoding of the
+                                    true label texts instead of the brains', policy/oracle_source.py)
     layers     paper Table 5        policy.brains=both, policy.sgca_layers = 1 | 2 | 3 | 4
     structure  supplementary Tab. 2 policy.brains=both, policy.sgca_variant = left_to_right | right_to_left | parallel
 
@@ -46,6 +48,7 @@ from .errors import ConfigError
 from .pipeline import SPLITS, TABLE_METRICS, _evaluate, _fresh_or_resume
 
 BLIND = "blind"  # brains-table row on the blind twins of the given brains (policy.brains=both)
+ORACLE = "oracle"  # brains-table row with both brains served as oracle (their LM on the label texts)
 BRAIN_KEYS = {
     "state": ("state_brain",),
     "imagination": ("imagination_brain",),
@@ -78,6 +81,7 @@ TABLES = {
         {
             **{b: (f"policy.brains={b}",) for b in ("none", "state", "imagination", "both")},
             BLIND: ("policy.brains=both",),
+            ORACLE: ("policy.brains=both", "policy.brain_serve=oracle"),
         },
         ("policy.brains",),
     ),
@@ -210,10 +214,13 @@ def train_blind_twin(sighted: Path, twin: Path, root: Path, dataset: str) -> str
 
 
 def _brain_digests(cfg) -> str:
-    """The best-checkpoint digests of the row's brains (a retrained brain changes the run's inputs)."""
+    """The best-checkpoint digests of the row's brains (a retrained brain changes the run's inputs);
+    served as oracle, the fingerprints of their LMs (the brains' weights are not used)."""
     from .train.brain_trainer import STATE
 
     dirs = [getattr(cfg.policy, k) for k in BRAIN_KEYS.get(cfg.policy.brains, ())]
+    if cfg.policy.brain_serve == "oracle":
+        return "oracle:" + ",".join(str(read_json(Path(d) / STATE).get("lm_fingerprint")) for d in dirs)
     return ",".join(str((read_json(Path(d) / STATE).get("best") or {}).get("digest")) for d in dirs)
 
 

@@ -8,7 +8,9 @@ receive gradients: their states are served
 * ``cache`` (default): from the HDF5 :class:`~textdreamer.brains.cache.EmbeddingCache` (a reader; a
   key missing from the file is encoded once and kept in memory), or
 * ``recompute``: by running ``brain.encode`` at every step, as NavGPT-2 runs its LLM (for the
-  step-cost benchmark).
+  step-cost benchmark), or
+* ``oracle``: not at all: :class:`~textdreamer.policy.oracle_source.OracleSource` serves the brains'
+  LM encoding of the true label texts instead (the upper bound of what SGCA + MCA can inject).
 """
 
 from __future__ import annotations
@@ -61,10 +63,19 @@ class BrainSource:
         from ..train.brain_trainer import load_brain
 
         if cfg.brain_serve not in SERVE_MODES:
-            raise ConfigError(f"config key policy.brain_serve: expected cache or recompute, got {cfg.brain_serve!r}")
+            raise ConfigError(
+                f"config key policy.brain_serve: expected one of {', '.join(SERVE_MODES)}, got {cfg.brain_serve!r}"
+            )
         self.serve = cfg.brain_serve
         self.brains, self.caches = {}, {}
         self.observer = Observer(root, features)
+        self.oracle = None
+        if self.serve == "oracle":
+            from .oracle_source import OracleSource
+
+            self.oracle = OracleSource(brain_dirs(cfg), root)
+            self.dim = self.oracle.dim
+            return
         for kind, path in brain_dirs(cfg).items():
             brain, meta = load_brain(path)
             if int(meta["feature_dim"]) != features.dim:
@@ -103,6 +114,8 @@ class BrainSource:
         return hidden.float(), mask.bool()
 
     def __call__(self, observations) -> tuple[BrainTokens, None]:
+        if self.oracle is not None:
+            return self.oracle(observations)
         qs = self.queries(observations)
         out = BrainTokens()
         if "state" in self.brains:
@@ -112,9 +125,12 @@ class BrainSource:
         return out, None
 
     def generate(self, observations) -> dict[str, list[str]]:
-        """The brains' generated texts for ``observations`` ({kind: B strings}; explain and plots)."""
+        """The brains' generated texts for ``observations`` ({kind: B strings}; explain and plots); the
+        label texts when served as oracle."""
         from ..brains.inputs import Sample
 
+        if self.oracle is not None:
+            return self.oracle.texts(observations)
         inp = self.observer.batch([Sample(o.instruction, o.scan, o.viewpoint, o.heading) for o in observations])
         return {kind: brain.generate(inp) for kind, brain in self.brains.items()}
 

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from ..errors import ConfigError
 
 BRAIN_MODES = ("none", "state", "imagination", "both")
-SERVE_MODES = ("cache", "recompute")
+SERVE_MODES = ("cache", "recompute", "oracle")
 SGCA_VARIANTS = ("left_to_right", "right_to_left", "parallel")
 SGCA_FORMS = ("paper", "residual_ln")
 # Values of keys added after runs were stored: a stored policy config without the key was trained so.
@@ -38,7 +38,7 @@ class PolicyConfig:
     state_brain: str = ""  # trained state brain directory (brain train --out) for brains=state|both
     imagination_brain: str = ""  # trained imagination brain directory for brains=imagination|both
     brain_cache: str = ""  # HDF5 embedding cache shared by the brains (default: cache.h5 in each brain directory)
-    brain_serve: str = "cache"  # brain states from the embedding "cache" or "recompute"d every step (NavGPT-2 style)
+    brain_serve: str = "cache"  # brain states from the embedding "cache", "recompute"d every step (NavGPT-2 style), or "oracle": the LM encoding of the true label texts (policy/oracle_source.py)
     sgca_layers: int = 4  # stacked SGCA layers, 1-4 (Table 5; 4 gives the paper's headline numbers, Tables 1 and 4)
     sgca_variant: str = "left_to_right"  # SGCA structure (supp. Table 2): left_to_right | right_to_left | parallel
     sgca_form: str = "paper"  # paper: softmax(cos) A.V (Eq. 6-8) | residual_ln: softmax(cos / tau), LN(query + A.V)

@@ -88,7 +88,10 @@ def attention_maps(
         query_kind = "state" if cfg.sgca_variant == "left_to_right" else "imagination"
         key_kind = "imagination" if query_kind == "state" else "state"
         src = agent.brains
-        labels = {k: prompt_token_labels(src.brains[k], src.observer, ob) for k in (query_kind, key_kind)}
+        labels = {  # oracle serving has no brain prompts: tokens are numbered
+            k: prompt_token_labels(src.brains[k], src.observer, ob) if k in src.brains else []
+            for k in (query_kind, key_kind)
+        }
     finally:
         if agent.brains is not None:
             agent.brains.close()
