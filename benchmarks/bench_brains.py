@@ -76,8 +76,9 @@ def evaluate_brain(brain_dir: Path, root, labels_file: Path, n_gen: int = 64) ->
 
     from textdreamer.brains.inputs import Observer
     from textdreamer.brains.labels import read_labels
+    from textdreamer.brains.trained import load_brain
     from textdreamer.data.features import FeatureFile
-    from textdreamer.train.brain_trainer import _samples, load_brain, validate
+    from textdreamer.train.brain_trainer import _samples, validate
 
     brain, meta = load_brain(brain_dir)
     obs = Observer(root, FeatureFile(meta["features"]))

@@ -253,10 +253,10 @@ def main() -> None:
     load = {"start": os.getloadavg()}
     t_all = time.perf_counter()
     from textdreamer.brains.inputs import Observer
+    from textdreamer.brains.trained import load_brain
     from textdreamer.data.features import FeatureFile
     from textdreamer.data.jsonio import read_json
     from textdreamer.data.root import DatasetRoot
-    from textdreamer.train.brain_trainer import load_brain
 
     root = DatasetRoot(args.root)
     brain, meta = load_brain(args.brain)

@@ -18,9 +18,9 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
+from textdreamer.checkpoint import load_weights
 from textdreamer.config import load_config
 from textdreamer.train import distributed
-from textdreamer.train.checkpoint import load_weights
 from textdreamer.train.policy_trainer import PolicyTrainer
 
 

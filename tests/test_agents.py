@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 
 import pytest
 
-from textdreamer.agents import base
-from textdreamer.agents.base import Agent, make_agent, register_agent, run_agent
+from textdreamer.agents import registry
+from textdreamer.agents.base import Agent, run_agent
 from textdreamer.agents.reference import RandomAgent, forward_neighbour
+from textdreamer.agents.registry import make_agent, register_agent
 from textdreamer.cli import main
 from textdreamer.data.annotations import Episode
 from textdreamer.data.root import DatasetRoot
@@ -178,15 +178,14 @@ def test_registry_is_open_and_rejects_unknown(tiny_root, tmp_path, monkeypatch):
             env.step([None] * len(episodes))
             return {e.instr_id: env.trajectories[e.instr_id] for e in episodes}
 
-    monkeypatch.setitem(base._REGISTRY, "stay", StayAgent)
-    assert "stay" in base.agent_names() and {"shortest", "random"} <= set(base.agent_names())
+    monkeypatch.setitem(registry._REGISTRY, "stay", StayAgent)
+    assert "stay" in registry.agent_names() and {"shortest", "random"} <= set(registry.agent_names())
     agent = make_agent("stay", tiny_root, seed=5)
     assert isinstance(agent, StayAgent) and agent.seed == 5
     with pytest.raises(ConfigError, match="not a reference agent .* and not a trained run directory"):
         make_agent("nope", tiny_root)
-    if importlib.util.find_spec("textdreamer.policy.agent") is None:
-        with pytest.raises(ConfigError, match="not a trained run directory"):
-            make_agent(str(tmp_path), tiny_root)
+    with pytest.raises(ConfigError, match="not a checkpoint and not a run directory"):
+        make_agent(str(tmp_path), tiny_root)
     with pytest.raises(ValueError, match="registered twice"):
         register_agent("stay")(lambda root, seed=0: None)
 
@@ -253,11 +252,9 @@ def test_reference_agents_on_real_data(real_root):
     """Shortest scores 100; random lands near the R2R paper's random row (val unseen SR 16.3, NE 9.23)."""
     root = DatasetRoot(real_root)
     eps = root.episodes("R2R", "val_unseen")
-    preds = lambda name: {
+    preds = lambda name: {  # noqa: E731
         k: [st[0] for st in t]
-        for k, t in run_agent(  # noqa: E731
-            make_agent(name, root, seed=0), root, eps, batch_size=128, progress=False
-        ).items()
+        for k, t in run_agent(make_agent(name, root, seed=0), root, eps, batch_size=128, progress=False).items()
     }
     oracle, _ = scorer.score(root, "R2R", "val_unseen", preds("shortest"))
     assert (oracle["SR"], oracle["OSR"], oracle["SPL"]) == (100.0, 100.0, 100.0)

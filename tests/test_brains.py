@@ -16,12 +16,13 @@ from textdreamer.brains.inputs import Observer, Sample
 from textdreamer.brains.labels import collect_labels
 from textdreamer.brains.pretrain import pretrain_lm
 from textdreamer.brains.testing import save_tiny_instructblip
+from textdreamer.brains.trained import load_brain
 from textdreamer.cli import main
 from textdreamer.config import load_config
 from textdreamer.data.features import FeatureFile, root_keys, write_features
 from textdreamer.data.root import DatasetRoot
 from textdreamer.errors import ConfigError
-from textdreamer.train.brain_trainer import load_brain, train_brain
+from textdreamer.train.brain_trainer import train_brain
 from tinyroot import make_tiny_root
 
 TRAINABLE = (

@@ -18,9 +18,9 @@ from safetensors.torch import load_file
 
 from dist_worker import validation_trainer
 from test_policy_train import add_features
+from textdreamer.checkpoint import read_pointer
 from textdreamer.config import load_config
 from textdreamer.train import distributed
-from textdreamer.train.checkpoint import read_pointer
 from textdreamer.train.policy_trainer import PolicyTrainer
 from tinyroot import make_tiny_root
 

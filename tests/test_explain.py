@@ -7,12 +7,12 @@ import re
 import pytest
 
 from atdfixture import atd_and_baseline_runs, one_torch_thread
+from textdreamer.agents.explain import custom_episode, trace_episode
+from textdreamer.agents.policy import decode_batch, load_policy_agent
 from textdreamer.cli import main
 from textdreamer.data.root import DatasetRoot
 from textdreamer.env.graph_env import NavBatchEnv
 from textdreamer.errors import DataError
-from textdreamer.policy.agent import decode_batch, load_policy_agent
-from textdreamer.policy.explain import custom_episode, trace_episode
 
 INSTR = "Walk through the kitchen and stop in the bathroom."
 STEP = re.compile(

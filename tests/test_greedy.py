@@ -6,8 +6,9 @@ import math
 
 import pytest
 
-from textdreamer.agents.base import agent_names, make_agent, run_agent
+from textdreamer.agents.base import run_agent
 from textdreamer.agents.greedy import first_turn, instruction_words, turn_ok, words
+from textdreamer.agents.registry import agent_names, make_agent
 from textdreamer.cli import main
 from textdreamer.data.root import DatasetRoot
 

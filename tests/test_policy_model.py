@@ -13,15 +13,15 @@ import torch
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
+from textdreamer.agents.rollout import IGNORE, _targets, panorama_inputs
 from textdreamer.data.annotations import Episode
 from textdreamer.data.connectivity import ScanGraph
 from textdreamer.data.root import DatasetRoot
 from textdreamer.env.graph_env import NavBatchEnv
-from textdreamer.policy.config import PolicyConfig
 from textdreamer.policy.graph_map import GraphMap, collate_graph_maps
 from textdreamer.policy.layers import GASA, DistanceBias, NodeFusion, additive_mask
 from textdreamer.policy.model import GraphPolicy
-from textdreamer.policy.rollout import IGNORE, _targets, panorama_inputs
+from textdreamer.policy_config import PolicyConfig
 
 
 def cand(vp, d):

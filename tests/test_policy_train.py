@@ -17,11 +17,11 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from textdreamer.checkpoint import read_pointer
 from textdreamer.cli import main
 from textdreamer.config import load_config
 from textdreamer.data.features import write_features
 from textdreamer.data.root import DatasetRoot
-from textdreamer.train.checkpoint import read_pointer
 from textdreamer.train.policy_trainer import PolicyTrainer
 from tinyroot import EXCLUDED, SCANS, make_tiny_root
 
@@ -195,7 +195,7 @@ def test_new_run_refuses_existing_dir_and_resume_checks_config(trained_run, tmp_
 
 
 def test_loading_never_unpickles(trained_run, monkeypatch, tmp_path):
-    from textdreamer.policy.agent import load_policy_agent
+    from textdreamer.agents.policy import load_policy_agent
 
     def no_pickles(*a, **k):
         raise AssertionError("torch.load called")

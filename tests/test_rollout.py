@@ -13,12 +13,12 @@ import pytest
 import torch
 
 from test_policy_train import add_features
+from textdreamer.agents.rollout import TEXT_ID, rollout, twin_episodes
 from textdreamer.config import load_config
 from textdreamer.data.root import DatasetRoot
 from textdreamer.env.graph_env import NavBatchEnv
 from textdreamer.policy.instruction import InstructionCache
 from textdreamer.policy.model import GraphPolicy
-from textdreamer.policy.rollout import TEXT_ID, rollout, twin_episodes
 from textdreamer.train.policy_trainer import open_features
 from tinyroot import make_tiny_root
 

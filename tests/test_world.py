@@ -12,11 +12,11 @@ import pytest
 import yaml
 
 from textdreamer.cli import main
+from textdreamer.commands.world import world_config
 from textdreamer.config import PRESET_DIR
 from textdreamer.data.root import DatasetRoot
 from textdreamer.data.views import ViewText
 from textdreamer.world import generate as gen
-from textdreamer.world.cli import world_config
 from textdreamer.world.speaker import TURN_WORDS, side_of, turn_class
 
 SPLITS = ("train", "val_seen", "val_unseen", "test")

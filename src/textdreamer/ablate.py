@@ -130,7 +130,7 @@ def plan_rows(table: str, rows: str | None, seeds: int, preset: str, overrides: 
 
 def _last_iteration(run_dir: Path) -> int | None:
     """Iteration of the run's last resumable checkpoint (None: no checkpoint yet)."""
-    from .train.checkpoint import read_pointer
+    from .checkpoint import read_pointer
 
     last = read_pointer(run_dir).get("last")
     state = run_dir / last / "state.json" if last else None
@@ -152,7 +152,7 @@ def _train(cfg, root: Path, dataset: str, features: str | None, run_dir: Path, d
 
 def _scores(root: Path, dataset: str, run_dir: Path, eval_dir: Path, seed: int, digest: str) -> tuple[dict, bool]:
     """``({split: summary}, from_cache)`` of the run's best checkpoint, cached in ``eval_dir/seed{s}.json``."""
-    from .train.checkpoint import read_pointer
+    from .checkpoint import read_pointer
 
     pointer = read_pointer(run_dir)
     key = {

@@ -1,4 +1,4 @@
-"""The ``textdreamer`` entry point. Each area registers its subcommands from its own ``cli`` module.
+"""The ``textdreamer`` entry point. Each area registers its subcommands from its module in ``commands``.
 
 Errors derived from TextdreamerError print one line to stderr and exit with code 2.
 """
@@ -14,14 +14,14 @@ from .errors import TextdreamerError
 
 # Modules that define ``register(subparsers)``; each owns its subcommands.
 COMMAND_MODULES = (
-    "textdreamer.data.cli",  # data check, data featurize
-    "textdreamer.eval.cli",  # score
-    "textdreamer.agents.cli",  # eval (reference agents and trained policies)
-    "textdreamer.world.cli",  # world generate
-    "textdreamer.viz.cli",  # plot house, plot episode
-    "textdreamer.policy.cli",  # policy train
-    "textdreamer.policy.explain_cli",  # explain
-    "textdreamer.brains.cli",  # lm pretrain, labels collect, brain train, brain explain
+    "textdreamer.commands.data",  # data check, data featurize
+    "textdreamer.commands.eval",  # score
+    "textdreamer.commands.agents",  # eval (reference agents and trained policies)
+    "textdreamer.commands.world",  # world generate
+    "textdreamer.commands.viz",  # plot house, plot episode
+    "textdreamer.commands.policy",  # policy train
+    "textdreamer.commands.explain",  # explain
+    "textdreamer.commands.brains",  # lm pretrain, labels collect, brain train, brain explain
     "textdreamer.pipeline",  # run
     "textdreamer.ablate",  # ablate
 )

@@ -19,19 +19,18 @@ from pathlib import Path
 
 import yaml
 
+from .brain_config import BrainConfig, LMConfig
 from .errors import ConfigError
+from .policy_config import PolicyConfig, TrainConfig
+from .run_config import RunConfig
+from .world.config import WorldConfig
 
 PRESET_DIR = Path(__file__).resolve().parent / "configs"
 PRESETS = ("tiny", "cpu", "paper")
 
 
 def _sections() -> dict[str, type]:
-    # Each stage owns its section dataclass next to its code.
-    from .brains.config import BrainConfig, LMConfig
-    from .policy.config import PolicyConfig, TrainConfig
-    from .run_config import RunConfig
-    from .world.config import WorldConfig
-
+    # The section dataclasses sit beside this module, below the stages that read them (tests/test_layers.py).
     return {
         "world": WorldConfig,
         "lm": LMConfig,

@@ -13,17 +13,27 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import subprocess
+import sys
+import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from tqdm import tqdm
 
+from .cli import main
 from .config import load_config
 from .data.jsonio import write_json_atomic
+from .data.root import DatasetRoot, default_work_dir
 from .errors import ConfigError
-from .policy.config import PolicyConfig
+from .eval.leaderboard import write_leaderboard
+from .eval.scorer import score
+from .policy_config import PolicyConfig
+from .train.run_log import read_events
 
 WORLD_PRESET = {"tiny": "tiny", "cpu": "cpu", "paper": "large"}
 BRAIN_KINDS = ("state", "imagination")
@@ -53,8 +63,6 @@ class Stage:
 
 def _cli(argv: list[str]) -> None:
     """Run a textdreamer subcommand in-process; a non-zero exit aborts the pipeline."""
-    from .cli import main
-
     rc = main(argv)
     if rc:
         raise ConfigError(f"stage command failed (exit {rc}): textdreamer {' '.join(argv)}")
@@ -64,12 +72,6 @@ def _cli_parallel(jobs: dict[str, list[list[str]]], log_dir: Path, width: int) -
     """Run jobs side by side (``width`` at a time); a job is a list of subcommands run one after the
     other, each as a child process on one thread with its output in ``log_dir/{job}.log``. A failure
     stops the other jobs and aborts with the failed log's last line."""
-    import os
-    import subprocess
-    import sys
-    import threading
-    from concurrent.futures import ThreadPoolExecutor
-
     if width <= 1 or len(jobs) == 1:
         for argvs in jobs.values():
             for argv in argvs:
@@ -201,10 +203,8 @@ def _evaluate(
     splits: tuple[str, ...] = SPLITS,
 ) -> dict:
     """Run each agent on ``splits`` (default val_seen and val_unseen); {label: {split: summary}}."""
-    from .agents.base import make_agent, run_agent
-    from .data.root import DatasetRoot
-    from .eval.leaderboard import write_leaderboard
-    from .eval.scorer import score
+    from .agents.base import run_agent
+    from .agents.registry import make_agent
 
     root = DatasetRoot(root_dir)
     table: dict[str, dict[str, dict]] = {}
@@ -291,8 +291,6 @@ def run_pipeline(
     overrides: tuple[str, ...] = (),
 ) -> dict:
     """Build and run the stages; write the report; return the report dict."""
-    from .data.root import default_work_dir
-
     cfg = load_config(preset, overrides)
     rc = cfg.run
     for key in PIPELINE_KEYS:  # the pipeline trains the brains and sets these itself for the ATD row
@@ -591,8 +589,6 @@ def step_cost(policy_dirs: dict[str, Path]) -> dict:
     Run side by side, the two policies share the machine only while both train: the means are taken
     over the records logged while both were running (``window`` in Unix seconds), so that neither is
     timed on a machine the other has left; without an overlap, over all records."""
-    from .train.run_log import read_events
-
     recs = {
         label: [r for r in read_events(d) if r.get("event") == "train" and "step_s" in r]
         for label, d in policy_dirs.items()
@@ -640,7 +636,6 @@ def _brain_summary(brain_dir: Path) -> dict | None:
 def _figures(fig_dir: Path, root: Path, dataset: str, policy_dirs: dict[str, Path], report: dict) -> None:
     """Fig. 4 (SR/SPL over iterations, baseline vs ATD), Fig. 3 (SGCA attention at a step of the first
     val_unseen episode) and that episode's trajectory with the per-step state and imagination text."""
-    from .data.root import DatasetRoot
     from .viz.episode import plot_episode
     from .viz.figures import attention_maps, plot_attention, plot_curves
 

@@ -31,7 +31,8 @@ from ..data.root import DatasetRoot
 from ..data.views import ViewText
 from ..env.graph_env import NavBatchEnv
 from ..errors import ConfigError
-from .base import Agent, Trajectory, register_agent
+from .base import Agent, Trajectory
+from .registry import register_agent
 
 STOPWORDS = set(
     """

@@ -14,7 +14,8 @@ from ..data.annotations import Episode
 from ..data.root import DatasetRoot
 from ..env.graph_env import NavBatchEnv, NeighbourTable, wrap_angle
 from ..errors import ConfigError
-from .base import Agent, Trajectory, register_agent
+from .base import Agent, Trajectory
+from .registry import register_agent
 
 TURN = math.pi / 6  # one discretized MatterSim heading step (30 deg)
 # MatterSim's forward field of view: populateNavigable keeps neighbours with

@@ -118,6 +118,11 @@ OBJECT_W = 0.0  # evidence of a clause's object words seen at the viewpoint reac
 ADVANCE = 1.0  # reward for advancing at a room change (and cost of not advancing there)
 
 
+def oracle_current(sub_instructions: list[dict], step: int) -> int:
+    """Index of the sub-instruction whose span holds ``step`` (the last one starting at or before it)."""
+    return max(k for k, s in enumerate(sub_instructions) if s["span"][0] <= step)
+
+
 def split_instruction(text: str) -> list[tuple[int, int]]:
     """Character spans [(start, end)] of the clauses of an instruction (see the module docstring)."""
     spans = []
@@ -268,8 +273,6 @@ def evaluate(root: DatasetRoot, dataset: str, split: str, max_episodes: int | No
       the oracle's current sub-instruction more than any other (character spans);
     - ``split_exact``: share of instructions whose clauses equal the oracle sub-instructions.
     """
-    from .labels import oracle_current
-
     al = Aligner(root, ViewText(root), **weights)
     eps = [e for e in root.episodes(dataset, split) if e.sub_instructions and e.has_goal][:max_episodes]
     n = ok_o = ok_p = ok_e = exact = 0

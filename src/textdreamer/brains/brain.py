@@ -23,8 +23,8 @@ import torch
 from torch import nn
 from transformers import InstructBlipQFormerConfig, InstructBlipQFormerModel
 
+from ..brain_config import BrainConfig
 from .backbone import Backbone, freeze
-from .config import BrainConfig
 from .directions import DIRECTIONS
 
 BRAIN_KINDS = ("state", "imagination")
@@ -65,7 +65,7 @@ class Brain(nn.Module):
     def __init__(self, backbone: Backbone, cfg: BrainConfig, feature_dim: int):
         super().__init__()
         self.cfg, self.feature_dim = cfg, feature_dim
-        self.digest: str | None = None  # set by train.brain_trainer.load_brain: keys the embedding cache
+        self.digest: str | None = None  # set by brains.trained.load_brain: keys the embedding cache
         self.tokenizer, self.qformer_tokenizer = backbone.tokenizer, backbone.qformer_tokenizer
         self.lm = freeze(backbone.lm)
         init = backbone.qformer_init

@@ -35,11 +35,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from ..data.annotations import Episode
 from ..errors import ConfigError
 from .brain import Brain
-from .directions import heading_bin, snap_heading
+from .directions import heading_bin, move_heading, snap_heading
 from .inputs import Observer, Sample
 
 
@@ -100,7 +101,7 @@ class EmbeddingCache:
         if mode not in ("r", "a"):
             raise ValueError("mode must be 'r' (reader) or 'a' (the one writer)")
         if not brain.digest:
-            raise ValueError("the brain has no digest: load it with train.brain_trainer.load_brain")
+            raise ValueError("the brain has no digest: load it with brains.trained.load_brain")
         self.path, self.brain, self.obs, self.mode = Path(path), brain, observer, mode
         self.dtype, self.batch_size = np.dtype(dtype), batch_size
         self.hits = self.misses = 0
@@ -240,10 +241,6 @@ class EmbeddingCache:
         ``path_headings`` only the ground-truth path's own (viewpoint, heading) pairs, the states a
         teacher-forced rollout asks for (others are then encoded on demand).
         Returns the number of entries computed (present ones are skipped)."""
-        from tqdm import tqdm
-
-        from .directions import move_heading
-
         todo: dict[str, Query] = {}
 
         def want(ep, vp, h):

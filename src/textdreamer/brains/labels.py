@@ -34,6 +34,8 @@ from ..data.annotations import Episode, annotation_file
 from ..data.root import DatasetRoot
 from ..data.views import ViewText
 from ..errors import ConfigError, DataError
+from .aligner import Aligner, oracle_current
+from .api_teacher import ApiStateTeacher, ChatClient
 from .directions import candidates, move_heading, snap_heading
 from .text import Condenser, LandmarkFinder, landmark_vocabulary
 
@@ -87,11 +89,6 @@ def state_target(segments: list[str], current: int, landmarks: LandmarkFinder) -
     return f"done: {done_text}; now: {_clause(segments[current])}; next landmark: {landmark}"
 
 
-def oracle_current(sub_instructions: list[dict], step: int) -> int:
-    """Index of the sub-instruction whose span holds ``step`` (the last one starting at or before it)."""
-    return max(k for k, s in enumerate(sub_instructions) if s["span"][0] <= step)
-
-
 class OracleTeacher:
     """State targets from SYN's per-step sub-instruction alignment."""
 
@@ -118,8 +115,6 @@ class AlignerTeacher:
     name = "aligner"
 
     def __init__(self, root: DatasetRoot, views: ViewText):
-        from .aligner import Aligner
-
         self.aligner = Aligner(root, views)
         self._memo: dict[str, tuple[list[str], list[int]]] = {}
 
@@ -240,8 +235,6 @@ def make_teacher(
         return OracleTeacher(root)
     if teacher == "aligner":
         return AlignerTeacher(root, views)
-    from .api_teacher import ApiStateTeacher, ChatClient
-
     opts = dict(api_options or {})
     workers = opts.pop("workers", 4)
     return ApiStateTeacher(ChatClient(**opts), Condenser(views), root, workers=workers)

@@ -30,10 +30,10 @@ import torch
 from tqdm import tqdm
 from transformers import T5Config, T5ForConditionalGeneration
 
+from ..brain_config import LMConfig
 from ..data.jsonio import write_json_atomic
 from ..data.root import DatasetRoot
 from ..errors import DataError
-from .config import LMConfig
 from .tokenizer import sentinel_ids, train_tokenizer
 
 

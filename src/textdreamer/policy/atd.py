@@ -1,7 +1,7 @@
 """ATD's injection of the brains into the graph policy (paper Sec. 3.2, Eq. 5-8).
 
 Per decision step, the two frozen brains give their LM-encoder states (served by
-:class:`~textdreamer.policy.brain_source.BrainSource`): State E_t [B, Ms, d_lm] and Imagine E_t
+:class:`~textdreamer.agents.brain_source.BrainSource`): State E_t [B, Ms, d_lm] and Imagine E_t
 [B, Mi, d_lm]. :class:`ATDInjection` (a :class:`~textdreamer.policy.layers.NodeFusion`):
 
     (optional, ``policy.brain_tokens`` = P > 0: each brain's valid states mean-pooled into P contiguous

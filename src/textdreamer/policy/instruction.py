@@ -12,6 +12,7 @@ machine, like the view features: every later run and evaluation reads them from 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import uuid
 from functools import cache
@@ -23,8 +24,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..brains.backbone import load_backbone
+from ..data.text_encoder import MiniLMEncoder
 from ..errors import ConfigError, DataError
-from .config import TEXT_ENCODERS as ENCODERS
+from ..policy_config import TEXT_ENCODERS as ENCODERS
 
 
 @runtime_checkable
@@ -62,8 +65,6 @@ class MiniLMInstructionEncoder:
     """Frozen all-MiniLM-L6-v2 token states (``data.text_encoder.MiniLMEncoder``), D_txt = 384."""
 
     def __init__(self, max_len: int = 80, device: str = "cpu"):
-        from ..data.text_encoder import MiniLMEncoder
-
         self.max_len = max_len
         self._enc = MiniLMEncoder(device=device)
         self.dim = self._enc.dim
@@ -80,8 +81,6 @@ class LMInstructionEncoder:
     """The frozen T5 encoder of an LM checkpoint (the brains' backbone), D_txt = d_model (paper Sec. 3.2)."""
 
     def __init__(self, lm_dir: str, max_len: int = 80):
-        from ..brains.backbone import load_backbone
-
         backbone = load_backbone(lm_dir)
         self.tokenizer, self.max_len = backbone.tokenizer, max_len
         self.encoder = backbone.lm.get_encoder().eval()
@@ -101,9 +100,6 @@ class LMInstructionEncoder:
 
 def lm_of_brains(cfg) -> str:
     """``policy.lm``, else the LM recorded by the first brain of ``cfg`` (its state.json)."""
-    import json
-    from pathlib import Path
-
     if cfg.lm:
         return cfg.lm
     for path in (cfg.state_brain, cfg.imagination_brain):

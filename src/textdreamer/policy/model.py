@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .config import PolicyConfig
+from ..policy_config import PolicyConfig
 from .graph_map import POS_DIM, GraphBatch
 from .layers import ActionHead, CrossModalGraphLayer, DistanceBias, NodeFusion, PanoramaEncoder, additive_mask
 

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .config import SGCA_VARIANTS as VARIANTS
+from ..policy_config import SGCA_VARIANTS as VARIANTS
 
 
 class CosineCrossAttentionLayer(nn.Module):

@@ -10,7 +10,7 @@ Checkpoint directory (never pickle; every file written to a temporary name and r
     state.json                 step, config, LM path + fingerprint, features, file names, best metrics
     weights-{step}.safetensors trainable weights only (query tokens, Q-Former, projections)
     optim-{step}.safetensors   AdamW moments + torch RNG state; param groups in the metadata
-    best.safetensors           the weights with the lowest validation loss (what :func:`load_brain` loads)
+    best.safetensors           the weights with the lowest validation loss (what :func:`~textdreamer.brains.trained.load_brain` loads)
     metrics.jsonl              one line per logged step / validation
 
 ``--resume`` continues from ``state.json``: the batch order is a function of (seed, epoch), so a
@@ -28,21 +28,22 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from ..brain_config import BrainConfig
 from ..brains.backbone import load_backbone
 from ..brains.brain import Brain, make_brain
-from ..brains.config import BrainConfig
 from ..brains.inputs import Observer, Sample
 from ..brains.labels import labels_path, read_labels
 from ..brains.pretrain import warmup_cosine
+from ..brains.trained import STATE
 from ..data.features import FeatureFile
 from ..data.jsonio import read_json, write_json_atomic
 from ..data.root import DatasetRoot
 from ..errors import ConfigError, DataError
 
-STATE = "state.json"
 BEST = "best.safetensors"
 LOG_EVERY = 10  # steps between training-loss lines in metrics.jsonl
 
@@ -66,8 +67,6 @@ def save_optimizer(opt: torch.optim.Optimizer, path: Path) -> None:
 
 
 def load_optimizer(opt: torch.optim.Optimizer, path: Path) -> None:
-    from safetensors import safe_open
-
     with safe_open(str(path), framework="pt") as f:
         groups = json.loads(f.metadata()["param_groups"])
         state: dict[int, dict] = {}
@@ -230,22 +229,3 @@ def _checkpoint(brain: Brain, opt, out: Path, meta: dict, step: int, val: dict, 
         if f and f not in (weights, optim) and (out / f).is_file():
             (out / f).unlink()
     return meta
-
-
-def load_brain(brain_dir: str | Path, lm_dir: str | Path | None = None) -> tuple[Brain, dict]:
-    """The best weights of a trained brain on its frozen LM (checked against the recorded fingerprint)."""
-    brain_dir = Path(brain_dir)
-    meta = read_json(brain_dir / STATE)
-    if not meta.get("best"):
-        raise DataError(brain_dir / STATE, "best", "no validated checkpoint yet")
-    backbone = load_backbone(lm_dir or meta["lm"])
-    if backbone.fingerprint != meta["lm_fingerprint"]:
-        raise DataError(
-            brain_dir / STATE, "lm_fingerprint", f"the LM at {backbone.path} is not the one this brain was trained on"
-        )
-    cfg = BrainConfig(**meta["config"])
-    brain = make_brain(meta["kind"], backbone, cfg, meta["feature_dim"])
-    brain.load_trainable_state_dict(load_file(str(brain_dir / meta["best"]["file"])))
-    brain.eval()
-    brain.digest = meta["best"]["digest"]
-    return brain, meta

@@ -46,19 +46,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..config import Config
-from ..data.features import FeatureFile
-from ..data.jsonio import read_json, write_json_atomic
-from ..data.root import DatasetRoot
-from ..env.graph_env import NavBatchEnv
-from ..errors import ConfigError, DataError
-from ..policy.atd import make_injection
-from ..policy.brain_source import BrainSource
-from ..policy.instruction import instruction_cache, make_instruction_encoder
-from ..policy.model import GraphPolicy
-from ..policy.rollout import rollout, twin_episodes
-from . import distributed
-from .checkpoint import (
+from ..agents.brain_source import BrainSource
+from ..agents.policy import decode_batch
+from ..agents.rollout import rollout, twin_episodes
+from ..checkpoint import (
     is_checkpoint,
     load_checkpoint,
     read_pointer,
@@ -68,6 +59,17 @@ from .checkpoint import (
     write_checkpoint,
     write_pointer,
 )
+from ..config import Config
+from ..data.features import FeatureFile
+from ..data.jsonio import read_json, write_json_atomic
+from ..data.root import DatasetRoot
+from ..env.graph_env import NavBatchEnv
+from ..errors import ConfigError, DataError
+from ..eval.scorer import score
+from ..policy.atd import make_injection
+from ..policy.instruction import instruction_cache, make_instruction_encoder
+from ..policy.model import GraphPolicy
+from . import distributed
 from .run_log import METRICS_FILE
 
 RUN_FILE = "run.json"
@@ -308,8 +310,6 @@ class PolicyTrainer:
     @torch.no_grad()
     def predict(self, episodes, desc: str = "val") -> dict[str, list]:
         """Greedy trajectories ``{instr_id: [(vp, heading, elevation), ...]}`` (eval mode)."""
-        from ..policy.agent import decode_batch
-
         self.model.eval()
         out = {}
         bs = self.tc.eval_batch_size
@@ -327,8 +327,6 @@ class PolicyTrainer:
 
         Under torchrun each rank decodes ``episodes[r::N]``; rank 0 gathers the trajectories, puts
         them back in the split's order, scores them once and broadcasts the summary to all ranks."""
-        from ..eval.scorer import score
-
         saved = rng_state()  # validation must not change the training RNG stream
         res = {}
         for split, eps in self.val_eps.items():

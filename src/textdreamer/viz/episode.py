@@ -23,10 +23,13 @@ import numpy as np  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
+from ..agents.explain import EMPTY, trace_episode
+from ..agents.policy import load_policy_agent
 from ..data.annotations import Episode, annotation_file  # noqa: E402
 from ..data.jsonio import read_json  # noqa: E402
 from ..data.root import DatasetRoot  # noqa: E402
 from ..errors import DataError  # noqa: E402
+from ..eval.scorer import score
 from .house import ROOM_COLOURS, _floor_of_heights  # noqa: E402
 
 GT_COLOUR = "#2ca02c"
@@ -39,11 +42,8 @@ TEXT_FONT = 6.0  # points (monospace) of the text panel
 
 
 def run_episode(root: DatasetRoot, run: str | Path, episode: Episode):
-    """The :class:`~textdreamer.policy.explain.Trace` of the run's greedy policy on ``episode`` (its brains
+    """The :class:`~textdreamer.agents.explain.Trace` of the run's greedy policy on ``episode`` (its brains
     serve the policy and, for an ATD run, their texts are generated per step)."""
-    from ..policy.agent import load_policy_agent
-    from ..policy.explain import trace_episode
-
     agent = load_policy_agent(run, root)
     try:
         return trace_episode(agent, root, episode)
@@ -58,8 +58,6 @@ def _short(vp: str | None, n: int = 10) -> str:
 
 def step_text_lines(steps, width: int) -> list[tuple[str, bool]]:
     """(line, is_header) of the text panel; each decision is numbered as its viewpoint on the map."""
-    from ..policy.explain import EMPTY
-
     out = []
     for s in steps:
         head = f"{s.path_index}: {_short(s.viewpoint)} -> {_short(s.choice)}   P(STOP) {s.stop_prob:.2f}"
@@ -121,7 +119,7 @@ def plot_episode_figure(
     steps=None,
 ) -> Path:
     """Draw the figure of one episode (ground truth + ``trajectory``) to ``out``; ``steps``: the
-    :class:`~textdreamer.policy.explain.ExplainStep` list of a trace, drawn as a text panel on the right."""
+    :class:`~textdreamer.agents.explain.ExplainStep` list of a trace, drawn as a text panel on the right."""
     g = root.graph(episode.scan)
     floor, vtype, n_floors = _floors(root, episode.scan, g)
     pos = g.positions
@@ -273,8 +271,6 @@ def find_episode(root: DatasetRoot, dataset: str, split: str, instr_id: str) -> 
 
 def plot_episode(root: DatasetRoot, dataset: str, split: str, run: str | Path, instr_id: str, out: str | Path) -> Path:
     """Decode ``instr_id`` with the run's policy, score it, and write the figure."""
-    from ..eval.scorer import score
-
     episode = find_episode(root, dataset, split, instr_id)
     trace = run_episode(root, run, episode)
     metrics = None
@@ -289,7 +285,7 @@ def plot_episode(root: DatasetRoot, dataset: str, split: str, run: str | Path, i
 def plot_trace(
     root: DatasetRoot, trace, out: str | Path, metrics: dict | None = None, title: str = "", texts: bool = True
 ) -> Path:
-    """The episode figure of a :class:`~textdreamer.policy.explain.Trace`, with its per-step text panel
+    """The episode figure of a :class:`~textdreamer.agents.explain.Trace`, with its per-step text panel
     unless ``texts`` is False."""
     return plot_episode_figure(
         root,

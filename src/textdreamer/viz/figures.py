@@ -20,8 +20,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ..agents.explain import has_sgca, trace_episode
+from ..agents.policy import load_policy_agent
+from ..brains.inputs import Sample
 from ..data.root import DatasetRoot  # noqa: E402
 from ..errors import ConfigError, DataError  # noqa: E402
+from ..train.run_log import METRICS_FILE, val_records
+from .episode import find_episode
 
 
 @dataclass
@@ -49,8 +54,6 @@ class AttentionMaps:
 
 def prompt_token_labels(brain, observer, observation) -> list[str]:
     """Labels of a brain's encoder states at ``observation``: ``q0..q{n-1}`` then the prompt tokens."""
-    from ..brains.inputs import Sample
-
     inp = observer.batch(
         [Sample(observation.instruction, observation.scan, observation.viewpoint, observation.heading)]
     )
@@ -67,10 +70,6 @@ def attention_maps(
     A run without SGCA attention (``policy.brains`` other than both, or ``sgca_variant=parallel``) or a
     step the episode did not reach is a ConfigError.
     """
-    from ..policy.agent import load_policy_agent
-    from ..policy.explain import has_sgca, trace_episode
-    from .episode import find_episode
-
     root = root if isinstance(root, DatasetRoot) else DatasetRoot(root)
     episode = find_episode(root, dataset, split, instr_id)
     agent = load_policy_agent(run, root)
@@ -143,8 +142,6 @@ def plot_attention(maps: AttentionMaps, out: str | Path) -> Path:
 def val_curves(run: str | Path, split: str) -> dict[str, list[float]]:
     """{iteration, SR, SPL: lists} of the run's ``val`` events on ``split`` (in iteration order; a
     validation repeated at one iteration, e.g. after a resume, keeps its last record)."""
-    from ..train.run_log import METRICS_FILE, val_records
-
     path = Path(run) / METRICS_FILE
     by_iter = {it: recs[split] for it, recs in val_records(run).items() if split in recs}
     for rec in by_iter.values():

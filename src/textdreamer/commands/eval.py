@@ -6,8 +6,8 @@ import json
 
 from ..data.root import DatasetRoot
 from ..errors import DataError
-from .metrics import METRICS, PERCENT_METRICS
-from .scorer import score_file
+from ..eval.metrics import METRICS, PERCENT_METRICS
+from ..eval.scorer import score_file
 
 DECIMALS = 4  # rounding of the --json output
 

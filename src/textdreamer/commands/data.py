@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 
-from .root import DatasetRoot
+from ..data.check import check_root
+from ..data.featurize import DENSE_WEIGHT, SOURCES, featurize
+from ..data.r4r import DISTANCE_THRESHOLD, R4R_SPLITS, make_r4r
+from ..data.root import DatasetRoot
 
 
 def register(sub) -> None:
     """Add the ``data`` group (``check``, ``featurize``, ``make-r4r``) to the top-level subparsers."""
-    from .featurize import DENSE_WEIGHT, SOURCES
-
     p = sub.add_parser("data", help="dataset roots: validate, featurize, build R4R")
     group = p.add_subparsers(dest="data_command", required=True, parser_class=type(p))
 
@@ -52,8 +53,6 @@ def register(sub) -> None:
     )
     f.set_defaults(func=run_featurize)
 
-    from .r4r import DISTANCE_THRESHOLD, R4R_SPLITS
-
     r = group.add_parser(
         "make-r4r",
         help="build R4R (joined R2R paths) into the work dir's annotations/",
@@ -81,15 +80,11 @@ def register(sub) -> None:
 
 
 def run_check(args) -> int:
-    from .check import check_root
-
     check_root(DatasetRoot(args.root), features=args.features, captions=args.captions)
     return 0
 
 
 def run_featurize(args) -> int:
-    from .featurize import featurize
-
     stats = featurize(
         DatasetRoot(args.root), args.source, out=args.out, batch_size=args.batch_size, dense_weight=args.dense_weight
     )
@@ -99,8 +94,6 @@ def run_featurize(args) -> int:
 
 
 def run_make_r4r(args) -> int:
-    from .r4r import make_r4r
-
     for st in make_r4r(
         DatasetRoot(args.root), args.splits, threshold=args.threshold, seed=args.seed, max_paths=args.max_per_split
     ):

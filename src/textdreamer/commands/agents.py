@@ -8,6 +8,9 @@ from pathlib import Path
 
 from ..data.root import DatasetRoot
 from ..errors import ConfigError
+from ..eval.leaderboard import write_leaderboard
+from ..eval.scorer import score
+from .eval import format_table, summary_json
 
 
 def register(sub) -> None:
@@ -36,10 +39,8 @@ def default_out(dataset: str, split: str, agent: str) -> Path:
 
 
 def run_eval(args) -> int:
-    from ..eval.cli import format_table, summary_json
-    from ..eval.leaderboard import write_leaderboard
-    from ..eval.scorer import score
-    from .base import make_agent, run_agent
+    from ..agents.base import run_agent
+    from ..agents.registry import make_agent
 
     if args.batch_size < 1:
         raise ConfigError(f"--batch-size must be >= 1, got {args.batch_size}")

@@ -31,9 +31,9 @@ import torch.nn.functional as F
 from ..data.annotations import Episode
 from ..data.connectivity import NUM_VIEWS, angle_features
 from ..env.teacher import gt_next_hop, pid_target
-from .graph_map import GraphMap, collate_graph_maps
-from .instruction import InstructionCache
-from .model import GraphPolicy
+from ..policy.graph_map import GraphMap, collate_graph_maps
+from ..policy.instruction import InstructionCache
+from ..policy.model import GraphPolicy
 
 MODES = ("teacher", "sample", "argmax")
 IGNORE = -100  # cross-entropy ignore index (no target at this step)

@@ -17,11 +17,14 @@ from pathlib import Path
 
 import torch
 
+from ..brains.cache import EmbeddingCache, Query
+from ..brains.inputs import Observer, Sample
+from ..brains.trained import load_brain
 from ..data.features import FeatureFile
 from ..data.root import DatasetRoot
 from ..errors import ConfigError
-from .atd import BrainTokens
-from .config import SERVE_MODES
+from ..policy.atd import BrainTokens
+from ..policy_config import SERVE_MODES
 from .rollout import TEXT_ID
 
 
@@ -56,10 +59,6 @@ class BrainSource:
     """
 
     def __init__(self, cfg, root: DatasetRoot, features: FeatureFile):
-        from ..brains.cache import EmbeddingCache
-        from ..brains.inputs import Observer
-        from ..train.brain_trainer import load_brain
-
         if cfg.brain_serve not in SERVE_MODES:
             raise ConfigError(f"config key policy.brain_serve: expected cache or recompute, got {cfg.brain_serve!r}")
         self.serve = cfg.brain_serve
@@ -84,8 +83,6 @@ class BrainSource:
         self.dim = dims.pop() if dims else 0
 
     def queries(self, observations) -> list:
-        from ..brains.cache import Query
-
         return [
             Query(o.episode.extra.get(TEXT_ID, o.instr_id), o.instruction, o.scan, o.viewpoint, o.heading)
             for o in observations
@@ -96,7 +93,6 @@ class BrainSource:
         if self.serve == "cache":
             hidden, mask = self.caches[kind].get_batch(queries)
             return hidden, mask.bool()
-        from ..brains.inputs import Sample
 
         inp = self.observer.batch([Sample(q.instruction, q.scan, q.viewpoint, q.heading) for q in queries])
         hidden, mask = self.brains[kind].encode(inp)
@@ -113,8 +109,6 @@ class BrainSource:
 
     def generate(self, observations) -> dict[str, list[str]]:
         """The brains' generated texts for ``observations`` ({kind: B strings}; explain and plots)."""
-        from ..brains.inputs import Sample
-
         inp = self.observer.batch([Sample(o.instruction, o.scan, o.viewpoint, o.heading) for o in observations])
         return {kind: brain.generate(inp) for kind, brain in self.brains.items()}
 

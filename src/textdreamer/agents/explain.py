@@ -22,9 +22,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..brains.directions import candidates, snap_heading
 from ..data.annotations import Episode
 from ..data.root import DatasetRoot
+from ..env.graph_env import NavBatchEnv
 from ..errors import ConfigError, DataError
+from .policy import load_policy_agent
+from .rollout import rollout
 
 EMPTY = "(empty)"  # shown for a brain text that generated nothing
 
@@ -118,12 +122,8 @@ def custom_episode(
 def trace_episode(
     agent, root: DatasetRoot, episode: Episode, texts: bool = True, max_steps: int | None = None
 ) -> Trace:
-    """Run ``agent`` (a :class:`~textdreamer.policy.agent.PolicyAgent`) greedily on ``episode`` and record
+    """Run ``agent`` (a :class:`~textdreamer.agents.policy.PolicyAgent`) greedily on ``episode`` and record
     every decision; ``texts``: also generate the brains' texts (one batched ``generate`` per brain)."""
-    from ..brains.directions import candidates, snap_heading
-    from ..env.graph_env import NavBatchEnv
-    from .rollout import rollout
-
     cfg = agent.cfg
     steps_cap = max_steps or cfg.max_steps
     if steps_cap < 1:
@@ -232,8 +232,6 @@ def explain(
     max_steps: int | None = None,
 ) -> Trace:
     """Load the run's policy on ``root`` and trace the custom instruction from ``start``."""
-    from .agent import load_policy_agent
-
     root = root if isinstance(root, DatasetRoot) else DatasetRoot(root)
     episode = custom_episode(root, scan, start, instruction, heading)
     agent = load_policy_agent(run, root)

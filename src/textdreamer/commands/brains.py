@@ -4,6 +4,13 @@ from __future__ import annotations
 
 import json
 
+from ..brains.directions import move_heading
+from ..brains.labels import collect_labels, default_splits, labels_path, read_labels
+from ..config import load_config
+from ..data.features import FeatureFile
+from ..data.root import DatasetRoot
+from ..errors import ConfigError, DataError
+
 
 def _overrides(p) -> None:
     p.add_argument("--config", default="cpu", help="preset (tiny, cpu, paper) or a YAML file")
@@ -11,9 +18,6 @@ def _overrides(p) -> None:
 
 
 def _config(args):
-    from ..config import load_config
-    from ..errors import ConfigError
-
     for ov in args.overrides:
         if "=" not in ov:
             raise ConfigError(f"unexpected argument {ov!r}: overrides are key=value")
@@ -117,8 +121,7 @@ def register(sub) -> None:
 
 
 def run_pretrain(args) -> int:
-    from ..data.root import DatasetRoot
-    from .pretrain import pretrain_lm
+    from ..brains.pretrain import pretrain_lm
 
     cfg = _config(args)
     m = pretrain_lm(DatasetRoot(args.root), args.dataset, cfg.lm, args.out)
@@ -127,9 +130,6 @@ def run_pretrain(args) -> int:
 
 
 def run_labels(args) -> int:
-    from ..data.root import DatasetRoot
-    from .labels import collect_labels, default_splits
-
     root = DatasetRoot(args.root)
     api = None
     if args.teacher == "api":
@@ -147,7 +147,6 @@ def run_labels(args) -> int:
 
 
 def run_train(args) -> int:
-    from ..data.root import DatasetRoot
     from ..train.brain_trainer import train_brain
 
     cfg = _config(args)
@@ -166,11 +165,9 @@ def run_train(args) -> int:
 
 
 def run_cache(args) -> int:
-    from ..data.features import FeatureFile
-    from ..data.root import DatasetRoot
-    from ..train.brain_trainer import load_brain
-    from .cache import EmbeddingCache
-    from .inputs import Observer
+    from ..brains.cache import EmbeddingCache
+    from ..brains.inputs import Observer
+    from ..brains.trained import load_brain
 
     root = DatasetRoot(args.root)
     brain, meta = load_brain(args.brain)
@@ -186,13 +183,8 @@ def run_cache(args) -> int:
 
 
 def run_explain(args) -> int:
-    from ..data.features import FeatureFile
-    from ..data.root import DatasetRoot
-    from ..errors import DataError
-    from ..train.brain_trainer import load_brain
-    from .directions import move_heading
-    from .inputs import Observer, Sample
-    from .labels import labels_path, read_labels
+    from ..brains.inputs import Observer, Sample
+    from ..brains.trained import load_brain
 
     root = DatasetRoot(args.root)
     brain, meta = load_brain(args.brain)

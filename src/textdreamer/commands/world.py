@@ -5,7 +5,10 @@ from __future__ import annotations
 import json
 import time
 
+from ..config import load_config
 from ..errors import ConfigError
+from ..world.generate import SPLITS, generate_world
+from ..world.stats import print_stats
 
 # World presets: the project's tiny/cpu/paper; ``large`` is the world's own name for ``paper``.
 WORLD_PRESETS = ("tiny", "cpu", "large", "paper")
@@ -44,8 +47,6 @@ def register(sub) -> None:
 
 def world_config(preset: str, overrides: list[str], seed: int | None = None):
     """The WorldConfig of a world preset with ``key=value`` / ``world.key=value`` overrides, validated."""
-    from ..config import load_config
-
     if preset not in WORLD_PRESETS:
         raise ConfigError(f"unknown world preset {preset!r} (choose from {', '.join(WORLD_PRESETS)})")
     ovs = []
@@ -61,8 +62,6 @@ def world_config(preset: str, overrides: list[str], seed: int | None = None):
 
 
 def run_generate(args) -> int:
-    from .generate import SPLITS, generate_world
-
     cfg = world_config(args.preset, args.overrides, args.seed)
     t0 = time.perf_counter()
     out = generate_world(args.out, cfg, overwrite=args.overwrite, progress=args.progress)
@@ -80,7 +79,5 @@ def run_generate(args) -> int:
 
 
 def run_stats(args) -> int:
-    from .stats import print_stats
-
     print_stats(args.root)
     return 0

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+from ..data.annotations import annotation_file
+from ..data.jsonio import read_json
+from ..data.root import DatasetRoot
 from ..errors import ConfigError, DataError
 
 
@@ -64,9 +69,7 @@ def register(sub) -> None:
 
 
 def run_plot_house(args) -> int:
-    from ..data.annotations import annotation_file
-    from ..data.root import DatasetRoot
-    from .house import plot_house
+    from ..viz.house import plot_house
 
     root = DatasetRoot(args.root)
     episode = None
@@ -85,11 +88,7 @@ def run_plot_house(args) -> int:
 
 
 def run_plot_episode(args) -> int:
-    from pathlib import Path
-
-    from ..data.jsonio import read_json
-    from ..data.root import DatasetRoot
-    from .episode import plot_episode
+    from ..viz.episode import plot_episode
 
     run = Path(args.run)
     run_file = next((d / "run.json" for d in (run, run.parent.parent) if (d / "run.json").is_file()), None)
@@ -103,7 +102,7 @@ def run_plot_episode(args) -> int:
 
 
 def run_plot_attention(args) -> int:
-    from .figures import attention_maps, plot_attention
+    from ..viz.figures import attention_maps, plot_attention
 
     maps = attention_maps(args.run, args.root, args.dataset, args.split, args.instr_id, args.step)
     print(f"wrote {plot_attention(maps, args.out)}")
@@ -111,7 +110,7 @@ def run_plot_attention(args) -> int:
 
 
 def run_plot_curves(args) -> int:
-    from .figures import plot_curves
+    from ..viz.figures import plot_curves
 
     print(f"wrote {plot_curves(args.run, args.split, args.out, args.label)}")
     return 0

@@ -7,7 +7,7 @@ layers, batch 8, lr 1e-5, 200k iterations, ml_weight 0.2, max_action_len 15).
 
 from dataclasses import dataclass, field
 
-from ..errors import ConfigError
+from .errors import ConfigError
 
 BRAIN_MODES = ("none", "state", "imagination", "both")
 SERVE_MODES = ("cache", "recompute")

@@ -25,8 +25,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from ..data.jsonio import read_json, write_json_atomic
-from ..errors import DataError
+from .data.jsonio import read_json, write_json_atomic
+from .errors import DataError
 
 MODEL_FILE = "model.safetensors"
 OPTIM_FILE = "optimizer.safetensors"

@@ -12,17 +12,17 @@ from pathlib import Path
 
 import torch
 
-from ..agents.base import Agent, Trajectory
+from ..checkpoint import is_checkpoint, load_weights, read_meta, read_pointer
 from ..data.annotations import Episode
 from ..data.features import FeatureFile
 from ..data.root import DatasetRoot
 from ..errors import ConfigError, DataError
-from ..train.checkpoint import is_checkpoint, load_weights, read_meta, read_pointer
-from .atd import make_injection
+from ..policy.atd import make_injection
+from ..policy.instruction import InstructionCache, instruction_cache, make_instruction_encoder
+from ..policy.model import GraphPolicy
+from ..policy_config import PolicyConfig
+from .base import Agent, Trajectory
 from .brain_source import BrainSource
-from .config import PolicyConfig
-from .instruction import InstructionCache, instruction_cache, make_instruction_encoder
-from .model import GraphPolicy
 from .rollout import rollout
 
 
@@ -36,7 +36,7 @@ def decode_batch(
     device: str | torch.device = "cpu",
 ) -> dict[str, Trajectory]:
     """Greedy (argmax) trajectories of one batch, STOP-at-best as ``cfg.stop_at_best``; ``brains``: the
-    :class:`~textdreamer.policy.brain_source.BrainSource` of an ATD policy; ``device``: the model's."""
+    :class:`~textdreamer.agents.brain_source.BrainSource` of an ATD policy; ``device``: the model's."""
     with torch.no_grad():
         res = rollout(
             model,

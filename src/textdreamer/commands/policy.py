@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
+
+from ..config import load_config
+from ..errors import ConfigError
+from ..train import distributed
 
 
 def register(sub) -> None:
@@ -39,9 +45,6 @@ def register(sub) -> None:
 
 
 def run_train(args) -> int:
-    from ..config import load_config
-    from ..errors import ConfigError
-    from ..train import distributed
     from ..train.policy_trainer import PolicyTrainer
 
     for ov in args.overrides:
@@ -68,12 +71,8 @@ def run_train(args) -> int:
 
 
 def run_export(args) -> int:
-    import shutil
-    from pathlib import Path
-
-    from ..errors import ConfigError
-    from ..train.checkpoint import read_meta, write_pointer
-    from .agent import resolve_checkpoint
+    from ..agents.policy import resolve_checkpoint
+    from ..checkpoint import read_meta, write_pointer
 
     run, out = Path(args.run), Path(args.out)
     if out.exists():

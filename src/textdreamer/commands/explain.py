@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from ..data.root import DatasetRoot
+
 
 def register(sub) -> None:
     """Add ``explain`` to the top-level subparsers."""
@@ -25,8 +27,7 @@ def register(sub) -> None:
 
 
 def run_explain(args) -> int:
-    from ..data.root import DatasetRoot
-    from .explain import explain, format_trace
+    from ..agents.explain import explain, format_trace
 
     root = DatasetRoot(args.root)
     trace = explain(args.run, root, args.scan, args.start, args.instruction, args.heading, args.max_steps)
