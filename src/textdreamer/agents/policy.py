@@ -1,4 +1,6 @@
-"""A trained graph policy as an :class:`~textdreamer.agents.base.Agent` (``textdreamer eval --agent RUN_DIR``).
+"""The graph policy agent: one object owning the policy, its ATD injection, the frozen brains and the
+instruction encoder, built by :meth:`PolicyAgent.build` for training and for loading, and an
+:class:`~textdreamer.agents.base.Agent` (``textdreamer eval --agent RUN_DIR``).
 
 ``load_policy_agent(path, root)`` accepts a run directory (its best checkpoint, else its last) or a
 checkpoint directory. The checkpoint's ``meta.json`` names the policy config, the feature file and
@@ -12,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from ..checkpoint import is_checkpoint, load_weights, read_meta, read_pointer
+from ..checkpoint import is_checkpoint, load_weights, read_meta, read_pointer, seed_everything
 from ..data.annotations import Episode
 from ..data.features import FeatureFile
 from ..data.root import DatasetRoot
@@ -66,8 +68,10 @@ def resolve_checkpoint(path: str | Path) -> Path:
 
 
 class PolicyAgent(Agent):
-    """Greedy decoding of a trained :class:`GraphPolicy`; the env has no move limit (the policy
-    counts decisions itself, ``policy.max_steps``)."""
+    """A :class:`GraphPolicy` (its ATD injection inside), the frozen brains serving it (``brains``: a
+    :class:`~textdreamer.agents.brain_source.BrainSource`, None for the baseline) and the instruction
+    cache (``texts``: encoder + store). As an Agent it decodes greedily; the env has no move limit (the
+    policy counts decisions itself, ``policy.max_steps``)."""
 
     max_steps = None
 
@@ -80,15 +84,37 @@ class PolicyAgent(Agent):
         name: str = "policy",
         brains=None,
     ):
-        self.model, self.cfg, self.features, self.texts, self.name = model.eval(), cfg, features, texts, name
+        self.model, self.cfg, self.features, self.texts, self.name = model, cfg, features, texts, name
         self.brains = brains
+
+    @classmethod
+    def build(
+        cls, cfg: PolicyConfig, root: DatasetRoot, features: FeatureFile, encoder=None, seed: int = 0, name="policy"
+    ) -> PolicyAgent:
+        """A freshly initialised agent on ``root`` and its (preloaded) ``features``.
+
+        The instruction encoder (``encoder``, default the one ``cfg.text_encoder`` names) caches in
+        ``root.work``; the brains of ``cfg.brains`` load frozen; then ``seed_everything(seed)`` and the
+        policy's initial weights (after the brains: building them draws from torch's RNG).
+        """
+        encoder = encoder or make_instruction_encoder(cfg.text_encoder, cfg.text_max_len, cfg)
+        texts = instruction_cache(encoder, root.work)
+        brains = BrainSource(cfg, root, features) if cfg.brains != "none" else None
+        seed_everything(seed)
+        model = GraphPolicy(cfg, features.dim, texts.dim, injection=make_injection(cfg, brains.dim if brains else None))
+        return cls(model, cfg, features, texts, name=name, brains=brains)
+
+    def decode(self, env, episodes: Sequence[Episode], device: str | torch.device = "cpu") -> dict[str, Trajectory]:
+        """Greedy trajectories of one batch (:func:`decode_batch`); the model in its current mode."""
+        return decode_batch(self.model, env, episodes, self.texts, self.cfg, self.brains, device=device)
 
     def check_episodes(self, episodes: Sequence[Episode]) -> None:
         """Encode (or read from the store) every instruction once, before the first batch."""
         self.texts.add([(ep.instr_id, ep.instruction) for ep in episodes])
 
     def rollout(self, env, episodes: Sequence[Episode]) -> dict[str, Trajectory]:
-        return decode_batch(self.model, env, episodes, self.texts, self.cfg, self.brains)
+        self.model.eval()
+        return self.decode(env, episodes)
 
 
 def load_policy_agent(
@@ -118,10 +144,7 @@ def load_policy_agent(
     enc = encoder or make_instruction_encoder(cfg.text_encoder, cfg.text_max_len, cfg)
     if enc.dim != int(meta["text_dim"]):
         raise ConfigError(f"{ckpt}: instruction encoder width {enc.dim} != checkpoint text_dim {meta['text_dim']}")
-    brains = BrainSource(cfg, root, ff) if cfg.brains != "none" else None
-    torch.manual_seed(seed)
-    model = GraphPolicy(cfg, ff.dim, enc.dim, injection=make_injection(cfg, brains.dim if brains else None))
-    load_weights(ckpt, model)
-    return PolicyAgent(
-        model, cfg, ff, instruction_cache(enc, root.work), name=f"policy {Path(path).name}", brains=brains
-    )
+    agent = PolicyAgent.build(cfg, root, ff, enc, seed=seed, name=f"policy {Path(path).name}")
+    load_weights(ckpt, agent.model)
+    agent.model.eval()
+    return agent

@@ -46,8 +46,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..agents.brain_source import BrainSource
-from ..agents.policy import decode_batch
+from ..agents.policy import PolicyAgent
 from ..agents.rollout import rollout, twin_episodes
 from ..checkpoint import (
     is_checkpoint,
@@ -66,9 +65,6 @@ from ..data.root import DatasetRoot
 from ..env.graph_env import NavBatchEnv
 from ..errors import ConfigError, DataError
 from ..eval.scorer import score
-from ..policy.atd import make_injection
-from ..policy.instruction import instruction_cache, make_instruction_encoder
-from ..policy.model import GraphPolicy
 from . import distributed
 from .run_log import METRICS_FILE
 
@@ -134,7 +130,7 @@ class PolicyTrainer:
         cfg: the full config (sections ``policy`` and ``train`` are used).
         root: dataset root; dataset: annotation set (SYN, R2R, ...).
         out: run directory; features: feature file name (None: the root's only one).
-        encoder: optional instruction encoder (default: ``make_instruction_encoder(policy.text_encoder)``).
+        encoder: optional instruction encoder (default: the one ``policy.text_encoder`` names).
         progress: show tqdm bars.
     """
 
@@ -174,16 +170,8 @@ class PolicyTrainer:
         for split in self.tc.val_splits:
             eps = self.root.episodes(dataset, split)
             self.val_eps[split] = eps[: self.tc.val_max_episodes] if self.tc.val_max_episodes > 0 else eps
-        encoder = encoder or make_instruction_encoder(self.pc.text_encoder, self.pc.text_max_len, self.pc)
-        self.texts = instruction_cache(encoder, self.root.work)
-        self.brains = BrainSource(self.pc, self.root, self.features) if self.pc.brains != "none" else None
-        seed_everything(self.tc.seed)
-        self.model = GraphPolicy(
-            self.pc,
-            self.features.dim,
-            self.texts.dim,
-            injection=make_injection(self.pc, self.brains.dim if self.brains else None),
-        )
+        self.agent = PolicyAgent.build(self.pc, self.root, self.features, encoder, seed=self.tc.seed)
+        self.model, self.texts, self.brains = self.agent.model, self.agent.texts, self.agent.brains
         self.model.to(self.device)
         if self.world > 1:
             distributed.broadcast_module(self.model)  # rank 0's initial weights everywhere
@@ -315,11 +303,7 @@ class PolicyTrainer:
         bs = self.tc.eval_batch_size
         for s in tqdm(range(0, len(episodes), bs), desc=desc, leave=False, disable=not self.progress):
             with distributed.autocast(self.device):
-                out.update(
-                    decode_batch(
-                        self.model, self.env, episodes[s : s + bs], self.texts, self.pc, self.brains, device=self.device
-                    )
-                )
+                out.update(self.agent.decode(self.env, episodes[s : s + bs], device=self.device))
         return out
 
     def validate(self) -> dict[str, dict]:
