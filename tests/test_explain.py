@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import json
 import re
+from pathlib import Path
 
 import pytest
+import torch
 
 from atdfixture import atd_and_baseline_runs, one_torch_thread
 from textdreamer.agents.explain import custom_episode, trace_episode
-from textdreamer.agents.policy import decode_batch, load_policy_agent
+from textdreamer.agents.policy import PolicyAgent, decode_batch, load_policy_agent
+from textdreamer.agents.registry import make_agent
 from textdreamer.cli import main
 from textdreamer.data.root import DatasetRoot
 from textdreamer.env.graph_env import NavBatchEnv
@@ -93,6 +97,39 @@ def test_trace_matches_greedy_eval_decoding(runs):
     short = trace_episode(agent, root, ep, texts=False, max_steps=1)
     assert len(short.steps) == 1 and short.steps[0].state is None and short.steps[0].choice is None
     agent.brains.close()
+
+
+def test_save_pretrained_holds_the_brains_and_decodes_the_same(runs, tmp_path):
+    """A saved ATD agent carries its brains' weights, cache and LM: with the directories its config
+    named moved away it loads (from_pretrained, make_agent) and decodes as the original did."""
+    root, atd, _ = runs
+    agent = load_policy_agent(atd, root)
+    ep = custom_episode(root, "scanA", "a3", "Leave the bedroom and stop at the toilet.", 1.57)
+    ref = agent.decode(NavBatchEnv(root, agent.features, max_steps=None), [ep])
+    saved = agent.save_pretrained(tmp_path / "agent", cache=True, note="test")
+    agent.brains.close()
+    meta = json.loads((saved / "meta.json").read_text())
+    assert meta["note"] == "test" and meta["pretrained"]["state_brain"] == "brains/state"
+    assert (saved / "brains" / "cache.h5").is_file() and (
+        saved / "brains" / "imagination" / "best.safetensors"
+    ).is_file()
+    lm = json.loads((Path(agent.cfg.state_brain) / "state.json").read_text())["lm"]
+    outside = [Path(p) for p in (agent.cfg.state_brain, agent.cfg.imagination_brain, agent.cfg.brain_cache, lm)]
+    for p in outside:
+        p.rename(p.with_name(p.name + ".away"))
+    try:
+        loaded = PolicyAgent.from_pretrained(saved, root)
+        assert all(Path(getattr(loaded.cfg, k)).is_relative_to(saved) for k in ("state_brain", "brain_cache"))
+        assert loaded.decode(NavBatchEnv(root, loaded.features, max_steps=None), [ep]) == ref
+        weights = agent.model.state_dict()
+        assert all(torch.equal(weights[k], v) for k, v in loaded.model.state_dict().items())
+        loaded.brains.close()
+        again = make_agent(str(saved), root)
+        assert again.rollout(NavBatchEnv(root, again.features, max_steps=None), [ep]) == ref
+        again.brains.close()
+    finally:
+        for p in outside:
+            p.with_name(p.name + ".away").rename(p)
 
 
 def test_explain_baseline_has_no_brains(runs, capsys):

@@ -5,18 +5,31 @@ instruction encoder, built by :meth:`PolicyAgent.build` for training and for loa
 ``load_policy_agent(path, root)`` accepts a run directory (its best checkpoint, else its last) or a
 checkpoint directory. The checkpoint's ``meta.json`` names the policy config, the feature file and
 the widths; the features are looked up by name in the evaluation root (``--features`` style).
+
+:meth:`PolicyAgent.save_pretrained` writes a checkpoint directory that also holds what the policy's
+config only points to, so that it loads anywhere (``from_pretrained``, ``--agent DIR``)::
+
+    meta.json, model.safetensors     the policy checkpoint; meta "pretrained": {config key: path in DIR}
+    brains/{kind}/                   each frozen brain's state.json and best weights (+ cache.h5 with cache=True)
+    lm/{fingerprint}/                the LM the brains sit on (also the instruction encoder's for text_encoder=lm)
 """
 
 from __future__ import annotations
 
+import dataclasses
+import os
+import shutil
+import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 
-from ..checkpoint import is_checkpoint, load_weights, read_meta, read_pointer, seed_everything
+from ..brains.trained import STATE, lm_path
+from ..checkpoint import is_checkpoint, load_weights, read_meta, read_pointer, seed_everything, write_checkpoint
 from ..data.annotations import Episode
 from ..data.features import FeatureFile
+from ..data.jsonio import read_json, write_json_atomic
 from ..data.root import DatasetRoot
 from ..errors import ConfigError, DataError
 from ..policy.atd import make_injection
@@ -24,8 +37,10 @@ from ..policy.instruction import InstructionCache, instruction_cache, make_instr
 from ..policy.model import GraphPolicy
 from ..policy_config import PolicyConfig
 from .base import Agent, Trajectory
-from .brain_source import BrainSource
+from .brain_source import BrainSource, brain_dirs
 from .rollout import rollout
+
+PRETRAINED = "pretrained"  # meta.json key of a save_pretrained directory: {policy config key: path inside it}
 
 
 def decode_batch(
@@ -108,6 +123,65 @@ class PolicyAgent(Agent):
         """Greedy trajectories of one batch (:func:`decode_batch`); the model in its current mode."""
         return decode_batch(self.model, env, episodes, self.texts, self.cfg, self.brains, device=device)
 
+    def save_pretrained(self, path: str | Path, cache: bool = False, **meta) -> Path:
+        """Write the agent to ``path`` with its brains' weights and LM inside (layout: module docstring).
+
+        ``cache``: copy the brains' embedding caches too (else their states are encoded on demand);
+        ``meta``: extra ``meta.json`` entries. The directory is assembled aside and renamed into place.
+        """
+        path = Path(path)
+        stage = path.with_name(f".{path.name}.stage-{uuid.uuid4().hex[:8]}")
+        inside = {"state_brain": "", "imagination_brain": "", "brain_cache": "", "lm": ""}
+        copies: list[tuple[Path, str]] = []  # (source, destination inside the directory)
+        states: dict[str, dict] = {}  # brains/{kind}/state.json, the LM path made relative to it
+        for kind, src in brain_dirs(self.cfg).items():
+            src, st = Path(src), read_json(Path(src) / STATE)
+            lm, inside[f"{kind}_brain"] = f"lm/{st['lm_fingerprint']}", f"brains/{kind}"
+            states[inside[f"{kind}_brain"]] = {**st, "lm": os.path.relpath(lm, inside[f"{kind}_brain"])}
+            copies += [(lm_path(src, st), lm), (src / st["best"]["file"], f"brains/{kind}/{st['best']['file']}")]
+            if cache and not self.cfg.brain_cache and (src / "cache.h5").is_file():
+                copies.append((src / "cache.h5", f"brains/{kind}/cache.h5"))
+        if cache and self.cfg.brain_cache and Path(self.cfg.brain_cache).is_file():
+            inside["brain_cache"] = "brains/cache.h5"
+            copies.append((Path(self.cfg.brain_cache), inside["brain_cache"]))
+        if self.cfg.text_encoder == "lm":
+            inside["lm"] = "lm/text" if self.cfg.lm else next(c[1] for c in copies if c[1].startswith("lm/"))
+            if self.cfg.lm:
+                copies.append((Path(self.cfg.lm), inside["lm"]))
+        info = {
+            "policy": dataclasses.asdict(self.cfg),
+            "feat_dim": self.features.dim,
+            "text_dim": self.texts.dim,
+            "features": self.features.name,
+            "feature_file": self.features.path.name,
+            "brain_dim": self.brains.dim if self.brains else None,
+            **meta,
+            PRETRAINED: inside,
+        }
+        write_checkpoint(stage, self.model, info)
+        try:
+            for src, rel in copies:
+                dst = stage / rel
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                if src.is_dir():
+                    shutil.copytree(src, dst, dirs_exist_ok=True)
+                else:
+                    shutil.copy2(src, dst)
+            for rel, st in states.items():
+                write_json_atomic(stage / rel / STATE, st, indent=1)
+            if path.exists():
+                shutil.rmtree(path)
+            os.replace(stage, path)
+        finally:
+            if stage.exists():
+                shutil.rmtree(stage, ignore_errors=True)
+        return path
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, root: DatasetRoot | str | Path, **kw) -> PolicyAgent:
+        """The agent of a :meth:`save_pretrained` directory (or of any run/checkpoint directory) on ``root``."""
+        return load_policy_agent(path, root, **kw)
+
     def check_episodes(self, episodes: Sequence[Episode]) -> None:
         """Encode (or read from the store) every instruction once, before the first batch."""
         self.texts.add([(ep.instr_id, ep.instruction) for ep in episodes])
@@ -134,6 +208,8 @@ def load_policy_agent(
         cfg = PolicyConfig(**meta["policy"])
     except TypeError as e:
         raise DataError(ckpt / "meta.json", "policy", f"does not match this version's PolicyConfig ({e})") from None
+    if PRETRAINED in meta:  # a save_pretrained directory: brains, caches and LM inside it
+        cfg = dataclasses.replace(cfg, **{k: str(ckpt / v) if v else "" for k, v in meta[PRETRAINED].items()})
     ff = FeatureFile(root.feature_file(features or meta.get("features")))
     if ff.dim != int(meta["feat_dim"]):
         raise ConfigError(
