@@ -8,6 +8,9 @@ entry of its longest matching dotted prefix. A new module must be placed in the 
 from __future__ import annotations
 
 import ast
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -177,3 +180,11 @@ def test_function_local_imports_only_defer_heavy_modules():
         if local and layer_of(mod) < apps and mod not in LAZY
     ]
     assert not bad, "hidden imports (move them to the module's top or list the module in LAZY):\n" + "\n".join(bad)
+
+
+def test_the_cli_parser_loads_without_torch():
+    """Why the apps layer keeps its torch/matplotlib imports in the handlers: ``textdreamer --help`` stays light."""
+    code = "import sys, textdreamer.cli as c; c.build_parser(); print([m for m in ('torch', 'matplotlib', 'transformers') if m in sys.modules])"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(SRC), os.environ.get("PYTHONPATH", "")])}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    assert out.stdout.strip() == "[]", f"building the CLI parser imported {out.stdout.strip()}"

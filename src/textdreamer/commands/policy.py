@@ -8,7 +8,6 @@ from pathlib import Path
 
 from ..config import load_config
 from ..errors import ConfigError
-from ..train import distributed
 
 
 def register(sub) -> None:
@@ -45,6 +44,7 @@ def register(sub) -> None:
 
 
 def run_train(args) -> int:
+    from ..train import distributed
     from ..train.policy_trainer import PolicyTrainer
 
     for ov in args.overrides:
