@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 
 import pytest
 
-from textdreamer.agents import base
-from textdreamer.agents.base import Agent, make_agent, register_agent, run_agent
+from textdreamer.agents import registry
+from textdreamer.agents.base import Agent, run_agent
 from textdreamer.agents.reference import RandomAgent, forward_neighbour
+from textdreamer.agents.registry import make_agent, register_agent
 from textdreamer.cli import main
 from textdreamer.data.annotations import Episode
 from textdreamer.data.root import DatasetRoot
@@ -178,15 +178,14 @@ def test_registry_is_open_and_rejects_unknown(tiny_root, tmp_path, monkeypatch):
             env.step([None] * len(episodes))
             return {e.instr_id: env.trajectories[e.instr_id] for e in episodes}
 
-    monkeypatch.setitem(base._REGISTRY, "stay", StayAgent)
-    assert "stay" in base.agent_names() and {"shortest", "random"} <= set(base.agent_names())
+    monkeypatch.setitem(registry._REGISTRY, "stay", StayAgent)
+    assert "stay" in registry.agent_names() and {"shortest", "random"} <= set(registry.agent_names())
     agent = make_agent("stay", tiny_root, seed=5)
     assert isinstance(agent, StayAgent) and agent.seed == 5
     with pytest.raises(ConfigError, match="not a reference agent .* and not a trained run directory"):
         make_agent("nope", tiny_root)
-    if importlib.util.find_spec("textdreamer.policy.agent") is None:
-        with pytest.raises(ConfigError, match="not a trained run directory"):
-            make_agent(str(tmp_path), tiny_root)
+    with pytest.raises(ConfigError, match="not a checkpoint and not a run directory"):
+        make_agent(str(tmp_path), tiny_root)
     with pytest.raises(ValueError, match="registered twice"):
         register_agent("stay")(lambda root, seed=0: None)
 

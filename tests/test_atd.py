@@ -148,7 +148,7 @@ def test_atd_run_hits_cache_and_evaluates(brains, tmp_path, capsys):
 def test_run_before_sgca_form_loads_and_resumes_as_residual_ln(brains, tmp_path):
     """A run stored without policy.sgca_form (trained with LN(query + A V), learnable tau) rebuilds that
     SGCA on load; resuming it with today's defaults names the keys that differ, with them it resumes."""
-    from textdreamer.policy.agent import load_policy_agent
+    from textdreamer.agents.policy import load_policy_agent
     from textdreamer.policy.sgca import CosineCrossAttentionLayer
 
     root, run = brains[0], tmp_path / "run"
@@ -221,8 +221,8 @@ def test_pooled_brain_tokens_are_segment_means():
 
 
 def test_oracle_step_nearest_path_step_in_hops_later_on_ties(tmp_path):
+    from textdreamer.agents.oracle_source import oracle_step
     from textdreamer.data.root import DatasetRoot
-    from textdreamer.policy.oracle_source import oracle_step
     from tinyroot import make_tiny_root
 
     g = DatasetRoot(make_tiny_root(tmp_path / "root")).graph("scanA")  # 3x2 grid a0..a5
@@ -234,9 +234,9 @@ def test_oracle_step_nearest_path_step_in_hops_later_on_ties(tmp_path):
 
 
 def test_oracle_serving_encodes_the_label_texts(brains, tmp_path):
+    from textdreamer.agents.oracle_source import StateTexts
     from textdreamer.brains.backbone import load_backbone
     from textdreamer.brains.labels import labels_path, read_labels
-    from textdreamer.policy.oracle_source import StateTexts
 
     root, lm, _, _ = brains
     tr = PolicyTrainer(_cfg(brains, "policy.brain_serve=oracle"), root, "R2R", tmp_path / "o", progress=False)

@@ -18,12 +18,13 @@ from textdreamer.brains.inputs import Observer, Sample
 from textdreamer.brains.labels import collect_labels
 from textdreamer.brains.pretrain import pretrain_lm
 from textdreamer.brains.testing import save_tiny_instructblip
+from textdreamer.brains.trained import load_brain
 from textdreamer.cli import main
 from textdreamer.config import load_config
 from textdreamer.data.features import FeatureFile, root_keys, write_features
 from textdreamer.data.root import DatasetRoot
 from textdreamer.errors import ConfigError
-from textdreamer.train.brain_trainer import load_brain, train_brain
+from textdreamer.train.brain_trainer import train_brain
 from tinyroot import make_tiny_root
 
 TRAINABLE = (
@@ -419,8 +420,8 @@ def _write_legacy_brain(new: Path, old: Path, step: int) -> None:
     """The brain directory ``new`` as the flat format before train/checkpoint.py wrote it, at ``step``."""
     from safetensors.torch import save_file
 
-    from textdreamer.train.brain_trainer import brain_digest
-    from textdreamer.train.checkpoint import read_checkpoint
+    from textdreamer.brains.trained import brain_digest
+    from textdreamer.checkpoint import read_checkpoint
 
     old.mkdir()
     meta = json.loads((new / "state.json").read_text())

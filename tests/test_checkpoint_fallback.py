@@ -13,13 +13,13 @@ import torch
 from safetensors.torch import load_file
 
 from test_policy_train import add_features, one_line_error
+from textdreamer.checkpoint import first_intact, load_checkpoint, load_weights, read_checkpoint, read_pointer
 from textdreamer.cli import main
 from textdreamer.config import load_config
 from textdreamer.errors import DataError
 from textdreamer.policy.atd import make_injection
-from textdreamer.policy.config import PolicyConfig
 from textdreamer.policy.model import GraphPolicy
-from textdreamer.train.checkpoint import first_intact, load_checkpoint, load_weights, read_checkpoint, read_pointer
+from textdreamer.policy_config import PolicyConfig
 from textdreamer.train.policy_trainer import PolicyTrainer
 from tinyroot import make_tiny_root
 

@@ -5,7 +5,7 @@ Tables (rows differ only by the policy keys the table names; everything else is 
     brains     paper Table 4        policy.brains = none | state | imagination | both, the control
                                     blind (both brains' blind twins, see below) and the upper bound
                                     oracle (both, policy.brain_serve=oracle: the LM encoding of the
-                                    true label texts instead of the brains', policy/oracle_source.py)
+                                    true label texts instead of the brains', agents/oracle_source.py)
     layers     paper Table 5        policy.brains=both, policy.sgca_layers = 1 | 2 | 3 | 4
     structure  supplementary Tab. 2 policy.brains=both, policy.sgca_variant = left_to_right | right_to_left | parallel
 
@@ -180,12 +180,13 @@ def train_blind_twin(sighted: Path, twin: Path, root: Path, dataset: str) -> str
 
     Returns "skipped", "resumed" or "trained". The twin's inputs are the sighted brain's (stored config
     with ``zero_visual=true``, LM, labels, features); a twin of other inputs is moved aside."""
+    from .brain_config import BrainConfig
     from .brains.cache import EmbeddingCache
-    from .brains.config import BrainConfig
     from .brains.inputs import Observer
+    from .brains.trained import STATE, load_brain
     from .data.features import FeatureFile
     from .data.root import DatasetRoot
-    from .train.brain_trainer import STATE, load_brain, train_brain
+    from .train.brain_trainer import train_brain
 
     meta = read_json(sighted / STATE)
     cfg = BrainConfig(**{**meta["config"], "zero_visual": True})
@@ -216,7 +217,7 @@ def train_blind_twin(sighted: Path, twin: Path, root: Path, dataset: str) -> str
 def _brain_digests(cfg) -> str:
     """The best-checkpoint digests of the row's brains (a retrained brain changes the run's inputs);
     served as oracle, the fingerprints of their LMs (the brains' weights are not used)."""
-    from .train.brain_trainer import STATE
+    from .brains.trained import STATE
 
     dirs = [getattr(cfg.policy, k) for k in BRAIN_KEYS.get(cfg.policy.brains, ())]
     if cfg.policy.brain_serve == "oracle":
@@ -226,7 +227,7 @@ def _brain_digests(cfg) -> str:
 
 def _last_iteration(run_dir: Path) -> int | None:
     """Iteration of the run's last intact resumable checkpoint (None: no checkpoint yet)."""
-    from .train.checkpoint import first_intact, read_pointer
+    from .checkpoint import first_intact, read_pointer
 
     pointer = read_pointer(run_dir)
     if not pointer.get("last"):
@@ -250,7 +251,7 @@ def _train(cfg, root: Path, dataset: str, features: str | None, run_dir: Path, d
 
 def _scores(root: Path, dataset: str, run_dir: Path, eval_dir: Path, seed: int, digest: str) -> tuple[dict, bool]:
     """``({split: summary}, from_cache)`` of the run's best checkpoint, cached in ``eval_dir/seed{s}.json``."""
-    from .train.checkpoint import read_pointer
+    from .checkpoint import read_pointer
 
     pointer = read_pointer(run_dir)
     key = {

@@ -28,8 +28,8 @@ from transformers import (
     T5ForConditionalGeneration,
 )
 
+from ..checkpoint import check_safetensors
 from ..errors import DataError
-from ..train.checkpoint import check_safetensors
 
 
 @dataclass

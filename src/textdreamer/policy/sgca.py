@@ -28,8 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .config import SGCA_FORMS as FORMS
-from .config import SGCA_VARIANTS as VARIANTS
+from ..policy_config import SGCA_FORMS as FORMS
+from ..policy_config import SGCA_VARIANTS as VARIANTS
 
 
 def cosine_attention(q: torch.Tensor, k: torch.Tensor, kv_mask: torch.Tensor | None, tau=None) -> torch.Tensor:

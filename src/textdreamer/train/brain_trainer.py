@@ -5,13 +5,13 @@ the root's view features, and the frozen LM from ``--lm``. AdamW with linear war
 gradient clipping; every ``eval_every`` steps: validation loss and teacher-forced token accuracy on a
 fixed, seeded subset of the validation labels, then a checkpoint.
 
-Brain directory (never pickle; checkpoints written by :mod:`textdreamer.train.checkpoint`):
+Brain directory (never pickle; checkpoints written by :mod:`textdreamer.checkpoint`):
 
     state.json            step, config, LM path + fingerprint, features, best metrics, and the checkpoints:
                           "checkpoint" (the last), "previous" (the one before), best["file"]
     ckpt/step_N/          resumable checkpoint: trainable weights only (query tokens, Q-Former,
                           projections), AdamW state, scheduler, RNG; the last two are kept
-    ckpt/best_N/          the weights with the lowest validation loss (what :func:`load_brain` loads)
+    ckpt/best_N/          the weights with the lowest validation loss (what :func:`~textdreamer.brains.trained.load_brain` loads)
     metrics.jsonl         one line per logged step / validation
 
 ``--resume`` continues from the last checkpoint, or from the previous one (a one-line warning naming
@@ -23,7 +23,6 @@ so a resumed run sees the batches an uninterrupted one would. Directories writte
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import sys
 import time
@@ -34,35 +33,34 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..brain_config import BrainConfig
 from ..brains.backbone import load_backbone
 from ..brains.brain import Brain, make_brain
-from ..brains.config import BrainConfig
 from ..brains.inputs import Observer, Sample
 from ..brains.labels import labels_path, read_labels
 from ..brains.pretrain import warmup_cosine
-from ..data.features import FeatureFile
-from ..data.jsonio import read_json, write_json_atomic
-from ..data.root import DatasetRoot
-from ..errors import ConfigError, DataError
-from .checkpoint import (
+from ..brains.trained import STATE, brain_digest, load_trainable
+from ..checkpoint import (
     MODEL_FILE,
     STATE_FILE,
     first_intact,
     prune_checkpoints,
-    read_checkpoint,
     read_tensors,
     restore,
     safetensors_metadata,
     write_checkpoint,
 )
+from ..data.features import FeatureFile
+from ..data.jsonio import read_json, write_json_atomic
+from ..data.root import DatasetRoot
+from ..errors import ConfigError, DataError
 
-STATE = "state.json"
 LEGACY_BEST = "best.safetensors"  # the best weights of directories written before ckpt/best_N
 LOG_EVERY = 10  # steps between training-loss lines in metrics.jsonl
 
 
 def load_optimizer(opt: torch.optim.Optimizer, path: Path) -> None:
-    """Restore an ``optim-{step}.safetensors`` of the format before :mod:`~textdreamer.train.checkpoint`
+    """Restore an ``optim-{step}.safetensors`` of the format before :mod:`~textdreamer.checkpoint`
     (moments per parameter index + torch RNG, param groups in the metadata)."""
     tensors = read_tensors(path)
     try:
@@ -77,20 +75,6 @@ def load_optimizer(opt: torch.optim.Optimizer, path: Path) -> None:
         raise DataError(path, None, f"damaged or foreign optimizer state ({type(e).__name__}: {e})") from None
     if "rng.torch" in tensors:
         torch.set_rng_state(tensors["rng.torch"])
-
-
-def _load_trainable(brain: Brain, tensors: dict[str, torch.Tensor], f: Path) -> None:
-    try:
-        brain.load_trainable_state_dict(tensors)
-    except ValueError as e:
-        raise DataError(f, None, str(e)) from None
-
-
-def brain_digest(weights_file: Path, lm_fingerprint: str, kind: str) -> str:
-    """Short hash identifying a trained brain: its weights, its LM and its kind (the cache key)."""
-    h = hashlib.sha256(weights_file.read_bytes())
-    h.update(f"{lm_fingerprint}:{kind}".encode())
-    return h.hexdigest()[:16]
 
 
 def _samples(records: list[dict]) -> list[Sample]:
@@ -220,7 +204,7 @@ def _resume(brain: Brain, opt, sched, out: Path, meta: dict) -> tuple[dict, str 
         for key in ("weights", "optimizer"):
             if not meta.get(key):
                 raise DataError(out / STATE, key, "no checkpoint recorded")
-        _load_trainable(brain, read_tensors(out / meta["weights"]), out / meta["weights"])
+        load_trainable(brain, read_tensors(out / meta["weights"]), out / meta["weights"])
         load_optimizer(opt, out / meta["optimizer"])
         with warnings.catch_warnings():  # replay the schedule to the resumed step
             warnings.simplefilter("ignore")
@@ -231,7 +215,7 @@ def _resume(brain: Brain, opt, sched, out: Path, meta: dict) -> tuple[dict, str 
     rel = ck.path.relative_to(out).as_posix()
     if damaged:
         print(f"textdreamer: warning: {damaged[0]}; resuming from {rel}", file=sys.stderr)
-    _load_trainable(brain, ck.weights, ck.path / MODEL_FILE)
+    load_trainable(brain, ck.weights, ck.path / MODEL_FILE)
     st = restore(ck, opt, sched)
     try:
         return {**meta, **{k: st[k] for k in ("step", "wall_s", "last")}}, rel
@@ -266,26 +250,3 @@ def _checkpoint(
         if f and (out / f).is_file():
             (out / f).unlink()
     return meta
-
-
-def load_brain(brain_dir: str | Path, lm_dir: str | Path | None = None) -> tuple[Brain, dict]:
-    """The best weights of a trained brain on its frozen LM (checked against the recorded fingerprint)."""
-    brain_dir = Path(brain_dir)
-    meta = read_json(brain_dir / STATE)
-    if not meta.get("best"):
-        raise DataError(brain_dir / STATE, "best", "no validated checkpoint yet")
-    backbone = load_backbone(lm_dir or meta["lm"])
-    if backbone.fingerprint != meta["lm_fingerprint"]:
-        raise DataError(
-            brain_dir / STATE, "lm_fingerprint", f"the LM at {backbone.path} is not the one this brain was trained on"
-        )
-    cfg = BrainConfig(**meta["config"])
-    brain = make_brain(meta["kind"], backbone, cfg, meta["feature_dim"])
-    best = brain_dir / meta["best"]["file"]
-    tensors = read_checkpoint(best.parent).weights if best.name == MODEL_FILE else read_tensors(best)
-    if brain_digest(best, meta["lm_fingerprint"], meta["kind"]) != meta["best"].get("digest"):
-        raise DataError(best, None, f"damaged file (its digest differs from best.digest in {brain_dir / STATE})")
-    _load_trainable(brain, tensors, best)
-    brain.eval()
-    brain.digest = meta["best"]["digest"]
-    return brain, meta

@@ -49,20 +49,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..config import Config
-from ..data.features import FeatureFile
-from ..data.jsonio import read_json, write_json_atomic
-from ..data.root import DatasetRoot
-from ..env.graph_env import NavBatchEnv
-from ..errors import ConfigError, DataError
-from ..policy.atd import make_injection
-from ..policy.brain_source import BrainSource
-from ..policy.config import stored_policy
-from ..policy.instruction import instruction_cache, make_instruction_encoder
-from ..policy.model import GraphPolicy
-from ..policy.rollout import rollout, twin_episodes
-from . import distributed
-from .checkpoint import (
+from ..agents.policy import PolicyAgent
+from ..agents.rollout import rollout, twin_episodes
+from ..checkpoint import (
     first_intact,
     load_into,
     read_pointer,
@@ -73,6 +62,15 @@ from .checkpoint import (
     write_checkpoint,
     write_pointer,
 )
+from ..config import Config
+from ..data.features import FeatureFile
+from ..data.jsonio import read_json, write_json_atomic
+from ..data.root import DatasetRoot
+from ..env.graph_env import NavBatchEnv
+from ..errors import ConfigError, DataError
+from ..eval.scorer import score
+from ..policy_config import stored_policy
+from . import distributed
 from .run_log import METRICS_FILE
 
 RUN_FILE = "run.json"
@@ -137,7 +135,7 @@ class PolicyTrainer:
         cfg: the full config (sections ``policy`` and ``train`` are used).
         root: dataset root; dataset: annotation set (SYN, R2R, ...).
         out: run directory; features: feature file name (None: the root's only one).
-        encoder: optional instruction encoder (default: ``make_instruction_encoder(policy.text_encoder)``).
+        encoder: optional instruction encoder (default: the one ``policy.text_encoder`` names).
         progress: show tqdm bars.
     """
 
@@ -177,16 +175,8 @@ class PolicyTrainer:
         for split in self.tc.val_splits:
             eps = self.root.episodes(dataset, split)
             self.val_eps[split] = eps[: self.tc.val_max_episodes] if self.tc.val_max_episodes > 0 else eps
-        encoder = encoder or make_instruction_encoder(self.pc.text_encoder, self.pc.text_max_len, self.pc)
-        self.texts = instruction_cache(encoder, self.root.work)
-        self.brains = BrainSource(self.pc, self.root, self.features) if self.pc.brains != "none" else None
-        seed_everything(self.tc.seed)
-        self.model = GraphPolicy(
-            self.pc,
-            self.features.dim,
-            self.texts.dim,
-            injection=make_injection(self.pc, self.brains.dim if self.brains else None),
-        )
+        self.agent = PolicyAgent.build(self.pc, self.root, self.features, encoder, seed=self.tc.seed)
+        self.model, self.texts, self.brains = self.agent.model, self.agent.texts, self.agent.brains
         self.model.to(self.device)
         if self.world > 1:
             distributed.broadcast_module(self.model)  # rank 0's initial weights everywhere
@@ -314,18 +304,12 @@ class PolicyTrainer:
     @torch.no_grad()
     def predict(self, episodes, desc: str = "val") -> dict[str, list]:
         """Greedy trajectories ``{instr_id: [(vp, heading, elevation), ...]}`` (eval mode)."""
-        from ..policy.agent import decode_batch
-
         self.model.eval()
         out = {}
         bs = self.tc.eval_batch_size
         for s in tqdm(range(0, len(episodes), bs), desc=desc, leave=False, disable=not self.progress):
             with distributed.autocast(self.device):
-                out.update(
-                    decode_batch(
-                        self.model, self.env, episodes[s : s + bs], self.texts, self.pc, self.brains, device=self.device
-                    )
-                )
+                out.update(self.agent.decode(self.env, episodes[s : s + bs], device=self.device))
         return out
 
     def validate(self) -> dict[str, dict]:
@@ -333,8 +317,6 @@ class PolicyTrainer:
 
         Under torchrun each rank decodes ``episodes[r::N]``; rank 0 gathers the trajectories, puts
         them back in the split's order, scores them once and broadcasts the summary to all ranks."""
-        from ..eval.scorer import score
-
         saved = rng_state()  # validation must not change the training RNG stream
         res = {}
         for split, eps in self.val_eps.items():

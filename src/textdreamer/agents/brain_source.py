@@ -9,7 +9,7 @@ receive gradients: their states are served
   key missing from the file is encoded once and kept in memory), or
 * ``recompute``: by running ``brain.encode`` at every step, as NavGPT-2 runs its LLM (for the
   step-cost benchmark), or
-* ``oracle``: not at all: :class:`~textdreamer.policy.oracle_source.OracleSource` serves the brains'
+* ``oracle``: not at all: :class:`~textdreamer.agents.oracle_source.OracleSource` serves the brains'
   LM encoding of the true label texts instead (the upper bound of what SGCA + MCA can inject).
 """
 
@@ -19,11 +19,15 @@ from pathlib import Path
 
 import torch
 
+from ..brains.cache import EmbeddingCache, Query
+from ..brains.inputs import Observer, Sample
+from ..brains.trained import load_brain
 from ..data.features import FeatureFile
 from ..data.root import DatasetRoot
 from ..errors import ConfigError
-from .atd import BrainTokens
-from .config import SERVE_MODES
+from ..policy.atd import BrainTokens
+from ..policy_config import SERVE_MODES
+from .oracle_source import OracleSource
 from .rollout import TEXT_ID
 
 
@@ -58,10 +62,6 @@ class BrainSource:
     """
 
     def __init__(self, cfg, root: DatasetRoot, features: FeatureFile):
-        from ..brains.cache import EmbeddingCache
-        from ..brains.inputs import Observer
-        from ..train.brain_trainer import load_brain
-
         if cfg.brain_serve not in SERVE_MODES:
             raise ConfigError(
                 f"config key policy.brain_serve: expected one of {', '.join(SERVE_MODES)}, got {cfg.brain_serve!r}"
@@ -71,8 +71,6 @@ class BrainSource:
         self.observer = Observer(root, features)
         self.oracle = None
         if self.serve == "oracle":
-            from .oracle_source import OracleSource
-
             self.oracle = OracleSource(brain_dirs(cfg), root)
             self.dim = self.oracle.dim
             return
@@ -95,8 +93,6 @@ class BrainSource:
         self.dim = dims.pop() if dims else 0
 
     def queries(self, observations) -> list:
-        from ..brains.cache import Query
-
         return [
             Query(o.episode.extra.get(TEXT_ID, o.instr_id), o.instruction, o.scan, o.viewpoint, o.heading)
             for o in observations
@@ -107,7 +103,6 @@ class BrainSource:
         if self.serve == "cache":
             hidden, mask = self.caches[kind].get_batch(queries)
             return hidden, mask.bool()
-        from ..brains.inputs import Sample
 
         inp = self.observer.batch([Sample(q.instruction, q.scan, q.viewpoint, q.heading) for q in queries])
         hidden, mask = self.brains[kind].encode(inp)
@@ -127,8 +122,6 @@ class BrainSource:
     def generate(self, observations) -> dict[str, list[str]]:
         """The brains' generated texts for ``observations`` ({kind: B strings}; explain and plots); the
         label texts when served as oracle."""
-        from ..brains.inputs import Sample
-
         if self.oracle is not None:
             return self.oracle.texts(observations)
         inp = self.observer.batch([Sample(o.instruction, o.scan, o.viewpoint, o.heading) for o in observations])

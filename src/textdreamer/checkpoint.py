@@ -32,8 +32,8 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from ..data.jsonio import read_json, write_json_atomic
-from ..errors import DataError
+from .data.jsonio import read_json, write_json_atomic
+from .errors import DataError
 
 MODEL_FILE = "model.safetensors"
 OPTIM_FILE = "optimizer.safetensors"

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..brains.backbone import load_backbone
 from ..brains.directions import candidates, heading_bin, snap_heading
 from ..brains.labels import CaptionTeacher, make_teacher, path_items, read_labels
 from ..data.annotations import Episode
@@ -36,7 +37,7 @@ from ..data.jsonio import read_json
 from ..data.root import DatasetRoot
 from ..data.views import ViewText
 from ..errors import ConfigError, DataError
-from .atd import BrainTokens
+from ..policy.atd import BrainTokens
 from .rollout import TEXT_ID
 
 MEMO_BYTES = 1 << 30  # encodings kept per LM (least recently used out first)
@@ -154,8 +155,6 @@ class OracleSource:
     """
 
     def __init__(self, dirs: dict[str, str], root: DatasetRoot, memo_bytes: int = MEMO_BYTES):
-        from ..brains.backbone import load_backbone
-
         self.root, self.kinds = root, tuple(dirs)
         views = ViewText(root)
         self.encoders: dict[str, LMTextEncoder] = {}
