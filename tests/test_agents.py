@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 
@@ -16,9 +15,7 @@ from textdreamer.data.annotations import Episode
 from textdreamer.data.root import DatasetRoot
 from textdreamer.env.graph_env import NavBatchEnv
 from textdreamer.errors import ConfigError
-
-scorer = pytest.importorskip("textdreamer.eval.scorer")
-leaderboard = pytest.importorskip("textdreamer.eval.leaderboard")
+from textdreamer.eval import leaderboard, scorer
 
 DEG = math.pi / 180
 
@@ -184,9 +181,9 @@ def test_registry_is_open_and_rejects_unknown(tiny_root, tmp_path, monkeypatch):
     assert isinstance(agent, StayAgent) and agent.seed == 5
     with pytest.raises(ConfigError, match="not a reference agent .* and not a trained run directory"):
         make_agent("nope", tiny_root)
-    if importlib.util.find_spec("textdreamer.policy.agent") is None:
-        with pytest.raises(ConfigError, match="not a trained run directory"):
-            make_agent(str(tmp_path), tiny_root)
+    # an existing directory is taken for a trained run: one without checkpoints is a one-line ConfigError
+    with pytest.raises(ConfigError, match="not a checkpoint and not a run directory with checkpoints"):
+        make_agent(str(tmp_path), tiny_root)
     with pytest.raises(ValueError, match="registered twice"):
         register_agent("stay")(lambda root, seed=0: None)
 
@@ -230,8 +227,15 @@ def test_cli_eval_test_split_writes_submission(tiny_root, tmp_path, capsys):
     sub = tmp_path / "sub.json"
     assert main(["eval", "--root", str(tiny_root), "--split", "test", "--agent", "random", "--out", str(sub)]) == 0
     assert str(sub) in capsys.readouterr().out
-    traj = leaderboard.read_leaderboard(sub)["6_0"]
-    assert traj[0][0] == "b0" and len(traj) >= 1
+    written = leaderboard.read_leaderboard(sub)
+    # the submission holds exactly the random agent's (seed 0) trajectories of the test split
+    episodes = DatasetRoot(tiny_root).episodes("R2R", "test")
+    want = run_agent(RandomAgent(DatasetRoot(tiny_root), seed=0), DatasetRoot(tiny_root), episodes, progress=False)
+    assert list(written) == [ep.instr_id for ep in episodes] == ["6_0"]
+    assert {k: [list(s) for s in t] for k, t in written.items()} == {k: [list(s) for s in t] for k, t in want.items()}
+    traj = written["6_0"]
+    g = DatasetRoot(tiny_root).graph("scanB")
+    assert traj[0][0] == "b0" and all(a == b or g.is_edge(a, b) for (a, *_), (b, *_) in zip(traj, traj[1:]))
 
 
 @pytest.mark.parametrize(

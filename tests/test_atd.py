@@ -13,6 +13,8 @@ from atdfixture import atd_overrides, build_brains, one_torch_thread
 from textdreamer.cli import main
 from textdreamer.config import load_config
 from textdreamer.errors import ConfigError
+from textdreamer.eval.cli import summary_json
+from textdreamer.eval.scorer import score_file
 from textdreamer.policy.atd import ATDInjection, BrainTokens
 from textdreamer.train.policy_trainer import PolicyTrainer
 
@@ -142,7 +144,10 @@ def test_atd_run_hits_cache_and_evaluates(brains, tmp_path, capsys):
     )
     assert rc == 0
     rev = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert rev["episodes"] == len(root.episodes("REVERIE", "val_unseen")) and 0 <= rev["SR"] <= 100
+    assert rev["episodes"] == len(root.episodes("REVERIE", "val_unseen"))
+    # the printed summary is the score of the trajectories written; success implies oracle success
+    assert rev == summary_json(score_file(root, "REVERIE", "val_unseen", tmp_path / "rev.json")[0])
+    assert rev["SR"] <= rev["OSR"]
 
 
 def test_run_before_sgca_form_loads_and_resumes_as_residual_ln(brains, tmp_path):
@@ -176,8 +181,18 @@ def test_recompute_serving_matches_cache(brains, tmp_path):
     env_obs = a.env.reset(a.train_eps[:3])
     ta, _ = a.brains(env_obs)
     tb, _ = b.brains(env_obs)
-    assert torch.equal(ta.state_mask, tb.state_mask)
-    assert torch.allclose(ta.state, tb.state, atol=2e-2)  # the cache stores float16
+    # both brain kinds: the cached states (float16) equal the recomputed ones, and the cache served every
+    # query from its entries (a miss would be recomputed too and make the comparison vacuous)
+    for field in ("state", "imagine"):
+        cached, fresh = getattr(ta, field), getattr(tb, field)
+        assert cached.shape == fresh.shape and cached.shape[0] == 3, field
+        assert torch.equal(getattr(ta, f"{field}_mask"), getattr(tb, f"{field}_mask")), field
+        assert torch.allclose(cached, fresh, atol=2e-2), field
+    assert a.brains.stats() == {k: {"hits": 3, "misses": 0, "hit_rate": 1.0} for k in ("state", "imagination")}
+    assert b.brains.stats() == {}  # recompute opens no cache
+    # the two brains are different models: their states differ (a mix-up of the kinds would not)
+    n = min(ta.state.shape[1], ta.imagine.shape[1])
+    assert not torch.allclose(ta.state[:, :n], ta.imagine[:, :n], atol=2e-2)
     a.brains.close()
     b.brains.close()
 

@@ -218,9 +218,15 @@ def test_train_cli_lm_bit_identical_and_checkpoint(setup, tmp_path):
     saved = load_file(str(out / meta["best"]["file"]))
     assert saved and all(k.startswith(TRAINABLE) for k in saved)
     assert {p.suffix for p in out.rglob("*") if p.is_file()} <= {".json", ".safetensors", ".jsonl", ".lock"}
-    assert meta["step"] == 20 and meta["best"]["val_tokens"] > 0 and 0 <= meta["best"]["val_token_acc"] <= 1
+    assert meta["step"] == 20 and meta["best"]["val_tokens"] > 0
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in lines if "val_loss" in r] == [10, 20]
+    vals = [r for r in lines if "val_loss" in r]
+    assert [r["step"] for r in vals] == [10, 20]
+    # the best checkpoint is the validation of the lowest loss, with that validation's metrics
+    best = min(vals, key=lambda r: r["val_loss"])
+    assert {k: meta["best"][k] for k in best} == best and meta["best"]["file"].endswith(
+        f"best_{best['step']:07d}/model.safetensors"
+    )
     with pytest.raises(ConfigError, match="--resume"):
         train_brain("state", root, "R2R", lm, _cfg("brain.steps=20"), out, log=_quiet)
 

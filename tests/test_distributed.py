@@ -6,8 +6,10 @@ weights of an uninterrupted one."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -28,14 +30,32 @@ WORKER = Path(__file__).with_name("dist_worker.py")
 VAL = ["train.val_splits=[train,val_seen,val_unseen]"]
 
 
-def torchrun(*args: str, n: int = 2) -> None:
+def torchrun(*args: str, n: int = 2, timeout: float = 180) -> None:
     """``torchrun --standalone --nproc_per_node=n args`` (a script or ``-m module`` and its arguments;
-    standalone: a rendezvous on a free local port): n CPU processes (gloo), one thread each."""
+    standalone: a rendezvous on a free local port): n CPU processes (gloo), one thread each.
+
+    torchrun and its workers run in a session of their own: at the deadline (or when the test is
+    interrupted) the whole group is killed and reaped, so no worker outlives the test; the failure
+    message holds the end of their stderr."""
     env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
     env |= {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={n}", *args]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = subprocess.Popen(
+        cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    err, timed_out = "", False
+    try:
+        _, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        timed_out = True
+    finally:
+        if proc.poll() is None:  # the deadline passed or the test was interrupted: kill torchrun and its ranks
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            _, rest = proc.communicate()
+            err += rest or ""
+    assert not timed_out, f"torchrun {' '.join(args)} did not finish in {timeout} s; stderr:\n{err[-3000:]}"
+    assert proc.returncode == 0, f"torchrun {' '.join(args)} exited {proc.returncode}; stderr:\n{err[-3000:]}"
 
 
 @pytest.fixture(scope="module")

@@ -19,7 +19,7 @@ from textdreamer.data.root import DatasetRoot
 from textdreamer.env.graph_env import NavBatchEnv
 from textdreamer.policy.config import PolicyConfig
 from textdreamer.policy.graph_map import GraphMap, collate_graph_maps
-from textdreamer.policy.layers import GASA, DistanceBias, NodeFusion, additive_mask
+from textdreamer.policy.layers import GASA, DistanceBias, additive_mask
 from textdreamer.policy.model import GraphPolicy
 from textdreamer.policy.rollout import IGNORE, _targets, panorama_inputs
 
@@ -262,7 +262,6 @@ def test_injection_hook(root):
     torch.manual_seed(0)
     plain = GraphPolicy(tiny_cfg(), 6, 10).eval()
     fusion = ScaleFusion(16, 12)
-    assert isinstance(fusion, NodeFusion)
     fused = GraphPolicy(tiny_cfg(), 6, 10, injection=fusion).eval()
     missing = fused.load_state_dict(plain.state_dict(), strict=False).missing_keys
     assert sorted(missing) == ["injection.proj.bias", "injection.proj.weight"]

@@ -22,6 +22,8 @@ from textdreamer.config import load_config
 from textdreamer.data.features import write_features
 from textdreamer.data.root import DatasetRoot
 from textdreamer.errors import ConfigError
+from textdreamer.eval.cli import summary_json
+from textdreamer.eval.scorer import score_file
 from textdreamer.train.checkpoint import read_pointer
 from textdreamer.train.policy_trainer import PolicyTrainer
 from tinyroot import EXCLUDED, SCANS, make_tiny_root
@@ -145,19 +147,31 @@ def test_sigkill_and_resume_matches_uninterrupted_run(feat_root, tmp_path):
         str(run),
         "--quiet",
     ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     killed_at = None
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        last = read_pointer(run).get("last") if (run / "checkpoints.json").is_file() else None
-        if last and int(last.rsplit("_", 1)[1]) >= 10:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait()
-            killed_at = int(read_pointer(run)["last"].rsplit("_", 1)[1])
-            break
-        time.sleep(0.02)
-    assert killed_at is not None, f"the run finished or failed before the kill: {proc.stderr.read().decode()[-500:]}"
-    assert 10 <= killed_at < 40
+    # stderr goes to a file (a pipe nobody reads could fill and stall the child); at the deadline, or when
+    # the test fails or is interrupted, the child is killed and reaped
+    with open(tmp_path / "stderr.log", "wb") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+        try:
+            deadline = time.time() + 120
+            while time.time() < deadline and proc.poll() is None:
+                last = read_pointer(run).get("last") if (run / "checkpoints.json").is_file() else None
+                if last and int(last.rsplit("_", 1)[1]) >= 10:
+                    os.kill(proc.pid, signal.SIGKILL)
+                    proc.wait()
+                    killed_at = int(read_pointer(run)["last"].rsplit("_", 1)[1])
+                    break
+                time.sleep(0.02)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    stderr = (tmp_path / "stderr.log").read_text(errors="replace")[-2000:]
+    assert killed_at is not None, (
+        f"the run finished (exit {proc.returncode}) or hit the deadline before the kill; stderr:\n{stderr}"
+    )
+    assert 10 <= killed_at < 40, stderr
+    assert proc.returncode == -signal.SIGKILL  # it died of the kill, not of an error of its own
     res = PolicyTrainer(load_config("tiny", args), feat_root, "R2R", run, progress=False).run(resume=True)
     assert res["iteration"] == 40
     a, b = (
@@ -256,7 +270,10 @@ def test_eval_run_dir_writes_leaderboard_and_submission(trained_run, tmp_path, c
         == 0
     )
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["episodes"] == 3 and 0 <= summary["SR"] <= 100
+    assert summary["episodes"] == 3
+    # the printed summary is the score of the trajectories written; success implies oracle success
+    assert summary == summary_json(score_file(DatasetRoot(root), "R2R", "val_unseen", out)[0])
+    assert summary["SR"] <= summary["OSR"]
     trajs = read_leaderboard(out)
     g = DatasetRoot(root).graph("scanA")
     for t in trajs.values():  # every hop is an edge (multi-hop moves expanded)
@@ -335,6 +352,9 @@ def test_bad_inputs_exit_2(trained_run, tiny_root, tmp_path, capsys):
         ("train.best_split=test", "train.best_split"),
         ("train.bc_warmup_iters=-1", "train.bc_warmup_iters"),
         ("run.policy_val_points=-2", "run.policy_val_points"),
+        ("train.lr=-1", "train.lr"),  # (an impossible train value stopped run only at its policies stage)
+        ("train.grad_clip=-1", "train.grad_clip"),
+        ("train.iterations=abc", "override train.iterations"),
     ],
 )
 def test_impossible_values_are_rejected_before_any_stage_runs(override, key, tmp_path, capsys):
@@ -344,6 +364,53 @@ def test_impossible_values_are_rejected_before_any_stage_runs(override, key, tmp
     msg = one_line_error(capsys)
     assert f"config key {key}:" in msg or f"textdreamer run sets {key} itself" in msg
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        # wrong types
+        ("train.iterations=abc", "train.iterations"),
+        ("train.lr=[1]", "train.lr"),
+        ("train.batch_size=2.5", "train.batch_size"),
+        ("train.seed=true", "train.seed"),
+        ("train.grad_clip=abc", "train.grad_clip"),
+        ("train.val_splits=val_seen", "train.val_splits"),
+        # impossible values
+        ("train.iterations=0", "train.iterations"),
+        ("train.log_every=0", "train.log_every"),
+        ("train.lr=-1", "train.lr"),
+        ("train.lr=0", "train.lr"),
+        ("train.grad_clip=-1", "train.grad_clip"),
+        ("train.weight_decay=-0.1", "train.weight_decay"),
+        ("train.warmup_iters=-1", "train.warmup_iters"),
+        ("train.val_every=-1", "train.val_every"),
+        ("train.val_max_episodes=-1", "train.val_max_episodes"),
+        ("train.threads=-1", "train.threads"),
+        ("train.schedule=linear", "train.schedule"),
+        ("train.device=tpu", "train.device"),
+        ("train.val_splits=[]", "train.val_splits"),
+        ("train.bc_weight=-1", "train.bc_weight"),
+    ],
+)
+def test_policy_train_rejects_bad_train_values_in_one_line(override, key, feat_root, tmp_path, capsys):
+    """``policy train`` on a root it could train on: a wrong type or an impossible value of the train
+    section is exit 2 with one stderr line naming the key, before the run directory is created."""
+    out = tmp_path / "run"
+    argv = ["policy", "train", "--root", str(feat_root), "--dataset", "R2R", "--config", "tiny", "--quiet"]
+    assert main([*argv, "--out", str(out), override]) == 2
+    captured = capsys.readouterr()
+    lines = [x for x in captured.err.splitlines() if x.strip()]
+    assert len(lines) == 1 and lines[0].startswith("textdreamer: error: config key"), captured.err
+    assert f"{key}:" in lines[0] or f"{key} /" in lines[0], lines[0]
+    assert not out.exists() and captured.out == ""
+
+
+def test_train_devices_match_the_trainer():
+    from textdreamer.policy.config import TRAIN_DEVICES
+    from textdreamer.train.distributed import DEVICES
+
+    assert TRAIN_DEVICES == DEVICES
 
 
 def test_run_with_a_missing_root_is_one_line(tmp_path, capsys):

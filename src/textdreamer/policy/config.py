@@ -16,6 +16,8 @@ SGCA_FORMS = ("paper", "residual_ln")
 # Values of keys added after runs were stored: a stored policy config without the key was trained so.
 STORED_LEGACY = {"sgca_form": "residual_ln"}
 TEXT_ENCODERS = ("minilm", "lm")
+TRAIN_SCHEDULES = ("constant", "cosine")
+TRAIN_DEVICES = ("auto", "cpu", "cuda")  # train.distributed.DEVICES (kept free of torch here)
 
 
 @dataclass
@@ -128,9 +130,39 @@ class TrainConfig:
     )
 
     def validate(self) -> "TrainConfig":
-        """Raise ConfigError (one line naming the key) on an impossible setting; return self."""
-        if self.bc_warmup_iters < 0:
-            raise ConfigError(f"config key train.bc_warmup_iters: must be >= 0, got {self.bc_warmup_iters}")
+        """Raise ConfigError (one line naming the key) on an impossible setting; return self.
+
+        Run when the config loads, so that ``textdreamer run`` stops before its first stage (the
+        trainer checks again, for configs built in code)."""
+        for key in ("iterations", "batch_size", "eval_batch_size", "ckpt_every", "log_every"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"config key train.{key}: must be >= 1, got {getattr(self, key)}")
+        for key in (
+            "warmup_iters",
+            "bc_warmup_iters",
+            "val_every",
+            "val_max_episodes",
+            "train_max_episodes",
+            "threads",
+            "weight_decay",
+        ):
+            if getattr(self, key) < 0:
+                raise ConfigError(f"config key train.{key}: must be >= 0, got {getattr(self, key)}")
+        for key in ("lr", "grad_clip"):
+            if not getattr(self, key) > 0:  # (a negative clip norm would flip the gradient)
+                raise ConfigError(f"config key train.{key}: must be > 0, got {getattr(self, key)}")
+        if self.bc_weight < 0 or self.pid_weight < 0 or self.bc_weight + self.pid_weight == 0:
+            raise ConfigError("config keys train.bc_weight / train.pid_weight: need non-negative weights, not both 0")
+        if self.schedule not in TRAIN_SCHEDULES:
+            raise ConfigError(
+                f"config key train.schedule: expected {' or '.join(TRAIN_SCHEDULES)}, got {self.schedule!r}"
+            )
+        if self.device not in TRAIN_DEVICES:
+            raise ConfigError(
+                f"config key train.device: expected one of {', '.join(TRAIN_DEVICES)}, got {self.device!r}"
+            )
+        if not self.val_splits:
+            raise ConfigError("config key train.val_splits: at least one split is needed (best checkpoint)")
         if self.val_splits and self.best_split not in self.val_splits:
             raise ConfigError(
                 f"config key train.best_split: {self.best_split!r} is not one of train.val_splits "
