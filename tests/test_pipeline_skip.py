@@ -1,0 +1,131 @@
+"""``textdreamer run`` skip logic on the tiny preset with stand-in stage work: a changed override reruns
+exactly its stage and the ones after it, a deleted output reruns its stage alone, a key no stage
+depends on reruns nothing. The stages' inputs, digests, markers and the report are the pipeline's
+own; only each stage's ``run`` is replaced by one that records its name and writes the stage's
+outputs (the real stages end to end: tests/test_pipeline.py)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from textdreamer import pipeline
+from textdreamer.cli import main
+
+STAGES = ("world", "featurize", "lm pretrain", "labels", "brains + cache", "policies", "evaluate", "figures")
+LM_METRICS = {"heldout_loss": 1.0, "unigram_baseline": 2.0, "steps": 1}
+TABLE = {"shortest": {s: {m: 0.0 for m in pipeline.TABLE_METRICS} for s in pipeline.SPLITS}}
+
+
+@pytest.fixture
+def ran(monkeypatch) -> list[str]:
+    """The names of the stages whose work ran, in order (each stage's run writes its outputs)."""
+    names: list[str] = []
+    built = pipeline.Stage.__post_init__
+
+    def post_init(stage):
+        built(stage)
+
+        def fake_run():
+            names.append(stage.name)
+            for p in stage.outputs:
+                if p.suffix:  # a file: JSON ones hold an object (the report reads state.json and the LM metrics)
+                    p.parent.mkdir(parents=True, exist_ok=True)
+                    p.write_text(
+                        json.dumps(LM_METRICS if p.name == "pretrain_metrics.json" else {})
+                        if p.suffix == ".json"
+                        else ""
+                    )
+                else:
+                    p.mkdir(parents=True, exist_ok=True)
+                if p.name == "checkpoints.json":
+                    (p.parent / "metrics.jsonl").write_text("")  # a policy run's log (the step cost reads it)
+            if stage.name == "evaluate":
+                stage.extra = {"table": TABLE}
+
+        stage.run = fake_run
+
+    monkeypatch.setattr(pipeline.Stage, "__post_init__", post_init)
+    return names
+
+
+def run(out, ran: list[str], *overrides: str) -> tuple[list[str], dict]:
+    """Run the pipeline; (the stages that ran, the stages' statuses from report.json)."""
+    ran.clear()
+    assert main(["run", "--preset", "tiny", "--out", str(out), *overrides]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert tuple(report["stages"]) == STAGES and report["table"] == TABLE
+    status = {name: "skipped" if s["skipped"] else "ran" for name, s in report["stages"].items()}
+    assert [n for n in STAGES if status[n] == "ran"] == ran  # the report says what ran
+    md = (out / "report.md").read_text()
+    assert all(
+        f"| {n} |" in md and ("| skipped (up to date) |" in md) == ("skipped" in status.values()) for n in STAGES
+    )
+    return list(ran), status
+
+
+def test_first_run_runs_everything_and_a_rerun_nothing(tmp_path, ran):
+    out = tmp_path / "run"
+    assert run(out, ran)[0] == list(STAGES)
+    assert run(out, ran)[0] == []
+    markers = {p.stem for p in (out / ".stages").glob("*.json")}
+    assert markers == set(STAGES)
+
+
+@pytest.mark.parametrize(
+    "first, second, rerun_from",
+    [
+        ([], ["world.train_houses=4"], "world"),
+        ([], ["lm.seed=1"], "lm pretrain"),
+        (["lm.lr=0.002"], ["lm.lr=0.003"], "lm pretrain"),  # a changed override, not only a new one
+        ([], ["run.lm_steps=7"], "lm pretrain"),
+        ([], ["brain.lr=0.002"], "brains + cache"),
+        ([], ["run.cache_hops=2"], "brains + cache"),
+        (["train.lr=0.002"], ["train.lr=0.003"], "policies"),
+        ([], ["policy.dropout=0.2"], "policies"),
+        ([], ["run.policy_iterations=5"], "policies"),
+        (["train.lr=0.002"], [], "policies"),  # dropping an override is a change too
+    ],
+    ids=lambda v: ",".join(v) or "none" if isinstance(v, list) else v,
+)
+def test_changed_override_reruns_its_stage_and_the_later_ones(tmp_path, ran, first, second, rerun_from):
+    out = tmp_path / "run"
+    assert run(out, ran, *first)[0] == list(STAGES)
+    done, status = run(out, ran, *second)
+    i = STAGES.index(rerun_from)
+    assert done == list(STAGES[i:]), status
+    assert all(status[n] == "skipped" for n in STAGES[:i]) and all(status[n] == "ran" for n in STAGES[i:])
+    assert run(out, ran, *second)[0] == []  # the markers now hold the new inputs
+    assert run(out, ran, *first)[0] == list(STAGES[i:])  # and going back is a change again
+
+
+def test_key_no_stage_depends_on_reruns_nothing(tmp_path, ran):
+    out = tmp_path / "run"
+    run(out, ran, "run.jobs=2")
+    assert run(out, ran, "run.jobs=1")[0] == []  # how many stages run side by side changes no result
+
+
+@pytest.mark.parametrize(
+    "output, stage",
+    [
+        ("world/connectivity/scans.txt", "world"),
+        ("world/features/captions.hdf5", "featurize"),
+        ("lm/pretrain_metrics.json", "lm pretrain"),
+        ("world/labels", "labels"),
+        ("brains/imagination/cache.h5", "brains + cache"),
+        ("policy/atd/checkpoints.json", "policies"),
+        ("eval", "evaluate"),
+        ("figures", "figures"),
+    ],
+)
+def test_deleted_output_reruns_its_stage_alone(tmp_path, ran, output, stage):
+    out = tmp_path / "run"
+    run(out, ran)
+    path = out / output
+    shutil.rmtree(path) if path.is_dir() else path.unlink()
+    done, status = run(out, ran)
+    # its inputs did not change, so neither did its digest: the later stages stay up to date
+    assert done == [stage] and path.exists(), status
+    assert run(out, ran)[0] == []
