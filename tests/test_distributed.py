@@ -12,6 +12,8 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -34,28 +36,47 @@ def torchrun(*args: str, n: int = 2, timeout: float = 180) -> None:
     """``torchrun --standalone --nproc_per_node=n args`` (a script or ``-m module`` and its arguments;
     standalone: a rendezvous on a free local port): n CPU processes (gloo), one thread each.
 
-    torchrun and its workers run in a session of their own: at the deadline (or when the test is
-    interrupted) the whole group is killed and reaped, so no worker outlives the test; the failure
-    message holds the end of their stderr."""
+    At the deadline, or when the test is interrupted, torchrun gets SIGTERM (it stops its ranks, each in
+    a session of its own), then SIGKILL; any rank still alive (found by a token in its environment) is
+    killed too, so that none outlives the test. Output goes to files (a rank holding a pipe could block
+    the read); the failure message holds the end of stderr."""
+    token = f"{os.getpid()}-{time.monotonic_ns()}"
     env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
-    env |= {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env |= {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TEXTDREAMER_TEST_TORCHRUN": token}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={n}", *args]
-    proc = subprocess.Popen(
-        cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
-    )
-    err, timed_out = "", False
-    try:
-        _, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        timed_out = True
-    finally:
-        if proc.poll() is None:  # the deadline passed or the test was interrupted: kill torchrun and its ranks
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            _, rest = proc.communicate()
-            err += rest or ""
-    assert not timed_out, f"torchrun {' '.join(args)} did not finish in {timeout} s; stderr:\n{err[-3000:]}"
-    assert proc.returncode == 0, f"torchrun {' '.join(args)} exited {proc.returncode}; stderr:\n{err[-3000:]}"
+    with tempfile.TemporaryFile() as err:
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+        timed_out = False
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            timed_out = True
+        finally:
+            if proc.poll() is None:  # the deadline passed or the test was interrupted
+                proc.terminate()
+                try:
+                    proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait()
+            _kill_by_token(token)
+        err.seek(0)
+        stderr = err.read().decode(errors="replace")[-3000:]
+    what = f"torchrun {' '.join(args)}"
+    assert not timed_out, f"{what} did not finish in {timeout} s; stderr:\n{stderr}"
+    assert proc.returncode == 0, f"{what} exited {proc.returncode}; stderr:\n{stderr}"
+
+
+def _kill_by_token(token: str) -> None:
+    """SIGKILL this user's processes whose environment holds TEXTDREAMER_TEST_TORCHRUN=token (Linux /proc)."""
+    needle = f"TEXTDREAMER_TEST_TORCHRUN={token}".encode()
+    for environ in Path("/proc").glob("[0-9]*/environ"):
+        try:
+            if needle in environ.read_bytes().split(b"\0"):
+                os.kill(int(environ.parent.name), signal.SIGKILL)
+        except (OSError, ValueError):  # gone, or another user's
+            continue
 
 
 @pytest.fixture(scope="module")
