@@ -58,18 +58,19 @@ ev = time.perf_counter() - t
 total = sum(times)
 print(json.dumps({"s_per_iter": total / len(times), "train_episodes_per_s": tr.tc.batch_size * len(times) / total,
                   "decisions_per_iter": decisions / len(times), "ms_per_decision": 1000 * total / decisions,
-                  "eval_episodes_per_s": len(evs) / ev, "eval_episodes": len(evs), "threads": torch.get_num_threads()}))
+                  "eval_episodes_per_s": len(evs) / ev, "eval_episodes": len(evs), "threads": torch.get_num_threads(),
+                  "cache": tr.brains.stats() if getattr(tr, "brains", None) is not None else None}))
 """
 
 
-def run_child(tree: Path, args, threads: int, overrides: list[str], out_dir: Path) -> dict:
+def run_child(tree: Path, args, threads: int, overrides: list[str], checkpoint, out_dir: Path) -> dict:
     spec = {
         "root": str(args.root),
         "dataset": args.dataset,
         "preset": args.preset,
         "overrides": overrides,
         "threads": threads,
-        "checkpoint": str(args.checkpoint or ""),
+        "checkpoint": str(checkpoint or ""),
         "iters": args.iters,
         "eval_episodes": args.eval_episodes,
         "out": str(out_dir),
@@ -94,7 +95,9 @@ def main(argv=None) -> int:
     p.add_argument("--trees", nargs="+", required=True, help="NAME=PATH of project checkouts (first = reference)")
     p.add_argument("--overrides", nargs="*", default=[], help="NAME:key=value overrides for one tree")
     p.add_argument("--threads", nargs="+", type=int, default=[1, 2])
-    p.add_argument("--checkpoint", type=Path, default=None)
+    p.add_argument(
+        "--checkpoint", nargs="*", default=[], help="PATH (every tree) or NAME=PATH: trained weights to load first"
+    )
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--eval-episodes", type=int, default=128)
     p.add_argument("--work", type=Path, default=Path("/tmp/bench_step"))
@@ -105,11 +108,19 @@ def main(argv=None) -> int:
     for o in args.overrides:
         name, kv = o.split(":", 1)
         overrides[name].append(kv)
+    every = [c for c in args.checkpoint if "=" not in c]
+    checkpoints = {name: every[0] if every else None for name in trees}
+    checkpoints.update(dict(c.split("=", 1) for c in args.checkpoint if "=" in c))
     rows = {}
     for threads in args.threads:
         for name, path in trees.items():
             rows[f"{name}/threads{threads}"] = run_child(
-                Path(path).resolve(), args, threads, overrides[name], args.work / f"{name}_t{threads}_{os.getpid()}"
+                Path(path).resolve(),
+                args,
+                threads,
+                overrides[name],
+                checkpoints[name],
+                args.work / f"{name}_t{threads}_{os.getpid()}",
             )
             print(name, threads, rows[f"{name}/threads{threads}"], flush=True)
     ref = next(iter(trees))
@@ -126,7 +137,7 @@ def main(argv=None) -> int:
         "preset": args.preset,
         "trees": trees,
         "overrides": overrides,
-        "checkpoint": str(args.checkpoint or ""),
+        "checkpoints": checkpoints,
         "iters": args.iters,
         "load_average": os.getloadavg(),
         "rows": rows,
