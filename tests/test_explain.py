@@ -110,9 +110,8 @@ def test_save_pretrained_holds_the_brains_and_decodes_the_same(runs, tmp_path):
     agent.brains.close()
     meta = json.loads((saved / "meta.json").read_text())
     assert meta["note"] == "test" and meta["pretrained"]["state_brain"] == "brains/state"
-    assert (saved / "brains" / "cache.h5").is_file() and (
-        saved / "brains" / "imagination" / "best.safetensors"
-    ).is_file()
+    best = json.loads((saved / "brains" / "imagination" / "state.json").read_text())["best"]["file"]
+    assert (saved / "brains" / "cache.h5").is_file() and (saved / "brains" / "imagination" / best).is_file()
     lm = json.loads((Path(agent.cfg.state_brain) / "state.json").read_text())["lm"]
     outside = [Path(p) for p in (agent.cfg.state_brain, agent.cfg.imagination_brain, agent.cfg.brain_cache, lm)]
     for p in outside:
@@ -198,5 +197,14 @@ def test_exported_baseline_moves_and_still_evaluates_and_explains(runs, tmp_path
     capsys.readouterr()
     assert _explain(root, moved) == 0
     assert _steps(capsys.readouterr().out.splitlines())
-    assert main(["policy", "export", "--run", str(atd), "--out", str(tmp_path / "a")]) == 2
-    assert "ATD" in capsys.readouterr().err and not (tmp_path / "a").exists()
+    assert main(["policy", "export", "--run", str(atd), "--out", str(tmp_path / "a")]) == 2  # no --root
+    assert "--root" in capsys.readouterr().err and not (tmp_path / "a").exists()
+    export = ["policy", "export", "--run", str(atd), "--out", str(tmp_path / "a"), "--root", str(root.path)]
+    assert main(export) == 0
+    moved = tmp_path / "elsewhere" / "r2r-cap-atd"
+    shutil.move(str(tmp_path / "a"), moved)
+    assert (moved / "brains" / "state").is_dir() and (moved / "run.json").is_file()
+    capsys.readouterr()
+    assert (
+        main(["eval", "--root", str(root.path), "--dataset", "R2R", "--split", "val_seen", "--agent", str(moved)]) == 0
+    )

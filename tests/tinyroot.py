@@ -75,7 +75,7 @@ R2R = {
             "path": ["a3", "a4", "a5"],
             "heading": 1.57,
             "instructions": ["Leave the bedroom and stop at the toilet."],
-        },
+        }
     ],
     "val_unseen": [
         {
@@ -93,9 +93,7 @@ R2R = {
             "instructions": ["Go down the stairs and stop by the sofa."],
         },
     ],
-    "test": [
-        {"path_id": 6, "scan": "scanB", "path": ["b0"], "heading": 0.0, "instructions": ["Go up the stairs."]},
-    ],
+    "test": [{"path_id": 6, "scan": "scanB", "path": ["b0"], "heading": 0.0, "instructions": ["Go up the stairs."]}],
 }
 
 

@@ -26,7 +26,15 @@ from pathlib import Path
 import torch
 
 from ..brains.trained import STATE, lm_path
-from ..checkpoint import is_checkpoint, load_into, read_checkpoint, read_pointer, seed_everything, write_checkpoint
+from ..checkpoint import (
+    MODEL_FILE,
+    is_checkpoint,
+    load_into,
+    read_checkpoint,
+    read_pointer,
+    seed_everything,
+    write_checkpoint,
+)
 from ..data.annotations import Episode
 from ..data.features import FeatureFile
 from ..data.jsonio import read_json, write_json_atomic
@@ -140,7 +148,9 @@ class PolicyAgent(Agent):
             src, st = Path(src), read_json(Path(src) / STATE)
             lm, inside[f"{kind}_brain"] = f"lm/{st['lm_fingerprint']}", f"brains/{kind}"
             states[inside[f"{kind}_brain"]] = {**st, "lm": os.path.relpath(lm, inside[f"{kind}_brain"])}
-            copies += [(lm_path(src, st), lm), (src / st["best"]["file"], f"brains/{kind}/{st['best']['file']}")]
+            best = Path(st["best"]["file"])  # a checkpoint's model file: the whole checkpoint directory
+            best = best.parent if best.name == MODEL_FILE else best
+            copies += [(lm_path(src, st), lm), (src / best, f"brains/{kind}/{best}")]
             if cache and not self.cfg.brain_cache and (src / "cache.h5").is_file():
                 copies.append((src / "cache.h5", f"brains/{kind}/cache.h5"))
         if cache and self.cfg.brain_cache and Path(self.cfg.brain_cache).is_file():

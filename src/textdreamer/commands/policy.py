@@ -36,10 +36,13 @@ def register(sub) -> None:
         help="a run's best checkpoint as a model directory (models/NAME)",
         description="Copy the best checkpoint of a run (weights and meta, no optimizer state), its "
         "run.json and metrics.jsonl into a directory that `textdreamer eval --agent DIR` "
-        "and `textdreamer explain --run DIR` load.",
+        "and `textdreamer explain --run DIR` load. An ATD run is written by save_pretrained: its "
+        "brains' weights and LM inside the directory (--cache: their embedding caches too).",
     )
     e.add_argument("--run", required=True, help="policy run directory (policy train --out)")
     e.add_argument("--out", required=True, help="model directory to write (must not exist)")
+    e.add_argument("--root", default=None, help="ATD runs: the dataset root whose features the run trained on")
+    e.add_argument("--cache", action="store_true", help="ATD runs: copy the brains' embedding caches too")
     e.set_defaults(func=run_export)
 
 
@@ -79,7 +82,7 @@ def run_export(args) -> int:
         raise ConfigError(f"{out}: already exists (export writes a new directory)")
     ckpt = resolve_checkpoint(run)
     if read_checkpoint(ckpt).meta["policy"].get("brains", "none") != "none":  # a damaged one is not shipped
-        raise ConfigError(f"{run}: an ATD policy names its brains by path; export ships baseline policies only")
+        return _export_atd(run, ckpt, out, args)
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "ckpt" / ckpt.name).mkdir(parents=True)
@@ -91,4 +94,19 @@ def run_export(args) -> int:
     write_pointer(tmp, {"best": f"ckpt/{ckpt.name}", "last": None, "exported_from": str(run)})
     tmp.rename(out)
     print(json.dumps({"out": str(out), "checkpoint": ckpt.name}))
+    return 0
+
+
+def _export_atd(run: Path, ckpt: Path, out: Path, args) -> int:
+    """An ATD run's best checkpoint with its brains and LM inside ``out`` (PolicyAgent.save_pretrained)."""
+    from ..agents.policy import load_policy_agent
+
+    if not args.root:
+        raise ConfigError(f"{run}: an ATD policy is exported with its brains: give --root (the root it trained on)")
+    agent = load_policy_agent(ckpt, args.root)
+    agent.save_pretrained(out, cache=args.cache, exported_from=str(run), checkpoint=ckpt.name)
+    for name in ("run.json", "metrics.jsonl"):
+        if (run / name).is_file():
+            shutil.copy2(run / name, out / name)
+    print(json.dumps({"out": str(out), "checkpoint": ckpt.name, "brains": agent.cfg.brains}))
     return 0

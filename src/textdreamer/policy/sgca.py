@@ -98,12 +98,7 @@ class SGCA(nn.Module):
     """
 
     def __init__(
-        self,
-        dim: int,
-        num_layers: int = 4,
-        variant: str = "left_to_right",
-        init_tau: float = 0.1,
-        form: str = "paper",
+        self, dim: int, num_layers: int = 4, variant: str = "left_to_right", init_tau: float = 0.1, form: str = "paper"
     ):
         super().__init__()
         if variant not in VARIANTS:
