@@ -160,5 +160,6 @@ def test_committed_baseline_and_the_old_pointer_still_load(tmp_path):
     copy = tmp_path / "baseline"
     shutil.copytree(BASELINE, copy)
     truncate(copy / ptr["last"] / "state.json")
-    with pytest.raises(DataError, match=r"iter_0002000/state.json: line 1 column \d+: malformed or truncated JSON"):
+    last = Path(ptr["last"]).name
+    with pytest.raises(DataError, match=rf"{last}/state.json: line 1 column \d+: malformed or truncated JSON"):
         first_intact(copy, [ptr["last"], ptr.get("previous")])
