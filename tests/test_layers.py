@@ -41,7 +41,14 @@ LAYERS = (
     ("training", ("textdreamer.train",)),
     (
         "apps",
-        ("textdreamer.pipeline", "textdreamer.ablate", "textdreamer.viz", "textdreamer.commands", "textdreamer.cli"),
+        (
+            "textdreamer.pipeline",
+            "textdreamer.report",
+            "textdreamer.ablate",
+            "textdreamer.viz",
+            "textdreamer.commands",
+            "textdreamer.cli",
+        ),
     ),
 )
 RANK = {prefix: i for i, (_, members) in enumerate(LAYERS) for prefix in members}

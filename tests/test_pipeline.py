@@ -16,7 +16,7 @@ STAGES = ("world", "featurize", "lm pretrain", "labels", "brains + cache", "poli
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("pipeline") / "run"
-    assert main(["run", "--preset", "tiny", "--out", str(out)]) == 0
+    assert main(["run", "--config", "tiny", "--out", str(out)]) == 0
     return out
 
 
@@ -44,7 +44,7 @@ def test_tiny_pipeline_report_and_figures(tiny_run):
 
 def test_rerun_skips_finished_stages(tiny_run, capsys):
     before = (tiny_run / "report.json").read_text()
-    assert main(["run", "--preset", "tiny", "--out", str(tiny_run)]) == 0
+    assert main(["run", "--config", "tiny", "--out", str(tiny_run)]) == 0
     report = json.loads((tiny_run / "report.json").read_text())
     assert all(s["skipped"] for s in report["stages"].values())
     assert report["table"] == json.loads(before)["table"]
@@ -73,7 +73,7 @@ def test_rerun_after_a_new_config_key_at_its_off_default_skips(tiny_run, capsys)
         m.write_text(json.dumps(d))
     assert len(set(renamed.values()) - set(renamed)) == 4  # every later digest differs from today's
     capsys.readouterr()
-    assert main(["run", "--preset", "tiny", "--out", str(tiny_run)]) == 0
+    assert main(["run", "--config", "tiny", "--out", str(tiny_run)]) == 0
     report = json.loads((tiny_run / "report.json").read_text())
     assert all(s["skipped"] for s in report["stages"].values()), report["stages"]
     assert "[brains + cache] up to date, skipped" in capsys.readouterr().out
@@ -119,7 +119,7 @@ def r2r_run(tmp_path_factory):
     root = make_tiny_root(tmp_path_factory.mktemp("r2r") / "root")
     (root / "annotations" / "R2R_val_unseen.json").write_text(json.dumps(R2R_VAL_UNSEEN))
     out = root.parent / "run"
-    assert main(["run", "--root", str(root), "--dataset", "R2R", "--preset", "tiny", "--out", str(out)]) == 0
+    assert main(["run", "--root", str(root), "--dataset", "R2R", "--config", "tiny", "--out", str(out)]) == 0
     return out
 
 

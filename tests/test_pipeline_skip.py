@@ -54,7 +54,7 @@ def ran(monkeypatch) -> list[str]:
 def run(out, ran: list[str], *overrides: str) -> tuple[list[str], dict]:
     """Run the pipeline; (the stages that ran, the stages' statuses from report.json)."""
     ran.clear()
-    assert main(["run", "--preset", "tiny", "--out", str(out), *overrides]) == 0
+    assert main(["run", "--config", "tiny", "--out", str(out), *overrides]) == 0
     report = json.loads((out / "report.json").read_text())
     assert tuple(report["stages"]) == STAGES and report["table"] == TABLE
     status = {name: "skipped" if s["skipped"] else "ran" for name, s in report["stages"].items()}
@@ -80,12 +80,12 @@ def test_first_run_runs_everything_and_a_rerun_nothing(tmp_path, ran):
         ([], ["world.train_houses=4"], "world"),
         ([], ["lm.seed=1"], "lm pretrain"),
         (["lm.lr=0.002"], ["lm.lr=0.003"], "lm pretrain"),  # a changed override, not only a new one
-        ([], ["run.lm_steps=7"], "lm pretrain"),
+        ([], ["lm.steps=7"], "lm pretrain"),
         ([], ["brain.lr=0.002"], "brains + cache"),
         ([], ["run.cache_hops=2"], "brains + cache"),
         (["train.lr=0.002"], ["train.lr=0.003"], "policies"),
         ([], ["policy.dropout=0.2"], "policies"),
-        ([], ["run.policy_iterations=5"], "policies"),
+        ([], ["train.iterations=5"], "policies"),
         (["train.lr=0.002"], [], "policies"),  # dropping an override is a change too
     ],
     ids=lambda v: ",".join(v) or "none" if isinstance(v, list) else v,

@@ -6,6 +6,11 @@ path is one YAML file holding any of the sections. An override is ``section.fiel
 is parsed as YAML, then checked against the field's type); a bare ``field=value`` is accepted when
 exactly one section has that field. Unknown presets, sections or fields are a one-line ConfigError
 (exit 2).
+
+``configs/run/{preset}.yaml`` is the preset of ``textdreamer run``: its ``run`` section (read by every
+command) and, under other section names, the budgets the pipeline cuts from those sections (e.g.
+``lm: {steps: 300}``), applied only by ``load_config(..., pipeline=True)``. A budget has one name: a
+removed duplicate (``RENAMED``) is a one-line ConfigError naming the key to use.
 """
 
 from __future__ import annotations
@@ -27,6 +32,12 @@ from .world.config import WorldConfig
 
 PRESET_DIR = Path(__file__).resolve().parent / "configs"
 PRESETS = ("tiny", "cpu", "paper")
+RENAMED = {  # removed keys -> the one key that now sets the value
+    "run.lm_steps": "lm.steps",
+    "run.brain_steps": "brain.steps",
+    "run.policy_iterations": "train.iterations",
+    "run.policy_val_points": "train.val_every",
+}
 
 
 def _sections() -> dict[str, type]:
@@ -93,10 +104,12 @@ def _coerce(value, tp, key: str):
     return value
 
 
-def _apply(section_obj, values: dict, where: str):
+def _apply(section_obj, values: dict, where: str, section: str):
     hints = typing.get_type_hints(type(section_obj))
     names = {f.name for f in dataclasses.fields(section_obj)}
     for k, v in values.items():
+        if f"{section}.{k}" in RENAMED:
+            raise ConfigError(f"config key {section}.{k}: removed, set {RENAMED[f'{section}.{k}']} instead ({where})")
         if k not in names:
             raise ConfigError(f"{where}: unknown config key {k!r} (known: {', '.join(sorted(names))})")
         setattr(section_obj, k, _coerce(v, hints[k], f"{where}.{k}"))
@@ -112,31 +125,54 @@ def _read_yaml(path: Path) -> dict:
     return raw or {}
 
 
-def load_config(preset: str = "cpu", overrides: list[str] | tuple[str, ...] = ()) -> Config:
-    """Build the config of a preset (name or YAML path) with ``section.key=value`` overrides."""
+def _run_preset(preset: str, pipeline: bool) -> tuple[dict, dict]:
+    """The sections of ``configs/run/{preset}.yaml``: ``run`` always, the others only for ``pipeline``."""
+    f = PRESET_DIR / "run" / f"{preset}.yaml"
+    raw = _read_yaml(f) if f.is_file() else {}
+    for name, values in raw.items():
+        if values is not None and not isinstance(values, dict):
+            raise ConfigError(f"run/{preset}.yaml:{name}: expected a mapping of keys to values")
+    return {k: v or {} for k, v in raw.items() if pipeline or k == "run"}, {k: f"run/{preset}.yaml:{k}" for k in raw}
+
+
+def load_config(preset: str = "cpu", overrides: list[str] | tuple[str, ...] = (), pipeline: bool = False) -> Config:
+    """Build the config of a preset (name or YAML path) with ``section.key=value`` overrides.
+
+    ``pipeline`` (``textdreamer run``): a named preset also takes the other sections' values of its
+    ``configs/run/{preset}.yaml`` (the pipeline's budgets), before the overrides."""
     sections = {name: cls() for name, cls in _sections().items()}
     path = Path(preset)
     if not path.suffix:
         if preset not in PRESETS:
             raise ConfigError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
-        files = [(name, PRESET_DIR / name / f"{preset}.yaml") for name in sections]
+        files = [(name, PRESET_DIR / name / f"{preset}.yaml") for name in sections if name != "run"]
         raw = {name: _read_yaml(f) for name, f in files if f.is_file()}
         where = {name: f"{name}/{preset}.yaml" for name in sections}
+        run_raw, run_where = _run_preset(preset, pipeline)
+        raw["run"], where["run"] = run_raw.pop("run", {}), run_where.get("run", "run")
     else:
         if not path.is_file():
             raise ConfigError(f"{path}: preset file not found")
         raw = _read_yaml(path)
         where = {name: f"{path.name}:{name}" for name in sections}
+        run_raw, run_where = {}, {}
     for name, values in raw.items():
         if name not in sections:
             raise ConfigError(f"{path}: unknown config section {name!r} (known: {', '.join(sections)})")
         if values is not None and not isinstance(values, dict):
             raise ConfigError(f"{where[name]}: expected a mapping of keys to values")
-        _apply(sections[name], values or {}, where[name])
+        _apply(sections[name], values or {}, where[name], name)
+    for name, values in run_raw.items():  # textdreamer run's budgets, over the sections' presets
+        if name not in sections:
+            raise ConfigError(f"{run_where[name]}: unknown config section {name!r} (known: {', '.join(sections)})")
+        _apply(sections[name], values, run_where[name], name)
     for ov in overrides:
         if "=" not in ov:
             raise ConfigError(f"override {ov!r}: expected section.key=value")
         key, val = ov.split("=", 1)
+        old = key if "." in key else next((k for k in RENAMED if k.split(".", 1)[1] == key), key)
+        if old in RENAMED:
+            raise ConfigError(f"config key {old}: removed, set {RENAMED[old]} instead (override {ov!r})")
         if "." not in key:
             # bare key: accept when exactly one section has it
             owners = [n for n, s in sections.items() if key in {f.name for f in dataclasses.fields(s)}]
@@ -155,7 +191,7 @@ def load_config(preset: str = "cpu", overrides: list[str] | tuple[str, ...] = ()
             parsed = yaml.safe_load(val)
         except yaml.YAMLError:
             parsed = val
-        _apply(sections[sec], {name: parsed}, f"override {sec}")
+        _apply(sections[sec], {name: parsed}, f"override {sec}", sec)
     for section in sections.values():
         if hasattr(section, "validate"):
             section.validate()

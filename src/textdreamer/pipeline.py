@@ -1,55 +1,63 @@
 """``textdreamer run``: the whole paper pipeline in one command, skipping finished stages.
 
-world -> featurize -> LM pretrain -> labels -> brains -> baseline policy -> ATD policy -> evaluation
--> ``DIR/report.md`` + ``DIR/report.json`` (a Table-1-style table on val_seen and val_unseen for the
-reference agents and the trained policies, plus wall time per stage).
+world -> featurize -> LM pretrain -> labels -> brains + caches -> baseline and ATD policies ->
+evaluation (-> zero-shot on R2R roots) -> figures -> ``DIR/report.md`` + ``DIR/report.json``
+(textdreamer.report).
 
-Each stage is the same subcommand a user would run alone. A stage is skipped when its marker
-``DIR/.stages/{name}.json`` records the same inputs digest (config sections + arguments) and its
-outputs still exist; change the preset or an override and the affected stages rerun.
+The stages are data: ``stages(...)`` lists each one's name, inputs (config sections and arguments),
+outputs and work, a package function and its arguments (the sections of one Config, built once by
+``load_config(preset, overrides, pipeline=True)``). A stage is skipped when its marker
+``DIR/.stages/{name}.json`` records the same inputs digest and its outputs still exist; change the
+preset or an override and the affected stages rerun. Side-by-side work (the two brains; baseline and
+ATD) runs as spawned processes, a function and its picklable arguments each, logs in ``DIR/logs``.
 """
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import hashlib
 import json
+import multiprocessing
+import multiprocessing.connection
 import os
-import subprocess
 import sys
-import threading
 import time
+import traceback
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 from tqdm import tqdm
 
-from .cli import main
-from .config import load_config
+from .config import Config, load_config
 from .data.jsonio import write_json_atomic
 from .data.root import DatasetRoot, default_work_dir
 from .errors import ConfigError
 from .eval.leaderboard import write_leaderboard
 from .eval.scorer import score
 from .policy_config import PolicyConfig
-from .train.run_log import read_events
+from .report import SPLITS, TABLE_METRICS, write_report
+from .run_config import RunConfig
+
+__all__ = ["SPLITS", "TABLE_METRICS", "Stage", "run_jobs", "run_pipeline", "stages", "zero_shot_table"]
 
 WORLD_PRESET = {"tiny": "tiny", "cpu": "cpu", "paper": "large"}
 BRAIN_KINDS = ("state", "imagination")
-TABLE_METRICS = ("TL", "NE", "OSR", "SR", "SPL")
-SPLITS = ("val_seen", "val_unseen")
 PIPELINE_KEYS = ("brains", "state_brain", "imagination_brain", "brain_cache")  # policy keys run sets itself
+THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false"}
 
 
 @dataclass
 class Stage:
-    """One pipeline step: ``run()`` does the work; ``outputs`` must exist afterwards."""
+    """One pipeline step: ``run()`` does the work (it may return the ``extra`` dict its marker keeps
+    for the report); ``outputs`` must exist afterwards."""
 
     name: str
     inputs: dict
     outputs: list[Path]
-    run: Callable[[], None]
+    run: Callable[[], dict | None]
     seconds: float = 0.0
     skipped: bool = False
     extra: dict = field(default_factory=dict)
@@ -58,55 +66,84 @@ class Stage:
         self.built_digest = self.digest()  # what the later stages' "after" lists hold
 
     def digest(self) -> str:
-        return hashlib.sha256(json.dumps(self.inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        return _digest(self.inputs)
 
 
-def _cli(argv: list[str]) -> None:
-    """Run a textdreamer subcommand in-process; a non-zero exit aborts the pipeline."""
-    rc = main(argv)
-    if rc:
-        raise ConfigError(f"stage command failed (exit {rc}): textdreamer {' '.join(argv)}")
+def _digest(inputs: dict) -> str:
+    return hashlib.sha256(json.dumps(inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _cli_parallel(jobs: dict[str, list[list[str]]], log_dir: Path, width: int) -> None:
-    """Run jobs side by side (``width`` at a time); a job is a list of subcommands run one after the
-    other, each as a child process on one thread with its output in ``log_dir/{job}.log``. A failure
-    stops the other jobs and aborts with the failed log's last line."""
+# ---- side-by-side jobs: a job is a list of calls (a module-level function and its keyword arguments) --
+
+Call = tuple[Callable, dict]
+
+
+def _call(fn: Callable, kwargs: dict) -> None:
+    """Call ``fn(**kwargs)``; a non-zero int result (a CLI handler's exit status) is a failure."""
+    rc = fn(**kwargs)
+    if isinstance(rc, int) and not isinstance(rc, bool) and rc:
+        raise ConfigError(f"{fn.__module__}.{fn.__qualname__} failed (exit {rc})")
+
+
+def _job_main(calls: list[Call], log_path: str) -> None:
+    """A spawned job: its stdout and stderr (file descriptors too) go to ``log_path``; exit 1 on an error,
+    the error's one line last in the log."""
+    log = open(log_path, "w", buffering=1)  # noqa: SIM115 (kept open until the process exits)
+    os.dup2(log.fileno(), 1)
+    os.dup2(log.fileno(), 2)
+    sys.stdout = sys.stderr = log
+    try:
+        for fn, kwargs in calls:
+            _call(fn, kwargs)
+    except BaseException as e:  # noqa: BLE001 (the parent reads the log's last line)
+        traceback.print_exc()
+        print(f"{type(e).__name__}: {e}")
+        log.flush()
+        os._exit(1)
+    log.flush()
+
+
+def run_jobs(jobs: dict[str, list[Call]], log_dir: Path, width: int) -> None:
+    """Run jobs side by side (``width`` at a time), each a spawned process running its calls one after
+    the other, on one thread, with its output in ``log_dir/{job}.log``. A failure stops the other jobs
+    and aborts with the failed log's last line. ``width`` 1 (or one job): in this process, in order."""
     if width <= 1 or len(jobs) == 1:
-        for argvs in jobs.values():
-            for argv in argvs:
-                _cli(argv)
+        for calls in jobs.values():
+            for fn, kwargs in calls:
+                _call(fn, kwargs)
         return
     log_dir.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false"}
-    failed = threading.Event()
-    procs: list[subprocess.Popen] = []
-
-    def run_job(name: str, argvs: list[list[str]]) -> str | None:
-        with open(log_dir / f"{name}.log", "w") as log:
-            for argv in argvs:
-                if failed.is_set():
-                    return None
-                proc = subprocess.Popen(
-                    [sys.executable, "-m", "textdreamer.cli", *argv], stdout=log, stderr=subprocess.STDOUT, env=env
-                )
-                procs.append(proc)
-                if proc.wait():
-                    failed.set()
-                    for other in procs:
-                        if other.poll() is None:
-                            other.terminate()
-                    return f"exit {proc.returncode}"
-        return None
-
-    with ThreadPoolExecutor(max_workers=width) as pool:
-        results = {name: pool.submit(run_job, name, argvs) for name, argvs in jobs.items()}
-    for name, fut in results.items():
-        if fut.result():
-            lines = (log_dir / f"{name}.log").read_text(errors="replace").strip().splitlines()
-            raise ConfigError(
-                f"stage job {name} failed ({fut.result()}; log {log_dir / f'{name}.log'}): {lines[-1] if lines else ''}"
-            )
+    ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked torch threads or locks
+    pending, running, failed = list(jobs.items()), {}, None
+    saved = {k: os.environ.get(k) for k in THREAD_ENV}
+    os.environ.update(THREAD_ENV)  # read by the children's torch when it loads
+    try:
+        while (pending or running) and failed is None:
+            while pending and len(running) < width:
+                name, calls = pending.pop(0)
+                running[name] = ctx.Process(target=_job_main, args=(calls, str(log_dir / f"{name}.log")))
+                running[name].start()
+            multiprocessing.connection.wait([p.sentinel for p in running.values()])
+            for name, proc in list(running.items()):
+                if proc.exitcode is not None:
+                    del running[name]
+                    if proc.exitcode:
+                        failed = (name, proc.exitcode)
+    finally:
+        for proc in running.values():
+            proc.terminate()
+        for proc in running.values():
+            proc.join()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    if failed:
+        name, code = failed
+        log = log_dir / f"{name}.log"
+        lines = log.read_text(errors="replace").strip().splitlines() if log.is_file() else []
+        raise ConfigError(f"stage job {name} failed (exit {code}; log {log}): {lines[-1] if lines else ''}")
 
 
 def _is_off(value) -> bool:
@@ -163,7 +200,9 @@ def _skip_or_run(stage: Stage, marker_dir: Path, bar: tqdm) -> None:
             return
     bar.write(f"[{stage.name}] running")
     t0 = time.perf_counter()
-    stage.run()
+    extra = stage.run()
+    if extra is not None:  # what the report reads back from the marker when the stage is skipped
+        stage.extra = extra
     stage.seconds = time.perf_counter() - t0
     missing = [str(p) for p in stage.outputs if not p.exists()]
     if missing:
@@ -173,24 +212,378 @@ def _skip_or_run(stage: Stage, marker_dir: Path, bar: tqdm) -> None:
     )
 
 
-def _fresh_or_resume(run_dir: Path, digest: str) -> list[str]:
-    """``["--resume"]`` when run_dir holds an interrupted run of the same stage inputs; a run of other
+def _fresh_or_resume(run_dir: Path, digest: str) -> bool:
+    """True (resume) when run_dir holds an interrupted run of the same stage inputs; a run of other
     inputs is moved aside to ``{run_dir}.old-{time}`` (kept, never deleted) and training starts fresh."""
     tag = run_dir.with_name(run_dir.name + ".inputs")
     if run_dir.exists() and tag.is_file() and tag.read_text().strip() == digest:
-        resumable = (run_dir / "checkpoints.json").is_file() or (run_dir / "state.json").is_file()
-        return ["--resume"] if resumable else []
+        return (run_dir / "checkpoints.json").is_file() or (run_dir / "state.json").is_file()
     if run_dir.exists():
         run_dir.rename(run_dir.with_name(f"{run_dir.name}.old-{time.strftime('%Y%m%d-%H%M%S')}"))
     tag.parent.mkdir(parents=True, exist_ok=True)
     tag.write_text(digest)
-    return []
+    return False
 
 
-def _training_argv(stage_inputs: dict, run_dir: Path, argv: list[str]) -> list[str]:
-    """``argv --out run_dir`` plus ``--resume`` for an interrupted run of the same inputs."""
-    digest = hashlib.sha256(json.dumps(stage_inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
-    return argv + ["--out", str(run_dir)] + _fresh_or_resume(run_dir, digest)
+# ---- the stages' work: package functions called with the Config's sections -------------------------
+
+
+def make_world(root: Path, world) -> None:
+    from .world.generate import generate_world
+
+    generate_world(root, world, overwrite=True)
+
+
+def featurize_captions(root: Path, features: Path) -> None:
+    """The root's work folder is shared by every run on it: a finished feature file is reused
+    (featurize writes it atomically: present means complete)."""
+    from .data.featurize import featurize
+
+    if not features.is_file():
+        stats = featurize(DatasetRoot(root), "captions")
+        print(json.dumps(stats.to_dict()))
+
+
+def pretrain(root: Path, dataset: str, lm, out: Path) -> None:
+    from .brains.pretrain import pretrain_lm
+
+    pretrain_lm(DatasetRoot(root), dataset, lm, out)
+
+
+def collect(root: Path, dataset: str) -> None:
+    from .brains.labels import collect_labels, default_splits
+
+    droot = DatasetRoot(root)
+    for kind in BRAIN_KINDS:
+        print(json.dumps(collect_labels(droot, dataset, kind, default_splits(droot, dataset))))
+
+
+def train_brain(kind: str, root: Path, dataset: str, lm_dir: Path, features: Path, brain, out: Path, resume: bool):
+    from .train.brain_trainer import train_brain as train
+
+    meta = train(kind, DatasetRoot(root), dataset, lm_dir, brain, out, features=str(features), resume=resume)
+    print(json.dumps({"out": str(out), "step": meta["step"], "best": meta["best"]}))
+
+
+def fill_cache(brain_dir: Path, root: Path, dataset: str, run: RunConfig) -> None:
+    """Encode ahead, into ``brain_dir/cache.h5``, the brain states of run.cache_splits (no cache is
+    deleted: its keys carry the brain digest, so a resumed brain reuses its entries)."""
+    from .brains.cache import EmbeddingCache
+    from .brains.inputs import Observer
+    from .brains.trained import load_brain
+    from .data.features import FeatureFile
+
+    droot = DatasetRoot(root)
+    brain, meta = load_brain(brain_dir)
+    obs = Observer(droot, FeatureFile(meta["features"]))
+    with EmbeddingCache(brain_dir / "cache.h5", brain, obs, mode="a") as cache:
+        n = sum(
+            cache.fill(droot.episodes(dataset, s), k_hops=run.cache_hops, path_headings=run.cache_path_headings)
+            for s in run.cache_splits
+        )
+        print(json.dumps({"brain": brain.digest, "computed": n, "entries": len(cache)}))
+
+
+def brains_and_caches(
+    inputs: dict, root: Path, dataset: str, lm_dir: Path, features: Path, cfg: Config, brain_dirs: dict, log_dir: Path
+) -> None:
+    """Both brains side by side (run.jobs), each trained then cached; a brain of other inputs starts in
+    a fresh directory (the old one is kept), an interrupted one of the same inputs resumes."""
+    jobs = {}
+    for kind, d in brain_dirs.items():
+        resume = _fresh_or_resume(d, _digest({**inputs, "kind": kind}))
+        jobs[f"brain_{kind}"] = [
+            (
+                train_brain,
+                dict(
+                    kind=kind,
+                    root=root,
+                    dataset=dataset,
+                    lm_dir=lm_dir,
+                    features=features,
+                    brain=cfg.brain,
+                    out=d,
+                    resume=resume,
+                ),
+            ),
+            (fill_cache, dict(brain_dir=d, root=root, dataset=dataset, run=cfg.run)),
+        ]
+    run_jobs(jobs, log_dir, cfg.run.jobs)
+
+
+def train_policy(cfg: Config, root: Path, dataset: str, features: Path, out: Path, resume: bool) -> None:
+    from .train import distributed
+    from .train.policy_trainer import PolicyTrainer
+
+    try:
+        res = PolicyTrainer(cfg, root, dataset, out, features=str(features), progress=False).run(resume=resume)
+    finally:
+        distributed.cleanup()
+    print(json.dumps({"out": str(out), "iteration": res["iteration"], "best": res["best"]}))
+
+
+def atd_config(cfg: Config, brain_dirs: dict[str, Path]) -> Config:
+    """The ATD row's config: the baseline's with both brains (each with its own cache.h5)."""
+    atd = copy.deepcopy(cfg)
+    atd.policy.brains = "both"
+    atd.policy.state_brain, atd.policy.imagination_brain = str(brain_dirs["state"]), str(brain_dirs["imagination"])
+    atd.policy.validate()
+    return atd
+
+
+def train_policies(
+    inputs: dict,
+    root: Path,
+    dataset: str,
+    features: Path,
+    cfg: Config,
+    brain_dirs: dict,
+    policy_dirs: dict,
+    log_dir: Path,
+) -> None:
+    """Baseline and ATD side by side: the same encoder, features, iterations and seed."""
+    atd = atd_config(cfg, brain_dirs)
+    atd_inputs = {**inputs, "atd": {k: getattr(atd.policy, k) for k in PIPELINE_KEYS}}
+    jobs = {}
+    for label, c, digest in (("baseline", cfg, _digest(inputs)), ("ATD", atd, _digest(atd_inputs))):
+        d = policy_dirs[label]
+        resume = _fresh_or_resume(d, digest)
+        jobs[f"policy_{label.lower()}"] = [
+            (train_policy, dict(cfg=c, root=root, dataset=dataset, features=features, out=d, resume=resume))
+        ]
+    run_jobs(jobs, log_dir, cfg.run.jobs)
+
+
+def evaluate(root: Path, dataset: str, agents: dict[str, str], out_dir: Path, seed: int) -> dict:
+    return {"table": _evaluate(root, dataset, agents, out_dir, seed)}
+
+
+def zero_shot(root: Path, agents: dict[str, str], out_dir: Path, seed: int, run: RunConfig) -> dict:
+    return {"zero_shot": zero_shot_table(root, agents, out_dir, seed, run.zero_shot, run.r4r_paths)}
+
+
+# ---- the stages as data ------------------------------------------------------------------------------
+
+
+@dataclass
+class Paths:
+    """Where the stages read and write, under ``out`` (and the dataset root's work folder)."""
+
+    out: Path
+    root: Path
+    features: Path
+    lm: Path
+    work: Path
+    brains: dict[str, Path]
+    policies: dict[str, Path]
+
+    @classmethod
+    def of(cls, out: Path, root: Path) -> Paths:
+        work = default_work_dir(root) if root.exists() else root
+        return cls(
+            out,
+            root,
+            work / "features" / "captions.hdf5",
+            out / "lm",
+            work,
+            {k: out / "brains" / k for k in BRAIN_KINDS},
+            {"baseline": out / "policy" / "baseline", "ATD": out / "policy" / "atd"},
+        )
+
+
+def agents_of(p: Paths) -> dict[str, str]:
+    return {
+        "random": "random",
+        "greedy": "greedy",
+        "baseline": str(p.policies["baseline"]),
+        "ATD": str(p.policies["ATD"]),
+        "shortest": "shortest",
+    }
+
+
+def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[Stage]:
+    """The pipeline's stages in order. Each one's inputs end with ``after``: the digests of the stages
+    before it, so that a change reruns its stage and every later one."""
+    out: list[Stage] = []
+
+    def add(name: str, inputs: dict, outputs: list[Path], fn: Callable, /, **kwargs) -> None:
+        if name != "world":
+            inputs["after"] = [st.digest() for st in out]
+        if "inputs" in kwargs:
+            kwargs["inputs"] = inputs  # the same dict: a rewritten "after" reaches the training tags
+        out.append(Stage(name, inputs, outputs, partial(fn, **kwargs)))
+
+    d = cfg.to_dict()
+    if world:
+        world_preset = WORLD_PRESET.get(cfg.preset, cfg.preset)
+        add(
+            "world",
+            {"world": d["world"], "preset": world_preset, "seed": seed},
+            [p.root / "connectivity" / "scans.txt"],
+            make_world,
+            root=p.root,
+            world=dataclasses.replace(cfg.world, seed=seed),
+        )
+    add(
+        "featurize",
+        {"root": str(p.root), "source": "captions"},
+        [p.features],
+        featurize_captions,
+        root=p.root,
+        features=p.features,
+    )
+    # ---- stage 1: the embedded LM, labels, both brains, their embedding caches
+    add(
+        "lm pretrain",
+        {"lm": d["lm"]},
+        [p.lm / "pretrain_metrics.json"],
+        pretrain,
+        root=p.root,
+        dataset=dataset,
+        lm=cfg.lm,
+        out=p.lm,
+    )
+    add("labels", {"dataset": dataset}, [p.work / "labels"], collect, root=p.root, dataset=dataset)
+    rc = cfg.run
+    cache = {"hops": rc.cache_hops, "splits": rc.cache_splits, "path_headings": rc.cache_path_headings}
+    add(
+        "brains + cache",
+        {"brain": d["brain"], "cache": cache},
+        [f for b in p.brains.values() for f in (b / "state.json", b / "cache.h5")],
+        brains_and_caches,
+        inputs=None,
+        root=p.root,
+        dataset=dataset,
+        lm_dir=p.lm,
+        features=p.features,
+        cfg=cfg,
+        brain_dirs=p.brains,
+        log_dir=p.out / "logs",
+    )
+    # ---- stage 2: baseline and ATD policies
+    base = copy.deepcopy(cfg)
+    base.train.seed = seed
+    add(
+        "policies",
+        {"policy": dataclasses.asdict(base.policy), "train": dataclasses.asdict(base.train)},
+        [q / "checkpoints.json" for q in p.policies.values()],
+        train_policies,
+        inputs=None,
+        root=p.root,
+        dataset=dataset,
+        features=p.features,
+        cfg=base,
+        brain_dirs=p.brains,
+        policy_dirs=p.policies,
+        log_dir=p.out / "logs",
+    )
+    agents = agents_of(p)
+    add(
+        "evaluate",
+        {"agents": agents, "seed": seed},
+        [p.out / "eval"],
+        evaluate,
+        root=p.root,
+        dataset=dataset,
+        agents=agents,
+        out_dir=p.out / "eval",
+        seed=seed,
+    )
+    if dataset == "R2R" and rc.zero_shot:
+        zs_agents = {k: v for k, v in agents.items() if k != "greedy"}
+        add(
+            "zero-shot",
+            {"agents": zs_agents, "datasets": rc.zero_shot, "r4r_paths": rc.r4r_paths, "seed": seed},
+            [p.out / "zero_shot"],
+            zero_shot,
+            root=p.root,
+            agents=zs_agents,
+            out_dir=p.out / "zero_shot",
+            seed=seed,
+            run=rc,
+        )
+    if rc.figures:
+        add(
+            "figures",
+            {},
+            [p.out / "figures"],
+            _figures,
+            fig_dir=p.out / "figures",
+            root=p.root,
+            dataset=dataset,
+            policy_dirs=p.policies,
+        )
+    return out
+
+
+def run_pipeline(
+    out: Path,
+    preset: str = "cpu",
+    root: Path | None = None,
+    dataset: str | None = None,
+    seed: int = 0,
+    overrides: tuple[str, ...] = (),
+) -> dict:
+    """Build and run the stages; write the report; return the report dict."""
+    cfg = load_config(preset, overrides, pipeline=True)
+    for key in PIPELINE_KEYS:  # the pipeline trains the brains and sets these itself for the ATD row
+        if getattr(cfg.policy, key) != getattr(PolicyConfig, key):  # (an override, bare key or YAML preset)
+            raise ConfigError(
+                f"config key policy.{key}: textdreamer run sets policy.{key} itself "
+                "(baseline: none; ATD: both, with the brains it trains)"
+            )
+    if root is not None and not root.is_dir():
+        raise ConfigError(f"{root}: dataset root not found (--root)")
+    world = root is None
+    if world:
+        if dataset not in (None, "SYN"):
+            raise ConfigError(f"--dataset {dataset} needs --root (only SYN is generated)")
+        dataset, root = "SYN", out / "world"
+    else:
+        dataset = dataset or "R2R"
+    out.mkdir(parents=True, exist_ok=True)
+    paths = Paths.of(out, root)
+    todo = stages(cfg, paths, dataset, seed, world)
+    bar = tqdm(todo, desc="textdreamer run", unit="stage")
+    for i, stage in enumerate(bar):
+        bar.set_postfix_str(stage.name)
+        _run_stage(stage, out / ".stages", bar, todo[i + 1 :])
+    extra = {k: v for st in todo for k, v in st.extra.items()}
+    return write_report(
+        out,
+        title=f"textdreamer run: {dataset} (preset {cfg.preset}, seed {seed})",
+        dataset=dataset,
+        root=root,
+        preset=cfg.preset,
+        seed=seed,
+        table=extra["table"],
+        zero_shot=extra.get("zero_shot") if any(st.name == "zero-shot" for st in todo) else None,
+        stages=todo,
+        policy_dirs=paths.policies,
+        brain_dirs=paths.brains,
+        lm_dir=paths.lm,
+    )
+
+
+def zero_shot_table(
+    root: Path, agents: dict[str, str], out_dir: Path, seed: int, datasets: list[str], r4r_paths: int
+) -> dict:
+    """Supplementary Table 1: the R2R-trained agents on other datasets' val_unseen, zero-shot.
+
+    REVERIE (success: the target object visible from the final viewpoint) and R4R (joined R2R paths,
+    generated here as ``data make-r4r`` does, with at most ``r4r_paths`` paths, seeded; scored with
+    nDTW, sDTW, CLS as well). Returns {dataset: {label: summary}}; leaderboard files under
+    ``out_dir/{dataset}/``.
+    """
+    from .data.r4r import make_r4r
+
+    out: dict[str, dict] = {}
+    for ds in datasets:  # (run.zero_shot is checked when the config loads: REVERIE, R4R)
+        if ds == "R4R":
+            make_r4r(DatasetRoot(root), ["val_unseen"], seed=seed, max_paths=r4r_paths or None)
+        table = _evaluate(root, ds, agents, out_dir / ds, seed, splits=("val_unseen",))
+        out[ds] = {label: per_split["val_unseen"] for label, per_split in table.items()}
+    return out
 
 
 def _evaluate(
@@ -219,421 +612,7 @@ def _evaluate(
     return table
 
 
-def format_report(table: dict, stages: list[Stage], title: str, result: dict | None = None) -> str:
-    head = "| agent | " + " | ".join(f"{s} {m}" for s in SPLITS for m in TABLE_METRICS) + " |"
-    lines = [
-        f"# {title}",
-        "",
-        "TL and NE in metres; OSR, SR, SPL in percent.",
-        "",
-        head,
-        "|" + "---|" * (1 + len(SPLITS) * len(TABLE_METRICS)),
-    ]
-    for label, per_split in table.items():
-        cells = [f"{per_split[s][m]:.2f}" for s in SPLITS for m in TABLE_METRICS]
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    result = result or {}
-    if result.get("lm") or result.get("brains"):
-        lines += ["", "## Stage 1", ""]
-        if result.get("lm"):
-            lm = result["lm"]
-            lines.append(
-                f"- embedded LM: held-out span-corruption loss {lm['heldout_loss']:.3f} nats "
-                f"(unigram baseline {lm['unigram_baseline']:.3f}) after {lm['steps']} steps"
-            )
-        for kind, b in (result.get("brains") or {}).items():
-            if b and b.get("val_loss") is not None:
-                lines.append(
-                    f"- {kind} brain: val_unseen loss {b['val_loss']:.3f}, token accuracy "
-                    f"{100 * b['val_token_acc']:.1f}% after {b['step']} steps"
-                )
-    if result.get("zero_shot"):
-        cols = {"REVERIE": ("OSR", "SR", "SPL"), "R4R": ("SR", "SPL", "nDTW", "sDTW", "CLS")}
-        zs = result["zero_shot"]
-        head = [(ds, m) for ds in zs for m in cols.get(ds, TABLE_METRICS)]
-        lines += [
-            "",
-            "## Zero-shot on val_unseen (trained on R2R)",
-            "",
-            "| agent | " + " | ".join(f"{ds} {m}" for ds, m in head) + " |",
-            "|" + "---|" * (1 + len(head)),
-        ]
-        for label in next(iter(zs.values())):
-            lines.append(f"| {label} | " + " | ".join(f"{zs[ds][label][m]:.2f}" for ds, m in head) + " |")
-    cost = result.get("step_cost") or {}
-    if cost.get("ratio") is not None:
-        hits = ", ".join(
-            f"{k.removeprefix('cache_hit_rate_')} {v:.2f}"
-            for k, v in cost["ATD"].items()
-            if k.startswith("cache_hit_rate") and v is not None
-        )
-        lines += [
-            "",
-            "## Stage 2 step cost",
-            "",
-            f"- seconds per training iteration (validation excluded{', while both trained' if cost.get('window') else ''}): baseline {cost['baseline']['s_per_iter']:.3f}, "
-            f"ATD {cost['ATD']['s_per_iter']:.3f} ({cost['ratio']:.2f}x)"
-            + (f"; ATD cache hit rate {hits}" if hits else ""),
-        ]
-    if result.get("figures"):
-        lines += ["", "## Figures", ""] + [f"- {f}" for f in result["figures"]]
-    lines += ["", "## Stages", "", "| stage | wall time (s) | status |", "|---|---|---|"]
-    lines += [f"| {s.name} | {s.seconds:.1f} | {'skipped (up to date)' if s.skipped else 'ran'} |" for s in stages]
-    return "\n".join(lines) + "\n"
-
-
-def run_pipeline(
-    out: Path,
-    preset: str = "cpu",
-    root: Path | None = None,
-    dataset: str | None = None,
-    seed: int = 0,
-    overrides: tuple[str, ...] = (),
-) -> dict:
-    """Build and run the stages; write the report; return the report dict."""
-    cfg = load_config(preset, overrides)
-    rc = cfg.run
-    for key in PIPELINE_KEYS:  # the pipeline trains the brains and sets these itself for the ATD row
-        if getattr(cfg.policy, key) != getattr(PolicyConfig, key):  # (an override, bare key or YAML preset)
-            raise ConfigError(
-                f"config key policy.{key}: textdreamer run sets policy.{key} itself "
-                "(baseline: none; ATD: both, with the brains it trains)"
-            )
-    if root is not None and not root.is_dir():
-        raise ConfigError(f"{root}: dataset root not found (--root)")
-    out.mkdir(parents=True, exist_ok=True)
-    stages: list[Stage] = []
-    user = [o for o in overrides if not o.startswith(("run.", "world."))]  # passed on to every stage command
-
-    def after() -> list[str]:
-        return [st.digest() for st in stages]
-
-    if root is None:
-        if dataset not in (None, "SYN"):
-            raise ConfigError(f"--dataset {dataset} needs --root (only SYN is generated)")
-        dataset, root = "SYN", out / "world"
-        world_preset = WORLD_PRESET[cfg.preset] if cfg.preset in WORLD_PRESET else cfg.preset
-        world_overrides = [o.split(".", 1)[1] for o in overrides if o.startswith("world.")]
-        stages.append(
-            Stage(
-                "world",
-                {"world": cfg.to_dict()["world"], "preset": world_preset, "seed": seed},
-                [root / "connectivity" / "scans.txt"],
-                lambda: _cli(
-                    [
-                        "world",
-                        "generate",
-                        "--out",
-                        str(root),
-                        "--preset",
-                        world_preset,
-                        "--seed",
-                        str(seed),
-                        "--overwrite",
-                        *world_overrides,
-                    ]
-                ),
-            )
-        )
-    else:
-        dataset = dataset or "R2R"
-    work = default_work_dir(root) if root.exists() else root
-    features = work / "features" / "captions.hdf5"
-
-    def featurize():  # the root's work folder is shared by every run on it: reuse a finished feature file
-        if not features.is_file():  # (data featurize writes it atomically: present means complete)
-            _cli(["data", "featurize", "--root", str(root), "--source", "captions"])
-
-    stages.append(
-        Stage("featurize", {"root": str(root), "source": "captions", "after": after()}, [features], featurize)
-    )
-
-    # ---- stage 1: the embedded LM, labels, both brains, their embedding cache -------------------
-    lm_dir = out / "lm"
-    lm_steps = [f"lm.steps={rc.lm_steps}"] if rc.lm_steps else []
-    stages.append(
-        Stage(
-            "lm pretrain",
-            {"lm": cfg.to_dict()["lm"], "steps": lm_steps, "after": after()},
-            [lm_dir / "pretrain_metrics.json"],
-            lambda: _cli(
-                [
-                    "lm",
-                    "pretrain",
-                    "--root",
-                    str(root),
-                    "--dataset",
-                    dataset,
-                    "--config",
-                    preset,
-                    "--out",
-                    str(lm_dir),
-                    *user,
-                    *lm_steps,
-                ]
-            ),
-        )
-    )
-
-    def collect():
-        for kind in BRAIN_KINDS:
-            _cli(["labels", "collect", "--root", str(root), "--dataset", dataset, "--brain", kind])
-
-    stages.append(Stage("labels", {"dataset": dataset, "after": after()}, [work / "labels"], collect))
-    brain_dirs = {k: out / "brains" / k for k in BRAIN_KINDS}
-    brain_steps = [f"brain.steps={rc.brain_steps}"] if rc.brain_steps else []
-    cache_args = ["--hops", str(rc.cache_hops), "--split", *rc.cache_splits] + (
-        ["--path-headings"] if rc.cache_path_headings else []
-    )
-    brain_inputs = {"brain": cfg.to_dict()["brain"], "steps": brain_steps, "cache": cache_args, "after": after()}
-
-    def brains_and_caches():
-        jobs = {}
-        for k, d in brain_dirs.items():
-            # no cache is deleted: its keys carry the brain digest, so a resumed brain reuses its entries and
-            # `brain cache` skips them; a brain of other inputs starts in a fresh directory (the old one is kept)
-            jobs[f"brain_{k}"] = [
-                _training_argv(
-                    {**brain_inputs, "kind": k},
-                    d,
-                    [
-                        "brain",
-                        "train",
-                        "--brain",
-                        k,
-                        "--root",
-                        str(root),
-                        "--dataset",
-                        dataset,
-                        "--lm",
-                        str(lm_dir),
-                        "--features",
-                        str(features),
-                        "--config",
-                        preset,
-                        *user,
-                        *brain_steps,
-                    ],
-                ),
-                [
-                    "brain",
-                    "cache",
-                    "--brain",
-                    str(d),
-                    "--root",
-                    str(root),
-                    "--dataset",
-                    dataset,
-                    *cache_args,
-                    "--out",
-                    str(d / "cache.h5"),
-                ],
-            ]
-        _cli_parallel(jobs, out / "logs", rc.jobs)
-
-    stages.append(
-        Stage(
-            "brains + cache",
-            brain_inputs,
-            [p for d in brain_dirs.values() for p in (d / "state.json", d / "cache.h5")],
-            brains_and_caches,
-        )
-    )
-
-    # ---- stage 2: baseline and ATD policies (same encoder, features, iterations, seed) -------------
-    policy_dirs = {"baseline": out / "policy" / "baseline", "ATD": out / "policy" / "atd"}
-    iters = [f"train.iterations={rc.policy_iterations}"] if rc.policy_iterations else []
-    if rc.policy_val_points:  # a curve with that many points, whatever the budget
-        iters.append(
-            f"train.val_every={max(1, (rc.policy_iterations or cfg.train.iterations) // rc.policy_val_points)}"
-        )
-    common = [
-        "policy",
-        "train",
-        "--root",
-        str(root),
-        "--dataset",
-        dataset,
-        "--features",
-        str(features),
-        "--config",
-        preset,
-        "--quiet",
-        *user,
-        *iters,
-        f"train.seed={seed}",
-    ]
-    atd = [
-        "policy.brains=both",
-        f"policy.state_brain={brain_dirs['state']}",
-        f"policy.imagination_brain={brain_dirs['imagination']}",
-    ]  # each brain's own cache.h5
-    policy_inputs = {
-        "policy": cfg.to_dict()["policy"],
-        "train": cfg.to_dict()["train"],
-        "iters": iters,
-        "after": after(),
-    }
-
-    def train_policies():
-        _cli_parallel(
-            {
-                "policy_baseline": [_training_argv(policy_inputs, policy_dirs["baseline"], common)],
-                "policy_atd": [_training_argv({**policy_inputs, "atd": atd}, policy_dirs["ATD"], common + atd)],
-            },
-            out / "logs",
-            rc.jobs,
-        )
-
-    stages.append(
-        Stage("policies", policy_inputs, [d / "checkpoints.json" for d in policy_dirs.values()], train_policies)
-    )
-
-    agents = {
-        "random": "random",
-        "greedy": "greedy",
-        "baseline": str(policy_dirs["baseline"]),
-        "ATD": str(policy_dirs["ATD"]),
-        "shortest": "shortest",
-    }
-    report: dict = {}
-
-    def evaluate():
-        report["table"] = _evaluate(root, dataset, agents, out / "eval", seed)
-        eval_stage.extra = {"table": report["table"]}
-
-    eval_stage = Stage("evaluate", {"agents": agents, "seed": seed, "after": after()}, [out / "eval"], evaluate)
-    stages.append(eval_stage)
-    zs_stage = None
-    if dataset == "R2R" and rc.zero_shot:
-        zs_agents = {k: v for k, v in agents.items() if k != "greedy"}
-
-        def zero_shot():
-            report["zero_shot"] = zero_shot_table(root, zs_agents, out / "zero_shot", seed, rc.zero_shot, rc.r4r_paths)
-            zs_stage.extra = {"zero_shot": report["zero_shot"]}
-
-        zs_stage = Stage(
-            "zero-shot",
-            {"agents": zs_agents, "datasets": rc.zero_shot, "r4r_paths": rc.r4r_paths, "seed": seed, "after": after()},
-            [out / "zero_shot"],
-            zero_shot,
-        )
-        stages.append(zs_stage)
-    if rc.figures:
-        fig_dir = out / "figures"
-        stages.append(
-            Stage(
-                "figures", {"after": after()}, [fig_dir], lambda: _figures(fig_dir, root, dataset, policy_dirs, report)
-            )
-        )
-    bar = tqdm(stages, desc="textdreamer run", unit="stage")
-    for i, stage in enumerate(bar):
-        bar.set_postfix_str(stage.name)
-        _run_stage(stage, out / ".stages", bar, stages[i + 1 :])
-    table = report.get("table") or eval_stage.extra["table"]
-    zero_shot = (report.get("zero_shot") or zs_stage.extra.get("zero_shot")) if zs_stage else None
-    title = f"textdreamer run: {dataset} (preset {cfg.preset}, seed {seed})"
-    result = {
-        "title": title,
-        "dataset": dataset,
-        "root": str(root),
-        "preset": cfg.preset,
-        "seed": seed,
-        "table": table,
-        "zero_shot": zero_shot,
-        "step_cost": step_cost(policy_dirs),
-        "stages": {s.name: {"seconds": round(s.seconds, 2), "skipped": s.skipped} for s in stages},
-        "brains": {k: _brain_summary(d) for k, d in brain_dirs.items()},
-        "lm": _json_or_none(lm_dir / "pretrain_metrics.json", ("heldout_loss", "unigram_baseline", "steps")),
-        "figures": sorted(str(p) for p in (out / "figures").glob("*.png")),
-    }
-    write_json_atomic(out / "report.json", result, indent=2)
-    (out / "report.md").write_text(format_report(table, stages, title, result))
-    return result
-
-
-def zero_shot_table(
-    root: Path, agents: dict[str, str], out_dir: Path, seed: int, datasets: list[str], r4r_paths: int
-) -> dict:
-    """Supplementary Table 1: the R2R-trained agents on other datasets' val_unseen, zero-shot.
-
-    REVERIE (success: the target object visible from the final viewpoint) and R4R (joined R2R paths,
-    generated here by ``data make-r4r`` with at most ``r4r_paths`` paths, seeded; scored with nDTW, sDTW,
-    CLS as well). Returns {dataset: {label: summary}}; leaderboard files under ``out_dir/{dataset}/``.
-    """
-    out: dict[str, dict] = {}
-    for ds in datasets:  # (run.zero_shot is checked when the config loads: REVERIE, R4R)
-        if ds == "R4R":
-            _cli(
-                [
-                    "data",
-                    "make-r4r",
-                    "--root",
-                    str(root),
-                    "--splits",
-                    "val_unseen",
-                    "--seed",
-                    str(seed),
-                    *(["--max-per-split", str(r4r_paths)] if r4r_paths else []),
-                ]
-            )
-        table = _evaluate(root, ds, agents, out_dir / ds, seed, splits=("val_unseen",))
-        out[ds] = {label: per_split["val_unseen"] for label, per_split in table.items()}
-    return out
-
-
-def step_cost(policy_dirs: dict[str, Path]) -> dict:
-    """Seconds per training iteration of each policy (mean ``step_s`` of its train records: the
-    iterations alone, no validation), the ATD/baseline ratio, and ATD's last cache hit rates.
-
-    Run side by side, the two policies share the machine only while both train: the means are taken
-    over the records logged while both were running (``window`` in Unix seconds), so that neither is
-    timed on a machine the other has left; without an overlap, over all records."""
-    recs = {
-        label: [r for r in read_events(d) if r.get("event") == "train" and "step_s" in r]
-        for label, d in policy_dirs.items()
-    }
-    recs = {k: v for k, v in recs.items() if v}
-    window = None
-    if len(recs) > 1 and all("time" in r for v in recs.values() for r in v):
-        lo, hi = max(v[0]["time"] for v in recs.values()), min(v[-1]["time"] for v in recs.values())
-        if all(sum(lo <= r["time"] <= hi for r in v) for v in recs.values()):
-            window = [lo, hi]
-            recs = {k: [r for r in v if lo <= r["time"] <= hi] for k, v in recs.items()}
-    out: dict = {"window": window}
-    for label, rs in recs.items():
-        out[label] = {
-            "s_per_iter": sum(r["step_s"] for r in rs) / len(rs),
-            "records": len(rs),
-            **{k: v for k, v in rs[-1].items() if k.startswith("cache_hit_rate")},
-        }
-    if "baseline" in out and "ATD" in out:
-        out["ratio"] = out["ATD"]["s_per_iter"] / out["baseline"]["s_per_iter"]
-    return out
-
-
-def _json_or_none(path: Path, keys: tuple[str, ...]) -> dict | None:
-    if not path.is_file():
-        return None
-    d = json.loads(path.read_text())
-    return {k: d.get(k) for k in keys}
-
-
-def _brain_summary(brain_dir: Path) -> dict | None:
-    """Best validation of a trained brain (loss and token accuracy on val_unseen labels)."""
-    st = _json_or_none(brain_dir / "state.json", ("step", "best", "wall_s"))
-    if st is None or not st.get("best"):
-        return st
-    best = st["best"]
-    return {
-        "step": st["step"],
-        "val_loss": best.get("val_loss"),
-        "val_token_acc": best.get("val_token_acc"),
-        "wall_s": st.get("wall_s"),
-    }
-
-
-def _figures(fig_dir: Path, root: Path, dataset: str, policy_dirs: dict[str, Path], report: dict) -> None:
+def _figures(fig_dir: Path, root: Path, dataset: str, policy_dirs: dict[str, Path]) -> None:
     """Fig. 4 (SR/SPL over iterations, baseline vs ATD), Fig. 3 (SGCA attention at a step of the first
     val_unseen episode) and that episode's trajectory with the per-step state and imagination text."""
     from .viz.episode import plot_episode
@@ -654,6 +633,8 @@ def _figures(fig_dir: Path, root: Path, dataset: str, policy_dirs: dict[str, Pat
 
 def register(sub) -> None:
     """Add ``run`` to the top-level subparsers."""
+    import argparse
+
     p = sub.add_parser(
         "run",
         help="the whole pipeline: world, features, brains, policies, evaluation, report",
@@ -661,7 +642,12 @@ def register(sub) -> None:
     )
     p.add_argument("--root", default=None, help="dataset root (default: generate the SYN world under --out)")
     p.add_argument("--dataset", default=None, help="SYN (default without --root) or R2R")
-    p.add_argument("--preset", default="cpu", help="tiny, cpu or paper")
+    p.add_argument(
+        "--config",
+        default="cpu",
+        help="preset (tiny, cpu, paper; with configs/run/PRESET.yaml's budgets) or a YAML file",
+    )
+    p.add_argument("--preset", dest="config", help=argparse.SUPPRESS)  # deprecated spelling of --config
     p.add_argument("--out", default="runs/main", help="output folder (report.md, report.json, stages)")
     p.add_argument("--seed", type=int, default=0, help="seed of the world and of every stage")
     p.add_argument("overrides", nargs="*", help="config overrides section.key=value")
@@ -671,7 +657,7 @@ def register(sub) -> None:
 def _main(args) -> int:
     result = run_pipeline(
         Path(args.out),
-        args.preset,
+        args.config,
         Path(args.root) if args.root else None,
         args.dataset,
         args.seed,
