@@ -1,7 +1,7 @@
 """Benchmark of stage 1 (the two brains) on SYN with the cpu presets, on the 2 CPU cores.
 
 Stages (each skipped when its output exists in the work dir, so a rerun only redoes what is missing):
-world (SYN ``--preset cpu``) -> ``data featurize --source captions`` -> ``lm pretrain --config cpu`` ->
+world (SYN ``--config cpu``) -> ``data featurize --source captions`` -> ``lm pretrain --config cpu`` ->
 ``labels collect`` (state: oracle; imagination: captions) -> ``brain train`` of both brains and of
 their blind twins (``brain.zero_visual=true``: the Q-Former's visual input zeroed).
 
@@ -246,7 +246,7 @@ def main() -> None:
     times = {}
     load = {"start": os.getloadavg()}
     if not (root_dir / "annotations").is_dir():
-        times["world"] = _cli("world", "generate", "--out", str(root_dir), "--preset", "cpu")
+        times["world"] = _cli("world", "generate", "--out", str(root_dir), "--config", "cpu")
     if not (root_dir / "features" / "captions.hdf5").is_file():
         times["featurize"] = _cli("data", "featurize", "--root", str(root_dir), "--source", "captions")
     if not (lm_dir / "pretrain_metrics.json").is_file():

@@ -51,7 +51,7 @@ def main() -> None:
             root = tmp / preset
             load_before = os.getloadavg()
             t0 = time.perf_counter()
-            line = _run(["world", "generate", "--out", str(root), "--preset", preset, "--no-progress"])
+            line = _run(["world", "generate", "--out", str(root), "--config", preset, "--no-progress"])
             wall = time.perf_counter() - t0
             gen_s = float(
                 re.search(r"in ([0-9.]+) s$", line.strip()).group(1)

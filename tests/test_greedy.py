@@ -16,7 +16,7 @@ from textdreamer.data.root import DatasetRoot
 @pytest.fixture(scope="module")
 def syn_root(tmp_path_factory):
     out = tmp_path_factory.mktemp("greedy") / "syn"
-    assert main(["world", "generate", "--out", str(out), "--preset", "tiny", "--no-progress"]) == 0
+    assert main(["world", "generate", "--out", str(out), "--config", "tiny", "--no-progress"]) == 0
     return DatasetRoot(out)
 
 

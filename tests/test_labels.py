@@ -22,7 +22,7 @@ from textdreamer.errors import ConfigError, DataError
 def syn_root(tmp_path_factory):
     """A tiny SYN world from the generator."""
     out = tmp_path_factory.mktemp("syn") / "root"
-    assert main(["world", "generate", "--out", str(out), "--preset", "tiny"]) == 0
+    assert main(["world", "generate", "--out", str(out), "--config", "tiny"]) == 0
     return DatasetRoot(out)
 
 

@@ -129,3 +129,47 @@ def test_deleted_output_reruns_its_stage_alone(tmp_path, ran, output, stage):
     # its inputs did not change, so neither did its digest: the later stages stay up to date
     assert done == [stage] and path.exists(), status
     assert run(out, ran)[0] == []
+
+
+def test_deprecated_preset_flag_still_works(tmp_path, ran):
+    """``run --preset`` is the hidden old spelling of ``--config``: the same run, up to date."""
+    out = tmp_path / "run"
+    run(out, ran)
+    ran.clear()
+    assert main(["run", "--preset", "tiny", "--out", str(out)]) == 0 and ran == []
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        ("run.lm_steps=7", "lm.steps"),
+        ("run.brain_steps=7", "brain.steps"),
+        ("run.policy_iterations=7", "train.iterations"),
+        ("policy_iterations=7", "train.iterations"),
+        ("run.policy_val_points=3", "train.val_every"),
+    ],
+)
+def test_removed_budget_keys_name_the_one_to_use(tmp_path, capsys, old, new):
+    """A budget has one name: the removed run.* duplicates stop with one line naming the key to set."""
+    out = tmp_path / "run"
+    assert main(["run", "--config", "tiny", "--out", str(out), old]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"set {new} instead" in err, err
+    assert not out.exists()
+
+
+def test_run_presets_set_the_budgets_in_their_sections():
+    """``configs/run/cpu.yaml`` cuts make run's budgets through the lm, brain and train sections, for
+    ``textdreamer run`` alone: ``policy train --config cpu`` keeps the cpu presets' lengths."""
+    from textdreamer.config import load_config
+
+    run_cfg, plain = load_config("cpu", pipeline=True), load_config("cpu")
+    assert (run_cfg.lm.steps, run_cfg.brain.steps, run_cfg.train.iterations, run_cfg.train.val_every) == (
+        300,
+        300,
+        300,
+        50,
+    )
+    assert (plain.lm.steps, plain.brain.steps, plain.train.iterations) == (1500, 1500, 800)
+    assert run_cfg.run == plain.run  # the run section is the same for every command
+    assert load_config("cpu", ["lm.steps=7"], pipeline=True).lm.steps == 7  # an override still wins

@@ -360,7 +360,7 @@ def test_bad_inputs_exit_2(trained_run, tiny_root, tmp_path, capsys):
 def test_impossible_values_are_rejected_before_any_stage_runs(override, key, tmp_path, capsys):
     """A bad value stops ``run`` (and every other command) with one line naming the key, writing nothing."""
     out = tmp_path / "run"
-    assert main(["run", "--preset", "tiny", "--out", str(out), override]) == 2
+    assert main(["run", "--config", "tiny", "--out", str(out), override]) == 2
     msg = one_line_error(capsys)
     assert f"config key {key}:" in msg or f"textdreamer run sets {key} itself" in msg
     assert not out.exists()

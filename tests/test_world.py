@@ -23,7 +23,7 @@ SPLITS = ("train", "val_seen", "val_unseen", "test")
 
 
 def _generate(out: Path, *extra: str) -> Path:
-    assert main(["world", "generate", "--out", str(out), "--preset", "tiny", "--no-progress", *extra]) == 0
+    assert main(["world", "generate", "--out", str(out), "--config", "tiny", "--no-progress", *extra]) == 0
     return out
 
 
@@ -267,7 +267,8 @@ def test_stats_command(world, capsys):
 @pytest.mark.parametrize(
     "argv, needle",
     [
-        (["--preset", "huge"], "invalid choice"),
+        (["--config", "huge"], "invalid choice"),
+        (["--preset", "huge"], "invalid choice"),  # the deprecated spelling of --config
         (["train_houses=-2"], "train_houses"),
         (["world.rooms_per_floor_min=9", "world.rooms_per_floor_max=5"], "rooms_per_floor_min"),
         (["policy.lr=1"], "world"),
@@ -294,7 +295,7 @@ def test_existing_output_needs_overwrite(world, tmp_path, capsys):
     out = tmp_path / "root"
     out.mkdir()
     (out / "keep.txt").write_text("x")
-    assert main(["world", "generate", "--out", str(out), "--preset", "tiny", "--no-progress"]) == 2
+    assert main(["world", "generate", "--out", str(out), "--preset", "tiny", "--no-progress"]) == 2  # (--config)
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--overwrite" in err and (out / "keep.txt").is_file()
     _generate(out, "--overwrite")

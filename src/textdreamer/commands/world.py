@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 
@@ -29,7 +30,10 @@ def register(sub) -> None:
         "rooms.json), deterministically for a seed.",
     )
     g.add_argument("--out", required=True, help="output dataset root folder")
-    g.add_argument("--preset", default="cpu", choices=WORLD_PRESETS, help="world size (large = paper = R2R-sized)")
+    g.add_argument(
+        "--config", default="cpu", choices=WORLD_PRESETS, help="world preset: its size (large = paper = R2R-sized)"
+    )
+    g.add_argument("--preset", dest="config", choices=WORLD_PRESETS, help=argparse.SUPPRESS)  # deprecated: --config
     g.add_argument("--seed", type=int, default=None, help="generator seed (default: the preset's, 0)")
     g.add_argument("--overwrite", action="store_true", help="replace --out if it exists and is not empty")
     g.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
@@ -62,7 +66,7 @@ def world_config(preset: str, overrides: list[str], seed: int | None = None):
 
 
 def run_generate(args) -> int:
-    cfg = world_config(args.preset, args.overrides, args.seed)
+    cfg = world_config(args.config, args.overrides, args.seed)
     t0 = time.perf_counter()
     out = generate_world(args.out, cfg, overwrite=args.overwrite, progress=args.progress)
     counts = []
@@ -71,7 +75,7 @@ def run_generate(args) -> int:
             counts.append(sum(len(r["instructions"]) for r in json.load(f)))
     n_houses = cfg.train_houses + cfg.val_unseen_houses + cfg.test_houses
     print(
-        f"wrote SYN root {out} (preset {args.preset}, seed {cfg.seed}): {n_houses} houses, instructions "
+        f"wrote SYN root {out} (preset {args.config}, seed {cfg.seed}): {n_houses} houses, instructions "
         + "/".join(map(str, counts))
         + f" ({'/'.join(SPLITS)}) in {time.perf_counter() - t0:.1f} s"
     )
