@@ -296,10 +296,15 @@ def main() -> None:
                     ]
                 ]
     if jobs:  # side by side, one thread each (logs under WORK/logs)
-        from textdreamer.pipeline import _cli_parallel
+        from textdreamer.cli import main as cli_main
+        from textdreamer.pipeline import run_jobs
 
         t0 = time.perf_counter()
-        _cli_parallel(jobs, work / "logs", args.jobs)
+        run_jobs(
+            {name: [(cli_main, {"argv": argv}) for argv in argvs] for name, argvs in jobs.items()},
+            work / "logs",
+            args.jobs,
+        )
         times["train_brains_side_by_side"] = round(time.perf_counter() - t0, 1)
     for b in args.brains:
         st = json.loads((work / f"{b}_brain" / "state.json").read_text())
