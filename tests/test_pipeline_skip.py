@@ -173,3 +173,21 @@ def test_run_presets_set_the_budgets_in_their_sections():
     assert (plain.lm.steps, plain.brain.steps, plain.train.iterations) == (1500, 1500, 800)
     assert run_cfg.run == plain.run  # the run section is the same for every command
     assert load_config("cpu", ["lm.steps=7"], pipeline=True).lm.steps == 7  # an override still wins
+
+
+def test_a_failed_side_by_side_job_stops_the_other_and_names_its_log(tmp_path):
+    """run_jobs spawns a function and its arguments per job (no CLI strings); a failure terminates the
+    other job and aborts with the failed job's log and last line."""
+    import os
+    import time
+
+    from textdreamer.errors import ConfigError
+
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError, match=r"stage job bad failed .*bad\.log.*unknown preset 'nope'"):
+        pipeline.run_jobs(
+            {"slow": [(os.system, {"command": "sleep 20"})], "bad": [(main, {"argv": ["run", "--config", "nope"]})]},
+            tmp_path / "logs",
+            2,
+        )
+    assert time.perf_counter() - t0 < 15 and (tmp_path / "logs" / "slow.log").is_file()

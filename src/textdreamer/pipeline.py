@@ -78,11 +78,15 @@ def _digest(inputs: dict) -> str:
 Call = tuple[Callable, dict]
 
 
+class _ExitStatus(ConfigError):
+    """A called function returned a non-zero exit status (it has printed its own error)."""
+
+
 def _call(fn: Callable, kwargs: dict) -> None:
     """Call ``fn(**kwargs)``; a non-zero int result (a CLI handler's exit status) is a failure."""
     rc = fn(**kwargs)
     if isinstance(rc, int) and not isinstance(rc, bool) and rc:
-        raise ConfigError(f"{fn.__module__}.{fn.__qualname__} failed (exit {rc})")
+        raise _ExitStatus(f"{fn.__module__}.{fn.__qualname__} failed (exit {rc})")
 
 
 def _job_main(calls: list[Call], log_path: str) -> None:
@@ -95,6 +99,9 @@ def _job_main(calls: list[Call], log_path: str) -> None:
     try:
         for fn, kwargs in calls:
             _call(fn, kwargs)
+    except _ExitStatus:  # the function's own error is the log's last line
+        log.flush()
+        os._exit(1)
     except BaseException as e:  # noqa: BLE001 (the parent reads the log's last line)
         traceback.print_exc()
         print(f"{type(e).__name__}: {e}")
