@@ -1,7 +1,7 @@
 """Benchmark of stage 1 (the two brains) on SYN with the cpu presets, on the 2 CPU cores.
 
 Stages (each skipped when its output exists in the work dir, so a rerun only redoes what is missing):
-world (SYN ``--preset cpu``) -> ``data featurize --source captions`` -> ``lm pretrain --config cpu`` ->
+world (SYN ``--config cpu``) -> ``data featurize --source captions`` -> ``lm pretrain --config cpu`` ->
 ``labels collect`` (state: oracle; imagination: captions) -> ``brain train`` of both brains and of
 their blind twins (``brain.zero_visual=true``: the Q-Former's visual input zeroed).
 
@@ -246,7 +246,7 @@ def main() -> None:
     times = {}
     load = {"start": os.getloadavg()}
     if not (root_dir / "annotations").is_dir():
-        times["world"] = _cli("world", "generate", "--out", str(root_dir), "--preset", "cpu")
+        times["world"] = _cli("world", "generate", "--out", str(root_dir), "--config", "cpu")
     if not (root_dir / "features" / "captions.hdf5").is_file():
         times["featurize"] = _cli("data", "featurize", "--root", str(root_dir), "--source", "captions")
     if not (lm_dir / "pretrain_metrics.json").is_file():
@@ -296,10 +296,15 @@ def main() -> None:
                     ]
                 ]
     if jobs:  # side by side, one thread each (logs under WORK/logs)
-        from textdreamer.pipeline import _cli_parallel
+        from textdreamer.cli import main as cli_main
+        from textdreamer.pipeline import run_jobs
 
         t0 = time.perf_counter()
-        _cli_parallel(jobs, work / "logs", args.jobs)
+        run_jobs(
+            {name: [(cli_main, {"argv": argv}) for argv in argvs] for name, argvs in jobs.items()},
+            work / "logs",
+            args.jobs,
+        )
         times["train_brains_side_by_side"] = round(time.perf_counter() - t0, 1)
     for b in args.brains:
         st = json.loads((work / f"{b}_brain" / "state.json").read_text())

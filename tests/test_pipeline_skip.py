@@ -54,7 +54,7 @@ def ran(monkeypatch) -> list[str]:
 def run(out, ran: list[str], *overrides: str) -> tuple[list[str], dict]:
     """Run the pipeline; (the stages that ran, the stages' statuses from report.json)."""
     ran.clear()
-    assert main(["run", "--preset", "tiny", "--out", str(out), *overrides]) == 0
+    assert main(["run", "--config", "tiny", "--out", str(out), *overrides]) == 0
     report = json.loads((out / "report.json").read_text())
     assert tuple(report["stages"]) == STAGES and report["table"] == TABLE
     status = {name: "skipped" if s["skipped"] else "ran" for name, s in report["stages"].items()}
@@ -80,12 +80,12 @@ def test_first_run_runs_everything_and_a_rerun_nothing(tmp_path, ran):
         ([], ["world.train_houses=4"], "world"),
         ([], ["lm.seed=1"], "lm pretrain"),
         (["lm.lr=0.002"], ["lm.lr=0.003"], "lm pretrain"),  # a changed override, not only a new one
-        ([], ["run.lm_steps=7"], "lm pretrain"),
+        ([], ["lm.steps=7"], "lm pretrain"),
         ([], ["brain.lr=0.002"], "brains + cache"),
         ([], ["run.cache_hops=2"], "brains + cache"),
         (["train.lr=0.002"], ["train.lr=0.003"], "policies"),
         ([], ["policy.dropout=0.2"], "policies"),
-        ([], ["run.policy_iterations=5"], "policies"),
+        ([], ["train.iterations=5"], "policies"),
         (["train.lr=0.002"], [], "policies"),  # dropping an override is a change too
     ],
     ids=lambda v: ",".join(v) or "none" if isinstance(v, list) else v,
@@ -129,3 +129,65 @@ def test_deleted_output_reruns_its_stage_alone(tmp_path, ran, output, stage):
     # its inputs did not change, so neither did its digest: the later stages stay up to date
     assert done == [stage] and path.exists(), status
     assert run(out, ran)[0] == []
+
+
+def test_deprecated_preset_flag_still_works(tmp_path, ran):
+    """``run --preset`` is the hidden old spelling of ``--config``: the same run, up to date."""
+    out = tmp_path / "run"
+    run(out, ran)
+    ran.clear()
+    assert main(["run", "--preset", "tiny", "--out", str(out)]) == 0 and ran == []
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        ("run.lm_steps=7", "lm.steps"),
+        ("run.brain_steps=7", "brain.steps"),
+        ("run.policy_iterations=7", "train.iterations"),
+        ("policy_iterations=7", "train.iterations"),
+        ("run.policy_val_points=3", "train.val_every"),
+    ],
+)
+def test_removed_budget_keys_name_the_one_to_use(tmp_path, capsys, old, new):
+    """A budget has one name: the removed run.* duplicates stop with one line naming the key to set."""
+    out = tmp_path / "run"
+    assert main(["run", "--config", "tiny", "--out", str(out), old]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"set {new} instead" in err, err
+    assert not out.exists()
+
+
+def test_run_presets_set_the_budgets_in_their_sections():
+    """``configs/run/cpu.yaml`` cuts make run's budgets through the lm, brain and train sections, for
+    ``textdreamer run`` alone: ``policy train --config cpu`` keeps the cpu presets' lengths."""
+    from textdreamer.config import load_config
+
+    run_cfg, plain = load_config("cpu", pipeline=True), load_config("cpu")
+    assert (run_cfg.lm.steps, run_cfg.brain.steps, run_cfg.train.iterations, run_cfg.train.val_every) == (
+        300,
+        300,
+        300,
+        50,
+    )
+    assert (plain.lm.steps, plain.brain.steps, plain.train.iterations) == (1500, 1500, 800)
+    assert run_cfg.run == plain.run  # the run section is the same for every command
+    assert load_config("cpu", ["lm.steps=7"], pipeline=True).lm.steps == 7  # an override still wins
+
+
+def test_a_failed_side_by_side_job_stops_the_other_and_names_its_log(tmp_path):
+    """run_jobs spawns a function and its arguments per job (no CLI strings); a failure terminates the
+    other job and aborts with the failed job's log and last line."""
+    import os
+    import time
+
+    from textdreamer.errors import ConfigError
+
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError, match=r"stage job bad failed .*bad\.log.*unknown preset 'nope'"):
+        pipeline.run_jobs(
+            {"slow": [(os.system, {"command": "sleep 20"})], "bad": [(main, {"argv": ["run", "--config", "nope"]})]},
+            tmp_path / "logs",
+            2,
+        )
+    assert time.perf_counter() - t0 < 15 and (tmp_path / "logs" / "slow.log").is_file()
