@@ -5,6 +5,9 @@ from dataclasses import dataclass
 
 @dataclass
 class LMConfig:
+    encoder: str = "t5"  # "t5": the whole embedded T5 is trained; "minilm": the packaged pretrained MiniLM-L6
+    # is the frozen encoder (its WordPiece tokenizer, width 384; vocab_size, d_model, num_layers ignored) and only
+    # a T5 decoder (num_decoder_layers, num_heads, d_kv, d_ff) is trained on it (brains/minilm_lm.py)
     vocab_size: int = 4000  # tokenizer vocabulary, sentinels and <pad>/</s>/<unk> included
     extra_ids: int = 32  # T5 sentinel tokens <extra_id_0>... for span corruption
     d_model: int = 128  # T5 width

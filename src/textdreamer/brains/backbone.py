@@ -1,4 +1,4 @@
-"""The frozen LM backbone: one loader for a Flan-T5 or an InstructBLIP-Flan-T5 checkpoint directory.
+"""The frozen LM backbone: one loader for a Flan-T5, an InstructBLIP-Flan-T5 or a MiniLM-T5 checkpoint directory.
 
 Two sources, one code path: the embedded LM (``textdreamer lm pretrain``) is saved with
 ``save_pretrained`` as a plain ``T5ForConditionalGeneration`` directory, exactly like a downloaded
@@ -6,7 +6,10 @@ Flan-T5, so both load through :func:`load_backbone`. An InstructBLIP directory
 (``InstructBlipForConditionalGeneration.save_pretrained``) is read selectively from its safetensors:
 ``language_model.*`` becomes the T5, and ``qformer.*``, ``query_tokens`` and ``language_projection.*``
 become :class:`QFormerInit`, the starting point of a brain. The vision tower is never loaded (the brains
-cross-attend to pre-extracted view features instead).
+cross-attend to pre-extracted view features instead). A ``model_type: "minilm_t5"`` directory
+(:mod:`.minilm_lm`: the packaged pretrained MiniLM-L6 as the encoder, a T5 decoder of width 384, the
+MiniLM WordPiece tokenizer) loads as a :class:`~.minilm_lm.MiniLMT5ForConditionalGeneration`, which the
+brains use exactly like a T5.
 
 The returned LM is frozen: ``requires_grad`` False on every parameter and eval mode.
 """
@@ -30,6 +33,8 @@ from transformers import (
 
 from ..checkpoint import check_safetensors
 from ..errors import DataError
+from .minilm_lm import MODEL_TYPE as MINILM_T5
+from .minilm_lm import MiniLMT5ForConditionalGeneration, load_minilm_t5
 
 
 @dataclass
@@ -59,10 +64,10 @@ class Backbone:
     """
 
     tokenizer: object
-    lm: T5ForConditionalGeneration
+    lm: T5ForConditionalGeneration | MiniLMT5ForConditionalGeneration
     qformer_init: QFormerInit | None
     qformer_tokenizer: object
-    kind: str  # "t5" or "instructblip"
+    kind: str  # "t5", "instructblip" or "minilm_t5"
     path: Path
     fingerprint: str
 
@@ -123,7 +128,7 @@ def _load_tokenizer(path: Path, where: str):
 
 
 def load_backbone(path: str | Path) -> Backbone:
-    """Load a local Flan-T5 or InstructBLIP-Flan-T5 checkpoint directory (tokenizer included)."""
+    """Load a local Flan-T5, InstructBLIP-Flan-T5 or MiniLM-T5 checkpoint directory (tokenizer included)."""
     path = Path(path)
     cfg_file = path / "config.json"
     if not cfg_file.is_file():
@@ -135,12 +140,18 @@ def load_backbone(path: str | Path) -> Backbone:
     kind = raw.get("model_type")
     files = _weight_files(path)
     tokenizer = _load_tokenizer(path, "tokenizer")
-    if kind in ("t5", "instructblip"):
+    if kind in ("t5", "instructblip", MINILM_T5):
         for f in files:  # a truncated or damaged weight file: one line naming it
             check_safetensors(f)
     if kind == "t5":
         lm = T5ForConditionalGeneration.from_pretrained(str(path), dtype=torch.float32)
         qinit, qtok = None, tokenizer
+    elif kind == MINILM_T5:
+        lm, qinit, qtok = load_minilm_t5(path), None, tokenizer
+        if tokenizer.eos_token_id is None:
+            raise DataError(
+                path, "tokenizer", "MiniLM-T5 tokenizer has no eos token (minilm_lm.minilm_tokenizer sets [SEP])"
+            )
     elif kind == "instructblip":
         cfg = InstructBlipConfig.from_pretrained(str(path))
         if not isinstance(cfg.text_config, T5Config):
@@ -170,7 +181,7 @@ def load_backbone(path: str | Path) -> Backbone:
         qdir = path / "qformer_tokenizer"
         qtok = _load_tokenizer(qdir, "qformer_tokenizer") if qdir.is_dir() else tokenizer
     else:
-        raise DataError(cfg_file, "model_type", f"expected t5 or instructblip, got {kind!r}")
+        raise DataError(cfg_file, "model_type", f"expected t5, instructblip or {MINILM_T5}, got {kind!r}")
     lm = freeze(lm.float())
     if tokenizer.pad_token_id is None:
         raise DataError(path, "tokenizer", "tokenizer has no pad token")

@@ -16,6 +16,10 @@ writes sentences. Held-out: a seeded slice of the train texts
 (``heldout_frac``) never used for training; its loss is compared with the unigram baseline (the
 cross-entropy of the held-out target tokens under the add-one-smoothed unigram frequencies of the
 training targets); both are measured on span-corruption targets only.
+
+``lm.encoder=minilm`` keeps everything above but the model: the encoder is the packaged pretrained
+MiniLM-L6, frozen, with its WordPiece tokenizer (``[unusedK]`` sentinels), and only a T5 decoder of
+width 384 is trained (:mod:`.minilm_lm`); the directory loads through ``load_backbone`` as ``minilm_t5``.
 """
 
 from __future__ import annotations
@@ -33,7 +37,8 @@ from transformers import T5Config, T5ForConditionalGeneration
 from ..brain_config import LMConfig
 from ..data.jsonio import write_json_atomic
 from ..data.root import DatasetRoot
-from ..errors import DataError
+from ..errors import ConfigError, DataError
+from . import minilm_lm
 from .tokenizer import sentinel_ids, train_tokenizer
 
 
@@ -209,6 +214,8 @@ def pretrain_lm(root: DatasetRoot, dataset: str, cfg: LMConfig, out: str | Path,
     t0 = time.time()
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
+    if cfg.encoder not in ("t5", "minilm"):
+        raise ConfigError(f"lm.encoder: expected t5 or minilm, got {cfg.encoder!r}")
     texts, info = train_corpus(root, dataset)
     if len(texts) < 20:
         raise DataError(
@@ -220,8 +227,12 @@ def pretrain_lm(root: DatasetRoot, dataset: str, cfg: LMConfig, out: str | Path,
     n_held = max(int(round(len(texts) * cfg.heldout_frac)), 4)
     held_texts = [texts[i] for i in order[:n_held]]
     train_texts = [texts[i] for i in order[n_held:]]
-    tokenizer = train_tokenizer(train_texts, cfg.vocab_size, cfg.extra_ids)
-    sent = sentinel_ids(tokenizer, cfg.extra_ids)
+    if cfg.encoder == "minilm":  # MiniLM's own WordPiece vocabulary, [unusedK] sentinels
+        tokenizer = minilm_lm.minilm_tokenizer()
+        sent = minilm_lm.sentinel_ids(tokenizer, cfg.extra_ids)
+    else:
+        tokenizer = train_tokenizer(train_texts, cfg.vocab_size, cfg.extra_ids)
+        sent = sentinel_ids(tokenizer, cfg.extra_ids)
     eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
     train_chunks, held_chunks = pack(train_texts, tokenizer, cfg.seq_len), pack(held_texts, tokenizer, cfg.seq_len)
     if not train_chunks or not held_chunks:
@@ -237,9 +248,15 @@ def pretrain_lm(root: DatasetRoot, dataset: str, cfg: LMConfig, out: str | Path,
     ]
     baseline = unigram_baseline(base_train, held, len(tokenizer))
 
-    model = T5ForConditionalGeneration(t5_config(cfg, tokenizer))
+    if cfg.encoder == "minilm":  # the MiniLM stays frozen (and in eval mode): only the decoder learns
+        model = minilm_lm.build_minilm_t5(
+            tokenizer, cfg.num_decoder_layers, cfg.num_heads, cfg.d_kv, cfg.d_ff, cfg.dropout, cfg.seed
+        )
+    else:
+        model = T5ForConditionalGeneration(t5_config(cfg, tokenizer))
     model.train()
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    trained = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(trained, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(cfg.warmup, cfg.steps))
     log_path = out / "pretrain_log.jsonl"
     perm, pos = rng.permutation(len(train_chunks)), 0
@@ -255,7 +272,7 @@ def pretrain_lm(root: DatasetRoot, dataset: str, cfg: LMConfig, out: str | Path,
             loss = model(**batch).loss
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            torch.nn.utils.clip_grad_norm_(trained, 1.0)
             opt.step()
             sched.step()
             rec = {"step": step + 1, "loss": round(loss.item(), 5), "lr": sched.get_last_lr()[0]}
@@ -276,8 +293,10 @@ def pretrain_lm(root: DatasetRoot, dataset: str, cfg: LMConfig, out: str | Path,
         "heldout_texts": len(held_texts),
         "train_sequences": len(train_chunks),
         "heldout_sequences": sum(len(b["labels"]) for b in held),
+        "encoder": cfg.encoder,
         "vocab": len(tokenizer),
         "parameters": sum(p.numel() for p in model.parameters()),
+        "trained_parameters": sum(p.numel() for p in trained),
         "wall_s": round(time.time() - t0, 1),
         "corpus": {k: v for k, v in info.items() if k != "scans"},
         "train_scans": info["scans"],
