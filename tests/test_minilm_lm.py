@@ -98,6 +98,8 @@ def test_brain_trains_with_minilm_frozen(setup):
     hidden, mask = brain.encode(inp)
     m = brain.num_queries + brain._prompt_ids(inp)[0].shape[1]
     assert hidden.shape == (3, m, 384) and mask.shape == (3, m) and torch.isfinite(hidden).all()
+    with pytest.raises(ConfigError, match="512 positions"):
+        make_brain("state", load_backbone(lm), load_config("tiny", ["brain.max_prompt_tokens=510"]).brain, DIM)
     texts = brain.generate(inp, max_new_tokens=4)
     assert len(texts) == 3 and all(isinstance(t, str) for t in texts)
     # the decoder's key/value cache gives the same tokens as recomputing everything

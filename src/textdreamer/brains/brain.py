@@ -24,6 +24,7 @@ from torch import nn
 from transformers import InstructBlipQFormerConfig, InstructBlipQFormerModel
 
 from ..brain_config import BrainConfig
+from ..errors import ConfigError
 from .backbone import Backbone, freeze
 from .directions import DIRECTIONS
 
@@ -93,6 +94,12 @@ class Brain(nn.Module):
             )
             n = cfg.num_query_tokens
         self.num_queries = n
+        limit = getattr(self.lm, "max_input_tokens", None)  # absolute positions (the MiniLM encoder): a cap
+        if limit is not None and n + cfg.max_prompt_tokens > limit:
+            raise ConfigError(
+                f"brain: {n} queries + brain.max_prompt_tokens {cfg.max_prompt_tokens} exceed the LM encoder's "
+                f"{limit} positions"
+            )
         self.view_proj = nn.Linear(feature_dim + 4, qcfg.encoder_hidden_size)
         self.view_norm = nn.LayerNorm(qcfg.encoder_hidden_size)
         # candidate marker (like the policy's nav-type embedding): which view looks at which candidate

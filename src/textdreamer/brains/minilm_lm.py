@@ -76,6 +76,11 @@ class MiniLMT5ForConditionalGeneration(T5PreTrainedModel, GenerationMixin):
         self.encoder.eval()  # frozen: never dropout in the MiniLM
         return self
 
+    @property
+    def max_input_tokens(self) -> int:
+        """Encoder positions: BERT's absolute position table (a T5 has none, relative positions)."""
+        return self.encoder.config.max_position_embeddings
+
     def get_input_embeddings(self):
         """MiniLM's word embeddings: what the encoder's ``inputs_embeds`` (the brains' prompt) are made of."""
         return self.encoder.embeddings.word_embeddings

@@ -216,6 +216,8 @@ def pretrain_lm(root: DatasetRoot, dataset: str, cfg: LMConfig, out: str | Path,
     rng = np.random.default_rng(cfg.seed)
     if cfg.encoder not in ("t5", "minilm"):
         raise ConfigError(f"lm.encoder: expected t5 or minilm, got {cfg.encoder!r}")
+    if cfg.encoder == "minilm" and cfg.seq_len + 1 > 512:
+        raise ConfigError(f"lm.seq_len {cfg.seq_len}: the MiniLM encoder has 512 positions")
     texts, info = train_corpus(root, dataset)
     if len(texts) < 20:
         raise DataError(
