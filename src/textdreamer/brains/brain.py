@@ -258,7 +258,9 @@ class Brain(nn.Module):
             no_repeat_ngram_size=3,
             repetition_penalty=1.2,
         )
-        return [s.strip() for s in self.tokenizer.batch_decode(ids, skip_special_tokens=True)]
+        texts = [s.strip() for s in self.tokenizer.batch_decode(ids, skip_special_tokens=True)]
+        tidy = getattr(self.lm, "tidy_text", None)  # the MiniLM-T5's WordPiece spacing of ':' and ';'
+        return [tidy(t) for t in texts] if tidy else texts
 
 
 class StateEstimationBrain(Brain):

@@ -23,6 +23,7 @@ frozen) and read by :func:`~.backbone.load_backbone`, like a Flan-T5 directory.
 from __future__ import annotations
 
 import copy
+import re
 from pathlib import Path
 
 import torch
@@ -80,6 +81,11 @@ class MiniLMT5ForConditionalGeneration(T5PreTrainedModel, GenerationMixin):
     def max_input_tokens(self) -> int:
         """Encoder positions: BERT's absolute position table (a T5 has none, relative positions)."""
         return self.encoder.config.max_position_embeddings
+
+    @staticmethod
+    def tidy_text(text: str) -> str:
+        """Generated text as the labels write it: WordPiece decoding puts a space before ``:`` and ``;``."""
+        return re.sub(r" ([:;])", r"\1", text)
 
     def get_input_embeddings(self):
         """MiniLM's word embeddings: what the encoder's ``inputs_embeds`` (the brains' prompt) are made of."""
