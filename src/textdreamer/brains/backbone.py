@@ -56,7 +56,7 @@ class QFormerInit:
 
 @dataclass
 class Backbone:
-    """A frozen T5 with its tokenizer, plus the Q-Former state when the source was InstructBLIP.
+    """A frozen T5 (or MiniLM-T5) with its tokenizer, plus the Q-Former state when the source was InstructBLIP.
 
     ``qformer_tokenizer`` tokenizes the Q-Former's instruction input: the checkpoint's own
     ``qformer_tokenizer/`` (InstructBLIP processors save a BERT tokenizer there) or the LM tokenizer.

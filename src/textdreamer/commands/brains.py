@@ -32,7 +32,9 @@ def register(sub) -> None:
         "pretrain",
         help="train a tokenizer and a small T5 (span corruption) on train-split text",
         description="Train a Unigram tokenizer and a small T5 with span corruption on the train "
-        "split's instructions and train-scan captions; save both with save_pretrained.",
+        "split's instructions and train-scan captions; save both with save_pretrained. With "
+        "lm.encoder=minilm the encoder is the packaged pretrained MiniLM-L6 (frozen, its WordPiece "
+        "tokenizer) and only a T5 decoder is trained.",
     )
     p.add_argument("--root", required=True, help="dataset root folder")
     p.add_argument("--dataset", default="SYN", help="annotation set whose train split gives the text")
