@@ -197,6 +197,23 @@ def test_recompute_serving_matches_cache(brains, tmp_path):
     b.brains.close()
 
 
+def test_brain_rows_queries_serves_the_query_positions(brains, tmp_path):
+    """policy.brain_rows=queries: each brain's first num_queries rows of E_t, the same values as all rows."""
+    root = brains[0]
+    a = PolicyTrainer(_cfg(brains), root, "R2R", tmp_path / "a", progress=False)
+    q = PolicyTrainer(_cfg(brains, "policy.brain_rows=queries"), root, "R2R", tmp_path / "q", progress=False)
+    obs = a.env.reset(a.train_eps[:3])
+    ta, tq = a.brains(obs)[0], q.brains(obs)[0]
+    for field, kind in (("state", "state"), ("imagine", "imagination")):
+        n = q.brains.brains[kind].num_queries
+        assert getattr(ta, field).shape[1] > n and getattr(tq, field).shape == (3, n, getattr(ta, field).shape[2])
+        assert torch.equal(getattr(tq, field), getattr(ta, field)[:, :n]) and getattr(tq, f"{field}_mask").all()
+    a.brains.close()
+    q.brains.close()
+    with pytest.raises(ConfigError, match="policy.brain_rows"):
+        PolicyTrainer(_cfg(brains, "policy.brain_rows=prompt"), root, "R2R", tmp_path / "p", progress=False)
+
+
 @pytest.mark.parametrize(
     "override,match",
     [

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from .errors import ConfigError
 
 BRAIN_MODES = ("none", "state", "imagination", "both")
+BRAIN_ROWS = ("", "queries")  # policy.brain_rows
 SERVE_MODES = ("cache", "recompute", "oracle")
 SGCA_VARIANTS = ("left_to_right", "right_to_left", "parallel")
 SGCA_FORMS = ("paper", "residual_ln")
@@ -46,6 +47,7 @@ class PolicyConfig:
     sgca_form: str = "paper"  # paper: softmax(cos) A.V (Eq. 6-8) | residual_ln: softmax(cos / tau), LN(query + A.V)
     sgca_tau: float = 0.1  # initial SGCA temperature (learnable; sgca_form=residual_ln only)
     brain_tokens: int = 0  # 0: every prompt state of a brain enters SGCA/MCA; P > 0: mean-pooled into P segments
+    brain_rows: str = ""  # rows of each brain's E_t served: "" every row; "queries" the Q-Former query positions only
     stop_at_best: bool = True  # at episode end move to the visited node with the highest STOP prob (DUET)
 
     def validate(self) -> "PolicyConfig":
@@ -56,6 +58,7 @@ class PolicyConfig:
             ("sgca_variant", SGCA_VARIANTS),
             ("sgca_form", SGCA_FORMS),
             ("text_encoder", TEXT_ENCODERS),
+            ("brain_rows", BRAIN_ROWS),
         ):
             if getattr(self, key) not in choices:
                 raise ConfigError(

@@ -66,7 +66,9 @@ class BrainSource:
             raise ConfigError(
                 f"config key policy.brain_serve: expected one of {', '.join(SERVE_MODES)}, got {cfg.brain_serve!r}"
             )
-        self.serve = cfg.brain_serve
+        self.serve, self.rows = cfg.brain_serve, cfg.brain_rows
+        if self.rows and self.serve == "oracle":
+            raise ConfigError("config key policy.brain_rows: the oracle serves label texts, not a brain's query rows")
         self.brains, self.caches = {}, {}
         self.observer = Observer(root, features)
         self.oracle = None
@@ -100,12 +102,16 @@ class BrainSource:
 
     @torch.no_grad()
     def _states(self, kind: str, queries: list) -> tuple[torch.Tensor, torch.Tensor]:
+        """E_t of one brain: hidden [B, m, d_lm] float, mask [B, m] bool (``policy.brain_rows=queries``:
+        the first num_queries rows, the Q-Former query positions)."""
         if self.serve == "cache":
             hidden, mask = self.caches[kind].get_batch(queries)
-            return hidden, mask.bool()
-
-        inp = self.observer.batch([Sample(q.instruction, q.scan, q.viewpoint, q.heading) for q in queries])
-        hidden, mask = self.brains[kind].encode(inp)
+        else:
+            inp = self.observer.batch([Sample(q.instruction, q.scan, q.viewpoint, q.heading) for q in queries])
+            hidden, mask = self.brains[kind].encode(inp)
+        if self.rows == "queries":
+            n = self.brains[kind].num_queries
+            hidden, mask = hidden[:, :n], mask[:, :n]
         return hidden.float(), mask.bool()
 
     def __call__(self, observations) -> tuple[BrainTokens, None]:
