@@ -11,16 +11,14 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from textdreamer.brains.labels import collect_labels
 from textdreamer.brains.pretrain import pretrain_lm
 from textdreamer.cli import main
 from textdreamer.config import load_config
-from textdreamer.data.features import root_keys, write_features
 from textdreamer.data.root import DatasetRoot
-from tinyroot import make_tiny_root
+from tinyroot import make_tiny_root, write_random_features
 
 DIM = 16
 
@@ -39,12 +37,7 @@ def one_torch_thread() -> Iterator[None]:
 def build_brains(base: Path) -> tuple[DatasetRoot, Path, dict[str, Path], Path]:
     """(root, lm dir, {kind: brain dir}, cache file); run it with torch at one thread."""
     root = DatasetRoot(make_tiny_root(base / "root"))
-    rng = np.random.default_rng(0)
-    write_features(
-        root.features_dir() / "rand.hdf5",
-        [(k, rng.standard_normal((36, DIM)).astype(np.float32)) for k in root_keys(root)],
-        {"name": "rand", "source": "test"},
-    )
+    write_random_features(root, DIM)
     for kind in ("state", "imagination"):
         collect_labels(root, "R2R", kind, ["train", "val_unseen"])
     lm = base / "lm"

@@ -21,11 +21,11 @@ from textdreamer.brains.testing import save_tiny_instructblip
 from textdreamer.brains.trained import load_brain
 from textdreamer.cli import main
 from textdreamer.config import load_config
-from textdreamer.data.features import FeatureFile, root_keys, write_features
+from textdreamer.data.features import FeatureFile
 from textdreamer.data.root import DatasetRoot
 from textdreamer.errors import ConfigError
 from textdreamer.train.brain_trainer import train_brain
-from tinyroot import make_tiny_root
+from tinyroot import make_tiny_root, write_random_features
 
 TRAINABLE = (
     "query_tokens",
@@ -57,12 +57,7 @@ def setup(tmp_path_factory, one_thread):
     """Tiny root with random view features, both label kinds, and a tiny T5 pretrained on its train text."""
     base = tmp_path_factory.mktemp("brains")
     root = DatasetRoot(make_tiny_root(base / "root"))
-    rng = np.random.default_rng(0)
-    write_features(
-        root.features_dir() / "rand.hdf5",
-        [(k, rng.standard_normal((36, DIM)).astype(np.float32)) for k in root_keys(root)],
-        {"name": "rand", "source": "test"},
-    )
+    write_random_features(root, DIM)
     for brain in ("state", "imagination"):
         collect_labels(root, "R2R", brain, ["train", "val_unseen"])
     lm = base / "lm"

@@ -15,10 +15,10 @@ from textdreamer.brains.minilm_lm import build_minilm_t5, minilm_state_dict, min
 from textdreamer.brains.pretrain import pretrain_lm
 from textdreamer.brains.testing import save_tiny_t5
 from textdreamer.config import load_config
-from textdreamer.data.features import FeatureFile, root_keys, write_features
+from textdreamer.data.features import FeatureFile
 from textdreamer.data.root import DatasetRoot
 from textdreamer.errors import ConfigError
-from tinyroot import make_tiny_root
+from tinyroot import make_tiny_root, write_random_features
 
 DIM = 16
 TINY_DECODER = {"num_decoder_layers": 1, "num_heads": 2, "d_kv": 16, "d_ff": 64}
@@ -37,12 +37,7 @@ def setup(tmp_path_factory, one_thread):
     """Tiny root with random view features and a MiniLM-T5 directory with a random (untrained) decoder."""
     base = tmp_path_factory.mktemp("minilm")
     root = DatasetRoot(make_tiny_root(base / "root"))
-    rng = np.random.default_rng(0)
-    write_features(
-        root.features_dir() / "rand.hdf5",
-        [(k, rng.standard_normal((36, DIM)).astype(np.float32)) for k in root_keys(root)],
-        {"name": "rand", "source": "test"},
-    )
+    write_random_features(root, DIM)
     return root, save_minilm_t5(base / "lm", **TINY_DECODER)
 
 

@@ -7,6 +7,10 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+
+from textdreamer.data.features import root_keys, write_features
+
 # scanA: a 3x2 grid (2 m spacing) plus one excluded viewpoint; scanB: a line of 4 with a stair step.
 SCANS = {
     "scanA": {
@@ -188,3 +192,11 @@ def make_tiny_root(root: str | Path) -> Path:
     ]
     (root / "annotations" / "REVERIE_val_unseen.json").write_text(json.dumps(rev))
     return root
+
+
+def write_random_features(root, dim: int, name: str = "rand", seed: int = 0) -> Path:
+    """Seeded random [36, dim] float32 view features for every viewpoint of ``root`` (a DatasetRoot),
+    written as its features file ``{name}.hdf5``."""
+    rng = np.random.default_rng(seed)
+    items = [(k, rng.standard_normal((36, dim)).astype(np.float32)) for k in root_keys(root)]
+    return write_features(root.features_dir() / f"{name}.hdf5", items, {"name": name, "source": "test"})
