@@ -415,6 +415,16 @@ def test_embedding_cache_packed_parts_legacy_and_two_brains(setup, tmp_path):
         assert list(f[f"{state.digest}/@packed"]) == ["000000"] and list(f[f"{imagine.digest}/@packed"]) == ["000000"]
     with EmbeddingCache(path, state, obs, mode="r") as r:
         assert all(torch.equal(a, b) for a, b in zip(r.get(qs), want)) and r.misses == 0
+        with pytest.raises(ConfigError, match="repack needs the writer"):
+            r.repack()
+    with EmbeddingCache(path, state, obs, mode="a") as w:  # repack: the per-key entry moves into a part
+        assert w.repack(progress=False) == 1 and w.repack(progress=False) == 0
+    with h5py.File(path, "r") as f:
+        assert list(f[state.digest]) == ["@packed"] and list(f[f"{state.digest}/@packed"]) == ["000000", "000001"]
+    with EmbeddingCache(path, state, obs, mode="r") as r:
+        got = r.get(qs + [old])
+        assert r.misses == 0 and len(r) == len(qs) + 1 and not r.legacy
+        assert all(torch.equal(a, b) for a, b in zip(got, want)) and torch.equal(got[-1], torch.ones_like(got[-1]))
 
 
 def _write_legacy_brain(new: Path, old: Path, step: int) -> None:

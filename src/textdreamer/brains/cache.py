@@ -183,6 +183,28 @@ class EmbeddingCache:
         for k, a, b in zip(keys, offsets[:-1].tolist(), offsets[1:].tolist()):
             self.index[prefix + k] = (ix, a, b)
 
+    def repack(self, chunk: int = 4096, progress: bool = True) -> int:
+        """Move this brain's per-key entries (the layout of earlier versions) into packed parts, ``chunk``
+        entries a part, the keys already packed skipped; the writer only. Returns the entries moved.
+        (HDF5 does not give freed space back: ``h5repack`` shrinks the file.)"""
+        from tqdm import tqdm
+
+        if self.mode != "a":
+            raise ConfigError(f"{self.path}: repack needs the writer (mode 'a')")
+        if not self.legacy:
+            return 0
+        group = self._h5[self.brain.digest]
+        names = [f"{self.brain.digest}/{iid}/{n}" for iid, g in group.items() if iid != PACKED for n in g]
+        todo = [k for k in names if k not in self.index]
+        for i in tqdm(range(0, len(todo), chunk), desc="cache repack", unit="part", disable=not progress or not todo):
+            self._write_part({k: self._h5[k][()] for k in todo[i : i + chunk]})
+            self._h5.flush()
+        for iid in [iid for iid in group if iid != PACKED]:
+            del group[iid]
+        self._h5.flush()
+        self.legacy = False
+        return len(todo)
+
     def _write_part(self, entries: dict[str, np.ndarray]) -> None:
         """Append ``entries`` ({full key: [m, d] array}) as one part (the writer)."""
         packed = self._h5.require_group(f"{self.brain.digest}/{PACKED}")

@@ -119,6 +119,9 @@ def register(sub) -> None:
     )
     k.add_argument("--out", required=True, help="HDF5 cache file (shared by brains: keys carry the brain digest)")
     k.add_argument("--features", default=None, help="feature file (default: the one the brain was trained on)")
+    k.add_argument(
+        "--repack", action="store_true", help="first move the brain's per-key entries (earlier versions) into parts"
+    )
     k.set_defaults(func=run_cache)
 
 
@@ -176,11 +179,16 @@ def run_cache(args) -> int:
     obs = Observer(root, FeatureFile(args.features and root.feature_file(args.features) or meta["features"]))
     splits = args.split or root.datasets().get(args.dataset, [])
     with EmbeddingCache(args.out, brain, obs, mode="a") as cache:
+        moved = cache.repack() if args.repack else 0
         n = sum(
             cache.fill(root.episodes(args.dataset, s), k_hops=args.hops, path_headings=args.path_headings)
             for s in splits
         )
-        print(json.dumps({"out": args.out, "brain": brain.digest, "computed": n, "entries": len(cache)}))
+        print(
+            json.dumps(
+                {"out": args.out, "brain": brain.digest, "repacked": moved, "computed": n, "entries": len(cache)}
+            )
+        )
     return 0
 
 
