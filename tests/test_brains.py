@@ -11,6 +11,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from atdfixture import one_torch_thread
 from textdreamer.brains.backbone import load_backbone
 from textdreamer.brains.brain import ImaginationBrain, StateEstimationBrain, make_brain
 from textdreamer.brains.cache import EmbeddingCache, Query
@@ -45,11 +46,8 @@ def _quiet(*_):
 
 @pytest.fixture(autouse=True, scope="module")
 def one_thread():
-    """Tiny models run fastest on one thread (and do not fight other jobs for the two cores)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    with one_torch_thread():
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -321,38 +319,11 @@ def test_explain_prints_text_and_label(setup, tmp_path, capsys):
     train_brain("imagination", root, "R2R", lm, _cfg("brain.steps=10"), tmp_path / "b", log=_quiet)
     capsys.readouterr()
     ep = root.episodes("R2R", "train")[0]
-    rc = main(
-        [
-            "brain",
-            "explain",
-            "--brain",
-            str(tmp_path / "b"),
-            "--root",
-            str(root.path),
-            "--dataset",
-            "R2R",
-            "--instr-id",
-            ep.instr_id,
-            "--step",
-            "1",
-        ]
-    )
+    explain = ["brain", "explain", "--brain", str(tmp_path / "b"), "--root", str(root.path), "--dataset", "R2R"]
+    rc = main([*explain, "--instr-id", ep.instr_id, "--step", "1"])
     out = capsys.readouterr().out
     assert rc == 0 and "imagination brain:" in out and "label:       ahead:" in out
-    rc = main(
-        [
-            "brain",
-            "explain",
-            "--brain",
-            str(tmp_path / "b"),
-            "--root",
-            str(root.path),
-            "--dataset",
-            "R2R",
-            "--instr-id",
-            "nope_0",
-        ]
-    )
+    rc = main([*explain, "--instr-id", "nope_0"])
     assert rc == 2
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from atdfixture import one_torch_thread
 from textdreamer.brains.backbone import load_backbone
 from textdreamer.brains.brain import make_brain
 from textdreamer.brains.inputs import Observer, Sample
@@ -26,10 +27,8 @@ TINY_DECODER = {"num_decoder_layers": 1, "num_heads": 2, "d_kv": 16, "d_ff": 64}
 
 @pytest.fixture(autouse=True, scope="module")
 def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    with one_torch_thread():
+        yield
 
 
 @pytest.fixture(scope="module")

@@ -64,6 +64,8 @@ class PolicyConfig:
                 raise ConfigError(
                     f"config key policy.{key}: expected one of {', '.join(choices)}, got {getattr(self, key)!r}"
                 )
+        if self.brain_rows and self.brain_serve == "oracle":
+            raise ConfigError("config key policy.brain_rows: the oracle serves label texts, not a brain's query rows")
         if not 1 <= self.sgca_layers <= 4:
             raise ConfigError(f"config key policy.sgca_layers: expected 1-4 (Table 5), got {self.sgca_layers}")
         for key, least in (

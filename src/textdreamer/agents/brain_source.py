@@ -67,8 +67,6 @@ class BrainSource:
                 f"config key policy.brain_serve: expected one of {', '.join(SERVE_MODES)}, got {cfg.brain_serve!r}"
             )
         self.serve, self.rows = cfg.brain_serve, cfg.brain_rows
-        if self.rows and self.serve == "oracle":
-            raise ConfigError("config key policy.brain_rows: the oracle serves label texts, not a brain's query rows")
         self.brains, self.caches = {}, {}
         self.observer = Observer(root, features)
         self.oracle = None
