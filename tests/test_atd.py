@@ -10,6 +10,7 @@ import torch
 from safetensors.torch import load_file
 
 from atdfixture import atd_overrides, build_brains, one_torch_thread
+from textdreamer.checkpoint import read_pointer
 from textdreamer.cli import main
 from textdreamer.commands.eval import summary_json
 from textdreamer.config import load_config
@@ -305,3 +306,34 @@ def test_oracle_serving_encodes_the_label_texts(brains, tmp_path):
     assert [made(ep, t) for t in range(len(ep.path))] == [
         labels["state"][f"R2R:{ep.instr_id}:{t}"] for t in range(len(ep.path))
     ]
+
+
+def test_atd_starts_from_a_trained_baseline(brains, tmp_path):
+    """train.init_from copies every policy tensor of the baseline into ATD; only the injection is new.
+    A run of another size is refused in one line naming the key."""
+    root = brains[0]
+    base = tmp_path / "base"
+    PolicyTrainer(load_config("tiny", ["train.iterations=1"]), root, "R2R", base, progress=False).run()
+    best = read_pointer(base)["best"]
+    src = load_file(str(base / best / "model.safetensors"))
+    atd = PolicyTrainer(_cfg(brains, "train.seed=3"), root, "R2R", tmp_path / "atd", progress=False)
+    got = atd.init_weights(base)
+    own = atd.model.state_dict()
+    assert sorted(got["copied"]) == sorted(src) and got["new"]
+    assert all(k.startswith("injection.") for k in got["new"])
+    assert all(torch.equal(own[k], src[k]) for k in src)
+    # run() applies it on a fresh start: with a negligible learning rate the trained ATD keeps the baseline's tensors
+    out = tmp_path / "atd_run"
+    cfg = _cfg(brains, f"train.init_from={base}", "train.seed=3", "train.lr=1e-12", "train.warmup_iters=0")
+    PolicyTrainer(cfg, root, "R2R", out, progress=False).run()
+    trained = load_file(str(out / read_pointer(out)["last"] / "model.safetensors"))
+    assert all(torch.allclose(trained[k], src[k], atol=1e-6) for k in src)
+    wide = PolicyTrainer(
+        load_config("tiny", [f"train.init_from={base}", "policy.hidden_size=48", "policy.num_heads=2"]),
+        root,
+        "R2R",
+        tmp_path / "wide",
+        progress=False,
+    )
+    with pytest.raises(ConfigError, match=r"^config key train.init_from: .*has shape"):
+        wide.init_weights(base)

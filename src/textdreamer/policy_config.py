@@ -129,6 +129,7 @@ class TrainConfig:
     ckpt_every: int = 100  # iterations between resumable checkpoints (also written at the end)
     log_every: int = 10  # iterations between metrics.jsonl / TensorBoard training records
     train_max_episodes: int = 0  # use only the first n training episodes (0: all; for overfitting tests)
+    init_from: str = ""  # a policy run (its best checkpoint) or checkpoint to start from: tensors of the same name and shape are copied, the rest (e.g. ATD's injection) keep their initialisation
     threads: int = 0  # torch intra-op threads (0: leave torch's default)
     device: str = (
         "auto"  # "auto" (CUDA when available) | "cpu" | "cuda" (cuda:LOCAL_RANK under torchrun; bf16 autocast)

@@ -49,11 +49,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..agents.policy import PolicyAgent
+from ..agents.policy import PolicyAgent, resolve_checkpoint
 from ..agents.rollout import rollout, twin_episodes
 from ..checkpoint import (
     first_intact,
     load_into,
+    read_checkpoint,
     read_pointer,
     restore,
     rng_state,
@@ -69,7 +70,7 @@ from ..data.root import DatasetRoot
 from ..env.graph_env import NavBatchEnv
 from ..errors import ConfigError, DataError
 from ..eval.scorer import score
-from ..policy_config import stored_policy
+from ..policy_config import TrainConfig, stored_policy
 from . import distributed
 from .run_log import METRICS_FILE
 
@@ -398,6 +399,32 @@ class PolicyTrainer:
                 seed_everything(distributed.rank_seed(self.tc.seed, self.iteration))
         return True
 
+    def init_weights(self, source: str | Path) -> dict[str, list[str]]:
+        """Copy into the model every tensor of ``source`` (a policy run: its best checkpoint; or a
+        checkpoint directory) whose name and shape match (``train.init_from``: fine-tune ATD from a
+        trained baseline). Returns ``{"copied", "new"}`` key lists; ConfigError when a shared name has
+        another shape or nothing fits (another model size or feature file)."""
+        ck = read_checkpoint(resolve_checkpoint(source))
+        own = self.model.state_dict()
+        wrong = [k for k, v in ck.weights.items() if k in own and own[k].shape != v.shape]
+        if wrong:
+            k = wrong[0]
+            raise ConfigError(
+                f"config key train.init_from: {ck.path}: tensor {k} has shape {tuple(ck.weights[k].shape)}, "
+                f"the model's is {tuple(own[k].shape)} (another model size or feature file)"
+            )
+        copied = [k for k in ck.weights if k in own]
+        if not copied:
+            raise ConfigError(f"config key train.init_from: {ck.path}: no tensor of it belongs to this model")
+        self.model.load_state_dict({k: ck.weights[k] for k in copied}, strict=False)
+        new = [k for k in own if k not in ck.weights]
+        if self.rank == 0 and self.progress:
+            print(
+                f"textdreamer: initialised {len(copied)} of {len(own)} tensors from {ck.path} ({len(new)} new)",
+                file=sys.stderr,
+            )
+        return {"copied": copied, "new": new}
+
     def _prepare_dir(self, resume: bool) -> None:
         run_file = self.out / RUN_FILE
         if run_file.is_file():
@@ -407,6 +434,7 @@ class PolicyTrainer:
                 )
             old, new = read_json(run_file), self._run_record()
             old["config"]["policy"] = stored_policy(old["config"].get("policy", {}))  # keys the run predates
+            old["config"]["train"] = {**dataclasses.asdict(TrainConfig()), **old["config"].get("train", {})}
             same = ("iterations", "device", *self.pc.inert_keys())
             changed = [
                 f"{sec}.{k}"
@@ -450,8 +478,11 @@ class PolicyTrainer:
         self._prepare_dir(resume)
         if resume and self._resume():
             self._trim_metrics()
-        elif self.rank == 0 and (self.out / METRICS_FILE).exists():
-            (self.out / METRICS_FILE).unlink()
+        else:
+            if self.rank == 0 and (self.out / METRICS_FILE).exists():
+                (self.out / METRICS_FILE).unlink()
+            if self.tc.init_from:
+                self.init_weights(self.tc.init_from)
         items = [(ep.instr_id, ep.instruction) for ep in self.train_eps]
         items += [(ep.instr_id, ep.instruction) for eps in self.val_eps.values() for ep in eps]
         self.texts.add(items, progress=self.progress)  # fixed order: identical tokens on resume
