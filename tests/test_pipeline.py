@@ -10,7 +10,16 @@ import pytest
 from textdreamer.cli import main
 
 AGENTS = ("random", "greedy", "baseline", "ATD", "shortest")
-STAGES = ("world", "featurize", "lm pretrain", "labels", "brains + cache", "policies", "evaluate", "figures")
+STAGES = (
+    "world",
+    "featurize",
+    "lm pretrain + baseline",
+    "labels",
+    "brains + cache",
+    "fine-tune",
+    "evaluate",
+    "figures",
+)
 
 
 @pytest.fixture(scope="module")
@@ -35,11 +44,18 @@ def test_tiny_pipeline_report_and_figures(tiny_run):
     for name in ("curves_val_unseen.png", "sgca_attention.png", "episode_atd.png"):
         png = tiny_run / "figures" / name
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
-    assert (tiny_run / "policy" / "atd" / "run.json").is_file()
-    atd_cfg = json.loads((tiny_run / "policy" / "atd" / "run.json").read_text())["config"]["policy"]
-    base_cfg = json.loads((tiny_run / "policy" / "baseline" / "run.json").read_text())["config"]["policy"]
+    runs = {
+        k: json.loads((tiny_run / "policy" / k / "run.json").read_text())["config"] for k in ("atd_ft", "baseline_ft")
+    }
+    atd_cfg, base_cfg = runs["atd_ft"]["policy"], runs["baseline_ft"]["policy"]
     assert atd_cfg["brains"] == "both" and base_cfg["brains"] == "none"
     assert atd_cfg["text_encoder"] == base_cfg["text_encoder"]  # same instruction encoder in both rows
+    # run.fine_tune: both rows fine-tune the baseline trained beside the LM, for the same iterations
+    pre = str(tiny_run / "policy" / "baseline")
+    assert {c["train"]["init_from"] for c in runs.values()} == {pre}
+    assert {c["train"]["iterations"] for c in runs.values()} == {4}
+    assert report["training"]["ATD"] == {"iterations": 4, "init_from": pre, "init_iteration": 20}
+    assert f"- ATD: 4 iterations fine-tuned from {pre} (iteration 20)" in md
 
 
 def test_rerun_skips_finished_stages(tiny_run, capsys):
@@ -48,7 +64,7 @@ def test_rerun_skips_finished_stages(tiny_run, capsys):
     report = json.loads((tiny_run / "report.json").read_text())
     assert all(s["skipped"] for s in report["stages"].values())
     assert report["table"] == json.loads(before)["table"]
-    assert "[policies] up to date, skipped" in capsys.readouterr().out
+    assert "[fine-tune] up to date, skipped" in capsys.readouterr().out
 
 
 def test_rerun_after_a_new_config_key_at_its_off_default_skips(tiny_run, capsys):
@@ -65,7 +81,7 @@ def test_rerun_after_a_new_config_key_at_its_off_default_skips(tiny_run, capsys)
     marker.write_text(json.dumps(old))
     # the later markers were written by that version too: their "after" lists hold its digests
     renamed = {done["digest"]: old["digest"]}
-    for name in ("policies", "evaluate", "figures"):
+    for name in ("fine-tune", "evaluate", "figures"):
         m = tiny_run / ".stages" / f"{name}.json"
         d = json.loads(m.read_text())
         d["inputs"]["after"] = [renamed.get(x, x) for x in d["inputs"]["after"]]

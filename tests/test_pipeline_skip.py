@@ -14,7 +14,8 @@ import pytest
 from textdreamer import pipeline
 from textdreamer.cli import main
 
-STAGES = ("world", "featurize", "lm pretrain", "labels", "brains + cache", "policies", "evaluate", "figures")
+LM = "lm pretrain + baseline"  # run.fine_tune (tiny: 4): the LM pretrains beside the baseline both rows fine-tune
+STAGES = ("world", "featurize", LM, "labels", "brains + cache", "fine-tune", "evaluate", "figures")
 LM_METRICS = {"heldout_loss": 1.0, "unigram_baseline": 2.0, "steps": 1}
 TABLE = {"shortest": {s: {m: 0.0 for m in pipeline.TABLE_METRICS} for s in pipeline.SPLITS}}
 
@@ -78,15 +79,16 @@ def test_first_run_runs_everything_and_a_rerun_nothing(tmp_path, ran):
     "first, second, rerun_from",
     [
         ([], ["world.train_houses=4"], "world"),
-        ([], ["lm.seed=1"], "lm pretrain"),
-        (["lm.lr=0.002"], ["lm.lr=0.003"], "lm pretrain"),  # a changed override, not only a new one
-        ([], ["lm.steps=7"], "lm pretrain"),
+        ([], ["lm.seed=1"], LM),
+        (["lm.lr=0.002"], ["lm.lr=0.003"], LM),  # a changed override, not only a new one
+        ([], ["lm.steps=7"], LM),
         ([], ["brain.lr=0.002"], "brains + cache"),
         ([], ["run.cache_hops=2"], "brains + cache"),
-        (["train.lr=0.002"], ["train.lr=0.003"], "policies"),
-        ([], ["policy.dropout=0.2"], "policies"),
-        ([], ["train.iterations=5"], "policies"),
-        (["train.lr=0.002"], [], "policies"),  # dropping an override is a change too
+        (["train.lr=0.002"], ["train.lr=0.003"], LM),  # the pretrained baseline's too
+        ([], ["policy.dropout=0.2"], LM),
+        ([], ["train.iterations=5"], LM),
+        (["train.lr=0.002"], [], LM),  # dropping an override is a change too
+        ([], ["run.fine_tune=5"], "fine-tune"),
     ],
     ids=lambda v: ",".join(v) or "none" if isinstance(v, list) else v,
 )
@@ -112,10 +114,11 @@ def test_key_no_stage_depends_on_reruns_nothing(tmp_path, ran):
     [
         ("world/connectivity/scans.txt", "world"),
         ("world/features/captions.hdf5", "featurize"),
-        ("lm/pretrain_metrics.json", "lm pretrain"),
+        ("lm/pretrain_metrics.json", LM),
+        ("policy/baseline/checkpoints.json", LM),
         ("world/labels", "labels"),
         ("brains/imagination/cache.h5", "brains + cache"),
-        ("policy/atd/checkpoints.json", "policies"),
+        ("policy/atd_ft/checkpoints.json", "fine-tune"),
         ("eval", "evaluate"),
         ("figures", "figures"),
     ],
@@ -164,12 +167,8 @@ def test_run_presets_set_the_budgets_in_their_sections():
     from textdreamer.config import load_config
 
     run_cfg, plain = load_config("cpu", pipeline=True), load_config("cpu")
-    assert (run_cfg.lm.steps, run_cfg.brain.steps, run_cfg.train.iterations, run_cfg.train.val_every) == (
-        300,
-        300,
-        300,
-        50,
-    )
+    budgets = (run_cfg.lm.steps, run_cfg.brain.steps, run_cfg.train.iterations, run_cfg.train.val_every)
+    assert (*budgets, run_cfg.run.fine_tune) == (300, 300, 250, 50, 100)
     assert (plain.lm.steps, plain.brain.steps, plain.train.iterations) == (1500, 1500, 800)
     assert run_cfg.run == plain.run  # the run section is the same for every command
     assert load_config("cpu", ["lm.steps=7"], pipeline=True).lm.steps == 7  # an override still wins
@@ -191,3 +190,54 @@ def test_a_failed_side_by_side_job_stops_the_other_and_names_its_log(tmp_path):
             2,
         )
     assert time.perf_counter() - t0 < 15 and (tmp_path / "logs" / "slow.log").is_file()
+
+
+def test_without_fine_tune_the_rows_train_from_scratch_after_the_lm(tmp_path, ran):
+    """run.fine_tune=0: the LM stage alone, then baseline and ATD side by side from scratch."""
+    global STAGES
+    saved = STAGES
+    STAGES = ("world", "featurize", "lm pretrain", "labels", "brains + cache", "policies", "evaluate", "figures")
+    try:
+        assert run(tmp_path / "run", ran, "run.fine_tune=0")[0] == list(STAGES)
+    finally:
+        STAGES = saved
+
+
+def test_lm_and_baseline_rerun_only_their_own_side(tmp_path, monkeypatch):
+    """The stage's two jobs: an LM of the same lm inputs is kept when only the policy changed."""
+    from textdreamer.config import load_config
+
+    calls: list[str] = []
+
+    def fake_pretrain(root, dataset, lm, out):
+        calls.append("lm")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "pretrain_metrics.json").write_text("{}")
+
+    def fake_policy(cfg, root, dataset, features, out, resume):
+        calls.append(f"policy resume={resume}")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "checkpoints.json").write_text("{}")
+
+    monkeypatch.setattr(pipeline, "pretrain", fake_pretrain)
+    monkeypatch.setattr(pipeline, "train_policy", fake_policy)
+    cfg = load_config("tiny", ["run.jobs=1"], pipeline=True)
+
+    def stage(inputs):
+        pipeline.lm_and_baseline(
+            inputs,
+            tmp_path,
+            "SYN",
+            cfg.lm,
+            tmp_path / "lm",
+            tmp_path / "f.h5",
+            cfg,
+            tmp_path / "pre",
+            tmp_path / "logs",
+        )
+
+    stage({"lm": {"steps": 1}, "policy": {}, "train": {"lr": 1}})
+    stage({"lm": {"steps": 1}, "policy": {}, "train": {"lr": 2}})  # only the policy changed
+    stage({"lm": {"steps": 2}, "policy": {}, "train": {"lr": 2}})  # only the LM changed: the same run resumes
+    assert calls == ["lm", "policy resume=False", "policy resume=False", "lm", "policy resume=True"]
+    assert any(p.name.startswith("pre.old-") for p in tmp_path.iterdir())  # the other run kept aside

@@ -257,6 +257,25 @@ def pretrain(root: Path, dataset: str, lm, out: Path) -> None:
     pretrain_lm(DatasetRoot(root), dataset, lm, out)
 
 
+def lm_and_baseline(
+    inputs: dict, root: Path, dataset: str, lm, lm_dir: Path, features: Path, cfg: Config, out: Path, log_dir: Path
+) -> None:
+    """run.fine_tune: the LM pretrains beside the baseline that both rows fine-tune later (the baseline
+    needs no LM). Each side reruns only when its own inputs changed (an interrupted baseline resumes)."""
+    jobs = {}
+    lm_tag = lm_dir.with_name(lm_dir.name + ".inputs")
+    lm_digest = _digest(inputs["lm"])
+    lm_done = (lm_dir / "pretrain_metrics.json").is_file() and lm_tag.is_file() and lm_tag.read_text() == lm_digest
+    if not lm_done:
+        _fresh_or_resume(lm_dir, lm_digest)
+        jobs["lm"] = [(pretrain, dict(root=root, dataset=dataset, lm=lm, out=lm_dir))]
+    resume = _fresh_or_resume(out, _digest({k: inputs[k] for k in ("policy", "train")}))
+    jobs["policy_baseline_pretrain"] = [
+        (train_policy, dict(cfg=cfg, root=root, dataset=dataset, features=features, out=out, resume=resume))
+    ]
+    run_jobs(jobs, log_dir, cfg.run.jobs)
+
+
 def collect(root: Path, dataset: str) -> None:
     from .brains.labels import collect_labels, default_splits
 
@@ -338,6 +357,16 @@ def atd_config(cfg: Config, brain_dirs: dict[str, Path]) -> Config:
     return atd
 
 
+def fine_tune_config(cfg: Config, source: Path, iterations: int) -> Config:
+    """The train section of a fine-tune of the run ``source``: ``iterations`` more, no BC-only warm-up
+    (the source had it), a tenth of them of learning-rate warm-up; the rest as the source's."""
+    ft = copy.deepcopy(cfg)
+    t = ft.train
+    t.init_from, t.iterations, t.bc_warmup_iters, t.warmup_iters = str(source), iterations, 0, iterations // 10
+    t.validate()
+    return ft
+
+
 def train_policies(
     inputs: dict,
     root: Path,
@@ -347,8 +376,12 @@ def train_policies(
     brain_dirs: dict,
     policy_dirs: dict,
     log_dir: Path,
+    source: Path | None = None,
 ) -> None:
-    """Baseline and ATD side by side: the same encoder, features, iterations and seed."""
+    """Baseline and ATD side by side: the same encoder, features, iterations and seed; with ``source``
+    (run.fine_tune), each fine-tunes that trained baseline run for run.fine_tune iterations."""
+    if source is not None:
+        cfg = fine_tune_config(cfg, source, cfg.run.fine_tune)
     atd = atd_config(cfg, brain_dirs)
     atd_inputs = {**inputs, "atd": {k: getattr(atd.policy, k) for k in PIPELINE_KEYS}}
     jobs = {}
@@ -382,11 +415,14 @@ class Paths:
     lm: Path
     work: Path
     brains: dict[str, Path]
-    policies: dict[str, Path]
+    policies: dict[str, Path]  # the compared rows
+    pretrained: Path | None = None  # run.fine_tune: the baseline both rows start from
 
     @classmethod
-    def of(cls, out: Path, root: Path) -> Paths:
+    def of(cls, out: Path, root: Path, fine_tune: bool = False) -> Paths:
         work = default_work_dir(root) if root.exists() else root
+        pol = out / "policy"
+        rows = {"baseline": pol / "baseline_ft", "ATD": pol / "atd_ft"} if fine_tune else {}
         return cls(
             out,
             root,
@@ -394,7 +430,8 @@ class Paths:
             out / "lm",
             work,
             {k: out / "brains" / k for k in BRAIN_KINDS},
-            {"baseline": out / "policy" / "baseline", "ATD": out / "policy" / "atd"},
+            rows or {"baseline": pol / "baseline", "ATD": pol / "atd"},
+            pol / "baseline" if fine_tune else None,
         )
 
 
@@ -439,17 +476,37 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
         root=p.root,
         features=p.features,
     )
-    # ---- stage 1: the embedded LM, labels, both brains, their embedding caches
-    add(
-        "lm pretrain",
-        {"lm": d["lm"]},
-        [p.lm / "pretrain_metrics.json"],
-        pretrain,
-        root=p.root,
-        dataset=dataset,
-        lm=cfg.lm,
-        out=p.lm,
-    )
+    base = copy.deepcopy(cfg)
+    base.train.seed = seed
+    policy_inputs = {"policy": dataclasses.asdict(base.policy), "train": dataclasses.asdict(base.train)}
+    # ---- stage 1: the embedded LM (beside the baseline with run.fine_tune), labels, both brains, caches
+    if p.pretrained is None:
+        add(
+            "lm pretrain",
+            {"lm": d["lm"]},
+            [p.lm / "pretrain_metrics.json"],
+            pretrain,
+            root=p.root,
+            dataset=dataset,
+            lm=cfg.lm,
+            out=p.lm,
+        )
+    else:
+        add(
+            "lm pretrain + baseline",
+            {"lm": d["lm"], **policy_inputs},
+            [p.lm / "pretrain_metrics.json", p.pretrained / "checkpoints.json"],
+            lm_and_baseline,
+            inputs=None,
+            root=p.root,
+            dataset=dataset,
+            lm=cfg.lm,
+            lm_dir=p.lm,
+            features=p.features,
+            cfg=base,
+            out=p.pretrained,
+            log_dir=p.out / "logs",
+        )
     add("labels", {"dataset": dataset}, [p.work / "labels"], collect, root=p.root, dataset=dataset)
     rc = cfg.run
     cache = {"hops": rc.cache_hops, "splits": rc.cache_splits, "path_headings": rc.cache_path_headings}
@@ -467,12 +524,10 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
         brain_dirs=p.brains,
         log_dir=p.out / "logs",
     )
-    # ---- stage 2: baseline and ATD policies
-    base = copy.deepcopy(cfg)
-    base.train.seed = seed
+    # ---- stage 2: baseline and ATD policies (with run.fine_tune: both fine-tune the pretrained baseline)
     add(
-        "policies",
-        {"policy": dataclasses.asdict(base.policy), "train": dataclasses.asdict(base.train)},
+        "policies" if p.pretrained is None else "fine-tune",
+        {**policy_inputs, **({} if p.pretrained is None else {"fine_tune": rc.fine_tune})},
         [q / "checkpoints.json" for q in p.policies.values()],
         train_policies,
         inputs=None,
@@ -483,6 +538,7 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
         brain_dirs=p.brains,
         policy_dirs=p.policies,
         log_dir=p.out / "logs",
+        source=p.pretrained,
     )
     agents = agents_of(p)
     add(
@@ -549,7 +605,7 @@ def run_pipeline(
     else:
         dataset = dataset or "R2R"
     out.mkdir(parents=True, exist_ok=True)
-    paths = Paths.of(out, root)
+    paths = Paths.of(out, root, fine_tune=cfg.run.fine_tune > 0)
     todo = stages(cfg, paths, dataset, seed, world)
     bar = tqdm(todo, desc="textdreamer run", unit="stage")
     for i, stage in enumerate(bar):

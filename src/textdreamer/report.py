@@ -10,7 +10,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .data.jsonio import write_json_atomic
+from .agents.policy import resolve_checkpoint
+from .checkpoint import read_meta
+from .data.jsonio import read_json, write_json_atomic
+from .errors import TextdreamerError
 from .train.run_log import read_events
 
 TABLE_METRICS = ("TL", "NE", "OSR", "SR", "SPL")
@@ -42,6 +45,7 @@ def write_report(
         "seed": seed,
         "table": table,
         "zero_shot": zero_shot,
+        "training": {label: _training_summary(d) for label, d in policy_dirs.items()},
         "step_cost": step_cost(policy_dirs),
         "stages": {s.name: {"seconds": round(s.seconds, 2), "skipped": s.skipped} for s in stages},
         "brains": {k: _brain_summary(d) for k, d in brain_dirs.items()},
@@ -94,6 +98,16 @@ def format_report(table: dict, stages: list, title: str, result: dict | None = N
         ]
         for label in next(iter(zs.values())):
             lines.append(f"| {label} | " + " | ".join(f"{zs[ds][label][m]:.2f}" for ds, m in head) + " |")
+    training = {k: v for k, v in (result.get("training") or {}).items() if v}
+    if training:
+        lines += ["", "## Stage 2", ""]
+        for label, t in training.items():
+            start = (
+                f"fine-tuned from {t['init_from']} (iteration {t['init_iteration']})"
+                if t.get("init_from")
+                else "from scratch"
+            )
+            lines.append(f"- {label}: {t['iterations']} iterations {start}")
     cost = result.get("step_cost") or {}
     if cost.get("ratio") is not None:
         hits = ", ".join(
@@ -143,6 +157,21 @@ def step_cost(policy_dirs: dict[str, Path]) -> dict:
         }
     if "baseline" in out and "ATD" in out:
         out["ratio"] = out["ATD"]["s_per_iter"] / out["baseline"]["s_per_iter"]
+    return out
+
+
+def _training_summary(run_dir: Path) -> dict | None:
+    """{iterations, init_from, init_iteration} of a policy run (None when it has no run.json)."""
+    run_file = run_dir / "run.json"
+    if not run_file.is_file():
+        return None
+    train = read_json(run_file).get("config", {}).get("train", {})
+    out = {"iterations": train.get("iterations"), "init_from": train.get("init_from") or None}
+    if out["init_from"]:
+        try:
+            out["init_iteration"] = read_meta(resolve_checkpoint(out["init_from"])).get("iteration")
+        except TextdreamerError:  # the source moved or is damaged: the report still lists the run
+            out["init_iteration"] = None
     return out
 
 

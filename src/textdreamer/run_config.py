@@ -20,6 +20,7 @@ class RunConfig:
     cache_hops: int = 1  # brain states are cached ahead for viewpoints within this many hops of each path
     cache_path_headings: bool = False  # cache ahead only the paths' own (viewpoint, heading) pairs (the rest on demand)
     cache_splits: list[str] = field(default_factory=lambda: ["train", "val_seen", "val_unseen"])  # splits cached ahead
+    fine_tune: int = 0  # 0: baseline and ATD trained side by side from scratch; N: the baseline trains beside the LM pretraining, then baseline and ATD each fine-tune it N iterations side by side (the rows compared)
     figures: bool = True  # write the curves, SGCA attention and episode PNGs
     zero_shot: list[str] = field(
         default_factory=lambda: ["REVERIE", "R4R"]
@@ -33,7 +34,7 @@ class RunConfig:
                 raise ConfigError(f"config key run.zero_shot: {ds!r} is not one of {', '.join(ZERO_SHOT_DATASETS)}")
         if self.jobs < 1:
             raise ConfigError(f"config key run.jobs: must be >= 1, got {self.jobs}")
-        for key in ("cache_hops", "r4r_paths"):
+        for key in ("cache_hops", "r4r_paths", "fine_tune"):
             if getattr(self, key) < 0:
                 raise ConfigError(f"config key run.{key}: must be >= 0, got {getattr(self, key)}")
         return self

@@ -21,8 +21,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ..agents.explain import has_sgca, trace_episode
-from ..agents.policy import load_policy_agent
+from ..agents.policy import load_policy_agent, resolve_checkpoint
 from ..brains.inputs import Sample
+from ..checkpoint import read_meta
+from ..data.jsonio import read_json  # noqa: E402
 from ..data.root import DatasetRoot  # noqa: E402
 from ..errors import ConfigError, DataError  # noqa: E402
 from ..train.run_log import METRICS_FILE, val_records
@@ -142,9 +144,36 @@ def plot_attention(maps: AttentionMaps, out: str | Path) -> Path:
     return _save(fig, out, dpi=200)
 
 
+def _init_source(run: Path) -> tuple[Path, int] | None:
+    """(source run, iteration of the checkpoint it started from) of a run trained with
+    ``train.init_from`` a run directory that still has its metrics; else None."""
+    run_file = run / "run.json"
+    if not run_file.is_file():
+        return None
+    src = read_json(run_file).get("config", {}).get("train", {}).get("init_from")
+    if not src or not (Path(src) / METRICS_FILE).is_file():
+        return None
+    return Path(src), int(read_meta(resolve_checkpoint(src)).get("iteration", 0))
+
+
 def val_curves(run: str | Path, split: str) -> dict[str, list[float]]:
     """{iteration, SR, SPL: lists} of the run's ``val`` events on ``split`` (in iteration order; a
-    validation repeated at one iteration, e.g. after a resume, keeps its last record)."""
+    validation repeated at one iteration, e.g. after a resume, keeps its last record). A run that
+    started from another run (``train.init_from``) continues that run's curve: its points up to the
+    checkpoint it started from, then this run's, shifted by that iteration."""
+    src = _init_source(Path(run))
+    if src is not None:
+        before, start = val_curves(src[0], split), src[1]
+        own = _own_curves(run, split)
+        keep = [i for i, it in enumerate(before["iteration"]) if it <= start]
+        return {
+            k: [before[k][i] for i in keep] + ([it + start for it in own[k]] if k == "iteration" else own[k])
+            for k in ("iteration", "SR", "SPL")
+        }
+    return _own_curves(run, split)
+
+
+def _own_curves(run: str | Path, split: str) -> dict[str, list[float]]:
     path = Path(run) / METRICS_FILE
     by_iter = {it: recs[split] for it, recs in val_records(run).items() if split in recs}
     for rec in by_iter.values():
