@@ -38,11 +38,7 @@ Run directory::
 from __future__ import annotations
 
 import dataclasses
-import json
-import math
-import os
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -51,18 +47,7 @@ from tqdm import tqdm
 
 from ..agents.policy import PolicyAgent, resolve_checkpoint
 from ..agents.rollout import rollout, twin_episodes
-from ..checkpoint import (
-    first_intact,
-    load_into,
-    read_checkpoint,
-    read_pointer,
-    restore,
-    rng_state,
-    seed_everything,
-    set_rng_state,
-    write_checkpoint,
-    write_pointer,
-)
+from ..checkpoint import load_into, read_checkpoint, rng_state, seed_everything, set_rng_state
 from ..config import Config
 from ..data.features import FeatureFile
 from ..data.jsonio import read_json, write_json_atomic
@@ -72,6 +57,7 @@ from ..errors import ConfigError, DataError
 from ..eval.scorer import score
 from ..policy_config import TrainConfig, stored_policy
 from . import distributed
+from .loop import TrainLoop, adamw, decay_groups, lr_schedule
 from .run_log import METRICS_FILE
 
 RUN_FILE = "run.json"
@@ -108,18 +94,7 @@ class EpisodeSampler:
 
 def lr_lambda(warmup: int, total: int, schedule: str):
     """Multiplier of the peak lr at iteration i: linear warmup, then constant or cosine to 0.1."""
-    if schedule not in ("constant", "cosine"):
-        raise ConfigError(f"train.schedule: expected constant or cosine, got {schedule!r}")
-
-    def f(i: int) -> float:
-        if warmup > 0 and i < warmup:
-            return (i + 1) / warmup
-        if schedule == "constant":
-            return 1.0
-        frac = min(1.0, (i - warmup) / max(1, total - warmup))
-        return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac))
-
-    return f
+    return lr_schedule(warmup, total, schedule, floor=0.1)
 
 
 def open_features(root: DatasetRoot, name: str | None) -> FeatureFile:
@@ -183,20 +158,34 @@ class PolicyTrainer:
             distributed.broadcast_module(self.model)  # rank 0's initial weights everywhere
             if self.rank > 0:
                 seed_everything(distributed.rank_seed(self.tc.seed))  # own sampling/dropout stream
-        decay = [p for n, p in self.model.named_parameters() if p.ndim >= 2 and "embed" not in n]
-        no_decay = [p for n, p in self.model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
-        self.optimizer = torch.optim.AdamW(
-            [{"params": decay, "weight_decay": self.tc.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-            lr=self.tc.lr,
-        )
+        self.optimizer = adamw(decay_groups(self.model, self.tc.weight_decay), self.tc.lr)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lr_lambda(self.tc.warmup_iters, self.tc.iterations, self.tc.schedule)
         )
+        tc = self.tc
+        self.loop = TrainLoop(
+            self.out,
+            self.model.parameters(),
+            self.optimizer,
+            self.scheduler,
+            tc.iterations,
+            tc.grad_clip,
+            step_key="iteration",
+            prefix="iter",
+            log_file=METRICS_FILE,
+            log_every=tc.log_every,
+            events=True,
+            eval_every=tc.val_every,
+            ckpt_every=tc.ckpt_every,
+            best_metric=f"{tc.best_split} SPL",
+            best_floor=-1.0,
+            seed=tc.seed,
+            desc="policy train",
+            unit="it",
+            progress=self.progress,
+        )
         self.env = NavBatchEnv(self.root, self.features, max_steps=None)
         self.sampler = EpisodeSampler(len(self.train_eps), self.tc.seed)
-        self.iteration = 0
-        self._last_ckpt: str | None = None  # the last checkpoint written or resumed from (ckpt/iter_N)
-        self.best = {"score": -1.0, "iteration": None}
         self.last_val: dict[str, dict] = {}
 
     def _check_config(self) -> None:
@@ -221,6 +210,20 @@ class PolicyTrainer:
         if not tc.val_splits:
             raise ConfigError("config key train.val_splits: at least one split is needed (best checkpoint)")
         tc.validate()
+
+    @property
+    def iteration(self) -> int:
+        """Optimizer steps taken (the loop's counter)."""
+        return self.loop.step
+
+    @iteration.setter
+    def iteration(self, value: int) -> None:
+        self.loop.step = value
+
+    @property
+    def best(self) -> dict:
+        """``{"score": best SPL on best_split, "iteration"}`` (score -1 before any validation)."""
+        return self.loop.best
 
     @property
     def best_split(self) -> str:
@@ -286,20 +289,8 @@ class PolicyTrainer:
         loss by its share of the batch and the gradients are summed over ranks before clipping, so
         every rank takes the same step, that of the whole batch's loss (logged losses: batch means).
         """
-        self.optimizer.zero_grad(set_to_none=True)
         local = distributed.shard(episodes)
-        ls = self.losses(local)
-        share = len(local) / len(episodes)
-        (ls["total"] * share if self.world > 1 else ls["total"]).backward()
-        distributed.all_reduce_grads(self.model.parameters())
-        gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.tc.grad_clip)
-        lr = self.optimizer.param_groups[0]["lr"]
-        self.optimizer.step()
-        self.scheduler.step()
-        stats = {k: float(v.detach()) for k, v in ls.items()}
-        if self.world > 1:
-            stats = distributed.sum_floats({k: v if k == "decisions" else v * share for k, v in stats.items()})
-        return stats | {"grad_norm": float(gnorm), "lr": lr}
+        return self.loop.optimize(lambda: self.losses(local), share=len(local) / len(episodes))
 
     # ---- validation ------------------------------------------------------------------------------
     @torch.no_grad()
@@ -342,61 +333,20 @@ class PolicyTrainer:
 
     # ---- checkpoints -----------------------------------------------------------------------------
     def _trainer_state(self) -> dict:
-        return {
-            "iteration": self.iteration,
-            "sampler": self.sampler.state(),
-            "best": self.best,
-            "last_val": self.last_val,
-        }
+        return {"sampler": self.sampler.state(), "last_val": self.last_val}
 
     def save(self, new_best: bool = False) -> None:
-        """Rank 0 writes the checkpoint (with the RNG states of the other ranks under torchrun)."""
-        state = self._trainer_state()
-        if self.world > 1:
-            rngs = distributed.gather_objects(rng_state())
-            if self.rank > 0:
-                distributed.barrier()  # returns once rank 0 has written the checkpoint
-                return
-            state["rank_rng"] = rngs[1:]
-        pointer = read_pointer(self.out)
-        name = f"ckpt/iter_{self.iteration:07d}"
-        write_checkpoint(self.out / name, self.model, self.meta(), self.optimizer, self.scheduler, state)
-        if self._last_ckpt != name:  # keep the one before: resume falls back to it when the last is damaged
-            pointer["previous"] = self._last_ckpt
-        pointer["last"] = self._last_ckpt = name
-        if new_best:
-            best = f"ckpt/best_{self.iteration:07d}"
-            write_checkpoint(self.out / best, self.model, self.meta())
-            pointer["best"] = best
-            pointer["best_score"] = self.best["score"]
-            pointer["best_iteration"] = self.iteration
-            pointer["best_metric"] = f"{self.best_split} SPL"
-        write_pointer(self.out, pointer)  # deletes the periodic checkpoints before "previous"
-        distributed.barrier()
+        """The loop's checkpoint ``ckpt/iter_N`` (and ``ckpt/best_N``); rank 0 writes."""
+        self.loop.save(self.model, self.meta(), self._trainer_state(), new_best)
 
     def _resume(self) -> bool:
-        """Restore the last intact checkpoint of ``out`` ("last", else "previous", with a one-line
-        warning naming the damaged file); False when the run has none yet (fresh start), DataError
-        when every one it records is damaged."""
-        pointer = read_pointer(self.out)
-        if not pointer.get("last"):
+        """Restore the last intact checkpoint of ``out`` (:meth:`TrainLoop.resume`); False when the
+        run has none yet (fresh start)."""
+        st = self.loop.resume(lambda ck: load_into(self.model, ck))
+        if st is None:
             return False
-        ck, damaged = first_intact(self.out, [pointer["last"], pointer.get("previous")])
-        if damaged and self.rank == 0:
-            rel = ck.path.relative_to(self.out).as_posix()
-            print(f"textdreamer: warning: {damaged[0]}; resuming from {rel}", file=sys.stderr)
-        load_into(self.model, ck)
-        st = restore(ck, self.optimizer, self.scheduler)
-        self._last_ckpt = ck.path.relative_to(self.out).as_posix()
-        self.iteration = int(st["iteration"])
         self.sampler = EpisodeSampler(len(self.train_eps), self.tc.seed, **st["sampler"])
-        self.best, self.last_val = st["best"], st.get("last_val", {})
-        if self.rank > 0:  # every rank loaded rank 0's RNG state: back to this rank's own stream
-            saved = st.get("rank_rng") or []
-            if len(saved) == self.world - 1:
-                set_rng_state(saved[self.rank - 1])
-            else:  # another world size: a fresh stream per rank and iteration
-                seed_everything(distributed.rank_seed(self.tc.seed, self.iteration))
+        self.last_val = st.get("last_val", {})
         return True
 
     def init_weights(self, source: str | Path) -> dict[str, list[str]]:
@@ -453,104 +403,49 @@ class PolicyTrainer:
             self.out.mkdir(parents=True, exist_ok=True)
             write_json_atomic(run_file, self._run_record(), indent=1)
 
-    def _trim_metrics(self) -> None:
-        """Drop metric records past the restored iteration (written after the last checkpoint)."""
-        f = self.out / METRICS_FILE
-        if self.rank > 0 or not f.is_file():
-            return
-        keep = []
-        for line in f.read_text().splitlines():
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut by the kill
-            if rec.get("iteration", 0) <= self.iteration:
-                keep.append(line)
-        tmp = f.with_name(f.name + ".tmp")
-        tmp.write_text("".join(x + "\n" for x in keep))
-        os.replace(tmp, f)
-
     # ---- main loop -------------------------------------------------------------------------------
     def run(self, resume: bool = False) -> dict:
         """Train; returns ``{"iteration", "best", "last_val"}``."""
         from torch.utils.tensorboard import SummaryWriter
 
         self._prepare_dir(resume)
-        if resume and self._resume():
-            self._trim_metrics()
-        else:
-            if self.rank == 0 and (self.out / METRICS_FILE).exists():
-                (self.out / METRICS_FILE).unlink()
-            if self.tc.init_from:
-                self.init_weights(self.tc.init_from)
+        resumed = resume and self._resume()
+        if not resumed and self.tc.init_from:
+            self.init_weights(self.tc.init_from)
         items = [(ep.instr_id, ep.instruction) for ep in self.train_eps]
         items += [(ep.instr_id, ep.instruction) for eps in self.val_eps.values() for ep in eps]
         self.texts.add(items, progress=self.progress)  # fixed order: identical tokens on resume
-        main = self.rank == 0  # only rank 0 writes metrics and TensorBoard events
-        writer = SummaryWriter(str(self.out / "tb"), purge_step=self.iteration + 1) if main else None
-        metrics = open(self.out / METRICS_FILE, "a", encoding="utf-8") if main else None
-        tc = self.tc
-        bar = tqdm(
-            total=tc.iterations,
-            initial=self.iteration,
-            desc="policy train",
-            unit="it",
-            disable=not self.progress,
-            dynamic_ncols=True,
-        )
-        t0, done_eps, window, train_s = time.perf_counter(), 0, {}, 0.0
+        writer = SummaryWriter(str(self.out / "tb"), purge_step=self.iteration + 1) if self.rank == 0 else None
+        done_eps = 0
+
+        def step() -> dict[str, float]:
+            nonlocal done_eps
+            batch = [self.train_eps[i] for i in self.sampler.next(self.tc.batch_size)]
+            done_eps += len(batch)
+            return self.train_step(batch)
+
+        def extra(elapsed: float) -> dict:
+            out = {"episodes_per_s": done_eps / max(elapsed, 1e-9)}
+            if self.brains is not None and self.brains.caches:
+                out |= {f"cache_hit_rate_{k}": v["hit_rate"] for k, v in self.brains.stats().items()}
+            return out
+
+        def evaluate() -> dict[str, dict]:
+            self.last_val = self.validate()
+            return self.last_val
+
         try:
-            while self.iteration < tc.iterations:
-                batch = [self.train_eps[i] for i in self.sampler.next(tc.batch_size)]
-                t_step = time.perf_counter()
-                stats = self.train_step(batch)
-                stats["step_s"] = time.perf_counter() - t_step  # the iteration alone (no validation, checkpoints)
-                train_s += stats["step_s"]
-                self.iteration += 1
-                done_eps += len(batch)
-                for k, v in stats.items():
-                    window.setdefault(k, []).append(v)
-                if self.iteration % tc.log_every == 0 or self.iteration == tc.iterations:
-                    elapsed = time.perf_counter() - t0
-                    rec = {
-                        "event": "train",
-                        "iteration": self.iteration,
-                        **{k: float(np.mean(v)) for k, v in window.items()},
-                        "episodes_per_s": done_eps / max(elapsed, 1e-9),
-                        "elapsed_s": elapsed,
-                        "train_s": train_s,
-                        "time": time.time(),
-                    }
-                    if self.brains is not None and self.brains.caches:
-                        rec |= {f"cache_hit_rate_{k}": v["hit_rate"] for k, v in self.brains.stats().items()}
-                    window = {}
-                    self._log(metrics, writer, rec)
-                    bar.set_postfix(self._postfix(rec))
-                val_now = (tc.val_every > 0 and self.iteration % tc.val_every == 0) or self.iteration == tc.iterations
-                new_best = False
-                if val_now:
-                    t_val = time.perf_counter()
-                    self.last_val = self.validate()
-                    val_s = time.perf_counter() - t_val  # all validation splits together
-                    for split, s in self.last_val.items():
-                        self._log(
-                            metrics,
-                            writer,
-                            {"event": "val", "iteration": self.iteration, "split": split, **s, "val_s": val_s},
-                        )
-                    key = self.best_split
-                    score_now = self.last_val.get(key, {}).get("SPL", -1.0)
-                    if score_now > self.best["score"]:
-                        self.best = {"score": score_now, "iteration": self.iteration}
-                        new_best = True
-                    bar.set_postfix(self._postfix({}))
-                if val_now or self.iteration % tc.ckpt_every == 0 or self.iteration == tc.iterations:
-                    self.save(new_best)
-                bar.update(1)
+            self.loop.run(
+                step,
+                evaluate,
+                lambda new_best: self.save(new_best),
+                extra=extra,
+                postfix=self._postfix,
+                sinks=[lambda rec: self._tb(writer, rec)] if writer else (),
+                resumed=resumed,
+            )
         finally:
-            bar.close()
-            if main:
-                metrics.close()
+            if writer is not None:
                 writer.close()
             if self.brains is not None:
                 self.brains.close()
@@ -564,11 +459,7 @@ class PolicyTrainer:
         return out
 
     @staticmethod
-    def _log(fh, writer, rec: dict) -> None:
-        if fh is None:  # not rank 0
-            return
-        fh.write(json.dumps(rec) + "\n")
-        fh.flush()
+    def _tb(writer, rec: dict) -> None:
         group = "train" if rec["event"] == "train" else f"val_{rec['split']}"
         for k, v in rec.items():
             if k != "iteration" and isinstance(v, (int, float)) and not isinstance(v, bool):
