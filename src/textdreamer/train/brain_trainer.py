@@ -1,18 +1,20 @@
 """Stage 1: train a brain's query tokens, Q-Former and projections on its labels (``brain train``).
 
 Reads ``root.labels_dir()/{brain}_train.jsonl`` (and ``{brain}_{cfg.val_split}.jsonl`` for validation),
-the root's view features, and the frozen LM from ``--lm``. AdamW with linear warmup and cosine decay,
-gradient clipping; every ``eval_every`` steps: validation loss and teacher-forced token accuracy on a
-fixed, seeded subset of the validation labels, then a checkpoint.
+the root's view features, and the frozen LM from ``--lm``. The steps run in :class:`~textdreamer.train.loop.TrainLoop`
+(AdamW, linear warmup and cosine decay, gradient clipping); every ``eval_every`` steps: validation loss
+and teacher-forced token accuracy on a fixed, seeded subset of the validation labels, then a checkpoint.
 
 Brain directory (never pickle; checkpoints written by :mod:`textdreamer.checkpoint`):
 
     state.json            step, config, LM path + fingerprint, features, best metrics, and the checkpoints:
                           "checkpoint" (the last), "previous" (the one before), best["file"]
+    checkpoints.json      the loop's pointer (the same checkpoints; absent in directories written before)
     ckpt/step_N/          resumable checkpoint: trainable weights only (query tokens, Q-Former,
                           projections), AdamW state, scheduler, RNG; the last two are kept
     ckpt/best_N/          the weights with the lowest validation loss (what :func:`~textdreamer.brains.trained.load_brain` loads)
-    metrics.jsonl         one line per logged step / validation
+    metrics.jsonl         {"step", "loss" (mean of the last LOG_EVERY steps), "lr", "grad_norm", ...} every
+                          LOG_EVERY steps; {"step", "val_loss", "val_token_acc", "val_tokens", "val_s"} per validation
 
 ``--resume`` continues from the last checkpoint, or from the previous one (a one-line warning naming
 the damaged file) when the last does not read whole; the batch order is a function of (seed, epoch),
@@ -24,36 +26,25 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from ..brain_config import BrainConfig
 from ..brains.backbone import load_backbone
 from ..brains.brain import Brain, make_brain
 from ..brains.inputs import Observer, Sample
 from ..brains.labels import labels_path, read_labels
-from ..brains.pretrain import warmup_cosine
 from ..brains.trained import STATE, brain_digest, load_trainable
-from ..checkpoint import (
-    MODEL_FILE,
-    STATE_FILE,
-    first_intact,
-    prune_checkpoints,
-    read_tensors,
-    restore,
-    safetensors_metadata,
-    write_checkpoint,
-)
+from ..checkpoint import MODEL_FILE, STATE_FILE, read_tensors, safetensors_metadata
 from ..data.features import FeatureFile
 from ..data.jsonio import read_json, write_json_atomic
 from ..data.root import DatasetRoot
 from ..errors import ConfigError, DataError
+from .loop import TrainLoop, adamw, lr_schedule
 
 LEGACY_BEST = "best.safetensors"  # the best weights of directories written before ckpt/best_N
 LOG_EVERY = 10  # steps between training-loss lines in metrics.jsonl
@@ -129,8 +120,21 @@ def train_brain(
     val_all = _samples(_load_records(root, dataset, kind, cfg.val_split))
     val = [val_all[i] for i in sorted(np.random.default_rng(cfg.seed).permutation(len(val_all))[: cfg.max_val_records])]
     params = [p for p in brain.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(cfg.warmup, cfg.steps))
+    opt = adamw(params, cfg.lr, cfg.weight_decay)
+    loop = TrainLoop(
+        out,
+        params,
+        opt,
+        torch.optim.lr_scheduler.LambdaLR(opt, lr_schedule(cfg.warmup, cfg.steps)),
+        cfg.steps,
+        cfg.grad_clip,
+        log_every=LOG_EVERY,
+        eval_every=cfg.eval_every,
+        best_metric="val val_loss",
+        best_mode="min",
+        seed=cfg.seed,
+        desc=f"brain {kind}",
+    )
     meta = {
         "kind": kind,
         "dataset": dataset,
@@ -147,49 +151,41 @@ def train_brain(
         "best": None,
         "wall_s": 0.0,
     }
-    last_good = None
+    resumed = False
     if resume and state_file.is_file():
         meta = read_json(state_file)
         if meta.get("config") != dataclasses.asdict(cfg) or meta.get("kind") != kind:
             raise ConfigError(f"{state_file}: --resume with a different brain or config than the checkpoint's")
-        meta, last_good = _resume(brain, opt, sched, out, meta)
+        meta, resumed = _resume(brain, loop, out, meta), True
         log(f"brain train: resuming {kind} at step {meta['step']}")
-    out.mkdir(parents=True, exist_ok=True)
-    bs, step0 = cfg.batch_size, meta["step"]
+    bs = cfg.batch_size
     per_epoch = max(len(train) // bs, 1)
     t0 = time.time() - meta["wall_s"]
+
+    def step() -> dict[str, float]:
+        epoch, j = divmod(loop.step, per_epoch)
+        order = np.random.default_rng([cfg.seed, epoch]).permutation(len(train))
+        batch = obs.batch([train[i] for i in order[j * bs : (j + 1) * bs]])
+        return loop.optimize(lambda: {"loss": brain(batch)})
+
+    def evaluate() -> dict[str, dict]:
+        meta["last"] = validate(brain, obs, val, bs)
+        return {"val": meta["last"]}
+
+    def save(new_best: bool) -> None:
+        nonlocal meta
+        meta = {**meta, "step": loop.step, "wall_s": round(time.time() - t0, 1)}
+        ck_meta = {"kind": kind, "step": loop.step, "lm_fingerprint": meta["lm_fingerprint"]}
+        state = {k: meta[k] for k in ("wall_s", "last")}
+        loop.save(brain.trainable_state_dict(), ck_meta, state, new_best, lambda ptr: _write_state(out, meta, ptr))
+
+    def postfix(rec: dict) -> dict:
+        v = meta.get("last") or {}
+        shown = {"loss": f"{rec['loss']:.3f}"} if "loss" in rec else {}
+        return shown | ({"val": f"{v['val_loss']:.3f}", "acc": f"{v['val_token_acc']:.3f}"} if v else {})
+
     brain.train()
-    with open(out / "metrics.jsonl", "a") as mlog:
-        bar = tqdm(
-            range(step0, cfg.steps),
-            desc=f"brain {kind}",
-            unit="step",
-            dynamic_ncols=True,
-            initial=step0,
-            total=cfg.steps,
-        )
-        for step in bar:
-            epoch, j = divmod(step, per_epoch)
-            order = np.random.default_rng([cfg.seed, epoch]).permutation(len(train))
-            batch = obs.batch([train[i] for i in order[j * bs : (j + 1) * bs]])
-            loss = brain(batch)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            opt.step()
-            sched.step()
-            done = step + 1
-            if done % LOG_EVERY == 0:
-                mlog.write(
-                    json.dumps({"step": done, "loss": round(loss.item(), 5), "lr": sched.get_last_lr()[0]}) + "\n"
-                )
-            if done % cfg.eval_every == 0 or done == cfg.steps:
-                v = validate(brain, obs, val, bs)
-                mlog.write(json.dumps({"step": done, **v}) + "\n")
-                mlog.flush()
-                bar.set_postfix(loss=f"{loss.item():.3f}", val=f"{v['val_loss']:.3f}", acc=f"{v['val_token_acc']:.3f}")
-                meta = _checkpoint(brain, opt, sched, out, meta, done, v, time.time() - t0, last_good)
-                last_good = meta["checkpoint"]
+    loop.run(step, evaluate, save, postfix=postfix, resumed=resumed)
     log(
         f"brain train: {kind} best val loss {meta['best']['val_loss']:.4f}, token acc {meta['best']['val_token_acc']:.4f} "
         f"(step {meta['best']['step']}; {meta['wall_s']:.0f} s) -> {out}"
@@ -197,56 +193,48 @@ def train_brain(
     return meta
 
 
-def _resume(brain: Brain, opt, sched, out: Path, meta: dict) -> tuple[dict, str | None]:
-    """Restore the last intact checkpoint that ``meta`` (state.json) records; returns the state at its
-    step and its path relative to ``out`` (None for a directory of the older flat format)."""
+def _resume(brain: Brain, loop: TrainLoop, out: Path, meta: dict) -> dict:
+    """Restore the last intact checkpoint (checkpoints.json, else the ones ``meta``, state.json, records);
+    returns the state at its step."""
+    if meta.get("best"):  # checkpoints written before the loop kept the best in state.json only
+        loop.best = {"score": meta["best"]["val_loss"], "step": meta["best"]["step"]}
     if "checkpoint" not in meta:  # written before train/checkpoint.py: flat weights-/optim- files
         for key in ("weights", "optimizer"):
             if not meta.get(key):
                 raise DataError(out / STATE, key, "no checkpoint recorded")
         load_trainable(brain, read_tensors(out / meta["weights"]), out / meta["weights"])
-        load_optimizer(opt, out / meta["optimizer"])
+        load_optimizer(loop.optimizer, out / meta["optimizer"])
         with warnings.catch_warnings():  # replay the schedule to the resumed step
             warnings.simplefilter("ignore")
             for _ in range(meta["step"]):
-                sched.step()
-        return meta, None
-    ck, damaged = first_intact(out, [meta["checkpoint"], meta.get("previous")])
-    rel = ck.path.relative_to(out).as_posix()
-    if damaged:
-        print(f"textdreamer: warning: {damaged[0]}; resuming from {rel}", file=sys.stderr)
-    load_trainable(brain, ck.weights, ck.path / MODEL_FILE)
-    st = restore(ck, opt, sched)
+                loop.scheduler.step()
+        loop.step = meta["step"]
+        return meta
+    st = loop.resume(
+        lambda ck: load_trainable(brain, ck.weights, ck.path / MODEL_FILE), [meta["checkpoint"], meta.get("previous")]
+    )
     try:
-        return {**meta, **{k: st[k] for k in ("step", "wall_s", "last")}}, rel
+        return {**meta, **{k: st[k] for k in ("step", "wall_s", "last")}}
     except KeyError as e:
-        raise DataError(ck.path / STATE_FILE, "trainer", f"no {e} recorded") from None
+        raise DataError(out / loop.last / STATE_FILE, "trainer", f"no {e} recorded") from None
 
 
-def _checkpoint(
-    brain: Brain, opt, sched, out: Path, meta: dict, step: int, val: dict, wall: float, last_good: str | None
-) -> dict:
-    """Write the step's checkpoint (and the best one), then state.json; keep the last two checkpoints."""
-    name = f"ckpt/step_{step:07d}"
-    sd = brain.trainable_state_dict()
+def _write_state(out: Path, meta: dict, pointer: dict) -> None:
+    """state.json after the loop wrote a checkpoint (``pointer``: its checkpoints.json to be); removes
+    the flat files of a directory written before ckpt/."""
     legacy = [meta.pop(k, None) for k in ("weights", "optimizer")]
-    ck_meta = {"kind": meta["kind"], "step": step, "lm_fingerprint": meta["lm_fingerprint"]}
-    meta = {**meta, "step": step, "wall_s": round(wall, 1), "last": val}
-    write_checkpoint(out / name, sd, ck_meta, opt, sched, {k: meta[k] for k in ("step", "wall_s", "last")})
-    if meta["best"] is None or val["val_loss"] < meta["best"]["val_loss"]:
-        best = write_checkpoint(out / f"ckpt/best_{step:07d}", sd, ck_meta) / MODEL_FILE
+    if pointer.get("best_step") == meta["step"]:
+        best = out / pointer["best"] / MODEL_FILE
         meta["best"] = {
-            "step": step,
-            **val,
+            "step": meta["step"],
+            **meta["last"],
             "file": best.relative_to(out).as_posix(),
             "digest": brain_digest(best, meta["lm_fingerprint"], meta["kind"]),
         }
-    if last_good != name:
-        meta["previous"] = last_good
-    meta["checkpoint"] = name
+    elif meta["best"]["file"] != LEGACY_BEST:  # a best of state.json only (written before checkpoints.json)
+        pointer.setdefault("best", Path(meta["best"]["file"]).parent.as_posix())
+    meta["checkpoint"], meta["previous"] = pointer["last"], pointer.get("previous")
     write_json_atomic(out / STATE, meta, indent=1)
-    prune_checkpoints(out, {meta["checkpoint"], meta.get("previous"), str(Path(meta["best"]["file"]).parent)})
     for f in legacy + ([LEGACY_BEST] if meta["best"]["file"] != LEGACY_BEST else []):
         if f and (out / f).is_file():
             (out / f).unlink()
-    return meta

@@ -199,9 +199,9 @@ class TrainLoop:
         return st
 
     def save(self, weights, meta: dict, state: dict, new_best: bool = False, on_saved=None) -> None:
-        """Write ``ckpt/{prefix}_N`` (and ``ckpt/best_N`` when ``new_best``), call ``on_saved(name,
-        best_name)``, then checkpoints.json (which prunes all but the last two and the best). Rank 0
-        writes, with the other ranks' RNG states under torchrun."""
+        """Write ``ckpt/{prefix}_N`` (and ``ckpt/best_N`` when ``new_best``), call ``on_saved(pointer)``
+        (the objective's own files; it may add to the pointer), then checkpoints.json (which prunes all
+        but the last two and the best). Rank 0 writes, with the other ranks' RNG states under torchrun."""
         state = {self.step_key: self.step, **state, "best": self.best}
         if self.world > 1:
             rngs = distributed.gather_objects(rng_state())
@@ -215,14 +215,13 @@ class TrainLoop:
         if self.last != name:  # keep the one before: resume falls back to it when the last is damaged
             pointer["previous"] = self.last
         pointer["last"] = self.last = name
-        best = None
         if new_best:
             best = f"ckpt/best_{self.step:07d}"
             write_checkpoint(self.out / best, weights, meta)
             pointer |= {"best": best, "best_score": self.best["score"], f"best_{self.step_key}": self.step}
             pointer["best_metric"] = self.best_metric
         if on_saved is not None:
-            on_saved(name, best)
+            on_saved(pointer)
         write_pointer(self.out, pointer)  # deletes the periodic checkpoints before "previous"
         distributed.barrier()
 
