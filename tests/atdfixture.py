@@ -14,10 +14,10 @@ from pathlib import Path
 import torch
 
 from textdreamer.brains.labels import collect_labels
-from textdreamer.brains.pretrain import pretrain_lm
 from textdreamer.cli import main
 from textdreamer.config import load_config
 from textdreamer.data.root import DatasetRoot
+from textdreamer.train.lm_trainer import pretrain_lm
 from tinyroot import make_tiny_root, write_random_features
 
 DIM = 16

@@ -17,7 +17,6 @@ from textdreamer.brains.brain import ImaginationBrain, StateEstimationBrain, mak
 from textdreamer.brains.cache import EmbeddingCache, Query
 from textdreamer.brains.inputs import Observer, Sample
 from textdreamer.brains.labels import collect_labels
-from textdreamer.brains.pretrain import pretrain_lm
 from textdreamer.brains.testing import save_tiny_instructblip
 from textdreamer.brains.trained import load_brain
 from textdreamer.cli import main
@@ -26,6 +25,7 @@ from textdreamer.data.features import FeatureFile
 from textdreamer.data.root import DatasetRoot
 from textdreamer.errors import ConfigError
 from textdreamer.train.brain_trainer import train_brain
+from textdreamer.train.lm_trainer import pretrain_lm
 from tinyroot import make_tiny_root, write_random_features
 
 TRAINABLE = (
@@ -217,7 +217,7 @@ def test_train_cli_lm_bit_identical_and_checkpoint(setup, tmp_path):
     vals = [r for r in lines if "val_loss" in r]
     assert [r["step"] for r in vals] == [10, 20]
     # the best checkpoint is the validation of the lowest loss, with that validation's metrics
-    best = min(vals, key=lambda r: r["val_loss"])
+    best = {k: v for k, v in min(vals, key=lambda r: r["val_loss"]).items() if k != "val_s"}  # val_s: its time
     assert {k: meta["best"][k] for k in best} == best and meta["best"]["file"].endswith(
         f"best_{best['step']:07d}/model.safetensors"
     )
@@ -225,31 +225,29 @@ def test_train_cli_lm_bit_identical_and_checkpoint(setup, tmp_path):
         train_brain("state", root, "R2R", lm, _cfg("brain.steps=20"), out, log=_quiet)
 
 
-def test_resume_matches_uninterrupted(setup, tmp_path):
+def test_resume_matches_uninterrupted(setup, tmp_path, monkeypatch):
+    from textdreamer.train.loop import TrainLoop
+
     root, lm = setup
     full = train_brain("imagination", root, "R2R", lm, _cfg("brain.steps=20"), tmp_path / "full", log=_quiet)
     # Interrupted at step 10: the first run is configured identically but stopped by a raised error.
-    import textdreamer.train.brain_trainer as bt
+    orig = TrainLoop.save
 
-    orig = bt._checkpoint
-
-    def stop_after(*a, **k):
-        orig(*a, **k)
+    def stop_after(self, *a, **k):
+        orig(self, *a, **k)
         raise KeyboardInterrupt
 
-    bt._checkpoint = stop_after
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            train_brain("imagination", root, "R2R", lm, _cfg("brain.steps=20"), tmp_path / "part", log=_quiet)
-    finally:
-        bt._checkpoint = orig
+    monkeypatch.setattr(TrainLoop, "save", stop_after)
+    with pytest.raises(KeyboardInterrupt):
+        train_brain("imagination", root, "R2R", lm, _cfg("brain.steps=20"), tmp_path / "part", log=_quiet)
+    monkeypatch.setattr(TrainLoop, "save", orig)
     assert json.loads((tmp_path / "part" / "state.json").read_text())["step"] == 10
     res = train_brain(
         "imagination", root, "R2R", lm, _cfg("brain.steps=20"), tmp_path / "part", resume=True, log=_quiet
     )
     a = load_file(str(tmp_path / "full" / full["checkpoint"] / "model.safetensors"))
     b = load_file(str(tmp_path / "part" / res["checkpoint"] / "model.safetensors"))
-    assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_instructblip_backbone_starts_from_its_qformer(setup, tmp_path):

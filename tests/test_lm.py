@@ -9,13 +9,14 @@ import pytest
 import torch
 
 from textdreamer.brains.backbone import load_backbone
-from textdreamer.brains.pretrain import noise_mask, pretrain_lm, span_corrupt, train_corpus
+from textdreamer.brains.pretrain import noise_mask, span_corrupt, train_corpus
 from textdreamer.brains.testing import save_tiny_instructblip, save_tiny_t5
 from textdreamer.brains.tokenizer import sentinel, sentinel_ids, train_tokenizer
 from textdreamer.cli import main
 from textdreamer.config import load_config
 from textdreamer.data.root import DatasetRoot
-from textdreamer.errors import DataError
+from textdreamer.errors import ConfigError, DataError
+from textdreamer.train.lm_trainer import pretrain_lm
 
 
 def _frozen(lm) -> bool:
@@ -164,3 +165,46 @@ def test_full_target_fraction_reconstructs_the_whole_text():
         assert not any(t in sent for t in x) and len(x) < len(y) and set(x) <= set(y)  # tokens deleted, no sentinels
     spans = corrupt_batch(chunks, cfg, sent, eos, pad, np.random.default_rng(0))
     assert all(spans["labels"][b][0].item() == sent[0] for b in range(2))  # span targets start with a sentinel
+
+
+def test_pretrain_resume_equals_uninterrupted(tiny_root, tmp_path, monkeypatch, capsys):
+    """Stopped after its step-4 checkpoint, ``lm pretrain --resume`` reaches the uninterrupted run's
+    weights and metrics; a truncated last checkpoint falls back to the previous one."""
+    from safetensors.torch import load_file
+
+    from textdreamer.train.loop import TrainLoop
+
+    root = DatasetRoot(tiny_root)
+    ov = ["lm.steps=10", "lm.eval_every=4"]
+    full = pretrain_lm(root, "R2R", load_config("tiny", ov).lm, tmp_path / "full", log=lambda *_: None)
+    want = load_file(str(tmp_path / "full" / "model.safetensors"))
+    orig = TrainLoop.save
+
+    def stop_at_4(self, *a, **k):
+        orig(self, *a, **k)
+        if self.step == 4:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(TrainLoop, "save", stop_at_4)
+    with pytest.raises(KeyboardInterrupt):
+        pretrain_lm(root, "R2R", load_config("tiny", ov).lm, tmp_path / "cut", log=lambda *_: None)
+    monkeypatch.setattr(TrainLoop, "save", orig)
+    argv = ["lm", "pretrain", "--root", str(tiny_root), "--dataset", "R2R", "--config", "tiny", *ov, "--resume"]
+    assert main([*argv, "--out", str(tmp_path / "cut")]) == 0
+    got = load_file(str(tmp_path / "cut" / "model.safetensors"))
+    assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in want)
+    m = json.loads((tmp_path / "cut" / "pretrain_metrics.json").read_text())
+    assert (m["heldout_loss"], m["unigram_baseline"]) == (full["heldout_loss"], full["unigram_baseline"])
+    log = [json.loads(line) for line in (tmp_path / "cut" / "pretrain_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == list(range(1, 11))
+
+    f = tmp_path / "full" / "ckpt" / "step_0000010" / "optimizer.safetensors"
+    f.write_bytes(f.read_bytes()[:50])  # the last checkpoint damaged: resume from step 8, train 2 steps again
+    capsys.readouterr()
+    assert main([*argv, "--out", str(tmp_path / "full")]) == 0
+    err = [x for x in capsys.readouterr().err.splitlines() if x.startswith("textdreamer")]
+    assert len(err) == 1 and err[0].endswith("resuming from ckpt/step_0000008")
+    again = load_file(str(tmp_path / "full" / "model.safetensors"))
+    assert all(torch.equal(again[k], want[k]) for k in want)
+    with pytest.raises(ConfigError, match="meta.json: --resume with another lm"):
+        pretrain_lm(root, "R2R", load_config("tiny", [*ov, "lm.lr=0.01"]).lm, tmp_path / "full", resume=True)

@@ -13,12 +13,12 @@ from textdreamer.brains.backbone import load_backbone
 from textdreamer.brains.brain import make_brain
 from textdreamer.brains.inputs import Observer, Sample
 from textdreamer.brains.minilm_lm import build_minilm_t5, minilm_state_dict, minilm_tokenizer, save_minilm_t5
-from textdreamer.brains.pretrain import pretrain_lm
 from textdreamer.brains.testing import save_tiny_t5
 from textdreamer.config import load_config
 from textdreamer.data.features import FeatureFile
 from textdreamer.data.root import DatasetRoot
 from textdreamer.errors import ConfigError
+from textdreamer.train.lm_trainer import pretrain_lm
 from tinyroot import make_tiny_root, write_random_features
 
 DIM = 16

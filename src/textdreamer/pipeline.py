@@ -252,7 +252,7 @@ def featurize_captions(root: Path, features: Path) -> None:
 
 
 def pretrain(root: Path, dataset: str, lm, out: Path) -> None:
-    from .brains.pretrain import pretrain_lm
+    from .train.lm_trainer import pretrain_lm
 
     pretrain_lm(DatasetRoot(root), dataset, lm, out)
 

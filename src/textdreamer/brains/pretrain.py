@@ -1,4 +1,5 @@
-"""Embedded LM: a small T5 pretrained in-project with span corruption on train-split text only.
+"""Embedded LM: the corpus and objective of the small T5 pretrained in-project with span corruption on
+train-split text only (the training run: :func:`textdreamer.train.lm_trainer.pretrain_lm`).
 
 Corpus (:func:`train_corpus`): the instructions of ``{DS}_train.json`` and the per-view captions
 (BLIP global captions and dense captions) of the viewpoints of the scans that the train split uses.
@@ -24,22 +25,12 @@ width 384 is trained (:mod:`.minilm_lm`); the directory loads through ``load_bac
 
 from __future__ import annotations
 
-import json
-import math
-import time
-from pathlib import Path
-
 import numpy as np
 import torch
-from tqdm import tqdm
-from transformers import T5Config, T5ForConditionalGeneration
+from transformers import T5Config
 
 from ..brain_config import LMConfig
-from ..data.jsonio import write_json_atomic
 from ..data.root import DatasetRoot
-from ..errors import ConfigError, DataError
-from . import minilm_lm
-from .tokenizer import sentinel_ids, train_tokenizer
 
 
 def caption_texts(root: DatasetRoot, scan: str) -> list[str]:
@@ -171,17 +162,6 @@ def t5_config(cfg: LMConfig, tokenizer) -> T5Config:
     )
 
 
-def warmup_cosine(warmup: int, steps: int):
-    """LR multiplier: linear warmup over ``warmup`` steps, then cosine decay to 0 at ``steps``."""
-
-    def f(s: int) -> float:
-        if s < warmup:
-            return (s + 1) / warmup
-        return 0.5 * (1 + math.cos(math.pi * min(s - warmup, steps - warmup) / max(steps - warmup, 1)))
-
-    return f
-
-
 @torch.no_grad()
 def heldout_loss(model, batches: list[dict]) -> float:
     """Mean target-token cross-entropy (nats) over fixed held-out batches."""
@@ -205,107 +185,3 @@ def unigram_baseline(train_batches: list[dict], heldout_batches: list[dict], voc
     logp = torch.log(counts / counts.sum())
     ys = torch.cat([b["labels"][b["labels"] != -100] for b in heldout_batches])
     return float(-logp[ys].mean())
-
-
-def pretrain_lm(root: DatasetRoot, dataset: str, cfg: LMConfig, out: str | Path, log=print) -> dict:
-    """Train the tokenizer and the T5 on the train split's text; save both to ``out``; return the metrics."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.time()
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    if cfg.encoder not in ("t5", "minilm"):
-        raise ConfigError(f"lm.encoder: expected t5 or minilm, got {cfg.encoder!r}")
-    if cfg.encoder == "minilm" and cfg.seq_len + 1 > 512:
-        raise ConfigError(f"lm.seq_len {cfg.seq_len}: the MiniLM encoder has 512 positions")
-    texts, info = train_corpus(root, dataset)
-    if len(texts) < 20:
-        raise DataError(
-            root.path / "annotations" / f"{dataset}_train.json",
-            None,
-            f"only {len(texts)} distinct train texts: too few to pretrain an LM",
-        )
-    order = rng.permutation(len(texts))
-    n_held = max(int(round(len(texts) * cfg.heldout_frac)), 4)
-    held_texts = [texts[i] for i in order[:n_held]]
-    train_texts = [texts[i] for i in order[n_held:]]
-    if cfg.encoder == "minilm":  # MiniLM's own WordPiece vocabulary, [unusedK] sentinels
-        tokenizer = minilm_lm.minilm_tokenizer()
-        sent = minilm_lm.sentinel_ids(tokenizer, cfg.extra_ids)
-    else:
-        tokenizer = train_tokenizer(train_texts, cfg.vocab_size, cfg.extra_ids)
-        sent = sentinel_ids(tokenizer, cfg.extra_ids)
-    eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
-    train_chunks, held_chunks = pack(train_texts, tokenizer, cfg.seq_len), pack(held_texts, tokenizer, cfg.seq_len)
-    if not train_chunks or not held_chunks:
-        raise DataError(root.path, dataset, "train text too short to form pretraining sequences")
-    held_rng = np.random.default_rng(cfg.seed + 1)
-    bs = cfg.batch_size
-    held = [
-        corrupt_batch(held_chunks[i : i + bs], cfg, sent, eos, pad, held_rng)
-        for i in range(0, min(len(held_chunks), 32 * bs), bs)
-    ]
-    base_train = [
-        corrupt_batch(train_chunks[i : i + bs], cfg, sent, eos, pad, held_rng) for i in range(0, len(train_chunks), bs)
-    ]
-    baseline = unigram_baseline(base_train, held, len(tokenizer))
-
-    if cfg.encoder == "minilm":  # the MiniLM stays frozen (and in eval mode): only the decoder learns
-        model = minilm_lm.build_minilm_t5(
-            tokenizer, cfg.num_decoder_layers, cfg.num_heads, cfg.d_kv, cfg.d_ff, cfg.dropout, cfg.seed
-        )
-    else:
-        model = T5ForConditionalGeneration(t5_config(cfg, tokenizer))
-    model.train()
-    trained = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(trained, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(cfg.warmup, cfg.steps))
-    log_path = out / "pretrain_log.jsonl"
-    perm, pos = rng.permutation(len(train_chunks)), 0
-    metrics = {"heldout_loss": None}
-    with open(log_path, "w") as logf:
-        bar = tqdm(range(cfg.steps), desc="lm pretrain", unit="step", dynamic_ncols=True)
-        for step in bar:
-            if pos + bs > len(perm):
-                perm, pos = rng.permutation(len(train_chunks)), 0
-            idx = perm[pos : pos + bs]
-            pos += bs
-            batch = corrupt_batch([train_chunks[i] for i in idx], cfg, sent, eos, pad, rng, cfg.full_target_frac)
-            loss = model(**batch).loss
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(trained, 1.0)
-            opt.step()
-            sched.step()
-            rec = {"step": step + 1, "loss": round(loss.item(), 5), "lr": sched.get_last_lr()[0]}
-            if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.steps:
-                rec["heldout_loss"] = round(heldout_loss(model, held), 5)
-                metrics["heldout_loss"] = rec["heldout_loss"]
-                bar.set_postfix(loss=f"{loss.item():.3f}", heldout=f"{rec['heldout_loss']:.3f}")
-            logf.write(json.dumps(rec) + "\n")
-            logf.flush()
-    model.eval()
-    model.save_pretrained(str(out))
-    tokenizer.save_pretrained(str(out))
-    metrics = {
-        "heldout_loss": metrics["heldout_loss"],
-        "unigram_baseline": round(baseline, 5),
-        "steps": cfg.steps,
-        "train_texts": len(train_texts),
-        "heldout_texts": len(held_texts),
-        "train_sequences": len(train_chunks),
-        "heldout_sequences": sum(len(b["labels"]) for b in held),
-        "encoder": cfg.encoder,
-        "vocab": len(tokenizer),
-        "parameters": sum(p.numel() for p in model.parameters()),
-        "trained_parameters": sum(p.numel() for p in trained),
-        "wall_s": round(time.time() - t0, 1),
-        "corpus": {k: v for k, v in info.items() if k != "scans"},
-        "train_scans": info["scans"],
-    }
-    write_json_atomic(out / "pretrain_metrics.json", metrics, indent=1)
-    log(
-        f"lm pretrain: held-out loss {metrics['heldout_loss']:.3f} vs unigram baseline {baseline:.3f} nats "
-        f"({len(train_texts)} train texts, {cfg.steps} steps, {metrics['wall_s']} s) -> {out}"
-    )
-    return metrics

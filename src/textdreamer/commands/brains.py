@@ -39,6 +39,7 @@ def register(sub) -> None:
     p.add_argument("--root", required=True, help="dataset root folder")
     p.add_argument("--dataset", default="SYN", help="annotation set whose train split gives the text")
     p.add_argument("--out", required=True, help="checkpoint directory to write")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     _overrides(p)
     p.set_defaults(func=run_pretrain)
 
@@ -126,10 +127,10 @@ def register(sub) -> None:
 
 
 def run_pretrain(args) -> int:
-    from ..brains.pretrain import pretrain_lm
+    from ..train.lm_trainer import pretrain_lm
 
     cfg = _config(args)
-    m = pretrain_lm(DatasetRoot(args.root), args.dataset, cfg.lm, args.out)
+    m = pretrain_lm(DatasetRoot(args.root), args.dataset, cfg.lm, args.out, resume=args.resume)
     print(json.dumps({k: m[k] for k in ("heldout_loss", "unigram_baseline", "steps", "train_texts", "wall_s")}))
     return 0
 
