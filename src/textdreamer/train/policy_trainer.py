@@ -9,7 +9,8 @@ rollout of 2B items):
   pseudo demonstrator's node (``pid_target`` over the agent's unvisited nodes; STOP at the goal).
 
 The total ``bc_weight * BC + pid_weight * PID`` is backpropagated once (both terms summed: NavGPT-2
-overwrote the BC term), gradients are clipped and AdamW steps. Every ``val_every`` iterations the
+overwrote the BC term), gradients are clipped and AdamW steps (all in :class:`~textdreamer.train.loop.TrainLoop`,
+which also logs, validates and checkpoints). Every ``val_every`` iterations the
 policy decodes greedily on the validation splits (``train.val_max_episodes``: a fixed subset, the
 first n of each split), the real scorer scores it, and the checkpoint of the best SPL on
 ``train.best_split`` (val_seen by default: never select on val_unseen; DUET's rule is one override
