@@ -18,6 +18,7 @@ frozen in eval mode. With an InstructBLIP backbone, Q, the Q-Former and W_p star
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -54,6 +55,18 @@ class BrainInput:
 
     def __len__(self) -> int:
         return len(self.instructions)
+
+
+class PromptToken(NamedTuple):
+    """One LM prompt token: its text; part 0 the system prompt, 1 the instruction, 2 the rest (candidates,
+    task), 3 ``</s>``; its characters [start, end) in that part; the index of the candidate whose direction
+    word it spells in the ``Candidates:`` list (-1: none)."""
+
+    text: str
+    part: int
+    start: int
+    end: int
+    candidate: int
 
 
 class Brain(nn.Module):
@@ -161,15 +174,40 @@ class Brain(nn.Module):
         """(prefix, instruction, suffix) of the LM prompt; only the instruction part is truncated."""
         return f"{self.system_prompt} Instruction:", instruction, self.task_prompt
 
-    def _prompt_ids(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
+    def _prompt_row(self, instruction: str, candidates: list[str] | None, spans: bool = False):
+        """Token ids of one prompt; with ``spans`` also, per token, its (part 0-2, start, end) characters in
+        :meth:`prompt_parts` (the closing ``</s>``: part 3)."""
         tok, cfg = self.tokenizer, self.cfg
-        rows = []
-        for b, instr in enumerate(inp.instructions):
-            pre, mid, post = self.prompt_parts(instr, inp.candidates[b] if inp.candidates else None)
-            enc = tok([pre, mid, post], add_special_tokens=False)["input_ids"]
-            ids = enc[0] + enc[1][: cfg.max_instruction_tokens] + enc[2]
-            rows.append(ids[: cfg.max_prompt_tokens - 1] + [tok.eos_token_id])
-        return _pad(rows, tok.pad_token_id, self.device)
+        parts = self.prompt_parts(instruction, candidates)
+        enc = tok(list(parts), add_special_tokens=False, return_offsets_mapping=spans)
+        keep = (None, cfg.max_instruction_tokens, None)
+        ids = [i for k in range(3) for i in enc["input_ids"][k][: keep[k]]][: cfg.max_prompt_tokens - 1]
+        ids.append(tok.eos_token_id)
+        if not spans:
+            return ids
+        where = [(k, *se) for k in range(3) for se in enc["offset_mapping"][k][: keep[k]]][: len(ids) - 1]
+        return ids, [*where, (3, 0, 0)]
+
+    def _prompt_ids(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
+        cands = inp.candidates or [None] * len(inp)
+        rows = [self._prompt_row(instr, c) for instr, c in zip(inp.instructions, cands)]
+        return _pad(rows, self.tokenizer.pad_token_id, self.device)
+
+    def prompt_tokens(self, instruction: str, candidates: list[str] | None) -> list[PromptToken]:
+        """The prompt's tokens as the LM encoder sees them (after the queries), with where each comes from
+        (a part missing was cut at ``brain.max_prompt_tokens``)."""
+        ids, where = self._prompt_row(instruction, candidates, spans=True)
+        post = self.prompt_parts(instruction, candidates)[2]
+        spans, at = [], post.find("Candidates:")
+        for word in candidates if candidates and at >= 0 else []:
+            at = post.find(word, at)
+            spans.append((at, at + len(word)))
+            at += len(word)
+        tokens = self.tokenizer.convert_ids_to_tokens(ids)
+        return [
+            PromptToken(t, part, s, e, next((c for c, (a, b) in enumerate(spans) if part == 2 and s < b and e > a), -1))
+            for t, (part, s, e) in zip(tokens, where)
+        ]
 
     def _qformer_ids(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
         qt = self.qformer_tokenizer

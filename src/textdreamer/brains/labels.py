@@ -203,14 +203,36 @@ def read_labels(path: str | Path, dataset: str | None = None) -> list[dict]:
     out = []
     with open(path, encoding="utf-8") as f:
         for n, line in enumerate(f, 1):
-            try:
-                rec = json.loads(line)
-                for k in ("key", "instr_id", "scan", "viewpoint", "heading", "instruction", "target"):
-                    rec[k]
-            except (json.JSONDecodeError, KeyError, TypeError):
-                raise DataError(path, f"line {n}", "malformed label record") from None
+            rec = _label_record(line, path, n)
             if dataset is None or rec.get("dataset") == dataset:
                 out.append(rec)
+    return out
+
+
+def _label_record(line: str, path: Path, n: int) -> dict:
+    """Line ``n`` of a labels file as a record; DataError when it is malformed."""
+    try:
+        rec = json.loads(line)
+        for k in ("key", "instr_id", "scan", "viewpoint", "heading", "instruction", "target"):
+            rec[k]
+    except (json.JSONDecodeError, KeyError, TypeError):
+        raise DataError(path, f"line {n}", "malformed label record") from None
+    return rec
+
+
+def episode_labels(root: DatasetRoot, dataset: str, brain: str, instr_id: str) -> dict[int, str]:
+    """{step: target} of one episode's ground-truth path, from the brain's labels files of the dataset's
+    splits (empty where none were collected); only lines naming the episode's key are parsed."""
+    prefix = f"{dataset}:{instr_id}:"
+    out: dict[int, str] = {}
+    for split in root.datasets().get(dataset, []):
+        path = labels_path(root, brain, split)
+        if not path.is_file():
+            continue
+        with open(path, encoding="utf-8") as f:
+            for n, line in enumerate(f, 1):
+                if f'"{prefix}' in line and (rec := _label_record(line, path, n))["key"].startswith(prefix):
+                    out[int(rec["key"][len(prefix) :])] = rec["target"]
     return out
 
 

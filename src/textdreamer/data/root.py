@@ -8,6 +8,7 @@ Layout (DESIGN.md section 1)::
     ROOT/captions/langnav/r2r_blip_DETR_vis2text/{scan}.json.gz
     ROOT/features/{name}.hdf5
     ROOT/labels/{brain}_{split}.jsonl
+    ROOT/rooms.json                                  (SYN only: rooms and their viewpoints)
 
 Derived files (features/, labels/, generated annotations such as R4R) are written to ``work`` (the root
 itself when it is writable) and read from ``work`` first, then from the root.
@@ -153,6 +154,16 @@ class DatasetRoot:
         data = read_json(self.bboxes_file)
         if not isinstance(data, dict):
             raise DataError(self.bboxes_file, None, "expected an object keyed by '{scan}_{vp}'")
+        return data
+
+    @cached_property
+    def rooms(self) -> dict[str, dict]:
+        """SYN's ``rooms.json``: ``scan -> {floors, rooms, viewpoints: {vp: {room, type, floor}}, doors}``
+        (empty dict for a root without it, e.g. real Matterport3D)."""
+        file = self.path / "rooms.json"
+        data = read_json(file) if file.is_file() else {}
+        if not isinstance(data, dict):
+            raise DataError(file, None, "expected an object keyed by scan")
         return data
 
     def captions_file(self, scan: str) -> Path:

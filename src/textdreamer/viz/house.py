@@ -88,8 +88,7 @@ def plot_house(root: DatasetRoot, scan: str, out: str | Path, episode: Episode |
     if scan not in root.scans:
         raise DataError(root.path / "connectivity" / "scans.txt", scan, "unknown scan")
     g = root.graph(scan)
-    rooms_file = root.path / "rooms.json"
-    info = read_json(rooms_file).get(scan) if rooms_file.is_file() else None
+    info = root.rooms.get(scan)
     if info is not None:
         vp_floor = np.array([info["viewpoints"][v]["floor"] for v in g.viewpoints])
         vp_type = [info["viewpoints"][v]["type"] for v in g.viewpoints]
