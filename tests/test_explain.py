@@ -4,24 +4,33 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 from pathlib import Path
 
 import pytest
 import torch
 
 from atdfixture import atd_and_baseline_runs, one_torch_thread
-from textdreamer.agents.explain import custom_episode, trace_episode
+from textdreamer.agents.describe import Describer
+from textdreamer.agents.explain import custom_episode, step_details, trace_episode
 from textdreamer.agents.policy import PolicyAgent, decode_batch, load_policy_agent
 from textdreamer.agents.registry import make_agent
+from textdreamer.brains.directions import candidates
+from textdreamer.brains.labels import CaptionTeacher, labels_path, read_labels
 from textdreamer.cli import main
+from textdreamer.commands.world import world_config
 from textdreamer.data.root import DatasetRoot
+from textdreamer.data.views import ViewText
 from textdreamer.env.graph_env import NavBatchEnv
 from textdreamer.errors import DataError
+from textdreamer.world.generate import generate_world
+from tinyroot import ROOM
 
 INSTR = "Walk through the kitchen and stop in the bathroom."
+NAME = r"[a-z ]+ \([a-z]\d\)"  # a tiny-root viewpoint by what it is: "kitchen (a0)"
 STEP = re.compile(
-    r"^step (\d+): at (\S+) \(heading \d+ deg\): "
-    r"(STOP|-> (\S+)(?: \(\d+ hops\))?)\s+P\(STOP\)=([0-9.]+)$"
+    rf"^step (\d+): at ({NAME}) \(heading \d+ deg\): "
+    rf"(STOP|-> ({NAME})(?: \(\d+ hops\))?)\s+P\(STOP\)=([0-9.]+)$"
 )
 
 
@@ -66,14 +75,23 @@ def test_explain_atd_prints_decisions_texts_and_plots(runs, tmp_path, capsys):
     assert "policy.brains=both" in lines[0] and lines[1] == f"instruction: {INSTR}"
     steps = _steps(lines)
     assert steps and [int(m.group(1)) for _, m in steps] == list(range(len(steps)))
-    assert steps[0][1].group(2) == "a0" and steps[-1][1].group(3) == "STOP"
+    assert steps[0][1].group(2) == "kitchen (a0)" and steps[-1][1].group(3) == "STOP"
     for (k, m), nxt in zip(steps, steps[1:] + [(None, None)]):
         assert 0.0 <= float(m.group(5)) <= 1.0
-        assert lines[k + 1].startswith("  candidates: ") and lines[k + 2].startswith("  state: ")
-        assert lines[k + 3].startswith("  imagination: ")
+        what = [line[:21] for line in lines[k + 1 : k + 6]]
+        assert what == [
+            f"  {w + ':':<19}" for w in ("candidates", "state", "state label", "imagination", "imagination label")
+        ]
+        cands = lines[k + 1][21:].split(", ")  # named by room, e.g. "ahead → bedroom (a3)"
+        assert cands and all(re.fullmatch(rf"(ahead|left|right|behind|up|down) → {NAME}", c) for c in cands)
+        assert lines[k + 3][21:] == "(none: a custom instruction has no ground-truth path)"
+        label = lines[k + 5][21:]  # the candidates' captions, in the candidates' order
+        assert [part.split(":")[0] for part in label.split("; ")] == [c.split(" → ")[0] for c in cands]
+        assert all(re.search(r"(kitchen|hallway|bedroom|bathroom) with", part) for part in label.split("; "))
         if nxt[1] is not None:  # the chosen node is where the next decision is made
             assert m.group(4) == nxt[1].group(2)
-    assert lines[-2].startswith("end: ") and lines[-1] == f"wrote {png}"
+    assert re.fullmatch(rf"end: {NAME}, viewpoint a\d, after \d+ decisions.*", lines[-2])
+    assert lines[-1] == f"wrote {png}"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
 
 
@@ -97,6 +115,62 @@ def test_trace_matches_greedy_eval_decoding(runs):
     short = trace_episode(agent, root, ep, texts=False, max_steps=1)
     assert len(short.steps) == 1 and short.steps[0].state is None and short.steps[0].choice is None
     agent.brains.close()
+
+
+def test_trace_on_the_ground_truth_path_has_the_labels(runs):
+    """Decisions on an episode's ground-truth path carry the collected state label of that path step;
+    every decision carries the imagination label (the candidates' captions) and names, not ids."""
+    root, atd, _ = runs
+    agent = load_policy_agent(atd, root)
+    ep = root.episodes("R2R", "val_unseen")[0]
+    trace = trace_episode(agent, root, ep, dataset="R2R")
+    agent.brains.close()
+    labels = {
+        r["step"]: r["target"]
+        for r in read_labels(labels_path(root, "state", "val_unseen"))
+        if r["instr_id"] == ep.instr_id
+    }
+    teacher = CaptionTeacher(root, ViewText(root))
+    assert trace.steps[0].on_path and trace.steps[0].state_label == labels[0] and labels[0].startswith("done: ")
+    moves = [vp for k, (vp, _, _) in enumerate(trace.trajectory) if k == 0 or vp != trace.trajectory[k - 1][0]]
+    for s in trace.steps:
+        assert s.on_path == (moves[: s.path_index + 1] == ep.path[: s.path_index + 1])
+        assert s.state_label == (labels[s.path_index] if s.on_path else None)
+        assert s.imagination_label == teacher.target(ep.scan, s.candidates)
+        assert s.name == f"{ROOM[s.viewpoint]} ({s.viewpoint})"
+        assert s.candidate_names == [f"{w} → {ROOM[vp]} ({vp})" for vp, w in s.candidates]
+    lines = step_details(trace, trace.steps[0])
+    assert lines[1][0] == "state" and lines[2] == ("state label", labels[0])
+    off = next((s for s in trace.steps if not s.on_path), None)
+    if off is not None:
+        assert dict(step_details(trace, off))["state label"] == "(none: off the ground-truth path)"
+
+
+def test_describer_names_syn_viewpoints_by_room_type(tmp_path):
+    """SYN: the room type of rooms.json (the room id where a house has two of a type) and 4 id characters."""
+    syn = DatasetRoot(generate_world(tmp_path / "syn", world_config("tiny", []), progress=False))
+    for scan, info in list(syn.rooms.items())[:2]:
+        describe = Describer(syn)
+        for vp, v in info["viewpoints"].items():
+            name = describe.name(scan, vp)
+            assert name.startswith(v["type"]) and name.endswith(f"(…{vp[-4:]})") and vp not in name
+            twins = [r for r in info["rooms"].values() if r["type"] == v["type"]]
+            assert (v["room"] is not None and v["room"] in name) == (len(twins) > 1 and v["room"] is not None)
+
+
+def test_describer_names_real_viewpoints_by_their_captions(tmp_path, real_root):
+    """Real Matterport3D (no region labels here): the room its captions name; no captions: 'viewpoint'."""
+    real = DatasetRoot(real_root)
+    ep = real.episodes("R2R", "val_unseen")[0]
+    describe = Describer(real)
+    cands = candidates(real.graph(ep.scan), ep.start, ep.heading)
+    names = describe.candidates(ep.scan, ep.start, cands)
+    assert len(names) == len(cands) and all(re.fullmatch(r"[a-z]+ → [a-z ]+ \(…\w{4}\)", n) for n in names)
+    assert describe.name(ep.scan, None) == "STOP"
+    bare = tmp_path / "bare"
+    (bare / "connectivity").mkdir(parents=True)
+    shutil.copy(real_root / "connectivity" / f"{ep.scan}_connectivity.json", bare / "connectivity")
+    assert Describer(DatasetRoot(bare)).what(ep.scan, ep.start) == "viewpoint"
 
 
 def test_save_pretrained_holds_the_brains_and_decodes_the_same(runs, tmp_path):

@@ -6,11 +6,16 @@ decoding of ``textdreamer eval``) on a one-episode batch and records, per decisi
 * the observation the policy decided on (viewpoint, heading, candidates),
 * the chosen node (the next decision's viewpoint; None = STOP) and the STOP probability,
 * for an ATD run: the brains' generated texts (state R_t, imagination I_t) at that observation and,
-  with SGCA, its attention maps (one [Nq, Mkv] matrix per layer).
+  with SGCA, its attention maps (one [Nq, Mkv] matrix per layer);
+* the names of the viewpoints (:class:`~textdreamer.agents.describe.Describer`: ``kitchen (…7006)``) and,
+  beside the texts, the labels the brains were trained to produce there: the imagination label (the
+  candidates' condensed captions) at every step, the state label where the agent is still on the
+  episode's ground-truth path (its moves so far are the path's first ones).
 
 A decision is only ever made at an unvisited node (visited nodes are masked), so the graph map's
 per-viewpoint STOP probabilities are per step. :func:`custom_episode` builds the episode of a custom
-instruction (no goal); :func:`format_trace` gives the CLI's lines.
+instruction (no goal); :func:`format_trace` gives the CLI's lines, :func:`step_details` the lines of a
+decision shared with the episode figure.
 """
 
 from __future__ import annotations
@@ -27,10 +32,9 @@ from ..data.annotations import Episode
 from ..data.root import DatasetRoot
 from ..env.graph_env import NavBatchEnv
 from ..errors import ConfigError, DataError
+from .describe import EMPTY, Describer
 from .policy import load_policy_agent
 from .rollout import rollout
-
-EMPTY = "(empty)"  # shown for a brain text that generated nothing
 
 
 @dataclass
@@ -46,6 +50,10 @@ class ExplainStep:
         candidates: [(neighbour viewpoint, direction word)] at the brains' snapped heading.
         state, imagination: the brains' generated texts (None where that brain is off).
         attentions: SGCA attention per layer, [Nq, Mkv] float32 (None without SGCA).
+        name, choice_name, candidate_names: ``viewpoint``, ``choice`` and the candidates by what they are
+            (``kitchen (…7006)``, ``STOP``, ``left → kitchen (…7006)``).
+        on_path: the agent's moves so far are the first ones of the ground-truth path (False without one).
+        state_label, imagination_label: the brains' targets here (state: on the path and collected only).
     """
 
     t: int
@@ -59,6 +67,12 @@ class ExplainStep:
     state: str | None = None
     imagination: str | None = None
     attentions: list[np.ndarray] | None = None
+    name: str = ""
+    choice_name: str = ""
+    candidate_names: list[str] = field(default_factory=list)
+    on_path: bool = False
+    state_label: str | None = None
+    imagination_label: str | None = None
 
 
 @dataclass
@@ -120,10 +134,16 @@ def custom_episode(
 
 
 def trace_episode(
-    agent, root: DatasetRoot, episode: Episode, texts: bool = True, max_steps: int | None = None
+    agent,
+    root: DatasetRoot,
+    episode: Episode,
+    texts: bool = True,
+    max_steps: int | None = None,
+    dataset: str | None = None,
 ) -> Trace:
     """Run ``agent`` (a :class:`~textdreamer.agents.policy.PolicyAgent`) greedily on ``episode`` and record
-    every decision; ``texts``: also generate the brains' texts (one batched ``generate`` per brain)."""
+    every decision; ``texts``: also generate the brains' texts (one batched ``generate`` per brain) and
+    their labels (``dataset``: the annotation set whose collected state labels are read)."""
     cfg = agent.cfg
     steps_cap = max_steps or cfg.max_steps
     if steps_cap < 1:
@@ -167,26 +187,54 @@ def trace_episode(
             k += 1
         at.append(k)
     generated = agent.brains.generate(obs) if texts and agent.brains is not None and obs else {}
-    graph = root.graph(episode.scan)
+    graph, scan, describe = root.graph(episode.scan), episode.scan, Describer(root)
     steps = []
     for t, o in enumerate(obs):
         nxt = vps[t + 1] if t + 1 < len(vps) else None
-        steps.append(
-            ExplainStep(
-                t=t,
-                viewpoint=o.viewpoint,
-                heading=o.heading,
-                choice=nxt,
-                hops=at[t + 1] - at[t] if nxt is not None else 0,
-                path_index=at[t],
-                stop_prob=gm.stop_probs[o.viewpoint],
-                candidates=candidates(graph, o.viewpoint, snap_heading(o.heading)),
-                state=generated["state"][t] if "state" in generated else None,
-                imagination=generated["imagination"][t] if "imagination" in generated else None,
-                attentions=attentions[t] if attentions else None,
-            )
+        k = at[t]
+        cands = candidates(graph, o.viewpoint, snap_heading(o.heading))
+        s = ExplainStep(
+            t=t,
+            viewpoint=o.viewpoint,
+            heading=o.heading,
+            choice=nxt,
+            hops=at[t + 1] - k if nxt is not None else 0,
+            path_index=k,
+            stop_prob=gm.stop_probs[o.viewpoint],
+            candidates=cands,
+            state=generated["state"][t] if "state" in generated else None,
+            imagination=generated["imagination"][t] if "imagination" in generated else None,
+            attentions=attentions[t] if attentions else None,
+            name=describe.name(scan, o.viewpoint, path[k - 1] if k else None, o.heading),
+            choice_name=describe.name(scan, nxt, path[at[t + 1] - 1] if nxt is not None else None),
+            candidate_names=describe.candidates(scan, o.viewpoint, cands),
+            on_path=episode.has_goal and path[: k + 1] == episode.path[: k + 1],
         )
+        if s.state is not None and s.on_path and dataset is not None:
+            s.state_label = describe.state_label(dataset, episode.instr_id, k)
+        if s.imagination is not None:
+            s.imagination_label = describe.imagination_label(scan, cands)
+        steps.append(s)
     return Trace(episode, steps, traj, gm, cfg.brains, observations=obs)
+
+
+def step_details(trace: Trace, s: ExplainStep) -> list[tuple[str, str]]:
+    """(what, text) lines below a decision of an ATD trace: the named candidates, then each brain's
+    text beside its label (or why there is none)."""
+    out = [("candidates", ", ".join(s.candidate_names) or "none")]
+    if not trace.episode.has_goal:
+        no_state = "(none: a custom instruction has no ground-truth path)"
+    elif not s.on_path:
+        no_state = "(none: off the ground-truth path)"
+    else:
+        no_state = "(not collected: textdreamer labels collect --brain state)"
+    for kind, text, label, missing in (
+        ("state", s.state, s.state_label, no_state),
+        ("imagination", s.imagination, s.imagination_label, "(none: the root has no captions)"),
+    ):
+        if text is not None:
+            out += [(kind, text or EMPTY), (f"{kind} label", missing if label is None else label)]
+    return out
 
 
 def format_trace(trace: Trace, run: str | Path = "") -> list[str]:
@@ -199,24 +247,16 @@ def format_trace(trace: Trace, run: str | Path = "") -> list[str]:
     if trace.brains == "none":
         lines.append("this run has no brains (policy.brains=none): only nodes and STOP probabilities")
     for s in trace.steps:
-        if s.choice is None:
-            what = "STOP"
-        else:
-            what = f"-> {s.choice}" + (f" ({s.hops} hops)" if s.hops > 1 else "")
+        what = "STOP" if s.choice is None else f"-> {s.choice_name}" + (f" ({s.hops} hops)" if s.hops > 1 else "")
         lines.append(
-            f"step {s.t}: at {s.viewpoint} (heading {math.degrees(s.heading):.0f} deg): {what}   "
-            f"P(STOP)={s.stop_prob:.3f}"
+            f"step {s.t}: at {s.name} (heading {math.degrees(s.heading):.0f} deg): {what}   P(STOP)={s.stop_prob:.3f}"
         )
         if trace.brains != "none":
-            cands = ", ".join(f"{w}: {vp}" for vp, w in s.candidates) or "none"
-            lines.append(f"  candidates: {cands}")
-            if s.state is not None:
-                lines.append(f"  state: {s.state or EMPTY}")
-            if s.imagination is not None:
-                lines.append(f"  imagination: {s.imagination or EMPTY}")
+            lines += [f"  {w + ':':<19}{text}" for w, text in step_details(trace, s)]
     moved = trace.end != (trace.steps[-1].viewpoint if trace.steps else ep.start)
+    end = next((s.name for s in trace.steps if s.viewpoint == trace.end), trace.end)
     lines.append(
-        f"end: {trace.end} after {len(trace.steps)} decisions"
+        f"end: {end}, viewpoint {trace.end}, after {len(trace.steps)} decisions"
         + (" (STOP-at-best: back to the visited node with the highest P(STOP))" if moved else "")
     )
     return lines
