@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import h5py
@@ -322,7 +323,11 @@ def test_explain_prints_text_and_label(setup, tmp_path, capsys):
     explain = ["brain", "explain", "--brain", str(tmp_path / "b"), "--root", str(root.path), "--dataset", "R2R"]
     rc = main([*explain, "--instr-id", ep.instr_id, "--step", "1"])
     out = capsys.readouterr().out
-    assert rc == 0 and "imagination brain:" in out and "label:       ahead:" in out
+    assert rc == 0 and "imagination brain:" in out and f"label:{' ' * 13}ahead:" in out
+    step = next(line for line in out.splitlines() if line.startswith("step 1 at "))  # by room, then the id
+    assert step.startswith(f"step 1 at kitchen ({ep.path[1]}), viewpoint {ep.path[1]} (heading ")
+    cands = next(line for line in out.splitlines() if line.startswith("candidates:"))
+    assert re.fullmatch(r"candidates: +(\w+ → [a-z ]+ \([a-z]\d\)(, )?)+", cands)
     rc = main([*explain, "--instr-id", "nope_0"])
     assert rc == 2
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 
-from ..brains.directions import move_heading
-from ..brains.labels import collect_labels, default_splits, labels_path, read_labels
+from ..brains.directions import candidates, move_heading, snap_heading
+from ..brains.labels import collect_labels, default_splits, episode_labels
 from ..config import load_config
 from ..data.features import FeatureFile
 from ..data.root import DatasetRoot
@@ -193,6 +193,9 @@ def run_cache(args) -> int:
 
 
 def run_explain(args) -> int:
+    import textwrap
+
+    from ..agents.describe import EMPTY, Describer
     from ..brains.inputs import Observer, Sample
     from ..brains.trained import load_brain
 
@@ -214,19 +217,26 @@ def run_explain(args) -> int:
             root.path / "annotations", f"{args.instr_id}.step", f"step {args.step} outside 0..{len(ep.path) - 1}"
         )
     vp = ep.path[args.step]
-    heading = move_heading(root.graph(ep.scan), ep.path, args.step, ep.heading)
+    graph = root.graph(ep.scan)
+    heading = move_heading(graph, ep.path, args.step, ep.heading)
     feats = FeatureFile(args.features and root.feature_file(args.features) or meta["features"])
     obs = Observer(root, feats)
     text = brain.generate(obs.batch([Sample(ep.instruction, ep.scan, vp, heading)]))[0]
-    key, label = f"{args.dataset}:{ep.instr_id}:{args.step}", None
-    for split in root.datasets().get(args.dataset, []):
-        p = labels_path(root, meta["kind"], split)
-        if p.is_file():
-            label = next((r["target"] for r in read_labels(p, args.dataset) if r["key"] == key), None)
-            if label is not None:
-                break
+    describe, cands = Describer(root), candidates(graph, vp, snap_heading(heading))
+    label = episode_labels(root, args.dataset, meta["kind"], ep.instr_id).get(args.step)
+    if label is None and meta["kind"] == "imagination":  # the candidates' captions, as labels collect makes them
+        label = describe.imagination_label(ep.scan, cands)
+    came_from = ep.path[args.step - 1] if args.step else None
     print(f"instruction: {ep.instruction}")
-    print(f"step {args.step} at {vp} (heading {heading:.2f} rad)")
-    print(f"{meta['kind']} brain: {text}")
-    print(f"label:       {label if label is not None else '(not collected)'}")
+    print(
+        f"step {args.step} at {describe.name(ep.scan, vp, came_from, heading)}, viewpoint {vp} "
+        f"(heading {heading:.2f} rad)"
+    )
+    rows = (
+        ("candidates", ", ".join(describe.candidates(ep.scan, vp, cands)) or "none"),
+        (f"{meta['kind']} brain", text or EMPTY),
+        ("label", label if label is not None else "(not collected)"),
+    )
+    for what, line in rows:
+        print(textwrap.fill(line, width=100, initial_indent=f"{what + ':':<19}", subsequent_indent=" " * 19))
     return 0

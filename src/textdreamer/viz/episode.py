@@ -6,8 +6,11 @@ run's policy (``textdreamer eval`` decoding: STOP-at-best as configured), scores
 reference scorer and draws one panel per floor. Viewpoints the agent's graph map knew at the end
 are ringed (visited: filled ring; seen but unvisited: hollow), so backtracking over the partial graph
 is visible. For an ATD run (and for ``textdreamer explain --plot``) a text panel on the right lists
-each decision: its step number on the map, the chosen node or STOP, P(STOP), and the brains' state and
-imagination texts. A goal-less episode (a custom instruction) has no ground truth drawn.
+each decision: its step number on the map, where it was made and the chosen node (by what they are:
+``kitchen (…7006)``) or STOP, P(STOP), the named candidates and the brains' state and imagination texts,
+each beside the label it was trained to produce (:func:`~textdreamer.agents.explain.step_details`);
+every line is wrapped to the panel's width. A goal-less episode (a custom instruction) has no ground
+truth drawn.
 """
 
 from __future__ import annotations
@@ -23,10 +26,9 @@ import numpy as np  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
-from ..agents.explain import EMPTY, trace_episode
+from ..agents.explain import step_details, trace_episode
 from ..agents.policy import load_policy_agent
 from ..data.annotations import Episode, annotation_file  # noqa: E402
-from ..data.jsonio import read_json  # noqa: E402
 from ..data.root import DatasetRoot  # noqa: E402
 from ..errors import DataError  # noqa: E402
 from ..eval.scorer import score
@@ -39,43 +41,39 @@ GOAL_COLOUR = "#d62728"
 
 TEXT_PANEL_W = 6.5  # inches of the per-step text panel
 TEXT_FONT = 6.0  # points (monospace) of the text panel
+TEXT_LINE = TEXT_FONT * 1.3 / 72  # inches per text line
+CHAR_W = 0.62 * TEXT_FONT / 72  # inches per monospace character (DejaVu Sans Mono: 0.602 em)
+INFO_LINE = 0.17  # inches per line of the title and instruction below the maps
 
 
-def run_episode(root: DatasetRoot, run: str | Path, episode: Episode):
+def run_episode(root: DatasetRoot, run: str | Path, episode: Episode, dataset: str | None = None):
     """The :class:`~textdreamer.agents.explain.Trace` of the run's greedy policy on ``episode`` (its brains
-    serve the policy and, for an ATD run, their texts are generated per step)."""
+    serve the policy and, for an ATD run, their texts and labels are given per step; ``dataset``: the
+    annotation set whose state labels are read)."""
     agent = load_policy_agent(run, root)
     try:
-        return trace_episode(agent, root, episode)
+        return trace_episode(agent, root, episode, dataset=dataset)
     finally:
         if agent.brains is not None:
             agent.brains.close()
 
 
-def _short(vp: str | None, n: int = 10) -> str:
-    return "STOP" if vp is None else vp if len(vp) <= n else vp[: n - 1] + "~"
-
-
-def step_text_lines(steps, width: int) -> list[tuple[str, bool]]:
-    """(line, is_header) of the text panel; each decision is numbered as its viewpoint on the map."""
+def step_text_lines(trace, width: int) -> list[tuple[str, bool]]:
+    """(line, is_header) of the text panel, every line at most ``width`` characters; each decision is
+    numbered as its viewpoint on the map."""
     out = []
-    for s in steps:
-        head = f"{s.path_index}: {_short(s.viewpoint)} -> {_short(s.choice)}   P(STOP) {s.stop_prob:.2f}"
-        if s.hops > 1:
-            head += f"  ({s.hops} hops)"
-        out.append((head, True))
-        if s.imagination is not None:
-            out.append(("  candidates: " + (", ".join(f"{w} {_short(vp)}" for vp, w in s.candidates) or "none"), False))
-        for name, text in (("state", s.state), ("imagination", s.imagination)):
-            if text is not None:
-                wrapped = textwrap.wrap(f"{name}: {text or EMPTY}", width=width, subsequent_indent="   ")
-                out.extend(("  " + line, False) for line in wrapped)
+    for s in trace.steps:
+        head = f"{s.path_index}: {s.name} -> {s.choice_name}   P(STOP) {s.stop_prob:.2f}"
+        head += f"  ({s.hops} hops)" if s.hops > 1 else ""
+        out += [(line, True) for line in textwrap.wrap(head, width=width, subsequent_indent="   ")]
+        for what, text in step_details(trace, s) if trace.brains != "none" else []:
+            wrapped = textwrap.wrap(f"{what}: {text}", width=width - 2, subsequent_indent=" " * (len(what) + 2))
+            out += [("  " + line, False) for line in wrapped]
     return out
 
 
 def _floors(root: DatasetRoot, scan: str, g) -> tuple[np.ndarray, list[str], int]:
-    rooms_file = root.path / "rooms.json"
-    info = read_json(rooms_file).get(scan) if rooms_file.is_file() else None
+    info = root.rooms.get(scan)
     if info is not None:
         return (
             np.array([info["viewpoints"][v]["floor"] for v in g.viewpoints]),
@@ -116,10 +114,10 @@ def plot_episode_figure(
     out: str | Path,
     graph_map=None,
     title: str = "",
-    steps=None,
+    trace=None,
 ) -> Path:
-    """Draw the figure of one episode (ground truth + ``trajectory``) to ``out``; ``steps``: the
-    :class:`~textdreamer.agents.explain.ExplainStep` list of a trace, drawn as a text panel on the right."""
+    """Draw the figure of one episode (ground truth + ``trajectory``) to ``out``; ``trace``: a
+    :class:`~textdreamer.agents.explain.Trace` whose decisions are drawn as a text panel on the right."""
     g = root.graph(episode.scan)
     floor, vtype, n_floors = _floors(root, episode.scan, g)
     pos = g.positions
@@ -128,21 +126,27 @@ def plot_episode_figure(
     agent = [i for k, i in enumerate(agent) if k == 0 or i != agent[k - 1]]  # stays are not steps
     span = np.ptp(pos[:, :2], axis=0) if g.num_nodes > 1 else np.ones(2)
     panel_w = float(np.clip(0.45 * max(span), 5.0, 9.0))
-    fig_w = panel_w * n_floors
-    fig_h = panel_w * 0.95 + 1.4
-    text_lines = []
-    if steps is not None:
-        text_lines = step_text_lines(steps, int(0.78 * TEXT_PANEL_W * 72 / (0.6 * TEXT_FONT)))
-        fig_h = max(fig_h, 2.2 + len(text_lines) * TEXT_FONT * 1.3 / 72)
-        fig = plt.figure(figsize=(fig_w + TEXT_PANEL_W, fig_h))
-        grid = fig.add_gridspec(1, n_floors + 1, width_ratios=[panel_w] * n_floors + [TEXT_PANEL_W])
-        axes = [fig.add_subplot(grid[0, f]) for f in range(n_floors)]
-        text_ax = fig.add_subplot(grid[0, n_floors])
+    maps_w = panel_w * n_floors
+    fig_w = maps_w + (TEXT_PANEL_W if trace is not None else 0.0)
+    head = f"{episode.instr_id}" + (f"  ({title})" if title else "")
+    if metrics:
+        head += "   " + "  ".join(
+            f"{k} {metrics[k]:.2f}" if k in ("NE", "TL") else f"{k} {100 * metrics[k]:.0f}"
+            for k in ("SR", "SPL", "NE", "TL", "nDTW")
+            if k in metrics
+        )
+    info = textwrap.wrap(head, width=int(fig_w * 15)) + textwrap.wrap(episode.instruction, width=int(fig_w * 15))
+    text_w = TEXT_PANEL_W - 0.35  # inches the panel's lines may take
+    text_lines = step_text_lines(trace, int(text_w / CHAR_W)) if trace is not None else []
+    # top 12% for the legend, the info lines and 0.5 in below the maps; the text panel spans the maps' height
+    fig_h = max(panel_w * 0.95 + 1.4, (len(text_lines) * TEXT_LINE + INFO_LINE * len(info) + 0.9) / 0.88)
+    fig = plt.figure(figsize=(fig_w, fig_h))
+    bottom = min(0.45, (0.5 + INFO_LINE * len(info)) / fig_h)
+    grid = fig.add_gridspec(1, n_floors, left=0.6 / fig_w, right=(maps_w - 0.15) / fig_w, top=0.88, bottom=bottom)
+    axes = [fig.add_subplot(grid[0, f]) for f in range(n_floors)]
+    if trace is not None:
+        text_ax = fig.add_axes((maps_w / fig_w + 0.2 / fig_w, bottom, text_w / fig_w, 0.88 - bottom))
         text_ax.axis("off")
-        fig_w += TEXT_PANEL_W
-    else:
-        fig, axes = plt.subplots(1, n_floors, figsize=(fig_w, fig_h), squeeze=False)
-        axes = axes[0]
     known_visited = set(graph_map.visited_nodes()) if graph_map is not None else set()
     known_seen = set(graph_map.unvisited_nodes()) if graph_map is not None else set()
     for f, ax in enumerate(axes):
@@ -225,24 +229,18 @@ def plot_episode_figure(
     if not episode.has_goal:  # a custom instruction: no ground truth, no goal
         legend = [legend[1], legend[2], legend[4], legend[5]]
     fig.legend(handles=legend, loc="upper center", ncol=3, fontsize=7, frameon=False, bbox_to_anchor=(0.5, 0.995))
-    head = f"{episode.instr_id}" + (f"  ({title})" if title else "")
-    if metrics:
-        head += "   " + "  ".join(
-            f"{k} {metrics[k]:.2f}" if k in ("NE", "TL") else f"{k} {100 * metrics[k]:.0f}"
-            for k in ("SR", "SPL", "NE", "TL", "nDTW")
-            if k in metrics
-        )
-    lines = textwrap.wrap(head, width=int(fig_w * 15)) + textwrap.wrap(episode.instruction, width=int(fig_w * 15))
-    line_h = 0.17 / fig.get_figheight()
-    bottom = 0.05 + line_h * len(lines)
-    fig.subplots_adjust(left=0.08, right=0.98, top=0.88, bottom=min(0.45, bottom + 0.05), wspace=0.18)
-    for k, line in enumerate(lines):
+    for k, line in enumerate(info):
         fig.text(
-            0.02, bottom - line_h * (k + 1), line, fontsize=7.5, va="top", fontweight="bold" if k == 0 else "normal"
+            0.02,
+            (0.05 + INFO_LINE * (len(info) - k)) / fig_h,
+            line,
+            fontsize=7.5,
+            va="top",
+            fontweight="bold" if k == 0 else "normal",
         )
-    if steps is not None:
+    if trace is not None:
         text_ax.set_title("decisions (number = agent step on the map)", fontsize=8, loc="left")
-        line_ax = TEXT_FONT * 1.3 / 72 / (fig.get_figheight() * text_ax.get_position().height)
+        line_ax = TEXT_LINE / (fig_h * (0.88 - bottom))
         for k, (line, header) in enumerate(text_lines or [("no decisions", True)]):
             text_ax.text(
                 0.0,
@@ -272,7 +270,7 @@ def find_episode(root: DatasetRoot, dataset: str, split: str, instr_id: str) -> 
 def plot_episode(root: DatasetRoot, dataset: str, split: str, run: str | Path, instr_id: str, out: str | Path) -> Path:
     """Decode ``instr_id`` with the run's policy, score it, and write the figure."""
     episode = find_episode(root, dataset, split, instr_id)
-    trace = run_episode(root, run, episode)
+    trace = run_episode(root, run, episode, dataset)
     metrics = None
     if episode.has_goal:
         _, per = score(root, dataset, split, {instr_id: [s[0] for s in trace.trajectory]}, allow_partial=True)
@@ -295,5 +293,5 @@ def plot_trace(
         out,
         graph_map=trace.graph_map,
         title=title,
-        steps=trace.steps if texts else None,
+        trace=trace if texts else None,
     )
