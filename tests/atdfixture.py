@@ -34,8 +34,9 @@ def one_torch_thread() -> Iterator[None]:
         torch.set_num_threads(n)
 
 
-def build_brains(base: Path) -> tuple[DatasetRoot, Path, dict[str, Path], Path]:
-    """(root, lm dir, {kind: brain dir}, cache file); run it with torch at one thread."""
+def build_brains(base: Path, brain_extra: tuple[str, ...] = ()) -> tuple[DatasetRoot, Path, dict[str, Path], Path]:
+    """(root, lm dir, {kind: brain dir}, cache file); ``brain_extra``: ``brain.*`` overrides of both
+    brains; run it with torch at one thread."""
     root = DatasetRoot(make_tiny_root(base / "root"))
     write_random_features(root, DIM)
     for kind in ("state", "imagination"):
@@ -64,6 +65,7 @@ def build_brains(base: Path) -> tuple[DatasetRoot, Path, dict[str, Path], Path]:
                     str(dirs[kind]),
                     "brain.steps=4",
                     "brain.eval_every=4",
+                    *brain_extra,
                 ]
             )
             == 0
@@ -101,9 +103,11 @@ def atd_overrides(brains, mode: str = "both") -> list[str]:
     ]
 
 
-def atd_and_baseline_runs(base: Path, *atd_extra: str) -> tuple[DatasetRoot, Path, Path]:
+def atd_and_baseline_runs(
+    base: Path, *atd_extra: str, brain_extra: tuple[str, ...] = ()
+) -> tuple[DatasetRoot, Path, Path]:
     """(root, ATD run, baseline run) on :func:`build_brains`' output, each trained 2 iterations."""
-    brains = build_brains(base)
+    brains = build_brains(base, brain_extra)
     root = brains[0]
     out = {}
     for name, extra in (("atd", [*atd_overrides(brains), *atd_extra]), ("base", [])):

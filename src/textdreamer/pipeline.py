@@ -620,8 +620,9 @@ def _evaluate(
 
 
 def _figures(fig_dir: Path, root: Path, dataset: str, policy_dirs: dict[str, Path]) -> None:
-    """Fig. 4 (SR/SPL over iterations, baseline vs ATD), Fig. 3 (SGCA attention at a step of the first
-    val_unseen episode) and that episode's trajectory with the per-step state and imagination text."""
+    """Fig. 4 (SR/SPL over iterations, baseline vs ATD), Fig. 3 (SGCA attention at the first decision steps
+    of the first val_unseen episode) and that episode's trajectory with the per-step state and
+    imagination texts beside their labels."""
     from .viz.episode import plot_episode
     from .viz.figures import attention_maps, plot_attention, plot_curves
 
@@ -632,7 +633,7 @@ def _figures(fig_dir: Path, root: Path, dataset: str, policy_dirs: dict[str, Pat
     droot = DatasetRoot(root)
     episode = droot.episodes(dataset, "val_unseen")[0]
     plot_attention(
-        attention_maps(policy_dirs["ATD"], droot, dataset, "val_unseen", episode.instr_id, 0),
+        attention_maps(policy_dirs["ATD"], droot, dataset, "val_unseen", episode.instr_id),
         fig_dir / "sgca_attention.png",
     )
     plot_episode(droot, dataset, "val_unseen", policy_dirs["ATD"], episode.instr_id, fig_dir / "episode_atd.png")

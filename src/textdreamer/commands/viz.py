@@ -43,17 +43,18 @@ def register(sub) -> None:
     e.set_defaults(func=run_plot_episode)
     a = psub.add_parser(
         "attention",
-        help="SGCA attention of an ATD policy at one step (paper Fig. 3)",
+        help="SGCA attention of an ATD policy at some decision steps (paper Fig. 3)",
         description="Decode one episode with an ATD run (policy.brains=both) and plot its SGCA "
-        "attention at one decision step: one matrix per layer, rows = state tokens, "
-        "columns = imagination tokens (Q-Former queries q0.. then the prompt tokens).",
+        "attention at decision steps side by side: one matrix per layer and step, rows = state tokens "
+        "(with their step), columns = imagination tokens (Q-Former queries q0.. then the prompt tokens, "
+        "candidate directions named by what they lead to); titles give the largest row difference.",
     )
     a.add_argument("--run", required=True, help="ATD policy run directory or a checkpoint directory")
     a.add_argument("--root", required=True, help="dataset root folder")
     a.add_argument("--dataset", default="R2R", help="annotation set of --instr-id")
     a.add_argument("--split", default="val_unseen", help="split of --instr-id")
     a.add_argument("--instr-id", required=True, help="the episode")
-    a.add_argument("--step", type=int, default=0, help="decision step (0-based)")
+    a.add_argument("--step", type=int, nargs="+", default=None, help="decision steps (0-based; default: the first 4)")
     a.add_argument("--out", required=True, help="output PNG file")
     a.set_defaults(func=run_plot_attention)
     c = psub.add_parser(

@@ -1,17 +1,23 @@
 """Paper figures of trained runs (matplotlib, Agg, PNG).
 
 * :func:`attention_maps` / :func:`plot_attention` (paper Fig. 3): the SGCA attention of an ATD policy
-  at one decision step of an episode, one matrix per layer. Rows are the query tokens (the state's
-  with ``left_to_right``, the imagination's with ``right_to_left``), columns the key tokens; both
-  are labelled ``q0..q{n-1}`` (the brain's Q-Former queries) followed by the brain's prompt tokens
-  (its tokenizer on its prompt, as the LM encoder saw them).
+  at several decision steps of an episode side by side (the state differs from step to step), one
+  matrix per layer and step. Rows are the query tokens (the state's with ``left_to_right``, the
+  imagination's with ``right_to_left``), labelled with their step (``t1 q0``), columns the key tokens;
+  both are ``q0..q{n-1}`` (the brain's Q-Former queries) followed by the brain's prompt tokens (its
+  tokenizer on its prompt, as the LM encoder saw them), where the tokens of a candidate's direction
+  word are labelled with the candidate (``left → kitchen (…7006)``). Each panel's title gives its
+  largest row difference and the figure's title the largest of all (``max row difference 0.000``:
+  every query token attends alike, which the figure then says).
 * :func:`val_curves` / :func:`plot_curves` (paper Fig. 4): SR and SPL over training iterations from
   the ``val`` events of runs' ``metrics.jsonl`` (e.g. baseline vs ATD).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import re
+import textwrap
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import matplotlib
@@ -22,7 +28,6 @@ import numpy as np  # noqa: E402
 
 from ..agents.explain import has_sgca, trace_episode
 from ..agents.policy import load_policy_agent
-from ..brains.inputs import Sample
 from ..data.root import DatasetRoot  # noqa: E402
 from ..errors import ConfigError, DataError  # noqa: E402
 from ..train.run_log import METRICS_FILE, val_records
@@ -30,42 +35,126 @@ from .episode import find_episode
 
 
 @dataclass
-class AttentionMaps:
+class StepAttention:
     """SGCA attention at one decision step.
 
     Attributes:
+        step: decision index; name / choice_name: where it was made and where it went (``kitchen (…7006)``,
+            ``STOP``); stop_prob: P(STOP) there.
         layers: per SGCA layer, [Nq, Mkv] float32 (each row sums to 1).
-        rows, cols: Nq and Mkv token labels; row_kind / col_kind: which brain gives them.
-        instr_id, instruction, step (decision index), viewpoint, choice (None: STOP), stop_prob.
+        rows, cols: Nq and Mkv token labels (rows carry the step: ``t1 q0``; a key token spelling a
+            candidate's direction word names the candidate: ``left → kitchen (…7006)``).
     """
 
+    step: int
+    name: str
+    choice_name: str
+    stop_prob: float
     layers: list[np.ndarray]
     rows: list[str]
     cols: list[str]
+
+    def row_difference(self, layer: int) -> float:
+        """The largest difference between two rows of a layer's map, over the columns (0: every query
+        token attends alike)."""
+        a = self.layers[layer]
+        return float((a.max(0) - a.min(0)).max()) if a.size else 0.0
+
+
+@dataclass
+class AttentionMaps:
+    """SGCA attention of an episode at one or more decision steps (side by side in the figure).
+
+    Attributes:
+        steps: one :class:`StepAttention` per plotted step, in step order.
+        row_kind / col_kind: which brain gives the queries / keys; instr_id, instruction: the episode.
+        notes: what the reader should know, e.g. that a prompt was cut before its candidates.
+    """
+
+    steps: list[StepAttention]
     row_kind: str
     col_kind: str
     instr_id: str
     instruction: str
-    step: int
-    viewpoint: str
-    choice: str | None
-    stop_prob: float
+    notes: list[str] = field(default_factory=list)
+
+    def step_difference(self) -> float | None:
+        """The largest difference between two plotted steps' maps of one layer, over the query rows both
+        have and the key columns with the same token at the same place (the prompts' shared part); None:
+        fewer than two steps. 0 when the policy attends alike wherever it is."""
+        diffs = []
+        for i, a in enumerate(self.steps):
+            for b in self.steps[i + 1 :]:
+                cols = [m for m, (x, y) in enumerate(zip(a.cols, b.cols)) if x == y]
+                nq = min(a.layers[0].shape[0], b.layers[0].shape[0])
+                diffs += [float(np.abs(x[:nq, cols] - y[:nq, cols]).max()) for x, y in zip(a.layers, b.layers) if cols]
+        return max(diffs) if diffs else None
 
 
-def prompt_token_labels(brain, observer, observation) -> list[str]:
-    """Labels of a brain's encoder states at ``observation``: ``q0..q{n-1}`` then the prompt tokens."""
-    inp = observer.batch(
-        [Sample(observation.instruction, observation.scan, observation.viewpoint, observation.heading)]
-    )
-    ids, mask = brain._prompt_ids(inp)  # the prompt ids exactly as brain.encode builds them
-    tokens = brain.tokenizer.convert_ids_to_tokens(ids[0][mask[0].bool()].tolist())
-    return [f"q{i}" for i in range(brain.num_queries)] + [t.replace("\u2581", "_") for t in tokens]
+def prompt_token_groups(
+    brain, observer, observation, candidate_names: list[str] | None = None
+) -> tuple[list[str], list[int], str | None]:
+    """A brain's encoder states at ``observation`` in readable groups: (group labels, the group of each
+    state, note). Groups: the Q-Former queries ``q0..q{n-1}``, ``[system prompt]``, each instruction word,
+    each candidate's direction word (labelled with ``candidate_names``, in candidate order), ``[task
+    prompt]`` (the rest) and ``</s>``; a fixed part's label gives its token count (``[system prompt: 98
+    tokens]``: its column sums that many tokens' attention). The note says when ``brain.max_prompt_tokens`` cut the instruction
+    or the candidates off the prompt."""
+    words = observer.directions(observation.scan, observation.viewpoint, observation.heading)
+    tokens = brain.prompt_tokens(observation.instruction, words)
+    names = candidate_names or words
+    spans = [(m.end(), m.group()) for m in re.finditer(r"\S+", observation.instruction)]
+    keys: dict[tuple, str] = {("q", i): f"q{i}" for i in range(brain.num_queries)}
+    order = list(keys)
+    for t in tokens:
+        if t.candidate >= 0:
+            key, label = ("candidate", t.candidate), names[t.candidate]
+        elif t.part == 1:
+            w = next((k for k, (end, _) in enumerate(spans) if t.start < end), len(spans) - 1)
+            key, label = ("word", w), spans[w][1]
+        else:
+            key, label = ("part", t.part), ("[system prompt]", "", "[task prompt]", "</s>")[t.part]
+        keys.setdefault(key, label)
+        order.append(key)
+    for part in (0, 2):  # the prompt's fixed parts: how many tokens their column sums
+        if (n := order.count(("part", part))) > 1:
+            keys["part", part] = f"{keys['part', part][:-1]}: {n} tokens]"
+    index = {key: k for k, key in enumerate(keys)}
+    lost = ["instruction"] if all(t.part != 1 for t in tokens) else []
+    if brain.kind == "imagination" and words and all(t.candidate < 0 for t in tokens):
+        lost.append("candidates")
+    note = None
+    if lost:
+        note = (
+            f"the {brain.kind} prompt is cut at brain.max_prompt_tokens={brain.cfg.max_prompt_tokens}: "
+            f"no {' or '.join(lost)} token reaches its LM"
+        )
+    return list(keys.values()), [index[key] for key in order], note
+
+
+def group_attention(a: np.ndarray, rows: list[int], cols: list[int]) -> np.ndarray:
+    """[Nq, Mkv] attention over token groups: the mean of a group's query rows, the sum over a group's key
+    columns (rows still sum to 1)."""
+    r = np.zeros((max(rows) + 1, a.shape[0]), dtype=np.float32)
+    r[rows, np.arange(a.shape[0])] = 1.0
+    c = np.zeros((a.shape[1], max(cols) + 1), dtype=np.float32)
+    c[np.arange(a.shape[1]), cols] = 1.0
+    return (r / r.sum(1, keepdims=True)) @ a @ c
+
+
+DEFAULT_STEPS = 4  # decision steps plotted when none are asked for
 
 
 def attention_maps(
-    run: str | Path, root: DatasetRoot | str | Path, dataset: str, split: str, instr_id: str, step: int
+    run: str | Path,
+    root: DatasetRoot | str | Path,
+    dataset: str,
+    split: str,
+    instr_id: str,
+    steps: int | list[int] | None = None,
 ) -> AttentionMaps:
-    """Decode ``instr_id`` greedily with the ATD run's policy and return the SGCA attention of decision ``step``.
+    """Decode ``instr_id`` greedily with the ATD run's policy and return the SGCA attention of decision
+    ``steps`` (one index or several; default: the first ``DEFAULT_STEPS``).
 
     A run without SGCA attention (``policy.brains`` other than both, or ``sgca_variant=parallel``) or a
     step the episode did not reach is a ConfigError.
@@ -81,65 +170,91 @@ def attention_maps(
                 f"sgca_variant={cfg.sgca_variant}; needs brains=both and a non-parallel variant)"
             )
         trace = trace_episode(agent, root, episode, texts=False)
-        if not 0 <= step < len(trace.steps):
-            raise ConfigError(f"--step {step}: episode {instr_id} has decision steps 0..{len(trace.steps) - 1}")
-        s, ob = trace.steps[step], trace.observations[step]
+        n = len(trace.steps)
+        wanted = list(range(min(n, DEFAULT_STEPS))) if steps is None else [steps] if isinstance(steps, int) else steps
+        if not wanted:
+            raise ConfigError("plot attention: no decision step asked for")
+        bad = [k for k in wanted if not 0 <= k < n]
+        if bad:
+            raise ConfigError(f"--step {bad[0]}: episode {instr_id} has decision steps 0..{n - 1}")
         query_kind = "state" if cfg.sgca_variant == "left_to_right" else "imagination"
         key_kind = "imagination" if query_kind == "state" else "state"
         src = agent.brains
-        labels = {  # oracle serving has no brain prompts: tokens are numbered
-            k: prompt_token_labels(src.brains[k], src.observer, ob) if k in src.brains else []
-            for k in (query_kind, key_kind)
-        }
+        out, notes = [], {}
+        for k in sorted(set(wanted)):
+            s, ob = trace.steps[k], trace.observations[k]
+            groups = {}
+            for kind, n in zip((query_kind, key_kind), s.attentions[0].shape):
+                labels, of, note = (
+                    prompt_token_groups(src.brains[kind], src.observer, ob, s.candidate_names)
+                    if kind in src.brains
+                    else ([], [], None)
+                )
+                if len(of) != n:  # oracle serving or pooled tokens (policy.brain_tokens): numbered
+                    labels, of = [str(i) for i in range(n)], list(range(n))
+                groups[kind] = labels, of
+                notes.update({note: None} if note else {})
+            (rows, row_of), (cols, col_of) = groups[query_kind], groups[key_kind]
+            layers = [group_attention(a, row_of, col_of) for a in s.attentions]
+            rows = [f"t{k} {r}" for r in rows]
+            out.append(StepAttention(k, s.name, s.choice_name, s.stop_prob, layers, rows, cols))
     finally:
         if agent.brains is not None:
             agent.brains.close()
-    nq, mk = s.attentions[0].shape
-    rows = labels[query_kind] if len(labels[query_kind]) == nq else [str(i) for i in range(nq)]
-    cols = labels[key_kind] if len(labels[key_kind]) == mk else [str(i) for i in range(mk)]
-    return AttentionMaps(
-        s.attentions,
-        rows,
-        cols,
-        query_kind,
-        key_kind,
-        instr_id,
-        episode.instruction,
-        step,
-        s.viewpoint,
-        s.choice,
-        s.stop_prob,
-    )
+    return AttentionMaps(out, query_kind, key_kind, instr_id, episode.instruction, list(notes))
 
 
 def plot_attention(maps: AttentionMaps, out: str | Path) -> Path:
-    """One heat map per SGCA layer (rows: query tokens, columns: key tokens) with a colour bar each."""
-    nq, mk = maps.layers[0].shape
-    cell = 0.09  # inches per token
-    w, h = max(4.0, mk * cell) + 1.6, max(3.0, nq * cell) + 1.2
-    n = len(maps.layers)
-    fig, axes = plt.subplots(1, n, figsize=(w * n, h + 0.8), squeeze=False)
-    font = 4.5 if max(nq, mk) > 40 else 6.5
-    for layer, (ax, a) in enumerate(zip(axes[0], maps.layers)):
-        im = ax.imshow(a, aspect="auto", cmap="viridis", vmin=0.0, vmax=float(a.max()) or 1.0, interpolation="nearest")
-        ax.set_xticks(range(mk))
-        ax.set_xticklabels(maps.cols, rotation=90, fontsize=font)
-        ax.set_yticks(range(nq))
-        ax.set_yticklabels(maps.rows, fontsize=font)
-        ax.set_xlabel(f"{maps.col_kind} tokens (keys)", fontsize=8)
-        ax.set_ylabel(f"{maps.row_kind} tokens (queries)", fontsize=8)
-        ax.set_title(f"SGCA layer {layer + 1}", fontsize=9)
-        bar = fig.colorbar(im, ax=ax, fraction=0.04, pad=0.02)
-        bar.ax.tick_params(labelsize=6)
-        bar.set_label("attention", fontsize=7)
-    choice = "STOP" if maps.choice is None else f"-> {maps.choice}"
-    fig.suptitle(
-        f"{maps.instr_id} step {maps.step} at {maps.viewpoint} ({choice}, P(STOP) {maps.stop_prob:.2f}): "
-        f"{maps.instruction}"[:220],
-        fontsize=8,
-    )
-    fig.tight_layout()
-    return _save(fig, out, dpi=200)
+    """Heat maps of SGCA attention: one column of panels per step, one row per layer (rows: query token
+    groups, columns: key token groups); each panel's title gives its largest row difference, the figure's
+    title the largest over all panels (and between steps) and says so when every row is identical."""
+    nq = max(s.layers[0].shape[0] for s in maps.steps)
+    mk = max(s.layers[0].shape[1] for s in maps.steps)
+    n_layers, n_steps = len(maps.steps[0].layers), len(maps.steps)
+    cell = 0.14 if max(nq, mk) <= 60 else 0.09  # inches per token group
+    font = 6.0 if cell > 0.1 else 4.5
+    w, h = max(3.0, mk * cell) + 2.6, max(2.5, nq * cell) + 2.4  # tick labels, titles, colour bar
+    fig_w = w * n_steps
+    title = attention_title(maps, int(fig_w * 14))
+    top = 0.25 + 0.16 * (title.count("\n") + 1)  # inches of the figure's title
+    fig, axes = plt.subplots(n_layers, n_steps, figsize=(fig_w, h * n_layers + top), squeeze=False)
+    for j, s in enumerate(maps.steps):
+        for layer, a in enumerate(s.layers):
+            ax = axes[layer, j]
+            im = ax.imshow(
+                a, aspect="auto", cmap="viridis", vmin=0.0, vmax=float(a.max()) or 1.0, interpolation="nearest"
+            )
+            ax.set_xticks(range(a.shape[1]))
+            ax.set_xticklabels(s.cols, rotation=90, fontsize=font)
+            ax.set_yticks(range(a.shape[0]))
+            ax.set_yticklabels(s.rows, fontsize=font)
+            ax.set_xlabel(f"{maps.col_kind} tokens (keys)", fontsize=7)
+            ax.set_ylabel(f"{maps.row_kind} tokens (queries) at step {s.step}", fontsize=7)
+            ax.set_title(
+                f"step {s.step}: {s.name} -> {s.choice_name}, P(STOP) {s.stop_prob:.2f}\n"
+                f"SGCA layer {layer + 1}, max row difference {s.row_difference(layer):.3f}",
+                fontsize=7,
+            )
+            bar = fig.colorbar(im, ax=ax, fraction=0.04, pad=0.02)
+            bar.ax.tick_params(labelsize=6)
+            bar.set_label("attention", fontsize=7)
+    fig.suptitle(title, fontsize=8)
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, 1.0 - top / fig.get_figheight()))
+    return _save(fig, out, dpi=200 if fig_w * fig.get_figheight() < 150 else 120)
+
+
+def attention_title(maps: AttentionMaps, width: int) -> str:
+    """The figure's title: the episode, the largest row (and step) difference, wrapped to ``width``."""
+    rows = max(s.row_difference(k) for s in maps.steps for k in range(len(s.layers)))
+    between = maps.step_difference()
+    head = f"{maps.instr_id}, SGCA attention at steps {', '.join(str(s.step) for s in maps.steps)}: "
+    head += f"max row difference {rows:.3f}" + (" (every row identical)" if rows < 5e-4 else "")
+    if between is not None:
+        head += f", max difference between steps (shared tokens) {between:.3f}" + (
+            " (identical)" if between < 5e-4 else ""
+        )
+    text = ". ".join([head, *(n[0].upper() + n[1:] for n in maps.notes), maps.instruction])
+    return "\n".join(textwrap.wrap(text, width=width))
 
 
 def val_curves(run: str | Path, split: str) -> dict[str, list[float]]:
