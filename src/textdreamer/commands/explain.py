@@ -12,8 +12,9 @@ def register(sub) -> None:
         help="run a trained policy on a custom instruction and print its steps",
         description="Run a trained policy greedily (as eval does) on a custom instruction from a start "
         "viewpoint and print per step the chosen node or STOP, P(STOP) and, for an ATD run, "
-        "the left brain's state text, the candidate directions and the right brain's "
-        "imagination text.",
+        "the candidate directions, the left brain's state text and the right brain's "
+        "imagination text, each beside its label; viewpoints are named by what they are "
+        "(room type or caption, then the id's last characters).",
     )
     p.add_argument("--run", required=True, help="policy run directory (its best checkpoint) or a checkpoint directory")
     p.add_argument("--root", required=True, help="dataset root folder")
