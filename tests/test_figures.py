@@ -81,8 +81,10 @@ def test_attention_maps_per_layer_rows_normalised_and_labelled(runs, tmp_path):
     assert (tmp_path / "one.png").read_bytes()[:8] == PNG
 
 
-def test_attention_notes_a_prompt_cut_before_its_candidates(runs):
-    """With the tiny preset's 96 prompt tokens the spelled-out system prompt leaves no room: the figure says so."""
+def test_a_long_system_prompt_gives_way_to_the_instruction_and_candidates(runs):
+    """With the tiny preset's 96 prompt tokens the tiny LM's spelled-out system prompt alone fills the
+    budget: its start is cut so that the instruction and the candidates still reach the LM. Only a budget
+    too small for them is noted in the figure."""
     root, atd, _ = runs
     agent = load_policy_agent(atd, root)
     ob = trace_episode(agent, root, root.episodes("R2R", "val_unseen")[0], texts=False).observations[0]
@@ -90,16 +92,23 @@ def test_attention_notes_a_prompt_cut_before_its_candidates(runs):
     labels, of, note = prompt_token_groups(brain, agent.brains.observer, ob)
     assert note is None and {"ahead", "right"} <= set(labels)  # a0 at heading 0: ahead a3, right a1
     assert len(of) == brain.num_queries + len(brain.prompt_tokens(ob.instruction, ["ahead", "right"]))
+    full = brain.prompt_tokens(ob.instruction, ["ahead", "right"])
     brain.cfg.max_prompt_tokens = 96
+    cut = brain.prompt_tokens(ob.instruction, ["ahead", "right"])
+    labels, of, note = prompt_token_groups(brain, agent.brains.observer, ob)
+    assert note is None and {"ahead", "right"} <= set(labels) and len(of) == 4 + 96
+    assert len(cut) == 96 and [t for t in cut if t.part > 0] == [t for t in full if t.part > 0]
+    n_system = sum(t.part == 0 for t in full)
+    assert [t.text for t in cut if t.part == 0] == [t.text for t in full if t.part == 0][
+        n_system - (96 - len(full) + n_system) :
+    ]
+    brain.cfg.max_prompt_tokens = 6  # not even the instruction fits: the end is cut, and the figure says so
     labels, of, note = prompt_token_groups(brain, agent.brains.observer, ob)
     agent.brains.close()
-    assert labels == ["q0", "q1", "q2", "q3", "[system prompt: 95 tokens]", "</s>"] and len(of) == 4 + 96
-    assert note == (
-        "the imagination prompt is cut at brain.max_prompt_tokens=96: no instruction or candidates token reaches its LM"
-    )
+    assert note == "the imagination prompt is cut at brain.max_prompt_tokens=6: no candidates token reaches its LM"
     maps = AttentionMaps([], "state", "imagination", "4_0", "Go.", [note])
     maps.steps = [StepAttention(0, "a", "STOP", 0.5, [np.eye(2, dtype=np.float32)], ["t0 q0"] * 2, ["q0"] * 2)]
-    assert "The imagination prompt is cut at brain.max_prompt_tokens=96" in attention_title(maps, 500)
+    assert "The imagination prompt is cut at brain.max_prompt_tokens=6" in attention_title(maps, 500)
 
 
 def test_attention_title_says_when_every_row_is_identical():

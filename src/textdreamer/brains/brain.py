@@ -176,16 +176,23 @@ class Brain(nn.Module):
 
     def _prompt_row(self, instruction: str, candidates: list[str] | None, spans: bool = False):
         """Token ids of one prompt; with ``spans`` also, per token, its (part 0-2, start, end) characters in
-        :meth:`prompt_parts` (the closing ``</s>``: part 3)."""
+        :meth:`prompt_parts` (the closing ``</s>``: part 3).
+
+        Over ``brain.max_prompt_tokens`` the system prompt gives way first (its start is cut, so its
+        closing "Instruction:" stays): the instruction (at most ``brain.max_instruction_tokens``) and
+        the candidates always reach the LM; only when they alone are too long is the end cut."""
         tok, cfg = self.tokenizer, self.cfg
         parts = self.prompt_parts(instruction, candidates)
         enc = tok(list(parts), add_special_tokens=False, return_offsets_mapping=spans)
-        keep = (None, cfg.max_instruction_tokens, None)
-        ids = [i for k in range(3) for i in enc["input_ids"][k][: keep[k]]][: cfg.max_prompt_tokens - 1]
+        budget = cfg.max_prompt_tokens - 1
+        n_instr = min(len(enc["input_ids"][1]), cfg.max_instruction_tokens)
+        room = max(0, budget - n_instr - len(enc["input_ids"][2]))
+        keep = (slice(max(0, len(enc["input_ids"][0]) - room), None), slice(0, n_instr), slice(None))
+        ids = [i for k in range(3) for i in enc["input_ids"][k][keep[k]]][:budget]
         ids.append(tok.eos_token_id)
         if not spans:
             return ids
-        where = [(k, *se) for k in range(3) for se in enc["offset_mapping"][k][: keep[k]]][: len(ids) - 1]
+        where = [(k, *se) for k in range(3) for se in enc["offset_mapping"][k][keep[k]]][: len(ids) - 1]
         return ids, [*where, (3, 0, 0)]
 
     def _prompt_ids(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
