@@ -97,6 +97,16 @@ def test_structure_table_two_seeds_and_rerun_skips(brains, tmp_path, capsys):
                 assert cell["values"] == vals
                 assert (cell["mean"], cell["ci95"]) == pytest.approx(mean_ci(vals))
                 assert f"{cell['mean']:.2f} ± {cell['ci95']:.2f}" in line
+    # paired differences against the first row, seed by seed
+    ref, other = rep["rows"]["left_to_right"], rep["rows"]["parallel"]
+    assert "paired_vs_left_to_right" not in ref
+    for split in ("val_seen", "val_unseen"):
+        for m in ("SR", "SPL"):
+            diffs = [other["seeds"][s][split][m] - ref["seeds"][s][split][m] for s in ("0", "1")]
+            cell = other["paired_vs_left_to_right"][split][m]
+            assert cell["values"] == pytest.approx(diffs)
+            assert (cell["mean"], cell["ci95"]) == pytest.approx(mean_ci(diffs))
+    assert "## Paired differences vs left_to_right" in md
     stamp = {p: p.stat().st_mtime_ns for p in out.rglob("*.json")}
     assert main(argv) == 0  # rerun: nothing trained, nothing re-scored
     rep2 = json.loads((out / "structure" / "report.json").read_text())

@@ -283,6 +283,47 @@ def aggregate(per_seed: dict[int, dict]) -> dict:
     return out
 
 
+PAIRED_METRICS = ("SR", "SPL")
+
+
+def paired_differences(rows: dict[str, dict], reference: str) -> dict[str, dict]:
+    """``{row: {split: {metric: {"mean", "ci95", "values"}}}}``: per seed, the row's score minus the
+    ``reference`` row's of the same seed (SR and SPL), with a Student-t interval over the seeds."""
+    ref = rows[reference]["metrics"]
+    out: dict[str, dict] = {}
+    for name, row in rows.items():
+        if name == reference:
+            continue
+        for split in SPLITS:
+            for m in PAIRED_METRICS:
+                diffs = [a - b for a, b in zip(row["metrics"][split][m]["values"], ref[split][m]["values"])]
+                mean, half = mean_ci(diffs)
+                out.setdefault(name, {}).setdefault(split, {})[m] = {"mean": mean, "ci95": half, "values": diffs}
+    return out
+
+
+def format_paired(reference: str, paired: dict[str, dict], n: int) -> str:
+    """Markdown of :func:`paired_differences`: one row per ablation row, ``mean ± half-width``."""
+    head = "| row | " + " | ".join(f"{s} {m}" for s in SPLITS for m in PAIRED_METRICS) + " |"
+    lines = [
+        "",
+        f"## Paired differences vs {reference} (same seed; mean ± 95% half-width over {n} seeds)",
+        "",
+        head,
+        "|" + "---|" * (1 + len(SPLITS) * len(PAIRED_METRICS)),
+    ]
+    for name, per in paired.items():
+        cells = [
+            f"{per[s][m]['mean']:+.2f} ± {per[s][m]['ci95']:.2f}"
+            if per[s][m]["ci95"] is not None
+            else f"{per[s][m]['mean']:+.2f} (n=1)"
+            for s in SPLITS
+            for m in PAIRED_METRICS
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def format_table(title: str, column: str, rows: dict[str, dict], n: int) -> str:
     """Markdown: rows = ablation rows, columns = split x metric, cells ``mean ± half-width``."""
 
@@ -387,6 +428,12 @@ def run_ablation(
     preset_name = next(iter(cfgs.values())).preset
     title = f"{tab.title} ({dataset}, preset {preset_name}, {seeds} seed{'s' if seeds > 1 else ''})"
     md = format_table(title, tab.column, {k: v["metrics"] for k, v in report_rows.items()}, seeds)
+    reference = next(iter(report_rows))  # the table's first row (brains: none)
+    paired = paired_differences(report_rows, reference) if len(report_rows) > 1 else {}
+    for name, per in paired.items():
+        report_rows[name]["paired_vs_" + reference] = per
+    if paired:
+        md += format_paired(reference, paired, seeds)
     result = {
         "title": title,
         "table": table,
