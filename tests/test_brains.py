@@ -103,6 +103,28 @@ def test_encode_generate_shapes(setup):
     assert "Candidates: left, ahead" in brain.prompt_parts("x", ["left", "ahead"])[2]
 
 
+def test_prompt_token_ids_are_memoised_per_text_and_budget(setup):
+    """The memoised ids equal a fresh tokenization, for a changed budget too (no stale entry)."""
+    root, lm = setup
+    brain = make_brain("imagination", load_backbone(lm), _cfg(), DIM).eval()
+    _, inp = _batch(root)
+    inp.candidates = [["left", "ahead"]] * len(inp)
+    first = [t.clone() for t in (*brain._prompt_ids(inp), *brain._qformer_ids(inp))]
+    again = (*brain._prompt_ids(inp), *brain._qformer_ids(inp))
+    fresh = [brain._prompt_row(i, c) for i, c in zip(inp.instructions, inp.candidates)]
+    assert all(torch.equal(a, b) for a, b in zip(first, again))
+    assert [r[: int(m.sum())] for r, m in zip(first[0].tolist(), first[1])] == fresh
+    n = brain.cfg.max_instruction_tokens
+    q = [ids[:n] for ids in brain.qformer_tokenizer(list(inp.instructions))["input_ids"]]
+    assert [r[: int(m.sum())] for r, m in zip(first[2].tolist(), first[3])] == q
+    brain.cfg.max_prompt_tokens, brain.cfg.max_instruction_tokens = 12, 5
+    cut = brain._prompt_ids(inp)
+    assert cut[0].shape[1] == 12 and [r[:12] for r in cut[0].tolist()] == [
+        brain._prompt_row(i, c) for i, c in zip(inp.instructions, inp.candidates)
+    ]
+    assert brain._qformer_ids(inp)[0].shape[1] == 5
+
+
 def test_zero_visual_ignores_views(setup):
     root, lm = setup
     brain = make_brain("state", load_backbone(lm), _cfg("brain.zero_visual=true"), DIM).eval()

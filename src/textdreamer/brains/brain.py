@@ -57,6 +57,9 @@ class BrainInput:
         return len(self.instructions)
 
 
+MEMO_SIZE = 100_000  # token id lists a brain keeps (per prompt text and budget)
+
+
 class PromptToken(NamedTuple):
     """One LM prompt token: its text; part 0 the system prompt, 1 the instruction, 2 the rest (candidates,
     task), 3 ``</s>``; its characters [start, end) in that part; the index of the candidate whose direction
@@ -195,9 +198,23 @@ class Brain(nn.Module):
         where = [(k, *se) for k in range(3) for se in enc["offset_mapping"][k][keep[k]]][: len(ids) - 1]
         return ids, [*where, (3, 0, 0)]
 
+    def _memo(self, key: tuple, make):
+        """``make()`` once per key (token ids depend only on the text and the token budgets): a rollout
+        asks for the same instruction's prompt at every step. At most MEMO_SIZE entries are kept."""
+        memo = self.__dict__.setdefault("_token_memo", {})
+        if key not in memo:
+            if len(memo) >= MEMO_SIZE:
+                memo.clear()
+            memo[key] = make()
+        return memo[key]
+
     def _prompt_ids(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
         cands = inp.candidates or [None] * len(inp)
-        rows = [self._prompt_row(instr, c) for instr, c in zip(inp.instructions, cands)]
+        budget = (self.cfg.max_prompt_tokens, self.cfg.max_instruction_tokens)
+        rows = [
+            self._memo(("lm", instr, c and tuple(c), budget), lambda i=instr, c=c: self._prompt_row(i, c))
+            for instr, c in zip(inp.instructions, cands)
+        ]
         return _pad(rows, self.tokenizer.pad_token_id, self.device)
 
     def prompt_tokens(self, instruction: str, candidates: list[str] | None) -> list[PromptToken]:
@@ -217,8 +234,8 @@ class Brain(nn.Module):
         ]
 
     def _qformer_ids(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
-        qt = self.qformer_tokenizer
-        rows = [ids[: self.cfg.max_instruction_tokens] for ids in qt(list(inp.instructions))["input_ids"]]
+        qt, n = self.qformer_tokenizer, self.cfg.max_instruction_tokens
+        rows = [self._memo(("qformer", i, n), lambda i=i: qt(i)["input_ids"][:n]) for i in inp.instructions]
         return _pad(rows, qt.pad_token_id, self.device)
 
     def _target_ids(self, targets: list[str]) -> torch.Tensor:
