@@ -16,7 +16,7 @@ SGCA layer, so no form); ``--rows`` picks a subset (e.g. ``--rows 1,2,3,4`` for 
 
 The ``blind`` row of the brains table is ``both`` on the given brains' blind twins: each trained as its
 brain was (the brain's stored config, LM, labels and features) with ``brain.zero_visual=true`` (no view
-input), into ``DIR/brains/blind_{kind}`` with its own ``cache.h5`` (filled 1 hop around every path of the
+input), into ``DIR/brains/blind_{kind}`` with its own ``cache.h5`` (filled along every path of the
 dataset); a twin of other inputs is moved aside and retrained, an interrupted one resumes.
 
 All rows share the features, iterations, seeds (``train.seed`` = 0..N-1) and one instruction encoder
@@ -210,7 +210,9 @@ def train_blind_twin(sighted: Path, twin: Path, root: Path, dataset: str) -> str
     brain, _ = load_brain(twin)
     with EmbeddingCache(twin / "cache.h5", brain, Observer(droot, FeatureFile(meta["features"])), mode="a") as cache:
         for split in droot.datasets().get(dataset, []):
-            cache.fill(droot.episodes(dataset, split), k_hops=1, progress=False)
+            # the paths' own (viewpoint, heading) pairs, as make run fills the sighted brains' caches:
+            # the rest is encoded on demand (the same states, only later)
+            cache.fill(droot.episodes(dataset, split), k_hops=0, path_headings=True, progress=False)
     return status
 
 
