@@ -10,8 +10,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .agents.policy import resolve_checkpoint
-from .checkpoint import read_meta
 from .data.jsonio import read_json, write_json_atomic
 from .errors import TextdreamerError
 from .train.run_log import read_events
@@ -162,6 +160,9 @@ def step_cost(policy_dirs: dict[str, Path]) -> dict:
 
 def _training_summary(run_dir: Path) -> dict | None:
     """{iterations, init_from, init_iteration} of a policy run (None when it has no run.json)."""
+    from .agents.policy import resolve_checkpoint  # (torch: not when the CLI parser loads)
+    from .checkpoint import read_meta
+
     run_file = run_dir / "run.json"
     if not run_file.is_file():
         return None
