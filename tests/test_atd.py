@@ -337,3 +337,23 @@ def test_atd_starts_from_a_trained_baseline(brains, tmp_path):
     )
     with pytest.raises(ConfigError, match=r"^config key train.init_from: .*has shape"):
         wide.init_weights(base)
+
+
+def test_an_atd_run_resumes_with_its_brains_moved_but_not_with_other_brains(brains, tmp_path):
+    """The run records its brains' digests: moved brain folders resume, other brains are refused."""
+    import shutil
+
+    root, _, dirs, _ = brains
+    out = tmp_path / "run"
+    PolicyTrainer(_cfg(brains), root, "R2R", out, progress=False).run()
+    moved = {k: tmp_path / "moved" / k for k in dirs}
+    for k, d in dirs.items():
+        shutil.copytree(d, moved[k])
+    where = [f"policy.state_brain={moved['state']}", f"policy.imagination_brain={moved['imagination']}"]
+    cfg = load_config("tiny", [*atd_overrides(brains)[:1], *where, "train.iterations=3"])
+    res = PolicyTrainer(cfg, root, "R2R", out, progress=False).run(resume=True)
+    assert res["iteration"] == 3
+    swapped = [f"policy.state_brain={moved['imagination']}", f"policy.imagination_brain={moved['state']}"]
+    cfg = load_config("tiny", [*atd_overrides(brains)[:1], *swapped, "train.iterations=4"])
+    with pytest.raises(ConfigError, match=r"other settings \(policy.state_brain, policy.imagination_brain\)"):
+        PolicyTrainer(cfg, root, "R2R", out, progress=False).run(resume=True)

@@ -255,6 +255,7 @@ class PolicyTrainer:
             "root": str(self.root.path),
             "features": self.features.name,
             "feature_dim": self.features.dim,
+            "brains": {k: b.digest for k, b in self.brains.brains.items()} if self.brains is not None else {},
         }
 
     # ---- one optimisation step -------------------------------------------------------------------
@@ -386,7 +387,11 @@ class PolicyTrainer:
             old, new = read_json(run_file), self._run_record()
             old["config"]["policy"] = stored_policy(old["config"].get("policy", {}))  # keys the run predates
             old["config"]["train"] = {**dataclasses.asdict(TrainConfig()), **old["config"].get("train", {})}
-            same = ("iterations", "device", *self.pc.inert_keys())
+            # a run resumes wherever its inputs now lie: the brains are compared by digest (recorded
+            # since this key existed), the cache and the run it started from do not shape the model
+            same = ("iterations", "device", "init_from", "brain_cache", *self.pc.inert_keys())
+            if old.get("brains") and old["brains"] == new["brains"]:
+                same += ("state_brain", "imagination_brain")
             changed = [
                 f"{sec}.{k}"
                 for sec in ("policy", "train")
@@ -397,7 +402,8 @@ class PolicyTrainer:
             if changed:
                 raise ConfigError(
                     f"{run_file}: the run was started with other settings ({', '.join(changed)}); "
-                    "resume with the same ones (only train.iterations and train.device may change)"
+                    "resume with the same ones (train.iterations and train.device may change; the brains, their cache and "
+                    "train.init_from may have moved)"
                 )
         distributed.barrier()  # every rank has checked the directory before rank 0 writes to it
         if self.rank == 0:
