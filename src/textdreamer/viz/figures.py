@@ -266,8 +266,8 @@ def _init_source(run: Path) -> tuple[Path, int] | None:
     if not run_file.is_file():
         return None
     src = read_json(run_file).get("config", {}).get("train", {}).get("init_from")
-    if not src or not (Path(src) / METRICS_FILE).is_file():
-        return None
+    if not src or not (Path(src) / METRICS_FILE).is_file() or Path(src).resolve() == run.resolve():
+        return None  # (a run exported over its own source starts its curve with itself)
     return Path(src), int(read_meta(resolve_checkpoint(src)).get("iteration", 0))
 
 
