@@ -163,3 +163,19 @@ def test_committed_baseline_and_the_old_pointer_still_load(tmp_path):
     last = Path(ptr["last"]).name
     with pytest.raises(DataError, match=rf"{last}/state.json: line 1 column \d+: malformed or truncated JSON"):
         first_intact(copy, [ptr["last"], ptr.get("previous")])
+
+
+def test_shipped_models_hold_only_weights_and_metadata():
+    """models/ carries safetensors weights and JSON/text metadata only: no caches, locks or pickles
+    (caches are rebuilt with ``brain cache``), and at most 50 MB all told."""
+    import subprocess
+
+    repo = BASELINE.parent.parent
+    files = subprocess.run(
+        ["git", "ls-files", "models"], cwd=repo, capture_output=True, text=True, check=True
+    ).stdout.split()
+    if not files:  # not a git checkout (e.g. an sdist): check the folder itself
+        files = [str(p.relative_to(repo)) for p in (repo / "models").rglob("*") if p.is_file()]
+    allowed = (".safetensors", ".json", ".jsonl", ".md")
+    assert files and [f for f in files if not f.endswith(allowed)] == []
+    assert sum((repo / f).stat().st_size for f in files) <= 50 * 2**20
