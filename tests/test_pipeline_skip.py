@@ -209,7 +209,7 @@ def test_lm_and_baseline_rerun_only_their_own_side(tmp_path, monkeypatch):
 
     calls: list[str] = []
 
-    def fake_pretrain(root, dataset, lm, out):
+    def fake_pretrain(root, dataset, lm, out, resume=False):
         calls.append("lm")
         out.mkdir(parents=True, exist_ok=True)
         (out / "pretrain_metrics.json").write_text("{}")

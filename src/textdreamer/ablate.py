@@ -288,6 +288,12 @@ def aggregate(per_seed: dict[int, dict]) -> dict:
 PAIRED_METRICS = ("SR", "SPL")
 
 
+def _cell(c: dict, sign: str = "") -> str:
+    """``mean ± half-width`` of an aggregate cell (``sign="+"``: signed), ``mean (n=1)`` for one seed."""
+    mean = f"{c['mean']:{sign}.2f}"
+    return f"{mean} ± {c['ci95']:.2f}" if c["ci95"] is not None else f"{mean} (n=1)"
+
+
 def paired_differences(rows: dict[str, dict], reference: str) -> dict[str, dict]:
     """``{row: {split: {metric: {"mean", "ci95", "values"}}}}``: per seed, the row's score minus the
     ``reference`` row's of the same seed (SR and SPL), with a Student-t interval over the seeds."""
@@ -315,22 +321,12 @@ def format_paired(reference: str, paired: dict[str, dict], n: int) -> str:
         "|" + "---|" * (1 + len(SPLITS) * len(PAIRED_METRICS)),
     ]
     for name, per in paired.items():
-        cells = [
-            f"{per[s][m]['mean']:+.2f} ± {per[s][m]['ci95']:.2f}"
-            if per[s][m]["ci95"] is not None
-            else f"{per[s][m]['mean']:+.2f} (n=1)"
-            for s in SPLITS
-            for m in PAIRED_METRICS
-        ]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | " + " | ".join(_cell(per[s][m], "+") for s in SPLITS for m in PAIRED_METRICS) + " |")
     return "\n".join(lines) + "\n"
 
 
 def format_table(title: str, column: str, rows: dict[str, dict], n: int) -> str:
     """Markdown: rows = ablation rows, columns = split x metric, cells ``mean ± half-width``."""
-
-    def cell(c):
-        return f"{c['mean']:.2f} ± {c['ci95']:.2f}" if c["ci95"] is not None else f"{c['mean']:.2f} (n=1)"
 
     head = f"| {column} | " + " | ".join(f"{s} {m}" for s in SPLITS for m in TABLE_METRICS) + " |"
     note = (
@@ -347,7 +343,7 @@ def format_table(title: str, column: str, rows: dict[str, dict], n: int) -> str:
         "|" + "---|" * (1 + len(SPLITS) * len(TABLE_METRICS)),
     ]
     for name, agg in rows.items():
-        lines.append(f"| {name} | " + " | ".join(cell(agg[s][m]) for s in SPLITS for m in TABLE_METRICS) + " |")
+        lines.append(f"| {name} | " + " | ".join(_cell(agg[s][m]) for s in SPLITS for m in TABLE_METRICS) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -251,24 +251,21 @@ def featurize_captions(root: Path, features: Path) -> None:
         print(json.dumps(stats.to_dict()))
 
 
-def pretrain(root: Path, dataset: str, lm, out: Path) -> None:
+def pretrain(root: Path, dataset: str, lm, out: Path, resume: bool = False) -> None:
     from .train.lm_trainer import pretrain_lm
 
-    pretrain_lm(DatasetRoot(root), dataset, lm, out)
+    pretrain_lm(DatasetRoot(root), dataset, lm, out, resume=resume)
 
 
 def lm_and_baseline(
     inputs: dict, root: Path, dataset: str, lm, lm_dir: Path, features: Path, cfg: Config, out: Path, log_dir: Path
 ) -> None:
     """run.fine_tune: the LM pretrains beside the baseline that both rows fine-tune later (the baseline
-    needs no LM). Each side reruns only when its own inputs changed (an interrupted baseline resumes)."""
+    needs no LM). Each side reruns only when its own inputs changed; an interrupted one resumes."""
     jobs = {}
-    lm_tag = lm_dir.with_name(lm_dir.name + ".inputs")
-    lm_digest = _digest(inputs["lm"])
-    lm_done = (lm_dir / "pretrain_metrics.json").is_file() and lm_tag.is_file() and lm_tag.read_text() == lm_digest
-    if not lm_done:
-        _fresh_or_resume(lm_dir, lm_digest)
-        jobs["lm"] = [(pretrain, dict(root=root, dataset=dataset, lm=lm, out=lm_dir))]
+    resume_lm = _fresh_or_resume(lm_dir, _digest(inputs["lm"]))  # an LM of other inputs is moved aside
+    if not (lm_dir / "pretrain_metrics.json").is_file():  # finished LMs write it last
+        jobs["lm"] = [(pretrain, dict(root=root, dataset=dataset, lm=lm, out=lm_dir, resume=resume_lm))]
     resume = _fresh_or_resume(out, _digest({k: inputs[k] for k in ("policy", "train")}))
     jobs["policy_baseline_pretrain"] = [
         (train_policy, dict(cfg=cfg, root=root, dataset=dataset, features=features, out=out, resume=resume))

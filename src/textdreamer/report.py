@@ -11,7 +11,6 @@ import json
 from pathlib import Path
 
 from .data.jsonio import read_json, write_json_atomic
-from .errors import TextdreamerError
 from .train.run_log import read_events
 
 TABLE_METRICS = ("TL", "NE", "OSR", "SR", "SPL")
@@ -160,19 +159,15 @@ def step_cost(policy_dirs: dict[str, Path]) -> dict:
 
 def _training_summary(run_dir: Path) -> dict | None:
     """{iterations, init_from, init_iteration} of a policy run (None when it has no run.json)."""
-    from .agents.policy import resolve_checkpoint  # (torch: not when the CLI parser loads)
-    from .checkpoint import read_meta
+    from .agents.policy import init_source  # (torch: not when the CLI parser loads)
 
     run_file = run_dir / "run.json"
     if not run_file.is_file():
         return None
-    train = read_json(run_file).get("config", {}).get("train", {})
-    out = {"iterations": train.get("iterations"), "init_from": train.get("init_from") or None}
-    if out["init_from"]:
-        try:
-            out["init_iteration"] = read_meta(resolve_checkpoint(out["init_from"])).get("iteration")
-        except TextdreamerError:  # the source moved or is damaged: the report still lists the run
-            out["init_iteration"] = None
+    out = {"iterations": read_json(run_file).get("config", {}).get("train", {}).get("iterations"), "init_from": None}
+    src = init_source(run_dir)
+    if src is not None:
+        out["init_from"], out["init_iteration"] = src
     return out
 
 

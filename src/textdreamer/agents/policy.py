@@ -31,6 +31,7 @@ from ..checkpoint import (
     is_checkpoint,
     load_into,
     read_checkpoint,
+    read_meta,
     read_pointer,
     seed_everything,
     write_checkpoint,
@@ -39,7 +40,7 @@ from ..data.annotations import Episode
 from ..data.features import FeatureFile
 from ..data.jsonio import read_json, write_json_atomic
 from ..data.root import DatasetRoot
-from ..errors import ConfigError, DataError
+from ..errors import ConfigError, DataError, TextdreamerError
 from ..policy.atd import make_injection
 from ..policy.instruction import InstructionCache, instruction_cache, make_instruction_encoder
 from ..policy.model import GraphPolicy
@@ -90,6 +91,20 @@ def resolve_checkpoint(path: str | Path) -> Path:
         if pointer.get(key):
             return path / pointer[key]
     raise ConfigError(f"{path}: not a checkpoint and not a run directory with checkpoints (checkpoints.json)")
+
+
+def init_source(run: str | Path) -> tuple[str, int | None] | None:
+    """(``train.init_from``, the iteration of the checkpoint it names) of a policy run that started from
+    another (None when it did not, or has no run.json); the iteration is None when the source moved or
+    is damaged."""
+    run_file = Path(run) / "run.json"
+    src = read_json(run_file).get("config", {}).get("train", {}).get("init_from") if run_file.is_file() else None
+    if not src:
+        return None
+    try:
+        return src, int(read_meta(resolve_checkpoint(src))["iteration"])
+    except (TextdreamerError, KeyError, TypeError, ValueError):
+        return src, None
 
 
 class PolicyAgent(Agent):

@@ -27,9 +27,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ..agents.explain import has_sgca, trace_episode
-from ..agents.policy import load_policy_agent, resolve_checkpoint
-from ..checkpoint import read_meta
-from ..data.jsonio import read_json  # noqa: E402
+from ..agents.policy import init_source, load_policy_agent
 from ..data.root import DatasetRoot  # noqa: E402
 from ..errors import ConfigError, DataError  # noqa: E402
 from ..train.run_log import METRICS_FILE, val_records
@@ -260,15 +258,14 @@ def attention_title(maps: AttentionMaps, width: int) -> str:
 
 
 def _init_source(run: Path) -> tuple[Path, int] | None:
-    """(source run, iteration of the checkpoint it started from) of a run trained with
-    ``train.init_from`` a run directory that still has its metrics; else None."""
-    run_file = run / "run.json"
-    if not run_file.is_file():
+    """(source run, iteration it started from) of a run trained ``train.init_from`` a run directory that
+    still has its metrics (and is not the run itself); else None."""
+    src = init_source(run)
+    if src is None or src[1] is None or not (Path(src[0]) / METRICS_FILE).is_file():
         return None
-    src = read_json(run_file).get("config", {}).get("train", {}).get("init_from")
-    if not src or not (Path(src) / METRICS_FILE).is_file() or Path(src).resolve() == run.resolve():
+    if Path(src[0]).resolve() == run.resolve():
         return None  # (a run exported over its own source starts its curve with itself)
-    return Path(src), int(read_meta(resolve_checkpoint(src)).get("iteration", 0))
+    return Path(src[0]), src[1]
 
 
 def val_curves(run: str | Path, split: str) -> dict[str, list[float]]:
