@@ -247,15 +247,16 @@ def test_sampling_is_deterministic_under_a_seed(world, env, eps, texts):
 
 
 # ---- shared forwards for identical histories ---------------------------------------------------------
-def count_panorama_rows(model) -> list[int]:
-    """Record the batch size of every panorama forward (one row per distinct history)."""
-    rows, inner = [], model.encode_panorama
+def count_rows(model, method: str = "encode_panorama") -> list[int]:
+    """Record the batch size of every call of ``model.<method>`` (panorama: one row per pose first met;
+    navigate: one row per distinct history)."""
+    rows, inner = [], getattr(model, method)
 
-    def wrapped(feats, *a):
-        rows.append(feats.shape[0])
-        return inner(feats, *a)
+    def wrapped(first, *a):
+        rows.append(first.tokens.shape[0] if method == "navigate" else first.shape[0])
+        return inner(first, *a)
 
-    model.encode_panorama = wrapped
+    setattr(model, method, wrapped)
     return rows
 
 
@@ -263,10 +264,11 @@ def test_identical_histories_share_one_forward(world, env, eps, texts):
     sub = eps[:3]  # 1_0 and 1_1: same path and start pose, different instructions; 2_0
     assert sub[0].path == sub[1].path and sub[0].instruction != sub[1].instruction
     model = make_model(world, seed=4)
-    rows = count_panorama_rows(model)
+    rows, nav_rows = count_rows(model), count_rows(model, "navigate")
     twins = twin_episodes(sub, "#x") + twin_episodes(sub, "#y")
     res = rollout(model, env, twins, texts, "argmax", max_steps=6)
-    assert rows[0] == 3 and max(rows) <= 3  # each twin pair runs one forward; distinct instructions do not merge
+    assert nav_rows[0] == 3 and max(nav_rows) <= 3  # each twin pair runs one forward; instructions do not merge
+    assert rows[0] == 2  # 1_0 and 1_1 start at the same pose: one panorama forward for both
     for e in sub:
         x, y = res.graph_maps[e.instr_id + "#x"], res.graph_maps[e.instr_id + "#y"]
         assert res.trajectories[e.instr_id + "#x"] == res.trajectories[e.instr_id + "#y"]
@@ -281,12 +283,12 @@ def test_identical_histories_share_one_forward(world, env, eps, texts):
     # a teacher twin that shares its forwards with a sampled twin gets the loss and gradients of a
     # teacher rollout alone
     model.train()
-    rows.clear()
+    rows.clear(), nav_rows.clear()
     b = len(sub)
     both = twin_episodes(sub, "#bc") + twin_episodes(sub, "#pid")
     torch.manual_seed(0)
     mixed = rollout(model, env, both, texts, ["teacher"] * b + ["sample"] * b, max_steps=6)
-    assert rows[0] == 3  # the twins start with one shared forward
+    assert nav_rows[0] == 3 and rows[0] == 2  # the twins start with one shared forward
     model.zero_grad()
     mixed.losses["teacher"].backward()
     g_mixed = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
@@ -300,3 +302,33 @@ def test_identical_histories_share_one_forward(world, env, eps, texts):
     for n, p in model.named_parameters():
         if p.grad is not None:
             assert torch.allclose(g_mixed[n], p.grad, rtol=1e-4, atol=1e-7), n
+
+
+def test_each_pose_is_encoded_once_per_rollout(world, env, eps, texts, monkeypatch):
+    """Sampled twins revisit poses (their own and each other's): every pose gets one panorama forward,
+    and the decisions equal those of the items run one at a time (no sharing possible)."""
+    import textdreamer.agents.rollout as rollout_module
+
+    encoded = []
+    inner = rollout_module.panorama_inputs
+
+    def recording(observations):
+        encoded.extend((o.scan, o.viewpoint, round(o.heading, 9)) for o in observations)
+        return inner(observations)
+
+    monkeypatch.setattr(rollout_module, "panorama_inputs", recording)
+    model = make_model(world, seed=2)
+    sub = eps[:4]
+    items = [e for s in range(3) for e in twin_episodes(sub, f"#{s}")]
+    torch.manual_seed(3)
+    res = rollout(model, env, items, texts, "argmax", max_steps=8)
+    assert len(encoded) == len(set(encoded))
+    assert len(encoded) < res.decisions  # poses were shared
+    for e in sub:
+        alone = rollout(model, env, [e], texts, "argmax", max_steps=8)
+        assert vps(alone.trajectories[e.instr_id]) == vps(res.trajectories[e.instr_id + "#0"])
+        assert alone.graph_maps[e.instr_id].stop_probs == pytest.approx(res.graph_maps[e.instr_id + "#0"].stop_probs)
+    encoded.clear()
+    torch.manual_seed(3)
+    sampled = rollout(model, env, items, texts, "sample", max_steps=8)  # the copies part ways and meet again
+    assert len(encoded) == len(set(encoded)) and len(encoded) < sampled.decisions

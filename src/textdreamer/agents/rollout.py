@@ -173,8 +173,9 @@ def rollout(
     histories = _Histories()
     hist = [histories.start(text_ids[k], obs[k]) for k in range(b)]
     ended = [ob.done for ob in obs]
-    bank: list[torch.Tensor] = []
+    bank: list[torch.Tensor] = []  # per step, the [mean, candidate] tokens of the poses first met then
     n_slots = 0
+    pose_slots: dict[tuple, tuple[int, int]] = {}
     item_loss = torch.zeros(b, device=device)  # summed CE per item
     result = RolloutResult(loss=item_loss.sum())
     result.targets = {m: 0 for m in set(modes)}
@@ -194,23 +195,27 @@ def rollout(
         a_obs = [obs[k] for k in active]
         u_obs = [obs[k] for k in uniq]
         rows = torch.as_tensor(active, device=device)
-        feats, angles, types, pmask, ncand = panorama_inputs(u_obs)
-        pmask_t = torch.from_numpy(pmask).to(device)
-        pano = model.encode_panorama(
-            torch.from_numpy(feats).to(device),
-            torch.from_numpy(angles).to(device),
-            torch.from_numpy(types).to(device),
-            pmask_t,
-        )  # [U, P, H]
-        mean = (pano * pmask_t.unsqueeze(-1)).sum(1) / pmask_t.sum(1, keepdim=True)  # [U, H]
-        c = max(ncand)
-        width = 1 + c
-        bank.append(torch.cat([mean.unsqueeze(1), pano[:, :c]], 1).reshape(-1, pano.shape[-1]))  # [U*(1+C), H]
-        for r, k in enumerate(active):
-            u = inv[r]
-            off = n_slots + u * width
-            gmaps[k].visit(obs[k].viewpoint, t, obs[k].candidates, off, range(off + 1, off + 1 + ncand[u]))
-        n_slots += len(uniq) * width
+        # the panorama tokens depend on the pose alone: a pose met before in this rollout (by another
+        # history, an earlier step or a revisit) reuses its bank slots, so each pose is encoded once
+        fresh = list({_Histories.pose(o): o for o in u_obs if _Histories.pose(o) not in pose_slots}.values())
+        if fresh:
+            feats, angles, types, pmask, ncand = panorama_inputs(fresh)
+            pmask_t = torch.from_numpy(pmask).to(device)
+            pano = model.encode_panorama(
+                torch.from_numpy(feats).to(device),
+                torch.from_numpy(angles).to(device),
+                torch.from_numpy(types).to(device),
+                pmask_t,
+            )  # [F, P, H]
+            mean = (pano * pmask_t.unsqueeze(-1)).sum(1) / pmask_t.sum(1, keepdim=True)  # [F, H]
+            width = 1 + max(ncand)
+            bank.append(torch.cat([mean.unsqueeze(1), pano[:, : width - 1]], 1).reshape(-1, pano.shape[-1]))
+            for j, o in enumerate(fresh):  # pose -> (offset of its [mean, candidates] block, candidate count)
+                pose_slots[_Histories.pose(o)] = (n_slots + j * width, ncand[j])
+            n_slots += len(fresh) * width
+        for k in active:
+            off, n_cand = pose_slots[_Histories.pose(obs[k])]
+            gmaps[k].visit(obs[k].viewpoint, t, obs[k].candidates, off, range(off + 1, off + 1 + n_cand))
         a_maps = [gmaps[k] for k in active]
         gb = collate_graph_maps(
             [gmaps[k] for k in uniq],
@@ -308,14 +313,15 @@ class _Histories:
         return self._ids.setdefault(key, len(self._ids))
 
     @staticmethod
-    def _pose(ob) -> tuple:
+    def pose(ob) -> tuple:
+        """(scan, viewpoint, heading, elevation): what an observation's panorama tokens depend on."""
         return ob.scan, ob.viewpoint, round(ob.heading, 9), round(ob.elevation, 9)
 
     def start(self, text_id: str, ob) -> int:
-        return self._intern((text_id, self._pose(ob)))
+        return self._intern((text_id, self.pose(ob)))
 
     def extend(self, prev: int, ob) -> int:
-        return self._intern((prev, self._pose(ob)))
+        return self._intern((prev, self.pose(ob)))
 
 
 def twin_episodes(episodes: list[Episode], suffix: str) -> list[Episode]:

@@ -109,10 +109,20 @@ class GraphMap:
 
     def add_edge(self, a: str, b: str, w: float) -> None:
         """Observe the edge a--b of length ``w`` metres and update all shortest paths."""
+        new_leaf = b not in self.index
         i, j = self.add_node(a), self.add_node(b)
         if i == j or not w < self._dist[i, j]:
             return  # an edge no shorter than the known path improves nothing
         n = len(self.nodes)
+        if new_leaf:  # b's one edge: only the paths to and from b are new, and they all run through a
+            self._dist[:n, j], self._dist[j, :n] = self._dist[:n, i] + w, self._dist[i, :n] + w
+            self._hops[:n, j], self._hops[j, :n] = self._hops[:n, i] + 1, self._hops[i, :n] + 1
+            self._next[:n, j] = self._next[:n, i]
+            self._next[i, j] = j
+            self._next[j, :n] = i
+            self._dist[j, j] = self._hops[j, j] = 0.0
+            self._next[j, j] = j
+            return
         d, h, nx = self._dist[:n, :n], self._hops[:n, :n], self._next[:n, :n]
         rows = np.arange(n)
         via_ij = d[:, i, None] + w + d[None, j, :]  # x .. i - j .. y
