@@ -117,8 +117,7 @@ def test_structure_table_two_seeds_and_rerun_skips(brains, tmp_path, capsys):
 
 def test_layers_and_structure_rows_in_both_sgca_forms(tmp_path):
     from textdreamer.ablate import plan_rows
-    from textdreamer.policy.atd import make_injection
-    from textdreamer.policy.sgca import CosineCrossAttentionLayer, PaperCrossAttentionLayer
+    from textdreamer.policy.atd import CosineCrossAttentionLayer, PaperCrossAttentionLayer, make_injection
 
     dirs = [f"policy.{k}_brain={tmp_path}" for k in ("state", "imagination")]
     _, cfgs, _ = plan_rows("layers", None, 1, "tiny", tuple(dirs))

@@ -155,7 +155,7 @@ def test_run_before_sgca_form_loads_and_resumes_as_residual_ln(brains, tmp_path)
     """A run stored without policy.sgca_form (trained with LN(query + A V), learnable tau) rebuilds that
     SGCA on load; resuming it with today's defaults names the keys that differ, with them it resumes."""
     from textdreamer.agents.policy import load_policy_agent
-    from textdreamer.policy.sgca import CosineCrossAttentionLayer
+    from textdreamer.policy.atd import CosineCrossAttentionLayer
 
     root, run = brains[0], tmp_path / "run"
     old = ["policy.sgca_form=residual_ln", "policy.sgca_layers=1"]

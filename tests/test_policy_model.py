@@ -19,8 +19,7 @@ from textdreamer.data.connectivity import ScanGraph
 from textdreamer.data.root import DatasetRoot
 from textdreamer.env.graph_env import NavBatchEnv
 from textdreamer.policy.graph_map import GraphMap, collate_graph_maps
-from textdreamer.policy.layers import GASA, DistanceBias, additive_mask
-from textdreamer.policy.model import GraphPolicy
+from textdreamer.policy.model import GASA, DistanceBias, GraphPolicy, additive_mask
 from textdreamer.policy_config import PolicyConfig
 
 

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from textdreamer.policy.sgca import SGCA, CosineCrossAttentionLayer, PaperCrossAttentionLayer
+from textdreamer.policy.atd import SGCA, CosineCrossAttentionLayer, PaperCrossAttentionLayer
 
 
 def _inputs(B=2, Ns=5, Mi=7, D=16):

@@ -1,8 +1,8 @@
-"""ATD's injection of the brains into the graph policy (paper Sec. 3.2, Eq. 5-8).
+"""ATD's injection of the brains into the graph policy (paper Sec. 3.2, Eq. 5-8): SGCA, then MCA.
 
 Per decision step, the two frozen brains give their LM-encoder states (served by
 :class:`~textdreamer.agents.brain_source.BrainSource`): State E_t [B, Ms, d_lm] and Imagine E_t
-[B, Mi, d_lm]. :class:`ATDInjection` (a :class:`~textdreamer.policy.layers.NodeFusion`):
+[B, Mi, d_lm]. :class:`ATDInjection` (a :class:`~textdreamer.policy.model.NodeFusion`):
 
     (optional, ``policy.brain_tokens`` = P > 0: each brain's valid states mean-pooled into P contiguous
      segments, [B, m, d_lm] -> [B, P, d_lm]; the cost of the steps below scales with the token count)
@@ -13,18 +13,46 @@ Per decision step, the two frozen brains give their LM-encoder states (served by
 ``policy.brains`` switches the rows of Table 4: ``none`` (no injection: the baseline), ``state``,
 ``imagination``, ``both`` (SGCA). ``policy.sgca_variant`` picks supplementary Table 2's structure,
 ``policy.sgca_layers`` Table 5's depth and ``policy.sgca_form`` the layer (``paper`` Eq. 6-8 or
-``residual_ln``, see :mod:`~textdreamer.policy.sgca`).
+``residual_ln``, see SGCA below).
+
+This module follows the data flow: :class:`BrainTokens` (the brains' states of one step),
+:func:`pool_tokens`, SGCA (:func:`cosine_attention`, its two layer forms, :class:`SGCA`), then
+:class:`ATDInjection` (projections, SGCA, MCA) and :func:`make_injection` (from ``policy.*``).
+
+State-Grounded Cross-Attention (SGCA, paper Sec. 3.2 "State Grounded Imagination", Eq. 6-8).
+
+The left brain's state embedding grounds the right brain's imagination. ``policy.sgca_form``:
+
+* ``paper`` (default), the paper's equations as written (:class:`PaperCrossAttentionLayer`)::
+
+      Q = State_E W_q,  K = Imagine_E W_k,  V = Imagine_E W_v        (no biases)
+      A = softmax(cos(Q, K))                                          (no temperature)
+      SGCA(State_E, Imagine_E) = A V                                  (no residual, no LayerNorm)
+
+* ``residual_ln`` (the form of runs before ``sgca_form`` existed, :class:`CosineCrossAttentionLayer`):
+  ``A = softmax(cos(Q, K) / tau)`` with a learnable tau per layer and output ``LN(query + A V)``.
+
+Stacked 1-4 layers (Table 5): layer l+1 takes layer l's output as its query, the key/value stay the
+same tokens. Structures (supplementary Table 2, ``policy.sgca_variant``):
+  * ``left_to_right`` (default): state is the query, imagination the key/value.
+  * ``right_to_left``: roles swapped (imagination queries the state).
+  * ``parallel``: no SGCA; state and imagination are summed: each (projected) state token gets the
+    masked mean of the (projected) imagination tokens added, so the imagination reaches the policy
+    unfiltered (uniform weights instead of state-grounded attention). Output has the state's shape.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-from .layers import MultiHeadAttention, additive_mask
-from .sgca import SGCA
+from ..policy_config import SGCA_FORMS as FORMS
+from ..policy_config import SGCA_VARIANTS as VARIANTS
+from .model import MultiHeadAttention, additive_mask
 
 BRAIN_MODES = ("none", "state", "imagination", "both")
 
@@ -66,6 +94,119 @@ def pool_tokens(x: torch.Tensor, mask: torch.Tensor, segments: int) -> tuple[tor
     weights = assign.to(x.dtype)  # [B, P, M]
     counts = weights.sum(-1, keepdim=True)  # [B, P, 1]
     return weights @ x / counts.clamp(min=1), counts[..., 0] > 0
+
+
+# ---- SGCA (Eq. 6-8) ------------------------------------------------------------------------------
+
+
+def cosine_attention(q: torch.Tensor, k: torch.Tensor, kv_mask: torch.Tensor | None, tau=None) -> torch.Tensor:
+    """softmax(cos(q, k) [/ tau]) over the real keys: q [B, Nq, D], k [B, Mkv, D], kv_mask [B, Mkv] -> [B, Nq, Mkv]."""
+    logits = F.normalize(q, dim=-1) @ F.normalize(k, dim=-1).transpose(1, 2)
+    if tau is not None:
+        logits = logits / tau
+    if kv_mask is not None:
+        logits = logits.masked_fill(~kv_mask[:, None, :], torch.finfo(logits.dtype).min)
+    return logits.softmax(dim=-1)
+
+
+class PaperCrossAttentionLayer(nn.Module):
+    """One SGCA layer as the paper writes it: ``A = softmax(cos(Q W_q, K W_k))``, output ``A (V W_v)``.
+
+    ``forward(query [B, Nq, D], kv [B, Mkv, D], kv_mask [B, Mkv] (True = real token))`` ->
+    (out [B, Nq, D], A [B, Nq, Mkv]; each row sums to 1 over the real tokens).
+    """
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.w_q = nn.Linear(dim, dim, bias=False)
+        self.w_k = nn.Linear(dim, dim, bias=False)
+        self.w_v = nn.Linear(dim, dim, bias=False)
+
+    def forward(self, query: torch.Tensor, kv: torch.Tensor, kv_mask: torch.Tensor | None = None):
+        attn = cosine_attention(self.w_q(query), self.w_k(kv), kv_mask)
+        return attn @ self.w_v(kv), attn
+
+
+class CosineCrossAttentionLayer(nn.Module):
+    """One ``residual_ln`` SGCA layer: cosine attention with a learnable temperature, ``LN(query + A V)``.
+
+    Args:
+        dim: width of query and key/value tokens (both already in the policy's width).
+        init_tau: initial temperature; the logits are cos / tau, tau = exp(log_tau) > 0.
+    """
+
+    def __init__(self, dim: int, init_tau: float = 0.1):
+        super().__init__()
+        self.w_q = nn.Linear(dim, dim)
+        self.w_k = nn.Linear(dim, dim)
+        self.w_v = nn.Linear(dim, dim)
+        self.log_tau = nn.Parameter(torch.tensor(math.log(init_tau)))
+        self.norm = nn.LayerNorm(dim)
+
+    @property
+    def tau(self) -> torch.Tensor:
+        return self.log_tau.exp()
+
+    def forward(self, query: torch.Tensor, kv: torch.Tensor, kv_mask: torch.Tensor | None = None):
+        """query [B, Nq, D], kv [B, Mkv, D], kv_mask [B, Mkv] (True = real token).
+
+        Returns (out [B, Nq, D], attention A [B, Nq, Mkv]; each row sums to 1 over real tokens).
+        """
+        attn = cosine_attention(self.w_q(query), self.w_k(kv), kv_mask, self.tau)
+        out = attn @ self.w_v(kv)
+        return self.norm(query + out), attn
+
+
+class SGCA(nn.Module):
+    """Stack of ``num_layers`` cosine cross-attention layers grounding imagination on the state.
+
+    forward(state [B, Ns, D], imagine [B, Mi, D], state_mask [B, Ns], imagine_mask [B, Mi])
+      -> (tokens [B, T, D], mask [B, T], attentions: list of [B, Nq, Mkv] per layer)
+    """
+
+    def __init__(
+        self, dim: int, num_layers: int = 4, variant: str = "left_to_right", init_tau: float = 0.1, form: str = "paper"
+    ):
+        super().__init__()
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown SGCA variant {variant!r} (choose from {', '.join(VARIANTS)})")
+        if form not in FORMS:
+            raise ValueError(f"unknown SGCA form {form!r} (choose from {', '.join(FORMS)})")
+        if not 1 <= num_layers <= 4 and variant != "parallel":
+            raise ValueError(f"SGCA num_layers must be 1-4, got {num_layers}")
+        self.variant, self.form = variant, form
+
+        def layer():
+            return PaperCrossAttentionLayer(dim) if form == "paper" else CosineCrossAttentionLayer(dim, init_tau)
+
+        self.layers = nn.ModuleList() if variant == "parallel" else nn.ModuleList(layer() for _ in range(num_layers))
+        self.state_proj = nn.Linear(dim, dim) if variant == "parallel" else None
+        self.imagine_proj = nn.Linear(dim, dim) if variant == "parallel" else None
+
+    def forward(self, state, imagine, state_mask=None, imagine_mask=None):
+        B = state.shape[0]
+        if state_mask is None:
+            state_mask = torch.ones(state.shape[:2], dtype=torch.bool, device=state.device)
+        if imagine_mask is None:
+            imagine_mask = torch.ones(imagine.shape[:2], dtype=torch.bool, device=imagine.device)
+        if self.variant == "parallel":
+            w = imagine_mask.to(imagine.dtype)[..., None]  # [B, Mi, 1]
+            pooled = (self.imagine_proj(imagine) * w).sum(1, keepdim=True) / w.sum(1, keepdim=True).clamp(min=1)
+            return self.state_proj(state) + pooled, state_mask, []
+        if self.variant == "left_to_right":
+            query, q_mask, kv, kv_mask = state, state_mask, imagine, imagine_mask
+        else:
+            query, q_mask, kv, kv_mask = imagine, imagine_mask, state, state_mask
+        attentions = []
+        x = query
+        for layer in self.layers:
+            x, attn = layer(x, kv, kv_mask)
+            attentions.append(attn)
+        assert x.shape[0] == B
+        return x, q_mask, attentions
+
+
+# ---- SGCA + MCA: the injection (Eq. 8) -----------------------------------------------------------
 
 
 class ATDInjection(nn.Module):

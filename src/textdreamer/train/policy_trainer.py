@@ -259,6 +259,20 @@ class PolicyTrainer:
         }
 
     # ---- one optimisation step -------------------------------------------------------------------
+    def train_step(self, episodes) -> dict[str, float]:
+        """One iteration. :meth:`TrainLoop.optimize <textdreamer.train.loop.TrainLoop.optimize>` runs, in order:
+        ``optimizer.zero_grad()``; :meth:`losses` (the teacher-forced and sampled rollouts, below);
+        ``loss.backward()`` on ``"total"``; the gradient sum over ranks (torchrun only);
+        ``clip_grad_norm_`` to ``train.grad_clip``; the AdamW step; the lr schedule's step (:func:`lr_lambda`).
+        Returns the losses as floats with ``grad_norm`` and ``lr``. Gradients stay in ``.grad``.
+
+        Under torchrun ``episodes`` is the global batch: rank r runs ``episodes[r::N]``, weights its
+        loss by its share of the batch and the gradients are summed over ranks before clipping, so
+        every rank takes the same step, that of the whole batch's loss (logged losses: batch means).
+        """
+        local = distributed.shard(episodes)
+        return self.loop.optimize(lambda: self.losses(local), share=len(local) / len(episodes))
+
     def losses(self, episodes) -> dict[str, torch.Tensor]:
         """``{"bc", "pid", "total"}`` on a batch: total = bc_weight * bc + pid_weight * pid; both rollouts
         always run (same RNG use whatever the weights). During the BC warm-up (the first
@@ -283,16 +297,6 @@ class PolicyTrainer:
         out["total"] = out["bc"] if warmup else self.tc.bc_weight * out["bc"] + self.tc.pid_weight * out["pid"]
         out["decisions"] = torch.tensor(float(res.decisions))
         return out
-
-    def train_step(self, episodes) -> dict[str, float]:
-        """One iteration: losses, backward, clip, AdamW, scheduler. Gradients stay in ``.grad``.
-
-        Under torchrun ``episodes`` is the global batch: rank r runs ``episodes[r::N]``, weights its
-        loss by its share of the batch and the gradients are summed over ranks before clipping, so
-        every rank takes the same step, that of the whole batch's loss (logged losses: batch means).
-        """
-        local = distributed.shard(episodes)
-        return self.loop.optimize(lambda: self.losses(local), share=len(local) / len(episodes))
 
     # ---- validation ------------------------------------------------------------------------------
     @torch.no_grad()
