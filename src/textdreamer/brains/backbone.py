@@ -30,6 +30,7 @@ from transformers import (
     T5Config,
     T5ForConditionalGeneration,
 )
+from transformers.activations import GELUTanh, NewGELUActivation
 
 from ..checkpoint import check_safetensors
 from ..errors import DataError
@@ -106,8 +107,14 @@ def _strip(sd: dict, prefix: str) -> dict:
 
 
 def freeze(lm: torch.nn.Module) -> torch.nn.Module:
-    """No gradients, eval mode."""
+    """No gradients, eval mode, and T5's ``gelu_new`` as one fused kernel: the same tanh approximation
+    (rounding differs in the last float bits) without the five elementwise passes of the Python formula,
+    a sixth of a brain's encoder time on CPU."""
     lm.requires_grad_(False)
+    for parent in list(lm.modules()):
+        for name, child in parent.named_children():
+            if isinstance(child, NewGELUActivation):
+                setattr(parent, name, GELUTanh())
     return lm.eval()
 
 

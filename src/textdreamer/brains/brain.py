@@ -186,7 +186,15 @@ class Brain(nn.Module):
         the candidates always reach the LM; only when they alone are too long is the end cut."""
         tok, cfg = self.tokenizer, self.cfg
         parts = self.prompt_parts(instruction, candidates)
-        enc = tok(list(parts), add_special_tokens=False, return_offsets_mapping=spans)
+        if spans:
+            enc = tok(list(parts), add_special_tokens=False, return_offsets_mapping=True)
+        else:  # each part once: the system prompt is shared, an instruction and a candidate list recur
+            enc = {
+                "input_ids": [
+                    self._memo(("part", text), lambda t=text: tok(t, add_special_tokens=False)["input_ids"])
+                    for text in parts
+                ]
+            }
         budget = cfg.max_prompt_tokens - 1
         n_instr = min(len(enc["input_ids"][1]), cfg.max_instruction_tokens)
         room = max(0, budget - n_instr - len(enc["input_ids"][2]))
