@@ -34,7 +34,10 @@ import json, sys, time
 import torch
 from textdreamer.config import load_config
 from textdreamer.train.policy_trainer import PolicyTrainer
-from textdreamer.checkpoint import load_weights
+try:
+    from textdreamer.checkpoint import load_weights
+except ImportError:  # checkouts before the layering (ca09898)
+    from textdreamer.train.checkpoint import load_weights
 a = json.loads(sys.argv[1])
 cfg = load_config(a["preset"], a["overrides"] + [f"train.threads={a['threads']}", "train.device=cpu"])
 tr = PolicyTrainer(cfg, a["root"], a["dataset"], a["out"], progress=False)
