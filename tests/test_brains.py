@@ -335,6 +335,56 @@ def test_embedding_cache_hits_identical(setup, tmp_path):
         assert hidden.shape[0] == len(qs) and mask.sum(1).tolist() == [len(g) for g in got]
 
 
+def test_pooled_cache_holds_the_states_the_policy_pools(setup, tmp_path, capsys):
+    """``pool=P`` keeps each entry pooled into P segments in a group of its own: pooling it again (what
+    ATDInjection does with policy.brain_tokens = P) changes nothing, and it matches pooling the unpooled
+    entry; BrainSource reads that group for policy.brain_tokens = P."""
+    from textdreamer.agents.brain_source import BrainSource
+    from textdreamer.brains.cache import pool_tokens
+
+    root, lm = setup
+    train_brain("state", root, "R2R", lm, _cfg("brain.steps=5"), tmp_path / "b", log=_quiet)
+    brain, _ = load_brain(tmp_path / "b")
+    obs = Observer(root, FeatureFile(root.feature_file()))
+    ep = root.episodes("R2R", "train")[0]
+    qs = [Query(ep.instr_id, ep.instruction, ep.scan, vp, 0.1) for vp in ep.path]
+    path, plain_path = tmp_path / "cache.h5", tmp_path / "plain.h5"
+    with EmbeddingCache(plain_path, brain, obs, mode="a") as plain:
+        full = plain.get(qs)
+    with EmbeddingCache(path, brain, obs, mode="a", pool=4) as pooled:
+        got = pooled.get(qs)
+        assert pooled.misses == len(qs) and len(pooled) == len(qs)
+    for f, g in zip(full, got):
+        assert g.shape == (4, f.shape[1])
+        again, mask = pool_tokens(g[None], torch.ones(1, 4, dtype=torch.bool), 4)
+        assert torch.equal(again[0], g) and mask.all()
+        want = pool_tokens(f[None], torch.ones(1, len(f), dtype=torch.bool), 4)[0][0]
+        assert torch.allclose(g, want, atol=1e-2)
+    pc = load_config(
+        "tiny",
+        [
+            "policy.brains=state",
+            f"policy.state_brain={tmp_path / 'b'}",
+            f"policy.brain_cache={path}",
+            "policy.brain_tokens=4",
+        ],
+    ).policy
+    source = BrainSource(pc, root, FeatureFile(root.feature_file()))
+    hidden, mask = source._states("state", qs)
+    assert source.stats()["state"]["misses"] == 0 and torch.equal(hidden, torch.stack(got)) and mask.all()
+    source.close()
+    args = ["brain", "cache", "--brain", str(tmp_path / "b"), "--root", str(root.path), "--dataset", "R2R"]
+    capsys.readouterr()
+    assert main([*args, "--split", "val_seen", "--out", str(path), "--pool", "4"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["pool"] == 4
+    # unpooled entries serve a pooled reader (pooled on read): no miss, the values of the pooled entries
+    with EmbeddingCache(plain_path, brain, obs, mode="r", pool=4) as reader:
+        assert len(reader) == 0  # the unpooled entries are not its own
+        served = reader.get(qs)
+        assert (reader.hits, reader.misses) == (len(qs), 0)
+    assert all(torch.allclose(a, b, atol=1e-2) for a, b in zip(served, got))
+
+
 def test_explain_prints_text_and_label(setup, tmp_path, capsys):
     root, lm = setup
     train_brain("imagination", root, "R2R", lm, _cfg("brain.steps=10"), tmp_path / "b", log=_quiet)

@@ -175,7 +175,7 @@ def plan_rows(
     return tab, cfgs, shared
 
 
-def train_blind_twin(sighted: Path, twin: Path, root: Path, dataset: str) -> str:
+def train_blind_twin(sighted: Path, twin: Path, root: Path, dataset: str, pool: int = 0) -> str:
     """Train (or resume, or skip) the blind twin of brain ``sighted`` into ``twin`` and fill its cache.
 
     Returns "skipped", "resumed" or "trained". The twin's inputs are the sighted brain's (stored config
@@ -208,7 +208,8 @@ def train_blind_twin(sighted: Path, twin: Path, root: Path, dataset: str) -> str
             log=lambda *_: None,
         )
     brain, _ = load_brain(twin)
-    with EmbeddingCache(twin / "cache.h5", brain, Observer(droot, FeatureFile(meta["features"])), mode="a") as cache:
+    obs = Observer(droot, FeatureFile(meta["features"]))
+    with EmbeddingCache(twin / "cache.h5", brain, obs, mode="a", pool=pool) as cache:
         for split in droot.datasets().get(dataset, []):
             # the paths' own (viewpoint, heading) pairs, as make run fills the sighted brains' caches:
             # the rest is encoded on demand (the same states, only later)
@@ -388,7 +389,7 @@ def run_ablation(
                 for kind in ("state", "imagination"):
                     bar.set_postfix_str(f"blind {kind} brain")
                     twins[kind] = train_blind_twin(
-                        Path(getattr(base, f"{kind}_brain")), blind_dir(out, kind), root, dataset
+                        Path(getattr(base, f"{kind}_brain")), blind_dir(out, kind), root, dataset, base.cache_pool
                     )
                     bar.write(f"[blind {kind} brain] {twins[kind]} -> {blind_dir(out, kind)}")
             for s in range(seeds):

@@ -288,7 +288,7 @@ def train_brain(kind: str, root: Path, dataset: str, lm_dir: Path, features: Pat
     print(json.dumps({"out": str(out), "step": meta["step"], "best": meta["best"]}))
 
 
-def fill_cache(brain_dir: Path, root: Path, dataset: str, run: RunConfig) -> None:
+def fill_cache(brain_dir: Path, root: Path, dataset: str, run: RunConfig, pool: int = 0) -> None:
     """Encode ahead, into ``brain_dir/cache.h5``, the brain states of run.cache_splits (no cache is
     deleted: its keys carry the brain digest, so a resumed brain reuses its entries)."""
     from .brains.cache import EmbeddingCache
@@ -299,7 +299,7 @@ def fill_cache(brain_dir: Path, root: Path, dataset: str, run: RunConfig) -> Non
     droot = DatasetRoot(root)
     brain, meta = load_brain(brain_dir)
     obs = Observer(droot, FeatureFile(meta["features"]))
-    with EmbeddingCache(brain_dir / "cache.h5", brain, obs, mode="a") as cache:
+    with EmbeddingCache(brain_dir / "cache.h5", brain, obs, mode="a", pool=pool) as cache:
         n = sum(
             cache.fill(droot.episodes(dataset, s), k_hops=run.cache_hops, path_headings=run.cache_path_headings)
             for s in run.cache_splits
@@ -329,7 +329,7 @@ def brains_and_caches(
                     resume=resume,
                 ),
             ),
-            (fill_cache, dict(brain_dir=d, root=root, dataset=dataset, run=cfg.run)),
+            (fill_cache, dict(brain_dir=d, root=root, dataset=dataset, run=cfg.run, pool=cfg.policy.cache_pool)),
         ]
     run_jobs(jobs, log_dir, cfg.run.jobs)
 
@@ -506,7 +506,12 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
         )
     add("labels", {"dataset": dataset}, [p.work / "labels"], collect, root=p.root, dataset=dataset)
     rc = cfg.run
-    cache = {"hops": rc.cache_hops, "splits": rc.cache_splits, "path_headings": rc.cache_path_headings}
+    cache = {
+        "hops": rc.cache_hops,
+        "splits": rc.cache_splits,
+        "path_headings": rc.cache_path_headings,
+        "pool": cfg.policy.cache_pool,
+    }
     add(
         "brains + cache",
         {"brain": d["brain"], "cache": cache},

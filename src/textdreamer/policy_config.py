@@ -50,6 +50,12 @@ class PolicyConfig:
     brain_rows: str = ""  # rows of each brain's E_t served: "" every row; "queries" the Q-Former query positions only
     stop_at_best: bool = True  # at episode end move to the visited node with the highest STOP prob (DUET)
 
+    @property
+    def cache_pool(self) -> int:
+        """P of the brain caches this policy reads (``EmbeddingCache(pool=P)``): ``brain_tokens`` when every
+        row is pooled, else 0 (the states unpooled)."""
+        return self.brain_tokens if not self.brain_rows else 0
+
     def validate(self) -> "PolicyConfig":
         """Raise ConfigError (one line naming the key) on an impossible setting; return self."""
         for key, choices in (

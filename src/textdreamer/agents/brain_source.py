@@ -6,7 +6,8 @@ are loaded from their training directories (``brain train --out``), frozen, in e
 receive gradients: their states are served
 
 * ``cache`` (default): from the HDF5 :class:`~textdreamer.brains.cache.EmbeddingCache` (a reader; a
-  key missing from the file is encoded once and kept in memory), or
+  key missing from the file is encoded once and kept in memory; with ``policy.brain_tokens`` = P the
+  entries are stored pooled into P segments, ``policy.cache_pool``), or
 * ``recompute``: by running ``brain.encode`` at every step, as NavGPT-2 runs its LLM (for the
   step-cost benchmark), or
 * ``oracle``: not at all: :class:`~textdreamer.agents.oracle_source.OracleSource` serves the brains'
@@ -86,7 +87,7 @@ class BrainSource:
             self.brains[kind] = brain.eval()
             if self.serve == "cache":
                 cache_file = cfg.brain_cache or str(Path(path) / "cache.h5")
-                self.caches[kind] = EmbeddingCache(cache_file, brain, self.observer, mode="r")
+                self.caches[kind] = EmbeddingCache(cache_file, brain, self.observer, mode="r", pool=cfg.cache_pool)
         dims = {b.lm.config.d_model for b in self.brains.values()}
         if len(dims) > 1:
             raise ConfigError("policy.state_brain and policy.imagination_brain sit on LMs of different widths")

@@ -8,6 +8,12 @@ the one writer adds a *part*, three contiguous datasets::
     /{brain digest}/@packed/{part:06d}/offsets  [N + 1] int64       entry i is rows[offsets[i]:offsets[i+1]]
     /{brain digest}/@packed/{part:06d}/keys     [N] str             written last: a part without keys is incomplete
 
+A cache opened with ``pool=P`` (the policy's ``policy.brain_tokens``, see ``PolicyConfig.cache_pool``)
+keeps each entry as its states mean-pooled into P segments (:func:`pool_tokens`, [<= P, d_lm] instead
+of [m, d_lm], ~7x smaller at P = 16), in the group ``/{brain digest}@pool{P}/`` of the same layout;
+the brain's unpooled entries in the same file serve it too (pooled when read), so a cache filled
+unpooled, or by an earlier version, stays a cache.
+
 Opening the file reads every part's keys and offsets into one in-memory index; a reader maps the rows
 (``np.memmap`` of the contiguous dataset), so a hit is a dict lookup and a slice, not an HDF5 group
 traversal (about 1 ms a key in the per-key layout of earlier versions, still read:
@@ -97,6 +103,24 @@ class Query:
 
 
 PACKED = "@packed"  # the group of the packed parts, beside the per-key groups (no instr_id has an '@')
+POOLED = "@pool"  # top-level group ``{digest}@pool{P}``: that brain's states pooled into P segments
+
+
+def pool_tokens(x: torch.Tensor, mask: torch.Tensor, segments: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean of each of ``segments`` contiguous runs of the valid tokens (mask True, a prefix per row).
+
+    x [B, M, D], mask [B, M] bool -> pooled [B, P, D], mask [B, P] (False for a segment with no token,
+    when a row has fewer than P valid tokens). Token i of a row with L valid tokens goes to segment
+    floor(i * P / L). Pooling P valid tokens into P segments returns them unchanged, so states stored
+    pooled (``EmbeddingCache(pool=P)``) and pooled again by the policy are the same tensors.
+    """
+    lengths = mask.sum(1, keepdim=True).clamp(min=1)  # [B, 1]
+    pos = torch.arange(x.shape[1], device=x.device)[None, :]  # [1, M]
+    seg = torch.div(pos * segments, lengths, rounding_mode="floor")  # [B, M]
+    assign = (seg[:, None, :] == torch.arange(segments, device=x.device)[None, :, None]) & mask[:, None, :]
+    weights = assign.to(x.dtype)  # [B, P, M]
+    counts = weights.sum(-1, keepdim=True)  # [B, P, 1]
+    return weights @ x / counts.clamp(min=1), counts[..., 0] > 0
 
 
 class EmbeddingCache:
@@ -111,21 +135,31 @@ class EmbeddingCache:
         dtype: str = "float16",
         batch_size: int = 32,
         mem_limit: int = 40_000,
+        pool: int = 0,
     ):
         if mode not in ("r", "a"):
             raise ValueError("mode must be 'r' (reader) or 'a' (the one writer)")
         if not brain.digest:
             raise ValueError("the brain has no digest: load it with brains.trained.load_brain")
+        if pool < 0:
+            raise ValueError(f"pool must be >= 0, got {pool}")
         self.path, self.brain, self.obs, self.mode = Path(path), brain, observer, mode
+        self.pool = (
+            pool  # P > 0: entries are the states mean-pooled into P segments (pool_tokens), a group of their own
+        )
+        self.group = f"{brain.digest}{POOLED}{pool}" if pool else brain.digest
         self.dtype, self.batch_size = np.dtype(dtype), batch_size
         self.hits = self.misses = 0
         self.mem: OrderedDict[str, tuple[int, torch.Tensor]] = OrderedDict()  # key -> (slot, [m, d] view)
         self.mem_limit = mem_limit
         self.slots = SlotStore(
-            brain.num_queries + brain.cfg.max_prompt_tokens, brain.lm.config.d_model, getattr(torch, self.dtype.name)
+            pool or brain.num_queries + brain.cfg.max_prompt_tokens,
+            brain.lm.config.d_model,
+            getattr(torch, self.dtype.name),
         )
         self._h5: h5py.File | None = None
         self.index: dict[str, tuple[int, int, int]] = {}  # key -> (part, first row, end row)
+        self.unpooled: dict[str, tuple[int, int, int]] = {}  # pool > 0: the brain's unpooled entries, by their key
         self.parts: list = []  # each part's rows: np.memmap (reader) or h5py.Dataset (writer)
         self.legacy = False  # the file holds per-key datasets of this brain (earlier versions)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -151,21 +185,29 @@ class EmbeddingCache:
             self._read_index()
 
     def _read_index(self) -> None:
-        """Index every complete part of this brain; note whether per-key entries exist too."""
-        group = self._h5.get(self.brain.digest)
-        if group is None:
-            return
-        self.legacy = any(name != PACKED for name in group)
-        packed = group.get(PACKED)
-        for name in sorted(packed) if packed is not None else ():
-            part = packed[name]
-            if "keys" not in part:  # interrupted before its keys: never indexed, the writer drops it
-                if self.mode == "a":
-                    del packed[name]
-                continue
-            self._add_part(part)
+        """Index every complete part of this brain; note whether per-key entries exist too. A pooled
+        cache also indexes the brain's unpooled entries (``unpooled``): they serve it, pooled on read."""
+        group = self._h5.get(self.group)
+        if group is not None:
+            self.legacy = any(name != PACKED for name in group)
+            self._index_parts(group, self.group, self.index, drop_incomplete=self.mode == "a")
+        plain = self._h5.get(self.brain.digest) if self.pool else None
+        if plain is not None:
+            self._index_parts(plain, self.brain.digest, self.unpooled, drop_incomplete=False)
 
-    def _add_part(self, part: h5py.Group) -> None:
+    def _index_parts(self, group: h5py.Group, name: str, index: dict, drop_incomplete: bool) -> None:
+        packed = group.get(PACKED)
+        for part_name in sorted(packed) if packed is not None else ():
+            part = packed[part_name]
+            if "keys" not in part:  # interrupted before its keys: never indexed, the writer drops it
+                if drop_incomplete:
+                    del packed[part_name]
+                continue
+            self._add_part(part, name, index)
+
+    def _add_part(self, part: h5py.Group, name: str | None = None, index: dict | None = None) -> None:
+        """Index one packed part under ``{name}/`` (default: this cache's group and index)."""
+        name, index = name or self.group, self.index if index is None else index
         try:
             keys = part["keys"].asstr()[()]
             offsets = part["offsets"][()]
@@ -179,9 +221,9 @@ class EmbeddingCache:
             rows = np.memmap(self.path, dtype=rows.dtype, mode="r", offset=at, shape=rows.shape)
         ix = len(self.parts)
         self.parts.append(rows)
-        prefix = f"{self.brain.digest}/"
+        prefix = f"{name}/"
         for k, a, b in zip(keys, offsets[:-1].tolist(), offsets[1:].tolist()):
-            self.index[prefix + k] = (ix, a, b)
+            index[prefix + k] = (ix, a, b)
 
     def repack(self, chunk: int = 4096, progress: bool = True) -> int:
         """Move this brain's per-key entries (the layout of earlier versions) into packed parts, ``chunk``
@@ -193,8 +235,8 @@ class EmbeddingCache:
             raise ConfigError(f"{self.path}: repack needs the writer (mode 'a')")
         if not self.legacy:
             return 0
-        group = self._h5[self.brain.digest]
-        names = [f"{self.brain.digest}/{iid}/{n}" for iid, g in group.items() if iid != PACKED for n in g]
+        group = self._h5[self.group]
+        names = [f"{self.group}/{iid}/{n}" for iid, g in group.items() if iid != PACKED for n in g]
         todo = [k for k in names if k not in self.index]
         for i in tqdm(range(0, len(todo), chunk), desc="cache repack", unit="part", disable=not progress or not todo):
             self._write_part({k: self._h5[k][()] for k in todo[i : i + chunk]})
@@ -207,19 +249,19 @@ class EmbeddingCache:
 
     def _write_part(self, entries: dict[str, np.ndarray]) -> None:
         """Append ``entries`` ({full key: [m, d] array}) as one part (the writer)."""
-        packed = self._h5.require_group(f"{self.brain.digest}/{PACKED}")
+        packed = self._h5.require_group(f"{self.group}/{PACKED}")
         part = packed.create_group(f"{len(packed):06d}")
         arrays = list(entries.values())
         offsets = np.zeros(len(arrays) + 1, dtype=np.int64)
         offsets[1:] = np.cumsum([len(a) for a in arrays])
         part.create_dataset("rows", data=np.concatenate(arrays).astype(self.dtype))
         part.create_dataset("offsets", data=offsets)
-        cut = len(self.brain.digest) + 1
+        cut = len(self.group) + 1
         part.create_dataset("keys", data=np.array([k[cut:] for k in entries], dtype=h5py.string_dtype()))
         self._add_part(part)
 
     def close(self) -> None:
-        self.parts, self.index = [], {}  # (drops the row maps before the file closes)
+        self.parts, self.index, self.unpooled = [], {}, {}  # (drops the row maps before the file closes)
         if self._h5 is not None:
             self._h5.close()
             self._h5 = None
@@ -237,12 +279,7 @@ class EmbeddingCache:
         """Entries of this brain in the file (not counting the in-memory layer)."""
         if not self.legacy:
             return len(self.index)
-        old = {
-            f"{self.brain.digest}/{iid}/{name}"
-            for iid, g in self._h5[self.brain.digest].items()
-            if iid != PACKED
-            for name in g
-        }
+        old = {f"{self.group}/{iid}/{name}" for iid, g in self._h5[self.group].items() if iid != PACKED for name in g}
         return len(self.index) + len(old - self.index.keys())
 
     def _remember(self, key: str, value: torch.Tensor) -> torch.Tensor:
@@ -269,6 +306,12 @@ class EmbeddingCache:
         if at is not None:
             part, a, b = at
             return torch.from_numpy(np.asarray(self.parts[part][a:b], dtype=np.float32))
+        at = self.unpooled.get(self._unpooled_key(key)) if self.unpooled else None
+        if at is not None:  # the same state stored unpooled: pooled here, rounded as a stored entry
+            part, a, b = at
+            rows = torch.from_numpy(np.asarray(self.parts[part][a:b], dtype=np.float32))
+            pooled, mask = pool_tokens(rows[None], torch.ones(1, len(rows), dtype=torch.bool), self.pool)
+            return self._remember(key, pooled[0][mask[0]].to(self.slots.dtype)).float()
         if self.legacy:
             ds = self._h5.get(key)  # one traversal of the file's groups (``in`` then ``[]`` is two)
             if ds is not None:
@@ -277,14 +320,22 @@ class EmbeddingCache:
                 return value.float()
         return None
 
+    def _unpooled_key(self, key: str) -> str:
+        return self.brain.digest + key[len(self.group) :]
+
     def _present(self, key: str) -> bool:
-        """Whether the key is cached (memory or file), without reading the entry."""
-        return key in self.mem or key in self.index or (self.legacy and self._h5.get(key) is not None)
+        """Whether the key is cached (memory or file, pooled or not), without reading the entry."""
+        return (
+            key in self.mem
+            or key in self.index
+            or (bool(self.unpooled) and self._unpooled_key(key) in self.unpooled)
+            or (self.legacy and self._h5.get(key) is not None)
+        )
 
     @torch.no_grad()
     def get(self, queries: list[Query]) -> list[torch.Tensor]:
         """Encoder states of each query, [m_i, d_lm] float32 (misses are encoded in batches)."""
-        keys = [q.path(self.brain.digest) for q in queries]
+        keys = [q.path(self.group) for q in queries]
         out: list[torch.Tensor | None] = [self._lookup(k) for k in keys]
         todo = [i for i, o in enumerate(out) if o is None]
         self.hits += len(queries) - len(todo)
@@ -317,6 +368,8 @@ class EmbeddingCache:
             chunk = items[i : i + self.batch_size]
             inp = self.obs.batch([Sample(q.instruction, q.scan, q.viewpoint, q.heading) for _, q in chunk])
             hidden, mask = self.brain.encode(inp)
+            if self.pool:
+                hidden, mask = pool_tokens(hidden, mask.bool(), self.pool)
             for (key, _), h, m in zip(chunk, hidden, mask):
                 arr = h[m.bool()].cpu().numpy().astype(self.dtype)
                 done[key] = torch.from_numpy(arr)  # its own memory: what this call returns
@@ -343,7 +396,7 @@ class EmbeddingCache:
 
         def want(ep, vp, h):
             q = Query(ep.instr_id, ep.instruction, ep.scan, vp, snap_heading(h))
-            key = q.path(self.brain.digest)
+            key = q.path(self.group)
             if key not in todo and not self._present(key):
                 todo[key] = q
 

@@ -123,6 +123,13 @@ def register(sub) -> None:
     k.add_argument(
         "--repack", action="store_true", help="first move the brain's per-key entries (earlier versions) into parts"
     )
+    k.add_argument(
+        "--pool",
+        type=int,
+        default=0,
+        help="store each state mean-pooled into P segments, as a policy with policy.brain_tokens=P reads it "
+        "(~7x smaller at 16; default 0: unpooled, which serves every policy)",
+    )
     k.set_defaults(func=run_cache)
 
 
@@ -179,7 +186,10 @@ def run_cache(args) -> int:
     brain, meta = load_brain(args.brain)
     obs = Observer(root, FeatureFile(args.features and root.feature_file(args.features) or meta["features"]))
     splits = args.split or root.datasets().get(args.dataset, [])
-    with EmbeddingCache(args.out, brain, obs, mode="a") as cache:
+    pool = args.pool
+    if pool < 0:
+        raise ConfigError(f"--pool must be >= 0, got {pool}")
+    with EmbeddingCache(args.out, brain, obs, mode="a", pool=pool) as cache:
         moved = cache.repack() if args.repack else 0
         n = sum(
             cache.fill(root.episodes(args.dataset, s), k_hops=args.hops, path_headings=args.path_headings)
@@ -187,7 +197,14 @@ def run_cache(args) -> int:
         )
         print(
             json.dumps(
-                {"out": args.out, "brain": brain.digest, "repacked": moved, "computed": n, "entries": len(cache)}
+                {
+                    "out": args.out,
+                    "brain": brain.digest,
+                    "pool": pool,
+                    "repacked": moved,
+                    "computed": n,
+                    "entries": len(cache),
+                }
             )
         )
     return 0

@@ -15,8 +15,8 @@ Per decision step, the two frozen brains give their LM-encoder states (served by
 ``policy.sgca_layers`` Table 5's depth and ``policy.sgca_form`` the layer (``paper`` Eq. 6-8 or
 ``residual_ln``, see SGCA below).
 
-This module follows the data flow: :class:`BrainTokens` (the brains' states of one step),
-:func:`pool_tokens`, SGCA (:func:`cosine_attention`, its two layer forms, :class:`SGCA`), then
+This module follows the data flow: :class:`BrainTokens` (the brains' states of one step;
+:func:`~textdreamer.brains.cache.pool_tokens` averages them into segments), SGCA (:func:`cosine_attention`, its two layer forms, :class:`SGCA`), then
 :class:`ATDInjection` (projections, SGCA, MCA) and :func:`make_injection` (from ``policy.*``).
 
 State-Grounded Cross-Attention (SGCA, paper Sec. 3.2 "State Grounded Imagination", Eq. 6-8).
@@ -50,6 +50,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..brains.cache import pool_tokens
 from ..policy_config import SGCA_FORMS as FORMS
 from ..policy_config import SGCA_VARIANTS as VARIANTS
 from .model import MultiHeadAttention, additive_mask
@@ -78,22 +79,6 @@ class BrainTokens:
                 for t in (self.state, self.state_mask, self.imagine, self.imagine_mask)
             )
         )
-
-
-def pool_tokens(x: torch.Tensor, mask: torch.Tensor, segments: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean of each of ``segments`` contiguous runs of the valid tokens (mask True, a prefix per row).
-
-    x [B, M, D], mask [B, M] bool -> pooled [B, P, D], mask [B, P] (False for a segment with no token,
-    when a row has fewer than P valid tokens). Token i of a row with L valid tokens goes to segment
-    floor(i * P / L).
-    """
-    lengths = mask.sum(1, keepdim=True).clamp(min=1)  # [B, 1]
-    pos = torch.arange(x.shape[1], device=x.device)[None, :]  # [1, M]
-    seg = torch.div(pos * segments, lengths, rounding_mode="floor")  # [B, M]
-    assign = (seg[:, None, :] == torch.arange(segments, device=x.device)[None, :, None]) & mask[:, None, :]
-    weights = assign.to(x.dtype)  # [B, P, M]
-    counts = weights.sum(-1, keepdim=True)  # [B, P, 1]
-    return weights @ x / counts.clamp(min=1), counts[..., 0] > 0
 
 
 # ---- SGCA (Eq. 6-8) ------------------------------------------------------------------------------
