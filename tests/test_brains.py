@@ -289,13 +289,20 @@ def test_instructblip_backbone_starts_from_its_qformer(setup, tmp_path):
     assert torch.isfinite(loss) and brain.query_tokens.grad is not None
 
 
-def test_embedding_cache_hits_identical(setup, tmp_path):
+def _cached_brain(setup, out: Path, steps: int):
+    """A state brain trained ``steps`` steps into ``out``, its observer, the first train episode and
+    one cache query per viewpoint of its path."""
     root, lm = setup
-    train_brain("state", root, "R2R", lm, _cfg("brain.steps=10"), tmp_path / "b", log=_quiet)
-    brain, _ = load_brain(tmp_path / "b")
-    obs = Observer(root, FeatureFile(root.feature_file()))
+    train_brain("state", root, "R2R", lm, _cfg(f"brain.steps={steps}"), out, log=_quiet)
+    brain, _ = load_brain(out)
     ep = root.episodes("R2R", "train")[0]
     qs = [Query(ep.instr_id, ep.instruction, ep.scan, vp, 0.1) for vp in ep.path]
+    return brain, Observer(root, FeatureFile(root.feature_file())), ep, qs
+
+
+def test_embedding_cache_hits_identical(setup, tmp_path):
+    root, _ = setup
+    brain, obs, ep, qs = _cached_brain(setup, tmp_path / "b", 10)
     path = tmp_path / "cache.h5"
     with EmbeddingCache(path, brain, obs, mode="a") as cache:
         first = cache.get(qs)
@@ -342,12 +349,8 @@ def test_pooled_cache_holds_the_states_the_policy_pools(setup, tmp_path, capsys)
     from textdreamer.agents.brain_source import BrainSource
     from textdreamer.brains.cache import pool_tokens
 
-    root, lm = setup
-    train_brain("state", root, "R2R", lm, _cfg("brain.steps=5"), tmp_path / "b", log=_quiet)
-    brain, _ = load_brain(tmp_path / "b")
-    obs = Observer(root, FeatureFile(root.feature_file()))
-    ep = root.episodes("R2R", "train")[0]
-    qs = [Query(ep.instr_id, ep.instruction, ep.scan, vp, 0.1) for vp in ep.path]
+    root, _ = setup
+    brain, obs, ep, qs = _cached_brain(setup, tmp_path / "b", 5)
     path, plain_path = tmp_path / "cache.h5", tmp_path / "plain.h5"
     with EmbeddingCache(plain_path, brain, obs, mode="a") as plain:
         full = plain.get(qs)
