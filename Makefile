@@ -10,8 +10,9 @@ export TRANSFORMERS_OFFLINE := 1
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[test]'
+	# --no-compile: no .pyc for the thousands of modules never imported (about 45 s of a fresh install)
+	$(BIN)/pip install -q --no-compile torch==2.13.0
+	$(BIN)/pip install -q --no-compile -e '.[test]'
 	touch $(STAMP)
 
 install: $(STAMP)

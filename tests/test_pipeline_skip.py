@@ -168,7 +168,7 @@ def test_run_presets_set_the_budgets_in_their_sections():
 
     run_cfg, plain = load_config("cpu", pipeline=True), load_config("cpu")
     budgets = (run_cfg.lm.steps, run_cfg.brain.steps, run_cfg.train.iterations, run_cfg.train.val_every)
-    assert (*budgets, run_cfg.run.fine_tune) == (180, 240, 200, 50, 60)
+    assert (*budgets, run_cfg.run.fine_tune) == (180, 240, 200, 50, 50)
     assert (plain.lm.steps, plain.brain.steps, plain.train.iterations) == (1500, 1500, 800)
     assert (run_cfg.train.bc_weight, plain.train.bc_weight) == (1.0, 0.2)  # make run's short budget: BC at full weight
     assert run_cfg.run == plain.run  # the run section is the same for every command

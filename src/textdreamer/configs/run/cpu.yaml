@@ -1,6 +1,6 @@
 # `textdreamer run --config cpu` (make run) on 2 CPU cores: the whole pipeline in under 10 minutes, two
 # jobs side by side. The baseline trains 200 iterations (100 of BC alone) beside the LM pretraining;
-# then, beside each other, baseline and ATD each fine-tune it 60 iterations: the two rows compared. The
+# then, beside each other, baseline and ATD each fine-tune it 50 iterations: the two rows compared. The
 # other sections' keys below are the stage budgets the pipeline cuts from the cpu presets (lm 1500 steps,
 # brains 1500, policy 800 iterations); benchmarks/ holds the full-length figures. Other commands given
 # --config cpu read only the run section of this file.
@@ -8,7 +8,7 @@ run:
   jobs: 2
   cache_hops: 0
   cache_path_headings: true
-  fine_tune: 60
+  fine_tune: 50
 lm:
   # the LM is the long pole of its stage: about as long as the baseline beside it
   steps: 180
