@@ -278,7 +278,19 @@ def test_exported_baseline_moves_and_still_evaluates_and_explains(runs, tmp_path
     moved = tmp_path / "elsewhere" / "r2r-cap-atd"
     shutil.move(str(tmp_path / "a"), moved)
     assert (moved / "brains" / "state").is_dir() and (moved / "run.json").is_file()
-    capsys.readouterr()
-    assert (
-        main(["eval", "--root", str(root.path), "--dataset", "R2R", "--split", "val_seen", "--agent", str(moved)]) == 0
-    )
+    # the brains, cache and LM the trained run named are moved away: the export holds what it needs
+    pc = json.loads((atd / "run.json").read_text())["config"]["policy"]
+    lm = json.loads((Path(pc["state_brain"]) / "state.json").read_text())["lm"]
+    outside = [Path(p) for p in (pc["state_brain"], pc["imagination_brain"], pc["brain_cache"], lm) if p]
+    for p in outside:
+        p.rename(p.with_name(p.name + ".away"))
+    try:
+        capsys.readouterr()
+        evaluate = ["eval", "--root", str(root.path), "--dataset", "R2R", "--split", "val_seen", "--agent", str(moved)]
+        assert main(evaluate) == 0
+        capsys.readouterr()
+        assert _explain(root, moved) == 0
+        assert _steps(capsys.readouterr().out.splitlines())
+    finally:
+        for p in outside:
+            p.with_name(p.name + ".away").rename(p)
