@@ -356,12 +356,11 @@ def atd_config(cfg: Config, brain_dirs: dict[str, Path]) -> Config:
 
 def fine_tune_config(cfg: Config, source: Path, iterations: int) -> Config:
     """The train section of a fine-tune of the run ``source``: ``iterations`` more, no BC-only warm-up
-    (the source had it), a tenth of them of learning-rate warm-up, validation every ``train.val_every``
-    but at most at the end; the rest as the source's."""
+    (the source had it), a tenth of them of learning-rate warm-up; the rest as the source's (the loop
+    validates at the last iteration whatever ``train.val_every``)."""
     ft = copy.deepcopy(cfg)
     t = ft.train
     t.init_from, t.iterations, t.bc_warmup_iters, t.warmup_iters = str(source), iterations, 0, iterations // 10
-    t.val_every = min(t.val_every, iterations)
     t.validate()
     return ft
 

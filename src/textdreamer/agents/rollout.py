@@ -197,7 +197,9 @@ def rollout(
         rows = torch.as_tensor(active, device=device)
         # the panorama tokens depend on the pose alone: a pose met before in this rollout (by another
         # history, an earlier step or a revisit) reuses its bank slots, so each pose is encoded once
-        fresh = list({_Histories.pose(o): o for o in u_obs if _Histories.pose(o) not in pose_slots}.values())
+        poses = {k: _Histories.pose(obs[k]) for k in active}
+        fresh_at = {poses[k]: obs[k] for k in uniq if poses[k] not in pose_slots}
+        fresh = list(fresh_at.values())
         if fresh:
             feats, angles, types, pmask, ncand = panorama_inputs(fresh)
             pmask_t = torch.from_numpy(pmask).to(device)
@@ -210,11 +212,11 @@ def rollout(
             mean = (pano * pmask_t.unsqueeze(-1)).sum(1) / pmask_t.sum(1, keepdim=True)  # [F, H]
             width = 1 + max(ncand)
             bank.append(torch.cat([mean.unsqueeze(1), pano[:, : width - 1]], 1).reshape(-1, pano.shape[-1]))
-            for j, o in enumerate(fresh):  # pose -> (offset of its [mean, candidates] block, candidate count)
-                pose_slots[_Histories.pose(o)] = (n_slots + j * width, ncand[j])
+            for j, pose in enumerate(fresh_at):  # pose -> (offset of its [mean, candidates] block, candidate count)
+                pose_slots[pose] = (n_slots + j * width, ncand[j])
             n_slots += len(fresh) * width
         for k in active:
-            off, n_cand = pose_slots[_Histories.pose(obs[k])]
+            off, n_cand = pose_slots[poses[k]]
             gmaps[k].visit(obs[k].viewpoint, t, obs[k].candidates, off, range(off + 1, off + 1 + n_cand))
         a_maps = [gmaps[k] for k in active]
         gb = collate_graph_maps(

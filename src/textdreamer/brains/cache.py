@@ -114,6 +114,8 @@ def pool_tokens(x: torch.Tensor, mask: torch.Tensor, segments: int) -> tuple[tor
     floor(i * P / L). Pooling P valid tokens into P segments returns them unchanged, so states stored
     pooled (``EmbeddingCache(pool=P)``) and pooled again by the policy are the same tensors.
     """
+    if x.shape[1] == segments and bool(mask.all()):  # one token a segment: the identity (pooled entries)
+        return x, mask
     lengths = mask.sum(1, keepdim=True).clamp(min=1)  # [B, 1]
     pos = torch.arange(x.shape[1], device=x.device)[None, :]  # [1, M]
     seg = torch.div(pos * segments, lengths, rounding_mode="floor")  # [B, M]
@@ -144,9 +146,8 @@ class EmbeddingCache:
         if pool < 0:
             raise ValueError(f"pool must be >= 0, got {pool}")
         self.path, self.brain, self.obs, self.mode = Path(path), brain, observer, mode
-        self.pool = (
-            pool  # P > 0: entries are the states mean-pooled into P segments (pool_tokens), a group of their own
-        )
+        # P > 0: entries are the states mean-pooled into P segments (pool_tokens), in a group of their own
+        self.pool = pool
         self.group = f"{brain.digest}{POOLED}{pool}" if pool else brain.digest
         self.dtype, self.batch_size = np.dtype(dtype), batch_size
         self.hits = self.misses = 0
