@@ -81,8 +81,8 @@ def test_stage2_gradients_reach_policy_sgca_mca_never_brains(brains, tmp_path):
     ):
         grads = [p.grad for n, p in named.items() if n.startswith(prefix)]
         assert grads and any(g is not None and g.abs().sum() > 0 for g in grads), prefix
-    assert named["injection.sgca.layers.3.w_q.weight"].grad.abs().sum() > 0  # 4 paper-form layers by default
-    assert not any("log_tau" in n or "sgca.layers.0.norm" in n for n in named)  # no temperature, no LN
+    assert len(inj.sgca.layers) == 1  # one residual_ln layer by default: its temperature learns too
+    assert named["injection.sgca.layers.0.log_tau"].grad.abs() > 0
     for kind, brain in trainer.brains.brains.items():
         assert not brain.training
         for n, p in brain.named_parameters():
@@ -153,7 +153,7 @@ def test_atd_run_hits_cache_and_evaluates(brains, tmp_path, capsys):
 
 def test_run_before_sgca_form_loads_and_resumes_as_residual_ln(brains, tmp_path):
     """A run stored without policy.sgca_form (trained with LN(query + A V), learnable tau) rebuilds that
-    SGCA on load; resuming it with today's defaults names the keys that differ, with them it resumes."""
+    SGCA on load; resuming it with other SGCA keys names the keys that differ, with its own it resumes."""
     from textdreamer.agents.policy import load_policy_agent
     from textdreamer.policy.atd import CosineCrossAttentionLayer
 
@@ -170,7 +170,8 @@ def test_run_before_sgca_form_loads_and_resumes_as_residual_ln(brains, tmp_path)
     assert len(layers) == 1 and isinstance(layers[0], CosineCrossAttentionLayer)
     agent.brains.close()
     with pytest.raises(ConfigError, match=r"policy\.sgca_layers, policy\.sgca_form"):
-        PolicyTrainer(_cfg(brains, "train.iterations=3"), root, "R2R", run, progress=False).run(resume=True)
+        paper = ("policy.sgca_form=paper", "policy.sgca_layers=4", "train.iterations=3")
+        PolicyTrainer(_cfg(brains, *paper), root, "R2R", run, progress=False).run(resume=True)
     res = PolicyTrainer(_cfg(brains, *old, "train.iterations=3", "train.val_every=0"), root, "R2R", run, progress=False)
     assert res.run(resume=True)["iteration"] == 3
 

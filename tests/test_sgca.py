@@ -36,7 +36,7 @@ def _plain_sgca(q, keys, values):
 
 
 def test_paper_form_one_layer_by_hand():
-    m = SGCA(2, 1)  # the default form is the paper's
+    m = SGCA(2, 1, form="paper")
     assert isinstance(m.layers[0], PaperCrossAttentionLayer)
     _set_identity(m, v_scale=2.0)
     state = torch.tensor([[[1.0, 0.0]]])  # one query
@@ -51,7 +51,7 @@ def test_paper_form_one_layer_by_hand():
 
 
 def test_paper_form_stacked_layers_feed_the_output_back_as_query():
-    m = SGCA(2, 3)
+    m = SGCA(2, 3, form="paper")
     _set_identity(m)
     q0 = [1.0, 1.0]
     keys = [[1.0, 0.0], [0.0, 2.0], [-1.0, -3.0]]
@@ -66,7 +66,7 @@ def test_paper_form_stacked_layers_feed_the_output_back_as_query():
 
 
 def test_paper_form_masks_padded_keys():
-    m = SGCA(2, 2)
+    m = SGCA(2, 2, form="paper")
     _set_identity(m)
     keys = [[1.0, 0.0], [0.0, 2.0], [-1.0, -3.0]]
     mask = torch.tensor([[True, True, False]])
@@ -83,7 +83,7 @@ def test_paper_form_masks_padded_keys():
 
 
 def test_paper_form_has_no_temperature_norm_or_bias():
-    names = set(dict(SGCA(16, 2).named_parameters()))
+    names = set(dict(SGCA(16, 2, form="paper").named_parameters()))
     assert names == {f"layers.{i}.w_{p}.weight" for i in (0, 1) for p in "qkv"}
 
 

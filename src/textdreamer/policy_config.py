@@ -42,9 +42,11 @@ class PolicyConfig:
     imagination_brain: str = ""  # trained imagination brain directory for brains=imagination|both
     brain_cache: str = ""  # HDF5 embedding cache shared by the brains (default: cache.h5 in each brain directory)
     brain_serve: str = "cache"  # brain states from the embedding "cache", "recompute"d every step (NavGPT-2 style), or "oracle": the LM encoding of the true label texts (agents/oracle_source.py)
-    sgca_layers: int = 4  # stacked SGCA layers, 1-4 (Table 5; 4 gives the paper's headline numbers, Tables 1 and 4)
+    sgca_layers: int = 1  # stacked SGCA layers, 1-4 (Table 5; the paper's headline rows use 4)
     sgca_variant: str = "left_to_right"  # SGCA structure (supp. Table 2): left_to_right | right_to_left | parallel
-    sgca_form: str = "paper"  # paper: softmax(cos) A.V (Eq. 6-8) | residual_ln: softmax(cos / tau), LN(query + A.V)
+    # residual_ln: softmax(cos / tau), LN(query + A.V) | paper: softmax(cos) A.V (Eq. 6-8). On SYN the paper form
+    # carries not even the true label texts (benchmarks/results/syn_brains_scratch_3seeds.json), residual_ln does
+    sgca_form: str = "residual_ln"
     sgca_tau: float = 0.1  # initial SGCA temperature (learnable; sgca_form=residual_ln only)
     brain_tokens: int = 0  # 0: every prompt state of a brain enters SGCA/MCA; P > 0: mean-pooled into P segments
     brain_rows: str = ""  # rows of each brain's E_t served: "" every row; "queries" the Q-Former query positions only

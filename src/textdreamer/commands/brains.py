@@ -1,4 +1,4 @@
-"""Subcommands of the brains: ``lm pretrain``, ``labels collect``, ``brain train|explain|cache``."""
+"""Subcommands of the brains: ``lm pretrain``, ``labels collect``, ``brain train|explain|eval|cache``."""
 
 from __future__ import annotations
 
@@ -101,6 +101,24 @@ def register(sub) -> None:
     e.add_argument("--step", type=int, default=0, help="step along the ground-truth path")
     e.add_argument("--features", default=None, help="feature file (default: the one the brain was trained on)")
     e.set_defaults(func=run_explain)
+    q = bsub.add_parser(
+        "eval",
+        help="score a brain's generated texts per target kind (vs a blind twin, vs most-frequent)",
+        description="Generate a brain's texts for a seeded sample of a labels split and score the words that "
+        "carry information: the state's current sub-instruction and next landmark, the imagination's room "
+        "per direction; --against brains (e.g. the blind twin) are scored on the same items, with paired "
+        "bootstrap intervals.",
+    )
+    q.add_argument("--brain", required=True, help="trained brain directory (brain train --out)")
+    q.add_argument("--against", nargs="*", default=[], help="brains of the same kind scored on the same items")
+    q.add_argument("--root", required=True, help="dataset root folder")
+    q.add_argument("--dataset", default="SYN", help="annotation set of the labels")
+    q.add_argument("--split", default="val_unseen", help="labels split")
+    q.add_argument("--max-records", type=int, default=256, help="label records scored (a fixed, seeded sample)")
+    q.add_argument("--seed", type=int, default=0, help="seed of the sample and the bootstrap")
+    q.add_argument("--features", default=None, help="feature file (default: the one the brain was trained on)")
+    q.add_argument("--out", default=None, help="also write the report (JSON) here")
+    q.set_defaults(func=run_eval)
     k = bsub.add_parser(
         "cache",
         help="fill a brain's embedding cache ahead of policy training",
@@ -174,6 +192,28 @@ def run_train(args) -> int:
         resume=args.resume,
     )
     print(json.dumps({"out": args.out, "step": meta["step"], "best": meta["best"]}))
+    return 0
+
+
+def run_eval(args) -> int:
+    from ..brains.quality import evaluate_brains
+    from ..data.jsonio import write_json_atomic
+
+    if args.max_records < 1:
+        raise ConfigError(f"--max-records must be >= 1, got {args.max_records}")
+    report = evaluate_brains(
+        [args.brain, *args.against],
+        DatasetRoot(args.root),
+        args.dataset,
+        args.split,
+        args.max_records,
+        args.seed,
+        features=args.features,
+        progress=True,
+    )
+    if args.out:
+        write_json_atomic(args.out, report)
+    print(json.dumps(report, indent=1))
     return 0
 
 

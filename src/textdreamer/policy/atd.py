@@ -23,14 +23,19 @@ State-Grounded Cross-Attention (SGCA, paper Sec. 3.2 "State Grounded Imagination
 
 The left brain's state embedding grounds the right brain's imagination. ``policy.sgca_form``:
 
-* ``paper`` (default), the paper's equations as written (:class:`PaperCrossAttentionLayer`)::
+* ``residual_ln`` (default, :class:`CosineCrossAttentionLayer`): ``A = softmax(cos(Q, K) / tau)`` with a
+  learnable tau per layer and output ``LN(query + A V)``; runs stored before ``sgca_form`` existed used it.
+
+* ``paper``, the paper's equations as written (:class:`PaperCrossAttentionLayer`)::
 
       Q = State_E W_q,  K = Imagine_E W_k,  V = Imagine_E W_v        (no biases)
       A = softmax(cos(Q, K))                                          (no temperature)
       SGCA(State_E, Imagine_E) = A V                                  (no residual, no LayerNorm)
 
-* ``residual_ln`` (the form of runs before ``sgca_form`` existed, :class:`CosineCrossAttentionLayer`):
-  ``A = softmax(cos(Q, K) / tau)`` with a learnable tau per layer and output ``LN(query + A V)``.
+  Cosines lie in [-1, 1], so over M keys the best key gets at most e^2 ~ 7x the weight of the worst:
+  each row of A is close to uniform and the output close to the mean of V, whatever the state; without a
+  residual the state itself does not reach the output. On SYN this form does not carry even the true
+  label texts (the brains table's oracle row), the residual_ln form does.
 
 Stacked 1-4 layers (Table 5): layer l+1 takes layer l's output as its query, the key/value stay the
 same tokens. Structures (supplementary Table 2, ``policy.sgca_variant``):
@@ -150,7 +155,12 @@ class SGCA(nn.Module):
     """
 
     def __init__(
-        self, dim: int, num_layers: int = 4, variant: str = "left_to_right", init_tau: float = 0.1, form: str = "paper"
+        self,
+        dim: int,
+        num_layers: int = 1,
+        variant: str = "left_to_right",
+        init_tau: float = 0.1,
+        form: str = "residual_ln",
     ):
         super().__init__()
         if variant not in VARIANTS:
@@ -215,12 +225,12 @@ class ATDInjection(nn.Module):
         brain_dim: int,
         hidden: int,
         heads: int,
-        sgca_layers: int = 4,
+        sgca_layers: int = 1,
         sgca_variant: str = "left_to_right",
         sgca_tau: float = 0.1,
         dropout: float = 0.0,
         brain_tokens: int = 0,
-        sgca_form: str = "paper",
+        sgca_form: str = "residual_ln",
     ):
         super().__init__()
         if brain_tokens < 0:

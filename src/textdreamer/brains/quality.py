@@ -1,0 +1,228 @@
+"""Brain quality per target kind (``brain eval``): what a brain's generated texts get right.
+
+Teacher-forced token accuracy mostly measures the label's fixed wording ("done:", "a ... with a ...");
+the few words that carry information are scored here, one 0/1 score per item, on the brain's greedy
+texts (as ``explain`` prints them) for a fixed, seeded sample of a labels split:
+
+- state ``now``: which sub-instruction the brain says the agent executes. The candidates are the
+  ``now:`` clauses of the episode's labels in the split (the sub-instructions its path reaches); the
+  brain picks the one sharing the most words with its generated ``now:`` clause (Jaccard; nothing
+  generated: no pick); correct when that is the label's.
+- state ``landmark``: the generated ``next landmark:`` has the label's words.
+- imagination ``room``: per direction of the label, the generated item for that direction names the
+  label's room (canonical room words, :func:`~textdreamer.brains.text.canonical_room`).
+
+``most_frequent`` answers without looking: the ``now:`` clause at the train labels' most frequent
+position in the episode, their most frequent landmark, their most frequent room. A second brain
+(``--against``, e.g. the blind twin) is scored on the same items; the difference gets a paired
+bootstrap 95% interval.
+"""
+
+from __future__ import annotations
+
+import re
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ..data.features import FeatureFile
+from ..data.root import DatasetRoot
+from ..errors import ConfigError, DataError
+from .directions import DIRECTIONS
+from .inputs import Observer, Sample
+from .labels import labels_path, read_labels
+from .text import canonical_room, room_words_in, words
+from .trained import load_brain
+
+KINDS = {"state": ("now", "landmark"), "imagination": ("room",)}
+_FIELD = re.compile(r"^\s*(done|now|next landmark|" + "|".join(DIRECTIONS) + r")\s*:\s*(.*)$", re.I)
+
+
+def fields(text: str) -> dict[str, str]:
+    """'done: x; now: y; next landmark: z' -> {'done': 'x', 'now': 'y', 'next landmark': 'z'} (first of each)."""
+    out: dict[str, str] = {}
+    for part in text.split(";"):
+        m = _FIELD.match(part)
+        if m:
+            out.setdefault(m.group(1).lower(), m.group(2).strip().rstrip("."))
+    return out
+
+
+def jaccard(a: str, b: str) -> float:
+    """Word-set overlap |A & B| / |A | B| (0 when both are empty)."""
+    sa, sb = set(words(a)), set(words(b))
+    return len(sa & sb) / len(sa | sb) if sa | sb else 0.0
+
+
+def room_of(text: str) -> str | None:
+    """The first room word of a text, canonical; None without one."""
+    rooms = room_words_in(text)
+    return canonical_room(rooms[0]) if rooms else None
+
+
+def now_clauses(records: list[dict]) -> dict[str, list[str]]:
+    """Per instr_id, the distinct ``now:`` clauses of its label records, in step order."""
+    out: dict[str, list[str]] = {}
+    for r in sorted(records, key=lambda r: (r["instr_id"], r["step"])):
+        now = fields(r["target"]).get("now")
+        clauses = out.setdefault(r["instr_id"], [])
+        if now is not None and now not in clauses:
+            clauses.append(now)
+    return out
+
+
+def pick(generated: str | None, clauses: list[str]) -> int | None:
+    """Index of the clause sharing the most words with ``generated`` (first on ties); None without overlap."""
+    if not generated:
+        return None
+    scores = [jaccard(generated, c) for c in clauses]
+    best = int(np.argmax(scores)) if scores else 0
+    return best if scores and scores[best] > 0 else None
+
+
+class MostFrequent:
+    """The answers of a brain that never looks, from the train labels of its kind."""
+
+    def __init__(self, kind: str, train_records: list[dict]):
+        self.kind = kind
+        if kind == "state":
+            by_episode = now_clauses(train_records)
+            positions = Counter(
+                by_episode[r["instr_id"]].index(f["now"])
+                for r in train_records
+                if (f := fields(r["target"])).get("now") in by_episode[r["instr_id"]]
+            )
+            self.position = positions.most_common(1)[0][0] if positions else 0
+            marks = Counter(f.get("next landmark", "") for f in map(fields, (r["target"] for r in train_records)))
+            self.landmark = marks.most_common(1)[0][0] if marks else ""
+        else:
+            rooms = Counter(
+                room
+                for r in train_records
+                for d, item in fields(r["target"]).items()
+                if d in DIRECTIONS and (room := room_of(item))
+            )
+            self.room = rooms.most_common(1)[0][0] if rooms else ""
+
+    def text(self, record: dict, clauses: list[str]) -> str:
+        """The text this answer generates for ``record``."""
+        if self.kind == "state":
+            now = clauses[min(self.position, len(clauses) - 1)] if clauses else ""
+            return f"now: {now}; next landmark: {self.landmark}"
+        dirs = [d for d in fields(record["target"]) if d in DIRECTIONS]
+        return "; ".join(f"{d}: a {self.room}" for d in dirs)
+
+
+def score(kind: str, record: dict, generated: str, clauses: list[str]) -> dict[str, list[float]]:
+    """0/1 per item and target kind of one record: {'now': [..], 'landmark': [..]} or {'room': [..]}."""
+    label, gen = fields(record["target"]), fields(generated)
+    if kind == "state":
+        out: dict[str, list[float]] = {"now": [], "landmark": []}
+        if "now" in label and label["now"] in clauses:
+            out["now"].append(float(pick(gen.get("now"), clauses) == clauses.index(label["now"])))
+        if "next landmark" in label:
+            out["landmark"].append(float(words(gen.get("next landmark", "")) == words(label["next landmark"])))
+        return out
+    rooms = []
+    for d, item in label.items():
+        if d in DIRECTIONS and (want := room_of(item)):
+            rooms.append(float(room_of(gen.get(d, "")) == want))
+    return {"room": rooms}
+
+
+def paired_bootstrap(a: list[float], b: list[float], n: int = 2000, seed: int = 0) -> dict:
+    """Mean of a - b over paired items and its 95% percentile interval (``n`` resamples)."""
+    x = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+    if len(x) == 0:
+        return {"diff": None, "lo": None, "hi": None, "items": 0}
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, len(x), size=(n, len(x)))].mean(1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return {"diff": round(float(x.mean()), 4), "lo": round(float(lo), 4), "hi": round(float(hi), 4), "items": len(x)}
+
+
+def summarize(scores: list[dict[str, list[float]]], kind: str) -> dict[str, dict]:
+    """Per target kind: accuracy over all items and the item count."""
+    out = {}
+    for k in KINDS[kind]:
+        items = [s for rec in scores for s in rec[k]]
+        out[k] = {"acc": round(float(np.mean(items)), 4) if items else None, "items": len(items)}
+    return out
+
+
+def flat(scores: list[dict[str, list[float]]], k: str) -> list[float]:
+    """All items of target kind ``k``, in record order."""
+    return [s for rec in scores for s in rec[k]]
+
+
+def evaluate_brains(
+    brain_dirs: list[str | Path],
+    root: DatasetRoot,
+    dataset: str,
+    split: str = "val_unseen",
+    max_records: int = 256,
+    seed: int = 0,
+    batch_size: int = 32,
+    features: str | None = None,
+    progress: bool = False,
+) -> dict:
+    """Score the brains in ``brain_dirs`` (one kind; the first is the one compared) on the same seeded
+    sample of ``max_records`` label records of ``split``; returns the report ``brain eval`` prints."""
+    loaded = [load_brain(d) for d in brain_dirs]
+    kind = loaded[0][1]["kind"]
+    if any(m["kind"] != kind for _, m in loaded):
+        raise ConfigError(f"brain eval: {brain_dirs[0]} is a {kind} brain, the others must be too")
+    path = labels_path(root, kind, split)
+    records = read_labels(path, dataset)
+    train = read_labels(labels_path(root, kind, "train"), dataset)
+    if not records or not train:
+        raise DataError(path if not records else labels_path(root, kind, "train"), dataset, "no label records")
+    clauses = now_clauses(records)
+    chosen = [records[i] for i in sorted(np.random.default_rng(seed).permutation(len(records))[:max_records])]
+    obs = Observer(root, FeatureFile(features and root.feature_file(features) or loaded[0][1]["features"]))
+    samples = [Sample(r["instruction"], r["scan"], r["viewpoint"], float(r["heading"])) for r in chosen]
+    rows, texts = [], []
+    for brain_dir, (brain, meta) in zip(brain_dirs, loaded, strict=True):
+        gen: list[str] = []
+        batches = range(0, len(samples), batch_size)
+        for i in tqdm(batches, desc=f"brain eval {Path(brain_dir).name}", disable=not progress, leave=False):
+            gen += brain.generate(obs.batch(samples[i : i + batch_size]))
+        texts.append(gen)
+        sc = [score(kind, r, g, clauses[r["instr_id"]]) for r, g in zip(chosen, gen, strict=True)]
+        rows.append((str(brain_dir), meta, sc))
+    mf = MostFrequent(kind, train)
+    mf_scores = [score(kind, r, mf.text(r, clauses[r["instr_id"]]), clauses[r["instr_id"]]) for r in chosen]
+    first = rows[0][2]
+    report = {
+        "kind": kind,
+        "dataset": dataset,
+        "split": split,
+        "records": len(chosen),
+        "brains": [
+            {
+                "brain": d,
+                "digest": m["best"]["digest"],
+                "blind": bool(m["config"].get("zero_visual")),
+                **summarize(s, kind),
+            }
+            for d, m, s in rows
+        ],
+        "most_frequent": summarize(mf_scores, kind),
+        "paired": {
+            k: {
+                "vs_most_frequent": paired_bootstrap(flat(first, k), flat(mf_scores, k), seed=seed),
+                **{
+                    f"vs_{i}": paired_bootstrap(flat(first, k), flat(s, k), seed=seed)
+                    for i, (_, _, s) in enumerate(rows[1:], 1)
+                },
+            }
+            for k in KINDS[kind]
+        },
+        "examples": [
+            {"instr_id": r["instr_id"], "step": r["step"], "label": r["target"], "generated": [t[j] for t in texts]}
+            for j, r in enumerate(chosen[:3])
+        ],
+    }
+    return report

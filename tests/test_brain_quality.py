@@ -1,0 +1,147 @@
+"""Brain quality per target kind (``brain eval``): parsing, scoring by hand, most-frequent, bootstrap, CLI."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from atdfixture import one_torch_thread
+from textdreamer.brains.labels import collect_labels, labels_path, read_labels
+from textdreamer.brains.quality import (
+    MostFrequent,
+    fields,
+    now_clauses,
+    paired_bootstrap,
+    pick,
+    room_of,
+    score,
+)
+from textdreamer.cli import main
+from textdreamer.config import load_config
+from textdreamer.data.root import DatasetRoot
+from textdreamer.train.brain_trainer import train_brain
+from textdreamer.train.lm_trainer import pretrain_lm
+from tinyroot import make_tiny_root, write_random_features
+
+STATE = "done: walk past the sofa; now: turn left into the kitchen; next landmark: fridge"
+
+
+def _rec(instr_id, step, target):
+    return {"instr_id": instr_id, "step": step, "target": target}
+
+
+def test_fields_and_rooms():
+    assert fields(STATE) == {
+        "done": "walk past the sofa",
+        "now": "turn left into the kitchen",
+        "next landmark": "fridge",
+    }
+    assert fields("left: a lounge with a sofa; behind: a hallway; left: a bedroom") == {
+        "left": "a lounge with a sofa",
+        "behind": "a hallway",
+    }
+    assert fields("a a a a") == {}
+    assert room_of("a lounge with a sofa") == "living room" and room_of("a sofa") is None
+
+
+def test_state_scores_by_hand():
+    clauses = ["walk past the sofa", "turn left into the kitchen", "stop by the fridge"]
+    rec = _rec("1_0", 3, STATE)
+    assert pick("turn left into kitchen", clauses) == 1
+    assert pick("", clauses) is None and pick("zebra", clauses) is None
+    assert score("state", rec, "now: turn left, kitchen; next landmark: fridge", clauses) == {
+        "now": [1.0],
+        "landmark": [1.0],
+    }
+    # the sofa clause shares more words than the kitchen one: a wrong pick; a landmark with extra words is wrong
+    assert score("state", rec, "now: walk past the sofa; next landmark: big fridge", clauses) == {
+        "now": [0.0],
+        "landmark": [0.0],
+    }
+    assert score("state", rec, "a a a", clauses) == {"now": [0.0], "landmark": [0.0]}
+
+
+def test_imagination_room_per_direction():
+    rec = _rec("1_0", 0, "left: a kitchen with a fridge; ahead: a lounge; behind: a sofa")
+    # behind names no room in the label: not scored; ahead is wrong, left is right
+    got = score("imagination", rec, "ahead: a bedroom; left: a kitchen with a stove", [])
+    assert got == {"room": [1.0, 0.0]}
+
+
+def test_most_frequent_answers():
+    train = [
+        _rec("a", 0, "done: nothing yet; now: go up the stairs; next landmark: stairs"),
+        _rec("a", 1, "done: go up the stairs; now: enter the bedroom; next landmark: bedroom"),
+        _rec("a", 2, "done: go up the stairs; now: enter the bedroom; next landmark: bedroom"),
+        _rec("b", 0, "done: nothing yet; now: turn right; next landmark: bedroom"),
+    ]
+    assert now_clauses(train) == {"a": ["go up the stairs", "enter the bedroom"], "b": ["turn right"]}
+    mf = MostFrequent("state", train)
+    assert (mf.position, mf.landmark) == (0, "bedroom")  # position 0 twice, position 1 twice: the first seen
+    assert mf.text(train[0], ["x", "y"]) == "now: x; next landmark: bedroom"
+    im = MostFrequent("imagination", [_rec("a", 0, "left: a kitchen; right: a kitchen; ahead: a hall")])
+    assert im.room == "kitchen"
+    assert im.text(_rec("c", 0, "up: a hall; left: a bedroom"), []) == "up: a kitchen; left: a kitchen"
+
+
+def test_paired_bootstrap():
+    out = paired_bootstrap([1, 1, 0, 1], [0, 1, 0, 0])
+    assert out["diff"] == 0.5 and out["lo"] <= 0.5 <= out["hi"] and out["lo"] >= 0 and out["items"] == 4
+    assert paired_bootstrap([1, 0], [1, 0]) == {"diff": 0.0, "lo": 0.0, "hi": 0.0, "items": 2}
+    assert paired_bootstrap([], [])["diff"] is None
+
+
+@pytest.fixture(scope="module")
+def tiny_brains(tmp_path_factory):
+    """A tiny root, its LM, and a state brain with its blind twin (a few steps each)."""
+    base = tmp_path_factory.mktemp("quality")
+    with one_torch_thread():
+        root = DatasetRoot(make_tiny_root(base / "root"))
+        write_random_features(root, 16)
+        for brain in ("state", "imagination"):
+            collect_labels(root, "R2R", brain, ["train", "val_unseen"])
+        lm = base / "lm"
+        pretrain_lm(root, "R2R", load_config("tiny", ["lm.steps=30"]).lm, lm, log=lambda *_: None)
+        out = {}
+        for name, ov in (("state", []), ("blind", ["brain.zero_visual=true"]), ("imagination", [])):
+            cfg = load_config("tiny", ["brain.steps=4", "brain.eval_every=4", *ov]).brain
+            kind = "imagination" if name == "imagination" else "state"
+            train_brain(kind, root, "R2R", lm, cfg, base / name, log=lambda *_: None)
+            out[name] = base / name
+    return root, out
+
+
+def test_labels_score_perfectly_against_themselves(tiny_brains):
+    root, _ = tiny_brains
+    for kind, key in (("state", "now"), ("imagination", "room")):
+        recs = read_labels(labels_path(root, kind, "val_unseen"), "R2R")
+        clauses = now_clauses(recs)
+        items = [s for r in recs for s in score(kind, r, r["target"], clauses[r["instr_id"]])[key]]
+        assert items and all(s == 1.0 for s in items), kind
+
+
+def test_eval_cli_scores_a_brain_against_its_blind_twin(tiny_brains, tmp_path, capsys):
+    root, dirs = tiny_brains
+    out = tmp_path / "q.json"
+    argv = ["brain", "eval", "--brain", str(dirs["state"]), "--against", str(dirs["blind"]), "--root", str(root.path)]
+    with one_torch_thread():
+        assert main([*argv, "--dataset", "R2R", "--max-records", "6", "--out", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep == json.loads(capsys.readouterr().out)
+    assert rep["kind"] == "state" and rep["records"] == 6 and [b["blind"] for b in rep["brains"]] == [False, True]
+    for k in ("now", "landmark"):
+        n = rep["most_frequent"][k]["items"]
+        assert n == 6 and all(b[k]["items"] == n for b in rep["brains"])
+        assert rep["paired"][k]["vs_1"]["items"] == n
+        assert all(0 <= b[k]["acc"] <= 1 for b in rep["brains"])
+    assert len(rep["examples"]) == 3 and all(len(e["generated"]) == 2 for e in rep["examples"])
+
+
+def test_eval_cli_bad_input(tiny_brains, capsys):
+    root, dirs = tiny_brains
+    base = ["brain", "eval", "--brain", str(dirs["state"]), "--root", str(root.path), "--dataset", "R2R"]
+    assert main([*base, "--max-records", "0"]) == 2
+    assert "--max-records must be >= 1" in capsys.readouterr().err
+    assert main([*base, "--against", str(dirs["imagination"])]) == 2
+    assert "must be too" in capsys.readouterr().err
