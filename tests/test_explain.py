@@ -294,3 +294,40 @@ def test_exported_baseline_moves_and_still_evaluates_and_explains(runs, tmp_path
     finally:
         for p in outside:
             p.with_name(p.name + ".away").rename(p)
+
+
+def test_trained_atd_run_moves_and_still_evaluates_explains_and_resumes(runs, tmp_path, capsys):
+    """A trained ATD run directory (policy train --out, not exported) carries copies of its brains:
+    moved elsewhere, with the brains folders and the cache its config names moved away, it evaluates,
+    explains and resumes."""
+    import shutil
+
+    root, atd, _ = runs
+    moved = tmp_path / "elsewhere" / "atd"
+    shutil.copytree(atd, moved)
+    pc = json.loads((atd / "run.json").read_text())["config"]["policy"]
+    for kind in ("state", "imagination"):
+        copy = json.loads((moved / "brains" / kind / "state.json").read_text())
+        assert copy["best"] == json.loads((Path(pc[f"{kind}_brain"]) / "state.json").read_text())["best"]
+        assert (moved / "brains" / kind / copy["best"]["file"]).is_file() and Path(copy["lm"]).is_absolute()
+    outside = [Path(p) for p in (pc["state_brain"], pc["imagination_brain"], pc["brain_cache"]) if p]
+    for p in outside:
+        p.rename(p.with_name(p.name + ".away"))
+    try:
+        capsys.readouterr()
+        evaluate = ["eval", "--root", str(root.path), "--dataset", "R2R", "--split", "val_seen", "--agent", str(moved)]
+        assert main(evaluate) == 0
+        capsys.readouterr()
+        assert _explain(root, moved) == 0
+        assert _steps(capsys.readouterr().out.splitlines())
+        resume = ["policy", "train", "--root", str(root.path), "--dataset", "R2R", "--config", "tiny", "--quiet"]
+        assert main([*resume, "--out", str(moved), "--resume", "train.iterations=3", *atd_overrides_of(pc)]) == 0
+        assert json.loads((moved / "checkpoints.json").read_text())["last"].endswith("0003")
+    finally:
+        for p in outside:
+            p.with_name(p.name + ".away").rename(p)
+
+
+def atd_overrides_of(pc: dict) -> list[str]:
+    """The policy overrides an ATD run of the fixture was trained with (its brains and their cache)."""
+    return [f"policy.{k}={pc[k]}" for k in ("brains", "state_brain", "imagination_brain", "brain_cache")]

@@ -16,14 +16,18 @@ receive gradients: their states are served
 
 from __future__ import annotations
 
+import dataclasses
+import shutil
 from pathlib import Path
 
 import torch
 
 from ..brains.cache import EmbeddingCache, Query
 from ..brains.inputs import Observer, Sample
-from ..brains.trained import load_brain
+from ..brains.trained import STATE, lm_path, load_brain
+from ..checkpoint import MODEL_FILE
 from ..data.features import FeatureFile
+from ..data.jsonio import read_json, write_json_atomic
 from ..data.root import DatasetRoot
 from ..errors import ConfigError
 from ..policy.atd import BrainTokens
@@ -51,6 +55,49 @@ def brain_dirs(cfg) -> dict[str, str]:
             )
         out[kind] = path
     return out
+
+
+CARRIED = "brains"  # a policy run directory's copies of its brains (written by policy train)
+
+
+def best_weights(brain_dir: str | Path) -> tuple[dict, Path]:
+    """(``state.json`` of a trained brain, its best weights relative to ``brain_dir``: the checkpoint
+    directory ``ckpt/best_N`` or, in directories written before, the flat weights file)."""
+    st = read_json(Path(brain_dir) / STATE)
+    best = Path(st["best"]["file"])
+    return st, best.parent if best.name == MODEL_FILE else best
+
+
+def carry_brains(cfg, run_dir: Path) -> None:
+    """Copy the brains ``policy.brains`` uses into ``run_dir/brains/{kind}``: their best weights and
+    ``state.json`` with the LM path made absolute (the LM and the cache stay where they are)."""
+    for kind, src in brain_dirs(cfg).items():
+        dst = Path(run_dir) / CARRIED / kind
+        st, best = best_weights(src)
+        if (dst / STATE).is_file() and read_json(dst / STATE)["best"]["digest"] == st["best"]["digest"]:
+            continue
+        stage = dst.with_name(f".{kind}.stage")
+        shutil.rmtree(stage, ignore_errors=True)
+        (stage / best).parent.mkdir(parents=True, exist_ok=True)
+        (shutil.copytree if (Path(src) / best).is_dir() else shutil.copy2)(Path(src) / best, stage / best)
+        write_json_atomic(stage / STATE, {**st, "lm": str(lm_path(src, st).resolve())}, indent=1)
+        shutil.rmtree(dst, ignore_errors=True)
+        stage.rename(dst)
+
+
+def with_carried_brains(cfg, run_dir: Path):
+    """``cfg`` (a PolicyConfig) with each brain directory that no longer holds the run's brain (gone, or
+    other best weights) replaced by the run's copy in ``run_dir/brains/{kind}``; unchanged without copies."""
+    swap = {}
+    for kind in ("state", "imagination"):
+        copy = Path(run_dir) / CARRIED / kind
+        if cfg.brains not in (kind, "both") or not (copy / STATE).is_file():
+            continue
+        named = Path(getattr(cfg, f"{kind}_brain") or copy)
+        digest = read_json(copy / STATE)["best"]["digest"]
+        if not (named / STATE).is_file() or read_json(named / STATE).get("best", {}).get("digest") != digest:
+            swap[f"{kind}_brain"] = str(copy)
+    return dataclasses.replace(cfg, **swap) if swap else cfg
 
 
 class BrainSource:

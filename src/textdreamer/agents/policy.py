@@ -27,7 +27,6 @@ import torch
 
 from ..brains.trained import STATE, lm_path
 from ..checkpoint import (
-    MODEL_FILE,
     is_checkpoint,
     load_into,
     read_checkpoint,
@@ -46,7 +45,7 @@ from ..policy.instruction import InstructionCache, instruction_cache, make_instr
 from ..policy.model import GraphPolicy
 from ..policy_config import PolicyConfig
 from .base import Agent, Trajectory
-from .brain_source import BrainSource, brain_dirs
+from .brain_source import BrainSource, best_weights, brain_dirs, with_carried_brains
 from .rollout import rollout
 
 PRETRAINED = "pretrained"  # meta.json key of a save_pretrained directory: {policy config key: path inside it}
@@ -160,11 +159,9 @@ class PolicyAgent(Agent):
         copies: list[tuple[Path, str]] = []  # (source, destination inside the directory)
         states: dict[str, dict] = {}  # brains/{kind}/state.json, the LM path made relative to it
         for kind, src in brain_dirs(self.cfg).items():
-            src, st = Path(src), read_json(Path(src) / STATE)
+            src, (st, best) = Path(src), best_weights(src)
             lm, inside[f"{kind}_brain"] = f"lm/{st['lm_fingerprint']}", f"brains/{kind}"
             states[inside[f"{kind}_brain"]] = {**st, "lm": os.path.relpath(lm, inside[f"{kind}_brain"])}
-            best = Path(st["best"]["file"])  # a checkpoint's model file: the whole checkpoint directory
-            best = best.parent if best.name == MODEL_FILE else best
             copies += [(lm_path(src, st), lm), (src / best, f"brains/{kind}/{best}")]
             if cache and not self.cfg.brain_cache and (src / "cache.h5").is_file():
                 copies.append((src / "cache.h5", f"brains/{kind}/cache.h5"))
@@ -238,6 +235,8 @@ def load_policy_agent(
         raise DataError(ckpt / "meta.json", "policy", f"does not match this version's PolicyConfig ({e})") from None
     if PRETRAINED in meta:  # a save_pretrained directory: brains, caches and LM inside it
         cfg = dataclasses.replace(cfg, **{k: str(ckpt / v) if v else "" for k, v in meta[PRETRAINED].items()})
+    elif ckpt.parent.name == "ckpt":  # a run's checkpoint: the run's copies where its brains moved
+        cfg = with_carried_brains(cfg, ckpt.parent.parent)
     ff = FeatureFile(root.feature_file(features or meta.get("features")))
     if ff.dim != int(meta["feat_dim"]):
         raise ConfigError(

@@ -34,6 +34,9 @@ Run directory::
     ckpt/iter_N/        resumable checkpoints, the last two (weights, optimizer, scheduler, RNG, episode order);
                         ``--resume`` falls back to the previous one when the last is damaged
     ckpt/best_N/        weights of the best validation
+    brains/{kind}/      ATD: copies of the frozen brains (best weights, state.json; not the LM or cache),
+                        used where the brains the config names are gone or retrained, so the run
+                        evaluates, explains and resumes after its brains folder moved
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..agents.brain_source import carry_brains, with_carried_brains
 from ..agents.policy import PolicyAgent, resolve_checkpoint
 from ..agents.rollout import rollout, twin_episodes
 from ..checkpoint import load_into, read_checkpoint, rng_state, seed_everything, set_rng_state
@@ -152,6 +156,7 @@ class PolicyTrainer:
         for split in self.tc.val_splits:
             eps = self.root.episodes(dataset, split)
             self.val_eps[split] = eps[: self.tc.val_max_episodes] if self.tc.val_max_episodes > 0 else eps
+        self.pc = with_carried_brains(self.pc, self.out)  # a resumed run's copies where its brains moved
         self.agent = PolicyAgent.build(self.pc, self.root, self.features, encoder, seed=self.tc.seed)
         self.model, self.texts, self.brains = self.agent.model, self.agent.texts, self.agent.brains
         self.model.to(self.device)
@@ -413,6 +418,8 @@ class PolicyTrainer:
         if self.rank == 0:
             self.out.mkdir(parents=True, exist_ok=True)
             write_json_atomic(run_file, self._run_record(), indent=1)
+            if self.brains is not None and self.pc.brain_serve != "oracle":
+                carry_brains(self.pc, self.out)  # the run directory loads wherever its brains go
 
     # ---- main loop -------------------------------------------------------------------------------
     def run(self, resume: bool = False) -> dict:
