@@ -37,6 +37,10 @@ def test_tokenizer_t5_layout(tmp_path):
     back = AutoTokenizer.from_pretrained(str(tmp_path))
     assert back("Walk PAST the sofa")["input_ids"] == tok("walk past the sofa")["input_ids"]  # lower-cased
     assert back.convert_tokens_to_ids(sentinel(3)) == ids[3]
+    # the labels' punctuation is in the vocabulary though the training text has none
+    text = "done: walk past the sofa; now: turn left"
+    assert tok.unk_token_id not in tok(text)["input_ids"] and back(text)["input_ids"] == tok(text)["input_ids"]
+    assert back.decode(back(text)["input_ids"], skip_special_tokens=True) == text
 
 
 def test_span_corruption_roundtrip():

@@ -1,7 +1,7 @@
 """Offline tokenizer for the embedded T5: a Unigram model trained with ``tokenizers`` on train text.
 
-The vocabulary follows T5's layout: ``<pad>`` = 0, ``</s>`` = 1, ``<unk>`` = 2, the learned pieces, then
-the sentinels ``<extra_id_{N-1}>`` ... ``<extra_id_0>`` at the top (so ``<extra_id_0>`` is the last id,
+The vocabulary follows T5's layout: ``<pad>`` = 0, ``</s>`` = 1, ``<unk>`` = 2, the learned pieces, the
+characters of ``ALPHABET`` the pieces lack, then the sentinels ``<extra_id_{N-1}>`` ... ``<extra_id_0>`` at the top (so ``<extra_id_0>`` is the last id,
 as in T5). Text is NFKC-normalised and lower-cased; every encoded sequence ends with ``</s>``. It is
 saved in the Hugging Face format (``tokenizer.json`` + ``tokenizer_config.json``), so
 ``AutoTokenizer.from_pretrained(dir)`` loads it like any local checkpoint's tokenizer.
@@ -12,10 +12,14 @@ from __future__ import annotations
 import json
 from collections.abc import Iterable
 
-from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers, processors, trainers
+from tokenizers import AddedToken, Tokenizer, decoders, models, normalizers, pre_tokenizers, processors, trainers
 from transformers import PreTrainedTokenizerFast
 
 SPECIALS = ("<pad>", "</s>", "<unk>")
+# characters the vocabulary holds whether the training text has them or not: the brains' labels and
+# prompts are written with them ("done: ...; now: ...", "left: a kitchen; ahead: ..."), and an <unk> in
+# their place is dropped from the generated text (SYN and R2R instructions have no ':' or ';')
+ALPHABET = ":;,.'?!-"
 
 
 def sentinel(k: int) -> str:
@@ -25,17 +29,21 @@ def sentinel(k: int) -> str:
 
 def train_tokenizer(texts: Iterable[str], vocab_size: int, extra_ids: int) -> PreTrainedTokenizerFast:
     """Train a T5-style Unigram tokenizer of at most ``vocab_size`` tokens (sentinels included)."""
-    if vocab_size <= len(SPECIALS) + extra_ids + 16:
+    if vocab_size <= len(SPECIALS) + extra_ids + len(ALPHABET) + 16:
         raise ValueError(f"vocab_size {vocab_size} leaves no room for pieces next to {extra_ids} sentinels")
     tok = Tokenizer(models.Unigram())
     tok.normalizer = normalizers.Sequence([normalizers.NFKC(), normalizers.Lowercase()])
     tok.pre_tokenizer = pre_tokenizers.Metaspace(replacement="▁", prepend_scheme="always", split=True)
     tok.decoder = decoders.Metaspace(replacement="▁", prepend_scheme="always", split=True)
     trainer = trainers.UnigramTrainer(
-        vocab_size=vocab_size - extra_ids, special_tokens=list(SPECIALS), unk_token="<unk>", show_progress=False
+        vocab_size=vocab_size - extra_ids - len(ALPHABET),
+        special_tokens=list(SPECIALS),
+        unk_token="<unk>",
+        show_progress=False,
     )
     tok.train_from_iterator(texts, trainer)
     tok.model = _canonical(tok)
+    tok.add_tokens([AddedToken(c, normalized=True) for c in ALPHABET if tok.token_to_id(c) is None])
     sentinels = [sentinel(k) for k in range(extra_ids)]
     tok.add_special_tokens(sentinels[::-1])  # <extra_id_0> gets the highest id
     tok.post_processor = processors.TemplateProcessing(
