@@ -136,6 +136,14 @@ def test_eval_cli_scores_a_brain_against_its_blind_twin(tiny_brains, tmp_path, c
         assert rep["paired"][k]["vs_1"]["items"] == n
         assert all(0 <= b[k]["acc"] <= 1 for b in rep["brains"])
     assert len(rep["examples"]) == 3 and all(len(e["generated"]) == 2 for e in rep["examples"])
+    assert rep["decoding"] == {"no_repeat_ngram": 3, "repetition_penalty": 1.2}
+    plain = ["--no-repeat-ngram", "0", "--repetition-penalty", "1", "--out", str(tmp_path / "plain.json")]
+    with one_torch_thread():
+        assert main([*argv, "--dataset", "R2R", "--max-records", "6", *plain]) == 0
+    assert json.loads((tmp_path / "plain.json").read_text())["decoding"] == {
+        "no_repeat_ngram": 0,
+        "repetition_penalty": 1.0,
+    }
 
 
 def test_eval_cli_bad_input(tiny_brains, capsys):
@@ -143,5 +151,7 @@ def test_eval_cli_bad_input(tiny_brains, capsys):
     base = ["brain", "eval", "--brain", str(dirs["state"]), "--root", str(root.path), "--dataset", "R2R"]
     assert main([*base, "--max-records", "0"]) == 2
     assert "--max-records must be >= 1" in capsys.readouterr().err
+    assert main([*base, "--repetition-penalty", "0"]) == 2
+    assert "--repetition-penalty > 0" in capsys.readouterr().err
     assert main([*base, "--against", str(dirs["imagination"])]) == 2
     assert "must be too" in capsys.readouterr().err

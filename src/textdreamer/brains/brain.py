@@ -314,10 +314,17 @@ class Brain(nn.Module):
         return hidden, mask
 
     @torch.no_grad()
-    def generate(self, inp: BrainInput, max_new_tokens: int | None = None) -> list[str]:
-        """Greedy decoding of the state / imagination text; B strings. A trigram never repeats and a
-        token already generated is penalised (x1/1.2): a small frozen LM steered by a few query tokens
-        otherwise loops on its most frequent word ("a a a ...")."""
+    def generate(
+        self,
+        inp: BrainInput,
+        max_new_tokens: int | None = None,
+        no_repeat_ngram: int = 3,
+        repetition_penalty: float = 1.2,
+    ) -> list[str]:
+        """Greedy decoding of the state / imagination text; B strings. By default a trigram never repeats
+        and a token already generated is penalised (x1/1.2): a small frozen LM steered by a few query
+        tokens otherwise loops on its most frequent word ("a a a ..."). Labels repeat trigrams ("a hallway
+        with" toward two directions): ``no_repeat_ngram=0, repetition_penalty=1.0`` decodes plainly."""
         embeds, mask = self.lm_inputs(inp)
         ids = self.lm.generate(
             inputs_embeds=embeds,
@@ -325,8 +332,8 @@ class Brain(nn.Module):
             do_sample=False,
             num_beams=1,
             max_new_tokens=max_new_tokens or self.cfg.max_new_tokens,
-            no_repeat_ngram_size=3,
-            repetition_penalty=1.2,
+            no_repeat_ngram_size=no_repeat_ngram,
+            repetition_penalty=repetition_penalty,
         )
         texts = [s.strip() for s in self.tokenizer.batch_decode(ids, skip_special_tokens=True)]
         tidy = getattr(self.lm, "tidy_text", None)  # the MiniLM-T5's WordPiece spacing of ':' and ';'

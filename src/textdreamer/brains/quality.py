@@ -167,6 +167,8 @@ def evaluate_brains(
     batch_size: int = 32,
     features: str | None = None,
     progress: bool = False,
+    no_repeat_ngram: int = 3,
+    repetition_penalty: float = 1.2,
 ) -> dict:
     """Score the brains in ``brain_dirs`` (one kind; the first is the one compared) on the same seeded
     sample of ``max_records`` label records of ``split``; returns the report ``brain eval`` prints."""
@@ -188,7 +190,7 @@ def evaluate_brains(
         gen: list[str] = []
         batches = range(0, len(samples), batch_size)
         for i in tqdm(batches, desc=f"brain eval {Path(brain_dir).name}", disable=not progress, leave=False):
-            gen += brain.generate(obs.batch(samples[i : i + batch_size]))
+            gen += brain.generate(obs.batch(samples[i : i + batch_size]), None, no_repeat_ngram, repetition_penalty)
         texts.append(gen)
         sc = [score(kind, r, g, clauses[r["instr_id"]]) for r, g in zip(chosen, gen, strict=True)]
         rows.append((str(brain_dir), meta, sc))
@@ -200,6 +202,7 @@ def evaluate_brains(
         "dataset": dataset,
         "split": split,
         "records": len(chosen),
+        "decoding": {"no_repeat_ngram": no_repeat_ngram, "repetition_penalty": repetition_penalty},
         "brains": [
             {
                 "brain": d,

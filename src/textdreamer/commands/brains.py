@@ -117,6 +117,10 @@ def register(sub) -> None:
     q.add_argument("--max-records", type=int, default=256, help="label records scored (a fixed, seeded sample)")
     q.add_argument("--seed", type=int, default=0, help="seed of the sample and the bootstrap")
     q.add_argument("--features", default=None, help="feature file (default: the one the brain was trained on)")
+    q.add_argument("--no-repeat-ngram", type=int, default=3, help="greedy decoding: n-grams that never repeat (0: off)")
+    q.add_argument(
+        "--repetition-penalty", type=float, default=1.2, help="greedy decoding: penalty of generated tokens (1: off)"
+    )
     q.add_argument("--out", default=None, help="also write the report (JSON) here")
     q.set_defaults(func=run_eval)
     k = bsub.add_parser(
@@ -201,6 +205,8 @@ def run_eval(args) -> int:
 
     if args.max_records < 1:
         raise ConfigError(f"--max-records must be >= 1, got {args.max_records}")
+    if args.no_repeat_ngram < 0 or args.repetition_penalty <= 0:
+        raise ConfigError("--no-repeat-ngram must be >= 0 and --repetition-penalty > 0")
     report = evaluate_brains(
         [args.brain, *args.against],
         DatasetRoot(args.root),
@@ -210,6 +216,8 @@ def run_eval(args) -> int:
         args.seed,
         features=args.features,
         progress=True,
+        no_repeat_ngram=args.no_repeat_ngram,
+        repetition_penalty=args.repetition_penalty,
     )
     if args.out:
         write_json_atomic(args.out, report)
