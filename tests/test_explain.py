@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 import shutil
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -281,19 +282,30 @@ def test_exported_baseline_moves_and_still_evaluates_and_explains(runs, tmp_path
     # the brains, cache and LM the trained run named are moved away: the export holds what it needs
     pc = json.loads((atd / "run.json").read_text())["config"]["policy"]
     lm = json.loads((Path(pc["state_brain"]) / "state.json").read_text())["lm"]
-    outside = [Path(p) for p in (pc["state_brain"], pc["imagination_brain"], pc["brain_cache"], lm) if p]
+    with _moved_away(pc["state_brain"], pc["imagination_brain"], pc["brain_cache"], lm):
+        _evaluates_and_explains(root, moved, capsys)
+
+
+@contextmanager
+def _moved_away(*paths):
+    """Rename each (non-empty) path to ``NAME.away`` for the block, and back after it."""
+    outside = [Path(p) for p in paths if p]
     for p in outside:
         p.rename(p.with_name(p.name + ".away"))
     try:
-        capsys.readouterr()
-        evaluate = ["eval", "--root", str(root.path), "--dataset", "R2R", "--split", "val_seen", "--agent", str(moved)]
-        assert main(evaluate) == 0
-        capsys.readouterr()
-        assert _explain(root, moved) == 0
-        assert _steps(capsys.readouterr().out.splitlines())
+        yield
     finally:
         for p in outside:
             p.with_name(p.name + ".away").rename(p)
+
+
+def _evaluates_and_explains(root, run, capsys) -> None:
+    capsys.readouterr()
+    evaluate = ["eval", "--root", str(root.path), "--dataset", "R2R", "--split", "val_seen", "--agent", str(run)]
+    assert main(evaluate) == 0
+    capsys.readouterr()
+    assert _explain(root, run) == 0
+    assert _steps(capsys.readouterr().out.splitlines())
 
 
 def test_trained_atd_run_moves_and_still_evaluates_explains_and_resumes(runs, tmp_path, capsys):
@@ -310,22 +322,11 @@ def test_trained_atd_run_moves_and_still_evaluates_explains_and_resumes(runs, tm
         copy = json.loads((moved / "brains" / kind / "state.json").read_text())
         assert copy["best"] == json.loads((Path(pc[f"{kind}_brain"]) / "state.json").read_text())["best"]
         assert (moved / "brains" / kind / copy["best"]["file"]).is_file() and Path(copy["lm"]).is_absolute()
-    outside = [Path(p) for p in (pc["state_brain"], pc["imagination_brain"], pc["brain_cache"]) if p]
-    for p in outside:
-        p.rename(p.with_name(p.name + ".away"))
-    try:
-        capsys.readouterr()
-        evaluate = ["eval", "--root", str(root.path), "--dataset", "R2R", "--split", "val_seen", "--agent", str(moved)]
-        assert main(evaluate) == 0
-        capsys.readouterr()
-        assert _explain(root, moved) == 0
-        assert _steps(capsys.readouterr().out.splitlines())
+    with _moved_away(pc["state_brain"], pc["imagination_brain"], pc["brain_cache"]):
+        _evaluates_and_explains(root, moved, capsys)
         resume = ["policy", "train", "--root", str(root.path), "--dataset", "R2R", "--config", "tiny", "--quiet"]
         assert main([*resume, "--out", str(moved), "--resume", "train.iterations=3", *atd_overrides_of(pc)]) == 0
         assert json.loads((moved / "checkpoints.json").read_text())["last"].endswith("0003")
-    finally:
-        for p in outside:
-            p.with_name(p.name + ".away").rename(p)
 
 
 def atd_overrides_of(pc: dict) -> list[str]:
