@@ -80,6 +80,10 @@ def test_most_frequent_answers():
     mf = MostFrequent("state", train)
     assert (mf.position, mf.landmark) == (0, "bedroom")  # position 0 twice, position 1 twice: the first seen
     assert mf.text(train[0], ["x", "y"]) == "now: x; next landmark: bedroom"
+    from textdreamer.brains.quality import now_positions
+
+    # a sample holding only step 2 of episode a still places it by the whole split's clauses
+    assert now_positions([train[2], train[3]], now_clauses(train)).tolist() == [1, 0]
     im = MostFrequent("imagination", [_rec("a", 0, "left: a kitchen; right: a kitchen; ahead: a hall")])
     assert im.room == "kitchen"
     assert im.text(_rec("c", 0, "up: a hall; left: a bedroom"), []) == "up: a kitchen; left: a kitchen"
@@ -155,3 +159,22 @@ def test_eval_cli_bad_input(tiny_brains, capsys):
     assert "--repetition-penalty > 0" in capsys.readouterr().err
     assert main([*base, "--against", str(dirs["imagination"])]) == 2
     assert "must be too" in capsys.readouterr().err
+
+
+def test_probe_fits_separable_classes_and_runs_on_brains(tiny_brains, tmp_path):
+    import torch
+
+    from textdreamer.brains.quality import fit_probe
+
+    g = torch.Generator().manual_seed(0)
+    y = torch.arange(60) % 3
+    x = torch.randn(60, 4, generator=g) * 0.1 + torch.nn.functional.one_hot(y, 4).float() * 3
+    assert torch.equal(fit_probe(x, y, 3)(x), y)
+    root, dirs = tiny_brains
+    out = tmp_path / "probe.json"
+    argv = ["brain", "eval", "--brain", str(dirs["state"]), "--against", str(dirs["blind"]), "--root", str(root.path)]
+    with one_torch_thread():
+        assert main([*argv, "--dataset", "R2R", "--max-records", "6", "--probe", "12", "--out", str(out)]) == 0
+    probe = json.loads(out.read_text())["probe"]
+    assert probe["train_records"] == 12 and len(probe["brains"]) == 2
+    assert probe["paired"]["vs_1"]["items"] == probe["paired"]["vs_majority"]["items"] == 6

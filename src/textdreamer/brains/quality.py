@@ -16,6 +16,12 @@ texts (as ``explain`` prints them) for a fixed, seeded sample of a labels split:
 position in the episode, their most frequent landmark, their most frequent room. A second brain
 (``--against``, e.g. the blind twin) is scored on the same items; the difference gets a paired
 bootstrap 95% interval.
+
+The texts are what a person reads; the policy reads E_t. ``--probe N`` (state brains) fits a linear
+probe (multinomial logistic regression, :func:`fit_probe`) of the now clause's position in its episode
+from E_t (mean over the valid states and over the query rows, :func:`probe_features`) on N train
+records and scores it on the same sample: whether the states carry where the agent is in the
+instruction, next to the majority position and the ``--against`` brains.
 """
 
 from __future__ import annotations
@@ -25,6 +31,9 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
 from tqdm import tqdm
 
 from ..data.features import FeatureFile
@@ -157,6 +166,51 @@ def flat(scores: list[dict[str, list[float]]], k: str) -> list[float]:
     return [s for rec in scores for s in rec[k]]
 
 
+PROBE_CLASSES = 5  # probe targets: the now clause's position in its episode, 4 and later as one class
+
+
+def fit_probe(x: torch.Tensor, y: torch.Tensor, classes: int, weight_decay: float = 1e-3, steps: int = 100):
+    """Multinomial logistic regression (standardised inputs, L2, L-BFGS) of ``y`` [N] on ``x`` [N, F];
+    returns ``predict(x) -> [N]`` class ids."""
+    mu, sd = x.mean(0), x.std(0).clamp(min=1e-6)
+    lin = nn.Linear(x.shape[1], classes)
+    nn.init.zeros_(lin.weight), nn.init.zeros_(lin.bias)
+    opt = torch.optim.LBFGS(lin.parameters(), max_iter=steps, line_search_fn="strong_wolfe")
+    z = (x - mu) / sd
+
+    def closure():
+        opt.zero_grad()
+        loss = F.cross_entropy(lin(z), y) + weight_decay * lin.weight.pow(2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    return lambda q: lin((q - mu) / sd).argmax(-1)
+
+
+@torch.no_grad()
+def probe_features(brain, obs: Observer, records: list[dict], batch_size: int = 64) -> torch.Tensor:
+    """[N, 2 d_lm] what the policy reads of each record's E_t: the mean over its valid states and the
+    mean over its query rows."""
+    rows = []
+    for i in range(0, len(records), batch_size):
+        rs = records[i : i + batch_size]
+        hidden, mask = brain.encode(
+            obs.batch([Sample(r["instruction"], r["scan"], r["viewpoint"], float(r["heading"])) for r in rs])
+        )
+        m = mask.float()[..., None]
+        rows.append(torch.cat([(hidden * m).sum(1) / m.sum(1), hidden[:, : brain.num_queries].mean(1)], 1))
+    return torch.cat(rows).float()
+
+
+def now_positions(records: list[dict], clauses: dict[str, list[str]]) -> torch.Tensor:
+    """[N] the position of each state record's now clause among its episode's ``clauses`` (those of the whole
+    split, :func:`now_clauses`), capped at PROBE_CLASSES - 1."""
+    return torch.tensor(
+        [min(clauses[r["instr_id"]].index(fields(r["target"])["now"]), PROBE_CLASSES - 1) for r in records]
+    )
+
+
 def evaluate_brains(
     brain_dirs: list[str | Path],
     root: DatasetRoot,
@@ -169,9 +223,12 @@ def evaluate_brains(
     progress: bool = False,
     no_repeat_ngram: int = 3,
     repetition_penalty: float = 1.2,
+    probe: int = 0,
 ) -> dict:
     """Score the brains in ``brain_dirs`` (one kind; the first is the one compared) on the same seeded
-    sample of ``max_records`` label records of ``split``; returns the report ``brain eval`` prints."""
+    sample of ``max_records`` label records of ``split``; returns the report ``brain eval`` prints.
+    ``probe`` > 0 (state brains): a linear probe of the now clause's position from E_t, fit on that many
+    train records, scored on the same sample (what the policy could read off the states)."""
     loaded = [load_brain(d) for d in brain_dirs]
     kind = loaded[0][1]["kind"]
     if any(m["kind"] != kind for _, m in loaded):
@@ -228,4 +285,30 @@ def evaluate_brains(
             for j, r in enumerate(chosen[:3])
         ],
     }
+    if probe and kind == "state":
+        report["probe"] = _probe(loaded, obs, train, chosen, clauses, probe, seed)
     return report
+
+
+def _probe(
+    loaded: list, obs: Observer, train: list[dict], chosen: list[dict], clauses: dict, n: int, seed: int
+) -> dict:
+    """Linear probe of the now position from each brain's E_t; accuracy on ``chosen`` (a sample of the split
+    whose now clauses are ``clauses``) and paired vs the first."""
+    fit = [train[i] for i in sorted(np.random.default_rng(seed).permutation(len(train))[:n])]
+    y_fit, y = now_positions(fit, now_clauses(train)), now_positions(chosen, clauses)
+    hits = []
+    for brain, _ in loaded:
+        predict = fit_probe(probe_features(brain, obs, fit), y_fit, PROBE_CLASSES)
+        hits.append((predict(probe_features(brain, obs, chosen)) == y).float().tolist())
+    majority = (y == torch.bincount(y_fit, minlength=PROBE_CLASSES).argmax()).float().tolist()
+    return {
+        "target": f"now clause position (0-{PROBE_CLASSES - 1})",
+        "train_records": len(fit),
+        "majority": round(float(np.mean(majority)), 4),
+        "brains": [round(float(np.mean(h)), 4) for h in hits],
+        "paired": {
+            "vs_majority": paired_bootstrap(hits[0], majority, seed=seed),
+            **{f"vs_{i}": paired_bootstrap(hits[0], h, seed=seed) for i, h in enumerate(hits[1:], 1)},
+        },
+    }

@@ -121,6 +121,13 @@ def register(sub) -> None:
     q.add_argument(
         "--repetition-penalty", type=float, default=1.2, help="greedy decoding: penalty of generated tokens (1: off)"
     )
+    q.add_argument(
+        "--probe",
+        type=int,
+        default=0,
+        help="state brains: fit a linear probe of the current sub-instruction's position on the E_t of this "
+        "many train records (0: off)",
+    )
     q.add_argument("--out", default=None, help="also write the report (JSON) here")
     q.set_defaults(func=run_eval)
     k = bsub.add_parser(
@@ -218,6 +225,7 @@ def run_eval(args) -> int:
         progress=True,
         no_repeat_ngram=args.no_repeat_ngram,
         repetition_penalty=args.repetition_penalty,
+        probe=args.probe,
     )
     if args.out:
         write_json_atomic(args.out, report)
