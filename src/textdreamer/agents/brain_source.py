@@ -85,9 +85,11 @@ def carry_brains(cfg, run_dir: Path) -> None:
         stage.rename(dst)
 
 
-def with_carried_brains(cfg, run_dir: Path):
+def with_carried_brains(cfg, run_dir: Path, missing_only: bool = False):
     """``cfg`` (a PolicyConfig) with each brain directory that no longer holds the run's brain (gone, or
-    other best weights) replaced by the run's copy in ``run_dir/brains/{kind}``; unchanged without copies."""
+    other best weights; ``missing_only``: gone) replaced by the run's copy in ``run_dir/brains/{kind}``;
+    unchanged without copies. Loading a checkpoint trusts its copies over what now lies at the recorded
+    paths; a resume names its brains itself, and other brains there are refused by digest."""
     swap = {}
     for kind in ("state", "imagination"):
         copy = Path(run_dir) / CARRIED / kind
@@ -95,7 +97,9 @@ def with_carried_brains(cfg, run_dir: Path):
             continue
         named = Path(getattr(cfg, f"{kind}_brain") or copy)
         digest = read_json(copy / STATE)["best"]["digest"]
-        if not (named / STATE).is_file() or read_json(named / STATE).get("best", {}).get("digest") != digest:
+        if not (named / STATE).is_file() or (
+            not missing_only and read_json(named / STATE).get("best", {}).get("digest") != digest
+        ):
             swap[f"{kind}_brain"] = str(copy)
     return dataclasses.replace(cfg, **swap) if swap else cfg
 

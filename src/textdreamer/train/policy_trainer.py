@@ -35,8 +35,8 @@ Run directory::
                         ``--resume`` falls back to the previous one when the last is damaged
     ckpt/best_N/        weights of the best validation
     brains/{kind}/      ATD: copies of the frozen brains (best weights, state.json; not the LM or cache),
-                        used where the brains the config names are gone or retrained, so the run
-                        evaluates, explains and resumes after its brains folder moved
+                        used where the brains the config names are gone (loading: or retrained), so the
+                        run evaluates, explains and resumes after its brains folder moved
 """
 
 from __future__ import annotations
@@ -156,7 +156,7 @@ class PolicyTrainer:
         for split in self.tc.val_splits:
             eps = self.root.episodes(dataset, split)
             self.val_eps[split] = eps[: self.tc.val_max_episodes] if self.tc.val_max_episodes > 0 else eps
-        self.pc = with_carried_brains(self.pc, self.out)  # a resumed run's copies where its brains moved
+        self.pc = with_carried_brains(self.pc, self.out, missing_only=True)  # a resume's copies where its brains went
         self.agent = PolicyAgent.build(self.pc, self.root, self.features, encoder, seed=self.tc.seed)
         self.model, self.texts, self.brains = self.agent.model, self.agent.texts, self.agent.brains
         self.model.to(self.device)
