@@ -1,10 +1,11 @@
 """Offline tokenizer for the embedded T5: a Unigram model trained with ``tokenizers`` on train text.
 
 The vocabulary follows T5's layout: ``<pad>`` = 0, ``</s>`` = 1, ``<unk>`` = 2, the learned pieces, the
-characters of ``ALPHABET`` the pieces lack, then the sentinels ``<extra_id_{N-1}>`` ... ``<extra_id_0>`` at the top (so ``<extra_id_0>`` is the last id,
-as in T5). Text is NFKC-normalised and lower-cased; every encoded sequence ends with ``</s>``. It is
-saved in the Hugging Face format (``tokenizer.json`` + ``tokenizer_config.json``), so
-``AutoTokenizer.from_pretrained(dir)`` loads it like any local checkpoint's tokenizer.
+characters of ``ALPHABET`` the pieces lack, then the sentinels ``<extra_id_{N-1}>`` ... ``<extra_id_0>``
+at the top (so ``<extra_id_0>`` is the last id, as in T5). Text is NFKC-normalised and lower-cased; every
+encoded sequence ends with ``</s>``. It is saved in the Hugging Face format (``tokenizer.json`` +
+``tokenizer_config.json``), so ``AutoTokenizer.from_pretrained(dir)`` loads it like any local checkpoint's
+tokenizer.
 """
 
 from __future__ import annotations
