@@ -124,6 +124,39 @@ def test_resume_after_interruption(syn_root, monkeypatch):
     assert again["train"]["written"] == 0 and len(_lines(path)) == full
 
 
+def test_off_path_state_labels_are_the_nearest_steps(tmp_path):
+    """``off_path=1``: every viewpoint 1 hop off a path gets its oracle_step's label at the heading of its
+    arrival from that step; the path's own records and ``episode_labels`` stay as they were."""
+    assert main(["world", "generate", "--out", str(tmp_path / "w"), "--config", "tiny"]) == 0
+    root = DatasetRoot(tmp_path / "w")
+    s = collect_labels(root, "SYN", "state", ["val_seen"], off_path=1)
+    recs = read_labels(labels_path(root, "state", "val_seen"), "SYN")
+    on = {r["key"]: r for r in recs if "@" not in r["key"]}
+    off = [r for r in recs if "@" in r["key"]]
+    eps = {e.instr_id: e for e in root.episodes("SYN", "val_seen")}
+    assert len(on) == sum(len(e.path) for e in eps.values()) and off
+    expected = 0
+    for ep in eps.values():
+        g = root.graph(ep.scan)
+        hops = g.hops[[g.idx(v) for v in ep.path]].min(0)
+        expected += sum(1 for k, h in enumerate(hops) if h == 1)
+    assert s["val_seen"]["written"] == len(recs) == len(on) + expected
+    for r in off:
+        ep = eps[r["instr_id"]]
+        g = root.graph(ep.scan)
+        assert r["viewpoint"] not in ep.path and r["key"] == f"SYN:{ep.instr_id}:{r['step']}@{r['viewpoint']}"
+        assert r["step"] == L.oracle_step(g.hops, [g.idx(v) for v in ep.path], g.idx(r["viewpoint"]))
+        assert r["target"] == on[f"SYN:{ep.instr_id}:{r['step']}"]["target"]  # the nearest step's label
+        walk = g.shortest_path(ep.path[r["step"]], r["viewpoint"])
+        assert r["heading"] == pytest.approx(g.heading_elevation(walk[-2], walk[-1])[0], abs=1e-5)
+    ep = next(iter(eps.values()))
+    assert sorted(L.episode_labels(root, "SYN", "state", ep.instr_id)) == list(range(len(ep.path)))
+    again = collect_labels(root, "SYN", "state", ["val_seen"], off_path=1)
+    assert again["val_seen"]["written"] == 0 and again["val_seen"]["skipped"] == len(recs)
+    with pytest.raises(ConfigError, match="off_path must be >= 0"):
+        collect_labels(root, "SYN", "state", ["val_seen"], off_path=-1)
+
+
 def test_resumable_jsonl_keeps_complete_lines(tmp_path):
     p = tmp_path / "x.jsonl"
     p.write_text('{"key": "a"}\n{"key": "b"}\n{"key": "c"')

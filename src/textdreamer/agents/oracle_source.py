@@ -26,12 +26,11 @@ from __future__ import annotations
 from collections import OrderedDict
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from ..brains.backbone import load_backbone
 from ..brains.directions import candidates, heading_bin, snap_heading
-from ..brains.labels import CaptionTeacher, make_teacher, path_items, read_labels
+from ..brains.labels import CaptionTeacher, make_teacher, oracle_step, path_items, read_labels
 from ..data.annotations import Episode
 from ..data.jsonio import read_json
 from ..data.root import DatasetRoot
@@ -41,20 +40,6 @@ from ..policy.atd import BrainTokens
 from .rollout import TEXT_ID
 
 MEMO_BYTES = 1 << 30  # encodings kept per LM (least recently used out first)
-
-
-def oracle_step(hops: np.ndarray, path: list[int], vp: int) -> int:
-    """The ground-truth step whose state label the agent at node ``vp`` gets.
-
-    Args:
-        hops: [N, N] shortest-path edge counts of the scan graph (``ScanGraph.hops``, inf: unreachable).
-        path: node indices of the ground-truth path, step 0 first.
-        vp: the agent's node.
-    Returns the step whose viewpoint is fewest hops from ``vp``; ties go to the later step, so on the
-    path it is the step of ``vp`` itself (its last one if the path passes ``vp`` twice).
-    """
-    d = hops[vp, path]
-    return int(len(path) - 1 - np.argmin(d[::-1]))
 
 
 class LMTextEncoder:

@@ -1,4 +1,5 @@
-"""Brain labels: one JSONL record per (instr_id, step) along each ground-truth path (``labels collect``).
+"""Brain labels: one JSONL record per (instr_id, step) along each ground-truth path (``labels collect``),
+and with ``off_path=K`` one per viewpoint within K hops of the path but off it.
 
 File: ``root.labels_dir()/{brain}_{split}.jsonl``; record::
 
@@ -16,6 +17,13 @@ Targets:
   :func:`directions.candidates`, ``<direction>: <condensed caption of the neighbour>`` joined by "; "
   (see :mod:`text`); capped at ``MAX_TARGET_WORDS`` words by dropping objects (then rooms stay).
 
+Off the path (``off_path=K``): every viewpoint within K hops of the path and not on it gets the record of
+the path step :func:`oracle_step` picks for it (the nearest, later on ties), key ``{dataset}:{instr_id}:
+{step}@{viewpoint}``, at the heading of the last move of the shortest walk there from that step's
+viewpoint. The state target is that step's (what the oracle serves off the path, and what the policy's
+sampled rollouts ask the brain about); the imagination target describes the off-path viewpoint's own
+candidates.
+
 Resumable: records are appended and flushed one by one; on start the existing file is read, a truncated
 last line is cut off (and redone), and keys already present are skipped.
 """
@@ -28,6 +36,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from ..data.annotations import Episode, annotation_file
@@ -55,8 +64,13 @@ class LabelItem:
     heading: float
 
     @property
+    def off_path(self) -> bool:
+        return self.viewpoint != self.episode.path[self.step]
+
+    @property
     def key(self) -> str:
-        return f"{self.dataset}:{self.episode.instr_id}:{self.step}"
+        key = f"{self.dataset}:{self.episode.instr_id}:{self.step}"
+        return f"{key}@{self.viewpoint}" if self.off_path else key
 
 
 def path_items(dataset: str, split: str, episodes: Iterable[Episode], root: DatasetRoot) -> Iterator[LabelItem]:
@@ -68,6 +82,39 @@ def path_items(dataset: str, split: str, episodes: Iterable[Episode], root: Data
         g = root.graph(ep.scan)
         for t, vp in enumerate(ep.path):
             yield LabelItem(dataset, split, ep, t, vp, move_heading(g, ep.path, t, ep.heading))
+
+
+def oracle_step(hops: np.ndarray, path: list[int], vp: int) -> int:
+    """The ground-truth step whose state label the agent at node ``vp`` gets.
+
+    Args:
+        hops: [N, N] shortest-path edge counts of the scan graph (``ScanGraph.hops``, inf: unreachable).
+        path: node indices of the ground-truth path, step 0 first.
+        vp: the agent's node.
+    Returns the step whose viewpoint is fewest hops from ``vp``; ties go to the later step, so on the
+    path it is the step of ``vp`` itself (its last one if the path passes ``vp`` twice).
+    """
+    d = hops[vp, path]
+    return int(len(path) - 1 - np.argmin(d[::-1]))
+
+
+def off_path_items(
+    dataset: str, split: str, episodes: Iterable[Episode], root: DatasetRoot, hops: int
+) -> Iterator[LabelItem]:
+    """The viewpoints within ``hops`` hops of each ground-truth path and not on it (module docstring),
+    scan by scan, each as the item of its :func:`oracle_step` step."""
+    if hops <= 0:
+        return
+    for ep in sorted(episodes, key=lambda e: e.scan):
+        if not ep.has_goal:
+            continue
+        g = root.graph(ep.scan)
+        path = [g.idx(v) for v in ep.path]
+        near = np.flatnonzero(g.hops[path].min(0) <= hops)
+        for k in sorted(set(near.tolist()) - set(path)):
+            t = oracle_step(g.hops, path, k)
+            walk = g.shortest_path(ep.path[t], g.viewpoints[k])
+            yield LabelItem(dataset, split, ep, t, walk[-1], move_heading(g, walk, len(walk) - 1, ep.heading))
 
 
 # ---- state targets ----------------------------------------------------------------------------------
@@ -221,8 +268,9 @@ def _label_record(line: str, path: Path, n: int) -> dict:
 
 
 def episode_labels(root: DatasetRoot, dataset: str, brain: str, instr_id: str) -> dict[int, str]:
-    """{step: target} of one episode's ground-truth path, from the brain's labels files of the dataset's
-    splits (empty where none were collected); only lines naming the episode's key are parsed."""
+    """{step: target} of one episode's ground-truth path (off-path records left out), from the brain's
+    labels files of the dataset's splits (empty where none were collected); only lines naming the
+    episode's key are parsed."""
     prefix = f"{dataset}:{instr_id}:"
     out: dict[int, str] = {}
     for split in root.datasets().get(dataset, []):
@@ -232,7 +280,9 @@ def episode_labels(root: DatasetRoot, dataset: str, brain: str, instr_id: str) -
         with open(path, encoding="utf-8") as f:
             for n, line in enumerate(f, 1):
                 if f'"{prefix}' in line and (rec := _label_record(line, path, n))["key"].startswith(prefix):
-                    out[int(rec["key"][len(prefix) :])] = rec["target"]
+                    step = rec["key"][len(prefix) :]
+                    if "@" not in step:  # off-path records are not the path's
+                        out[int(step)] = rec["target"]
     return out
 
 
@@ -271,19 +321,28 @@ def collect_labels(
     api_options: dict | None = None,
     limit: int | None = None,
     on_record: Callable[[dict], None] | None = None,
+    off_path: int = 0,
 ) -> dict[str, dict]:
-    """Write (or complete) the labels files of the splits; returns per split {written, skipped, path}."""
+    """Write (or complete) the labels files of the splits; returns per split {written, skipped, path}.
+    ``off_path``: also the viewpoints within that many hops of each path (module docstring)."""
+    if off_path < 0:
+        raise ConfigError(f"off_path must be >= 0, got {off_path}")
     views = ViewText(root)
     teach = make_teacher(root, dataset, brain, teacher, views, api_options)
+    if off_path and teach.name == "api":
+        raise ConfigError(
+            "off-path state labels are the nearest path step's: collect them with --teacher oracle or aligner"
+        )
     summary = {}
     for split in splits:
         eps = root.episodes(dataset, split)
         path = labels_path(root, brain, split)
         with ResumableJSONL(path) as out:
-            items = [it for it in path_items(dataset, split, eps, root) if it.key not in out.done]
+            every = [*path_items(dataset, split, eps, root), *off_path_items(dataset, split, eps, root, off_path)]
+            items = [it for it in every if it.key not in out.done]
             if limit is not None:
                 items = items[:limit]
-            skipped = sum(1 for _ in path_items(dataset, split, eps, root)) - len(items)
+            skipped = len(every) - len(items)
             written = 0
             for it, target in tqdm(
                 teach(items),

@@ -62,6 +62,14 @@ def register(sub) -> None:
         "imagination: captions",
     )
     c.add_argument("--split", nargs="+", default=None, help="splits (default: all with paths)")
+    c.add_argument(
+        "--off-path",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also label every viewpoint within K hops of each path (state: the nearest path step's label, "
+        "as the oracle serves it off the path)",
+    )
     c.add_argument("--api-base-url", default="https://api.openai.com/v1", help="OpenAI-compatible API base URL")
     c.add_argument("--api-model", default="gpt-4o-mini", help="teacher model name")
     c.add_argument("--api-key-env", default="OPENAI_API_KEY", help="environment variable holding the API key")
@@ -183,7 +191,9 @@ def run_labels(args) -> int:
             "workers": args.api_workers,
         }
     splits = args.split or default_splits(root, args.dataset)
-    summary = collect_labels(root, args.dataset, args.brain, splits, args.teacher, api_options=api)
+    summary = collect_labels(
+        root, args.dataset, args.brain, splits, args.teacher, api_options=api, off_path=args.off_path
+    )
     print(json.dumps(summary))
     return 0
 
