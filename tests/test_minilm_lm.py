@@ -66,6 +66,8 @@ def test_loads_through_load_backbone_frozen_with_minilm_weights(setup, tmp_path)
     assert (tok.eos_token, tok.pad_token_id, len(tok)) == ("[SEP]", 0, 30522)
     ids = tok("done: nothing yet; now: walk", add_special_tokens=False)["input_ids"]
     assert bb.lm.tidy_text(tok.decode(ids)) == "done: nothing yet; now: walk"
+    # the span-corruption sentinels a generation starts with are not label text (T5's are dropped too)
+    assert bb.lm.tidy_text("[unused0] a kitchen [unused12] ; now : walk") == "a kitchen; now: walk"
     assert bb.fingerprint != load_backbone(save_tiny_t5(tmp_path / "t5")).fingerprint
 
 

@@ -84,7 +84,10 @@ class MiniLMT5ForConditionalGeneration(T5PreTrainedModel, GenerationMixin):
 
     @staticmethod
     def tidy_text(text: str) -> str:
-        """Generated text as the labels write it: WordPiece decoding puts a space before ``:`` and ``;``."""
+        """Generated text as the labels write it: without the span-corruption sentinels (``[unusedK]`` are not
+        special tokens to the WordPiece tokenizer, so decoding keeps them; T5's ``<extra_id_K>`` are dropped)
+        and without the space WordPiece decoding puts before ``:`` and ``;``."""
+        text = re.sub(r"\s*" + re.escape(SENTINEL).replace(r"\{\}", r"\d+") + r"\s*", " ", text).strip()
         return re.sub(r" ([:;])", r"\1", text)
 
     def get_input_embeddings(self):
