@@ -153,7 +153,7 @@ def test_off_path_state_labels_are_the_nearest_steps(tmp_path):
     assert sorted(L.episode_labels(root, "SYN", "state", ep.instr_id)) == list(range(len(ep.path)))
     again = collect_labels(root, "SYN", "state", ["val_seen"], off_path=1)
     assert again["val_seen"]["written"] == 0 and again["val_seen"]["skipped"] == len(recs)
-    with pytest.raises(ConfigError, match="off_path must be >= 0"):
+    with pytest.raises(ConfigError, match=r"off_path \(labels collect --off-path\) must be >= 0"):
         collect_labels(root, "SYN", "state", ["val_seen"], off_path=-1)
 
 

@@ -326,7 +326,7 @@ def collect_labels(
     """Write (or complete) the labels files of the splits; returns per split {written, skipped, path}.
     ``off_path``: also the viewpoints within that many hops of each path (module docstring)."""
     if off_path < 0:
-        raise ConfigError(f"off_path must be >= 0, got {off_path}")
+        raise ConfigError(f"off_path (labels collect --off-path) must be >= 0, got {off_path}")
     views = ViewText(root)
     teach = make_teacher(root, dataset, brain, teacher, views, api_options)
     if off_path and teach.name == "api":
