@@ -139,7 +139,7 @@ def test_off_path_state_labels_are_the_nearest_steps(tmp_path):
     for ep in eps.values():
         g = root.graph(ep.scan)
         hops = g.hops[[g.idx(v) for v in ep.path]].min(0)
-        expected += sum(1 for k, h in enumerate(hops) if h == 1)
+        expected += int((hops == 1).sum())
     assert s["val_seen"]["written"] == len(recs) == len(on) + expected
     for r in off:
         ep = eps[r["instr_id"]]
@@ -155,6 +155,8 @@ def test_off_path_state_labels_are_the_nearest_steps(tmp_path):
     assert again["val_seen"]["written"] == 0 and again["val_seen"]["skipped"] == len(recs)
     with pytest.raises(ConfigError, match=r"off_path \(labels collect --off-path\) must be >= 0"):
         collect_labels(root, "SYN", "state", ["val_seen"], off_path=-1)
+    with pytest.raises(ConfigError, match="--teacher oracle or aligner"):  # before any API client exists
+        collect_labels(root, "SYN", "state", ["val_seen"], teacher="api", off_path=1)
 
 
 def test_resumable_jsonl_keeps_complete_lines(tmp_path):

@@ -327,12 +327,12 @@ def collect_labels(
     ``off_path``: also the viewpoints within that many hops of each path (module docstring)."""
     if off_path < 0:
         raise ConfigError(f"off_path (labels collect --off-path) must be >= 0, got {off_path}")
-    views = ViewText(root)
-    teach = make_teacher(root, dataset, brain, teacher, views, api_options)
-    if off_path and teach.name == "api":
+    if off_path and teacher == "api":  # refused before the chat client is built (the default is never api)
         raise ConfigError(
             "off-path state labels are the nearest path step's: collect them with --teacher oracle or aligner"
         )
+    views = ViewText(root)
+    teach = make_teacher(root, dataset, brain, teacher, views, api_options)
     summary = {}
     for split in splits:
         eps = root.episodes(dataset, split)

@@ -37,6 +37,7 @@ from ..data.text_encoder import MODEL_NAME, model_dir
 
 MODEL_TYPE = "minilm_t5"
 SENTINEL = "[unused{}]"  # BERT's unused vocabulary rows serve as the span-corruption sentinels
+_SENTINEL_TEXT = re.compile(r"\s*\[unused\d+\]\s*")  # SENTINEL as it appears in decoded text
 
 
 class MiniLMT5Config(T5Config):
@@ -87,7 +88,7 @@ class MiniLMT5ForConditionalGeneration(T5PreTrainedModel, GenerationMixin):
         """Generated text as the labels write it: without the span-corruption sentinels (``[unusedK]`` are not
         special tokens to the WordPiece tokenizer, so decoding keeps them; T5's ``<extra_id_K>`` are dropped)
         and without the space WordPiece decoding puts before ``:`` and ``;``."""
-        text = re.sub(r"\s*" + re.escape(SENTINEL).replace(r"\{\}", r"\d+") + r"\s*", " ", text).strip()
+        text = _SENTINEL_TEXT.sub(" ", text).strip()
         return re.sub(r" ([:;])", r"\1", text)
 
     def get_input_embeddings(self):
