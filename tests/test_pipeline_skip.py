@@ -186,11 +186,13 @@ def test_a_failed_side_by_side_job_stops_the_other_and_names_its_log(tmp_path):
     t0 = time.perf_counter()
     with pytest.raises(ConfigError, match=r"stage job bad failed .*bad\.log.*unknown preset 'nope'"):
         pipeline.run_jobs(
-            {"slow": [(os.system, {"command": "sleep 20"})], "bad": [(main, {"argv": ["run", "--config", "nope"]})]},
+            {"slow": [(os.system, {"command": "sleep 120"})], "bad": [(main, {"argv": ["run", "--config", "nope"]})]},
             tmp_path / "logs",
             2,
         )
-    assert time.perf_counter() - t0 < 15 and (tmp_path / "logs" / "slow.log").is_file()
+    # terminated, not awaited: far below the slow job's 120 s even when the bad job's imports are slow
+    # (under a full suite on a loaded 2-core machine they once took more than the 15 s allowed before)
+    assert time.perf_counter() - t0 < 60 and (tmp_path / "logs" / "slow.log").is_file()
 
 
 def test_without_fine_tune_the_rows_train_from_scratch_after_the_lm(tmp_path, ran):
