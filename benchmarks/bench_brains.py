@@ -1,9 +1,9 @@
 """Benchmark of stage 1 (the two brains) on SYN with the cpu presets, on the 2 CPU cores.
 
 Stages (each skipped when its output exists in the work dir, so a rerun only redoes what is missing):
-world (SYN ``--config cpu``) -> ``data featurize --source captions`` -> ``lm pretrain --config cpu`` ->
-``labels collect`` (state: oracle; imagination: captions) -> ``brain train`` of both brains and of
-their blind twins (``brain.zero_visual=true``: the Q-Former's visual input zeroed).
+world (SYN ``--config cpu``) -> ``data featurize --source captions`` -> ``labels collect`` (state:
+oracle; imagination: captions) -> ``lm pretrain --config cpu`` (its corpus holds the train labels' texts)
+-> ``brain train`` of both brains and of their blind twins (``brain.zero_visual=true``: the Q-Former's visual input zeroed).
 
 Reported per brain, on the val_unseen labels (the same seeded subset the trainer validates on):
 - val loss and teacher-forced token accuracy of the brain and of its blind twin;
@@ -249,6 +249,10 @@ def main() -> None:
         times["world"] = _cli("world", "generate", "--out", str(root_dir), "--config", "cpu")
     if not (root_dir / "features" / "captions.hdf5").is_file():
         times["featurize"] = _cli("data", "featurize", "--root", str(root_dir), "--source", "captions")
+    root = DatasetRoot(root_dir)  # labels first: the LM's corpus holds their train texts (lm.corpus_labels)
+    for b in BRAINS:
+        if not labels_path(root, b, "val_unseen").is_file():
+            times[f"labels_{b}"] = _cli("labels", "collect", "--root", str(root_dir), "--dataset", "SYN", "--brain", b)
     if not (lm_dir / "pretrain_metrics.json").is_file():
         times["lm_pretrain"] = _cli(
             "lm",
@@ -263,10 +267,6 @@ def main() -> None:
             str(lm_dir),
             *([f"lm.steps={args.lm_steps}"] if args.lm_steps else []),
         )
-    root = DatasetRoot(root_dir)
-    for b in BRAINS:
-        if not labels_path(root, b, "val_unseen").is_file():
-            times[f"labels_{b}"] = _cli("labels", "collect", "--root", str(root_dir), "--dataset", "SYN", "--brain", b)
     results = {}
     steps = [f"brain.steps={args.brain_steps}"] if args.brain_steps else []
     jobs = {}

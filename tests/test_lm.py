@@ -107,6 +107,34 @@ def test_corpus_is_train_text_only(tiny_root):
     assert info["scans"] == sorted({e.scan for e in root.episodes("R2R", "train")})
 
 
+def test_corpus_labels_add_the_prompts_and_the_train_labels_only(tiny_root):
+    """lm.corpus_labels: the brains' prompts and the train split's label targets join the corpus (the
+    answer template words reach the tokenizer as pieces); val labels never do; missing labels: one error."""
+    from textdreamer.brains.brain import StateEstimationBrain
+    from textdreamer.brains.labels import collect_labels, labels_path, read_labels
+    from textdreamer.brains.pretrain import prompt_texts
+
+    root = DatasetRoot(tiny_root)
+    with pytest.raises(DataError, match=r"state_train\.jsonl.*labels collect"):
+        train_corpus(root, "R2R", with_labels=True)
+    for kind in ("state", "imagination"):
+        collect_labels(root, "R2R", kind, ["train", "val_unseen"])
+    plain, _ = train_corpus(root, "R2R")
+    texts, info = train_corpus(root, "R2R", with_labels=True)
+    targets = {k: {r["target"] for r in read_labels(labels_path(root, k, "train"))} for k in ("state", "imagination")}
+    val = {r["target"] for k in targets for r in read_labels(labels_path(root, k, "val_unseen"))}
+    assert targets["state"] and targets["imagination"] and set(plain) < set(texts)
+    assert set(texts) - set(plain) == (targets["state"] | targets["imagination"] | set(prompt_texts())) - set(plain)
+    assert any(StateEstimationBrain.task_prompt in t for t in texts)
+    assert not (val - targets["state"] - targets["imagination"] - set(plain)) & set(texts)
+    assert info["prompts"] == 2 and info["label_texts"] == sum(
+        len(read_labels(labels_path(root, k, "train"))) for k in targets
+    )
+    answer = "done: nothing yet; now: walk"  # template words: fewer pieces, not letter by letter
+    pieces = [len(train_tokenizer(t, vocab_size=400, extra_ids=8).tokenize(answer)) for t in (plain, texts)]
+    assert pieces[1] < pieces[0]
+
+
 def test_corpus_excludes_unseen_scan_captions(tiny_root):
     # Make scanB a val-only scan: its captions must not enter the corpus.
     ann = tiny_root / "annotations" / "R2R_train.json"
@@ -120,6 +148,8 @@ def test_corpus_excludes_unseen_scan_captions(tiny_root):
 
 def test_pretrain_saves_a_loadable_checkpoint(tiny_root, tmp_path):
     out = tmp_path / "lm"
+    for brain in ("state", "imagination"):  # the corpus holds the train labels' texts (lm.corpus_labels)
+        assert main(["labels", "collect", "--root", str(tiny_root), "--dataset", "R2R", "--brain", brain]) == 0
     rc = main(
         [
             "lm",
@@ -147,7 +177,7 @@ def test_pretrain_saves_a_loadable_checkpoint(tiny_root, tmp_path):
 
 def test_pretrain_is_seeded(tiny_root, tmp_path):
     root = DatasetRoot(tiny_root)
-    cfg = load_config("tiny", ["lm.steps=5", "lm.eval_every=5"]).lm
+    cfg = load_config("tiny", ["lm.steps=5", "lm.eval_every=5", "lm.corpus_labels=false"]).lm
     a = pretrain_lm(root, "R2R", cfg, tmp_path / "a", log=lambda *_: None)
     b = pretrain_lm(root, "R2R", cfg, tmp_path / "b", log=lambda *_: None)
     assert a["heldout_loss"] == b["heldout_loss"] and a["unigram_baseline"] == b["unigram_baseline"]
@@ -179,7 +209,7 @@ def test_pretrain_resume_equals_uninterrupted(tiny_root, tmp_path, monkeypatch, 
     from textdreamer.train.loop import TrainLoop
 
     root = DatasetRoot(tiny_root)
-    ov = ["lm.steps=10", "lm.eval_every=4"]
+    ov = ["lm.steps=10", "lm.eval_every=4", "lm.corpus_labels=false"]
     full = pretrain_lm(root, "R2R", load_config("tiny", ov).lm, tmp_path / "full", log=lambda *_: None)
     want = load_file(str(tmp_path / "full" / "model.safetensors"))
     orig = TrainLoop.save

@@ -109,7 +109,7 @@ def test_brain_trains_with_minilm_frozen(setup):
 
 def test_pretrain_option_trains_only_the_decoder(setup, tmp_path):
     root, _ = setup
-    ov = ["lm.encoder=minilm", "lm.steps=3", "lm.dropout=0.0", "lm.num_decoder_layers=1"]
+    ov = ["lm.encoder=minilm", "lm.steps=3", "lm.dropout=0.0", "lm.num_decoder_layers=1", "lm.corpus_labels=false"]
     cfg = load_config("tiny", ov).lm
     m = pretrain_lm(root, "R2R", cfg, tmp_path / "lm", log=lambda *_: None)
     assert m["encoder"] == "minilm" and np.isfinite(m["heldout_loss"])

@@ -13,8 +13,8 @@ AGENTS = ("random", "greedy", "baseline", "ATD", "shortest")
 STAGES = (
     "world",
     "featurize",
-    "lm pretrain + baseline",
     "labels",
+    "lm pretrain + baseline",
     "brains + cache",
     "fine-tune",
     "evaluate",

@@ -15,7 +15,7 @@ from textdreamer import pipeline
 from textdreamer.cli import main
 
 LM = "lm pretrain + baseline"  # run.fine_tune (tiny: 4): the LM pretrains beside the baseline both rows fine-tune
-STAGES = ("world", "featurize", LM, "labels", "brains + cache", "fine-tune", "evaluate", "figures")
+STAGES = ("world", "featurize", "labels", LM, "brains + cache", "fine-tune", "evaluate", "figures")
 LM_METRICS = {"heldout_loss": 1.0, "unigram_baseline": 2.0, "steps": 1}
 TABLE = {"shortest": {s: {m: 0.0 for m in pipeline.TABLE_METRICS} for s in pipeline.SPLITS}}
 
@@ -199,7 +199,7 @@ def test_without_fine_tune_the_rows_train_from_scratch_after_the_lm(tmp_path, ra
     """run.fine_tune=0: the LM stage alone, then baseline and ATD side by side from scratch."""
     global STAGES
     saved = STAGES
-    STAGES = ("world", "featurize", "lm pretrain", "labels", "brains + cache", "policies", "evaluate", "figures")
+    STAGES = ("world", "featurize", "labels", "lm pretrain", "brains + cache", "policies", "evaluate", "figures")
     try:
         assert run(tmp_path / "run", ran, "run.fine_tune=0")[0] == list(STAGES)
     finally:

@@ -32,6 +32,11 @@ class LMConfig:
     weight_decay: float = 0.01  # AdamW weight decay
     eval_every: int = 250  # steps between held-out evaluations
     seed: int = 0  # seed of the text split, corruption and initialisation
+    # the brains' prompts and the train split's label texts (labels/{state,imagination}_train.jsonl: collect
+    # them first) join the corpus, so the frozen decoder can write the answers' template words ("done:",
+    # "now:", "next landmark:", "left: ...") that the world's text never has (without them it spells
+    # them letter by letter and the brains write caption-like text whatever the label)
+    corpus_labels: bool = True
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """``textdreamer run``: the whole paper pipeline in one command, skipping finished stages.
 
-world -> featurize -> LM pretrain -> labels -> brains + caches -> baseline and ATD policies ->
+world -> featurize -> labels -> LM pretrain -> brains + caches -> baseline and ATD policies ->
 evaluation (-> zero-shot on R2R roots) -> figures -> ``DIR/report.md`` + ``DIR/report.json``
 (textdreamer.report).
 
@@ -477,7 +477,9 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
     base = copy.deepcopy(cfg)
     base.train.seed = seed
     policy_inputs = {"policy": dataclasses.asdict(base.policy), "train": dataclasses.asdict(base.train)}
-    # ---- stage 1: the embedded LM (beside the baseline with run.fine_tune), labels, both brains, caches
+    # ---- stage 1: labels (the LM's corpus holds their train texts: lm.corpus_labels), the embedded LM
+    # (beside the baseline with run.fine_tune), both brains, caches
+    add("labels", {"dataset": dataset}, [p.work / "labels"], collect, root=p.root, dataset=dataset)
     if p.pretrained is None:
         add(
             "lm pretrain",
@@ -505,7 +507,6 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
             out=p.pretrained,
             log_dir=p.out / "logs",
         )
-    add("labels", {"dataset": dataset}, [p.work / "labels"], collect, root=p.root, dataset=dataset)
     rc = cfg.run
     cache = {
         "hops": rc.cache_hops,

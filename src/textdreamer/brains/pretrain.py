@@ -2,8 +2,12 @@
 train-split text only (the training run: :func:`textdreamer.train.lm_trainer.pretrain_lm`).
 
 Corpus (:func:`train_corpus`): the instructions of ``{DS}_train.json`` and the per-view captions
-(BLIP global captions and dense captions) of the viewpoints of the scans that the train split uses.
-No val/test instruction is read, and no caption of a scan outside the train split.
+(BLIP global captions and dense captions) of the viewpoints of the scans that the train split uses;
+with ``lm.corpus_labels`` also the brains' prompts and the train split's label texts
+(:func:`label_texts`: "done: ...; now: ...; next landmark: ...", "left: a kitchen ..."), the answer
+format the brains must write through the frozen decoder (a pretrained LLM knows such words; the
+world's text does not). No val/test instruction or label is read, and no caption of a scan outside
+the train split.
 
 Objective (Raffel et al. 2020, T5 Sec. 3.1.4): texts are tokenized, joined with ``</s>`` and packed
 into sequences of ``seq_len`` tokens; ``noise_density`` of each sequence is masked in spans of mean
@@ -31,6 +35,9 @@ from transformers import T5Config
 
 from ..brain_config import LMConfig
 from ..data.root import DatasetRoot
+from ..errors import DataError
+from .brain import BRAINS
+from .labels import labels_path, read_labels
 
 
 def caption_texts(root: DatasetRoot, scan: str) -> list[str]:
@@ -46,19 +53,46 @@ def caption_texts(root: DatasetRoot, scan: str) -> list[str]:
     return out
 
 
-def train_corpus(root: DatasetRoot, dataset: str) -> tuple[list[str], dict]:
-    """Deduplicated train-split texts (instructions + train-scan captions) and a summary of their origin."""
+def prompt_texts() -> list[str]:
+    """The brains' prompts (each brain's system prompt + task prompt), as the LM encoder reads them."""
+    return [f"{cls.system_prompt} {cls.task_prompt}" for cls in BRAINS.values()]
+
+
+def label_texts(root: DatasetRoot, dataset: str) -> list[str]:
+    """The targets of the train split's labels of both brains (``labels/{brain}_train.jsonl``); DataError
+    naming the file when one is missing."""
+    texts = []
+    for kind in BRAINS:
+        path = labels_path(root, kind, "train")
+        if not path.is_file():
+            raise DataError(
+                path,
+                None,
+                "labels file not found: lm.corpus_labels=true puts the train labels' texts in the LM corpus "
+                "(run textdreamer labels collect first, or set lm.corpus_labels=false)",
+            )
+        texts += [r["target"] for r in read_labels(path, dataset)]
+    return texts
+
+
+def train_corpus(root: DatasetRoot, dataset: str, with_labels: bool = False) -> tuple[list[str], dict]:
+    """Deduplicated train-split texts (instructions + train-scan captions, with ``with_labels`` also
+    :func:`prompt_texts` and :func:`label_texts`) and a summary of their origin."""
     episodes = root.episodes(dataset, "train")
     instructions = [ep.instruction for ep in episodes]
     scans = sorted({ep.scan for ep in episodes})
     captions = [c for s in scans for c in caption_texts(root, s)]
-    texts = list(dict.fromkeys(t.strip() for t in instructions + captions if t.strip()))
+    labels = label_texts(root, dataset) if with_labels else []
+    prompts = prompt_texts() if with_labels else []
+    texts = list(dict.fromkeys(t.strip() for t in instructions + captions + prompts + labels if t.strip()))
     info = {
         "dataset": dataset,
         "split": "train",
         "scans": scans,
         "instructions": len(instructions),
         "captions": len(captions),
+        "prompts": len(prompts),
+        "label_texts": len(labels),
         "distinct_texts": len(texts),
     }
     return texts, info

@@ -69,7 +69,7 @@ def pretrain_lm(
         raise ConfigError(f"lm.encoder: expected t5 or minilm, got {cfg.encoder!r}")
     if cfg.encoder == "minilm" and cfg.seq_len + 1 > 512:
         raise ConfigError(f"lm.seq_len {cfg.seq_len}: the MiniLM encoder has 512 positions")
-    texts, info = train_corpus(root, dataset)
+    texts, info = train_corpus(root, dataset, with_labels=cfg.corpus_labels)
     if len(texts) < 20:
         raise DataError(
             root.path / "annotations" / f"{dataset}_train.json",
