@@ -60,6 +60,31 @@ def test_injection_modes_shapes_and_sgca_attention():
     assert torch.allclose(inj(nodes, tokens), inj(nodes, BrainTokens(moved, tokens.state_mask)), atol=1e-6)
 
 
+def test_an_untrained_injection_is_the_identity():
+    """GraphPolicy zeroes MCA's output projection after its init: ATD's first logits are the baseline's
+    (the same weights otherwise), and one optimizer step makes the injection matter."""
+    from textdreamer.policy.model import GraphPolicy
+
+    torch.manual_seed(0)
+    cfg = load_config("tiny", ["policy.brains=both"]).policy
+    d = 8
+    model = GraphPolicy(cfg, 12, 10, injection=ATDInjection("both", d, cfg.hidden_size, cfg.num_heads))
+    out = model.injection.mca.out
+    assert not out.weight.any() and not out.bias.any()
+    tokens = BrainTokens(
+        torch.randn(2, 4, d),
+        torch.ones(2, 4, dtype=torch.bool),
+        torch.randn(2, 6, d),
+        torch.ones(2, 6, dtype=torch.bool),
+    )
+    nodes = torch.randn(2, 5, cfg.hidden_size)
+    assert torch.equal(model.injection(nodes, tokens), nodes)
+    model.injection(nodes, tokens).square().sum().backward()
+    assert out.weight.grad.abs().sum() > 0  # the zero projection still learns
+    torch.optim.SGD(model.parameters(), lr=0.1).step()
+    assert not torch.equal(model.injection(nodes, tokens), nodes)
+
+
 def test_stage2_gradients_reach_policy_sgca_mca_never_brains(brains, tmp_path):
     root = brains[0]
     trainer = PolicyTrainer(_cfg(brains, "policy.text_encoder=lm"), root, "R2R", tmp_path / "run", progress=False)
@@ -68,6 +93,11 @@ def test_stage2_gradients_reach_policy_sgca_mca_never_brains(brains, tmp_path):
     before = {k: {n: p.detach().clone() for n, p in b.named_parameters()} for k, b in trainer.brains.brains.items()}
     eps = trainer.train_eps[:2]
     trainer.texts.add([(e.instr_id, e.instruction) for e in eps])
+    # MCA's output projection starts at zero (the injection is the identity): one step, then the gradients
+    trainer.optimizer.zero_grad()
+    trainer.losses(eps)["total"].backward()
+    assert inj.mca.out.weight.grad.abs().sum() > 0
+    trainer.optimizer.step()
     trainer.optimizer.zero_grad()
     trainer.losses(eps)["total"].backward()
     named = dict(trainer.model.named_parameters())

@@ -10,6 +10,12 @@ Per decision step, the two frozen brains give their LM-encoder states (served by
     T = SGCA(S, I)            (policy.brains = both; S or I alone for state / imagination)
     V_fusion = V + Drop(MCA(LN(V), T))                                 (Eq. 8; V = [STOP] + node tokens)
 
+MCA's output projection starts at zero (:meth:`ATDInjection.start_as_identity`, called by
+:class:`~textdreamer.policy.model.GraphPolicy` after its initialisation), so an untrained injection is the
+identity: ATD starts as the baseline (exactly, when it fine-tunes one) and the brains' tokens enter as
+the gradients find them useful, instead of as a random perturbation of every node (zero-initialised
+residual branches: ControlNet's zero convolutions, LoRA's B = 0; the paper does not state MCA's init).
+
 ``policy.brains`` switches the rows of Table 4: ``none`` (no injection: the baseline), ``state``,
 ``imagination``, ``both`` (SGCA). ``policy.sgca_variant`` picks supplementary Table 2's structure,
 ``policy.sgca_layers`` Table 5's depth and ``policy.sgca_form`` the layer (``paper`` Eq. 6-8 or
@@ -248,6 +254,12 @@ class ATDInjection(nn.Module):
         self.drop = nn.Dropout(dropout)
         self.record = False
         self.last_attentions: list[torch.Tensor] = []
+
+    def start_as_identity(self) -> None:
+        """Zero MCA's output projection: ``forward`` then returns ``node_emb`` unchanged until it trains."""
+        with torch.no_grad():
+            self.mca.out.weight.zero_()
+            self.mca.out.bias.zero_()
 
     def fused_tokens(self, tokens: BrainTokens) -> tuple[torch.Tensor, torch.Tensor]:
         """The key/value tokens of MCA: T [B, M, H] and its mask [B, M] bool."""

@@ -342,6 +342,8 @@ class GraphPolicy(nn.Module):
             raise TypeError("injection must be callable as injection(node_emb, extra_tokens, extra_mask)")
         self.injection = injection
         self.apply(self._init)
+        if hasattr(injection, "start_as_identity"):  # ATD's MCA: an untrained injection changes nothing
+            injection.start_as_identity()
 
     @staticmethod
     def _init(m: nn.Module) -> None:
