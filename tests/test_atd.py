@@ -4,6 +4,7 @@ states served from the cache, gradients reach policy/SGCA/MCA and never the brai
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -388,3 +389,35 @@ def test_an_atd_run_resumes_with_its_brains_moved_but_not_with_other_brains(brai
     cfg = load_config("tiny", [*atd_overrides(brains)[:1], *swapped, "train.iterations=4"])
     with pytest.raises(ConfigError, match=r"other settings \(policy.state_brain, policy.imagination_brain\)"):
         PolicyTrainer(cfg, root, "R2R", out, progress=False).run(resume=True)
+
+
+def test_brains_naming_their_lm_relative_to_themselves_serve_the_oracle_and_the_text_encoder(
+    brains, tmp_path, monkeypatch
+):
+    """A saved agent's brains record ``lm`` as ``../../lm/{fp}`` (relative to the brain directory, not to
+    the working directory): the oracle, the LM instruction encoder and a blind twin find it from anywhere."""
+    import shutil
+
+    from textdreamer.agents.oracle_source import OracleSource
+    from textdreamer.brains.trained import STATE
+    from textdreamer.policy.instruction import lm_of_brains
+
+    root, lm, dirs, _ = brains
+    agent = tmp_path / "agent"
+    fp = json.loads((dirs["state"] / STATE).read_text())["lm_fingerprint"]
+    shutil.copytree(lm, agent / "lm" / fp)
+    moved = {}
+    for kind, d in dirs.items():
+        moved[kind] = agent / "brains" / kind
+        shutil.copytree(d, moved[kind], ignore=shutil.ignore_patterns("cache.h5*"))
+        meta = json.loads((moved[kind] / STATE).read_text())
+        (moved[kind] / STATE).write_text(json.dumps({**meta, "lm": f"../../lm/{fp}"}))
+    monkeypatch.chdir(tmp_path)  # ../../lm/{fp} from here is not the LM
+    src = OracleSource({k: str(v) for k, v in moved.items()}, root)
+    assert src.encoders["state"] is src.encoders["imagination"] and src.dim > 0
+    cfg = load_config("tiny", [f"policy.state_brain={moved['state']}"]).policy
+    assert Path(lm_of_brains(cfg)).resolve() == (agent / "lm" / fp).resolve()
+    from textdreamer.ablate import train_blind_twin
+
+    assert train_blind_twin(moved["state"], tmp_path / "twin", root.path, "R2R") == "trained"
+    assert json.loads((tmp_path / "twin" / STATE).read_text())["lm_fingerprint"] == fp

@@ -183,7 +183,7 @@ def train_blind_twin(sighted: Path, twin: Path, root: Path, dataset: str, pool: 
     from .brain_config import BrainConfig
     from .brains.cache import EmbeddingCache
     from .brains.inputs import Observer
-    from .brains.trained import STATE, load_brain
+    from .brains.trained import STATE, lm_path, load_brain
     from .data.features import FeatureFile
     from .data.root import DatasetRoot
     from .train.brain_trainer import train_brain
@@ -200,7 +200,7 @@ def train_blind_twin(sighted: Path, twin: Path, root: Path, dataset: str, pool: 
             meta["kind"],
             droot,
             meta["dataset"],
-            meta["lm"],
+            lm_path(sighted, meta),
             cfg,
             twin,
             meta["features"],

@@ -31,6 +31,7 @@ import torch
 from ..brains.backbone import load_backbone
 from ..brains.directions import candidates, heading_bin, snap_heading
 from ..brains.labels import CaptionTeacher, make_teacher, oracle_step, path_items, read_labels
+from ..brains.trained import lm_path
 from ..data.annotations import Episode
 from ..data.jsonio import read_json
 from ..data.root import DatasetRoot
@@ -146,14 +147,13 @@ class OracleSource:
         by_lm: dict[str, LMTextEncoder] = {}
         for kind, d in dirs.items():
             meta = read_json(Path(d) / "state.json")
-            if meta["lm"] not in by_lm:
-                backbone = load_backbone(meta["lm"])
+            lm = str(lm_path(d, meta).resolve())  # a saved agent's brains name their LM relative to themselves
+            if lm not in by_lm:
+                backbone = load_backbone(lm)
                 if backbone.fingerprint != meta["lm_fingerprint"]:
-                    raise DataError(
-                        Path(d) / "state.json", "lm_fingerprint", f"the LM at {meta['lm']} is not this brain's"
-                    )
-                by_lm[meta["lm"]] = LMTextEncoder(backbone, memo_bytes)
-            self.encoders[kind] = by_lm[meta["lm"]]
+                    raise DataError(Path(d) / "state.json", "lm_fingerprint", f"the LM at {lm} is not this brain's")
+                by_lm[lm] = LMTextEncoder(backbone, memo_bytes)
+            self.encoders[kind] = by_lm[lm]
             if kind == "state":
                 self.state_texts = StateTexts(root, meta["dataset"], views)
         dims = {e.dim for e in self.encoders.values()}

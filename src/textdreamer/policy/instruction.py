@@ -25,6 +25,7 @@ import torch
 from tqdm import tqdm
 
 from ..brains.backbone import load_backbone
+from ..brains.trained import lm_path
 from ..data.text_encoder import MiniLMEncoder
 from ..errors import ConfigError, DataError
 from ..policy_config import TEXT_ENCODERS as ENCODERS
@@ -104,7 +105,7 @@ def lm_of_brains(cfg) -> str:
         return cfg.lm
     for path in (cfg.state_brain, cfg.imagination_brain):
         if path and (Path(path) / "state.json").is_file():
-            return json.loads((Path(path) / "state.json").read_text())["lm"]
+            return str(lm_path(path, json.loads((Path(path) / "state.json").read_text())))
     raise ConfigError(
         "policy.text_encoder=lm needs policy.lm (an LM checkpoint directory) or a trained brain "
         "(policy.state_brain / policy.imagination_brain)"
