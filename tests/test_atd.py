@@ -61,6 +61,19 @@ def test_injection_modes_shapes_and_sgca_attention():
     assert torch.allclose(inj(nodes, tokens), inj(nodes, BrainTokens(moved, tokens.state_mask)), atol=1e-6)
 
 
+def test_brain_dropout_leaves_out_the_brains_for_a_share_of_the_items_in_training_only():
+    torch.manual_seed(0)
+    b, h, d = 400, 16, 8
+    inj = ATDInjection("state", d, h, 2, brain_dropout=0.25)
+    tokens = BrainTokens(torch.randn(b, 4, d), torch.ones(b, 4, dtype=torch.bool))
+    nodes = torch.randn(b, 3, h)
+    left_out = (inj(nodes, tokens) == nodes).all(-1).all(-1)  # MCA is not the identity here (random init)
+    assert 0.15 < left_out.float().mean() < 0.35
+    assert not (inj.eval()(nodes, tokens) == nodes).all(-1).all(-1).any()  # evaluation: every item has them
+    with pytest.raises(ConfigError, match="policy.brain_dropout"):
+        load_config("tiny", ["policy.brain_dropout=1.0"])
+
+
 def test_an_untrained_injection_is_the_identity():
     """GraphPolicy zeroes MCA's output projection after its init: ATD's first logits are the baseline's
     (the same weights otherwise), and one optimizer step makes the injection matter."""

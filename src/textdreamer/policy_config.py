@@ -15,7 +15,7 @@ SERVE_MODES = ("cache", "recompute", "oracle")
 SGCA_VARIANTS = ("left_to_right", "right_to_left", "parallel")
 SGCA_FORMS = ("paper", "residual_ln")
 # Values of keys added after runs were stored: a stored policy config without the key was trained so.
-STORED_LEGACY = {"sgca_form": "residual_ln"}
+STORED_LEGACY = {"sgca_form": "residual_ln", "brain_dropout": 0.0}
 TEXT_ENCODERS = ("minilm", "lm")
 TRAIN_SCHEDULES = ("constant", "cosine")
 TRAIN_DEVICES = ("auto", "cpu", "cuda")  # train.distributed.DEVICES (kept free of torch here)
@@ -50,6 +50,7 @@ class PolicyConfig:
     sgca_tau: float = 0.1  # initial SGCA temperature (learnable; sgca_form=residual_ln only)
     brain_tokens: int = 0  # 0: every prompt state of a brain enters SGCA/MCA; P > 0: mean-pooled into P segments
     brain_rows: str = ""  # rows of each brain's E_t served: "" every row; "queries" the Q-Former query positions only
+    brain_dropout: float = 0.0  # training: share of items per step whose MCA branch (the brains) is left out
     stop_at_best: bool = True  # at episode end move to the visited node with the highest STOP prob (DUET)
 
     @property
@@ -92,6 +93,8 @@ class PolicyConfig:
             raise ConfigError(
                 f"config key policy.num_heads: {self.num_heads} does not divide policy.hidden_size = {self.hidden_size}"
             )
+        if not 0 <= self.brain_dropout < 1:
+            raise ConfigError(f"config key policy.brain_dropout: expected 0 <= p < 1, got {self.brain_dropout}")
         if self.sgca_tau <= 0:
             raise ConfigError(f"config key policy.sgca_tau: must be > 0, got {self.sgca_tau}")
         return self
@@ -103,7 +106,10 @@ class PolicyConfig:
         return cls(**stored_policy(stored))
 
     def inert_keys(self) -> tuple[str, ...]:
-        """Keys that do not change this config's model (SGCA keys without SGCA, tau of the paper form)."""
+        """Keys that do not change this config's model (SGCA keys without SGCA, tau of the paper form, the
+        brains' keys without brains)."""
+        if self.brains == "none":
+            return ("sgca_layers", "sgca_form", "sgca_tau", "brain_dropout")
         if self.brains != "both" or self.sgca_variant == "parallel":
             return ("sgca_layers", "sgca_form", "sgca_tau")
         return ("sgca_tau",) if self.sgca_form == "paper" else ()

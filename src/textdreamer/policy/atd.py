@@ -220,6 +220,9 @@ class ATDInjection(nn.Module):
         sgca_layers, sgca_variant, sgca_tau, sgca_form: SGCA depth, structure, initial temperature
             (``residual_ln`` only) and layer form (``both``).
         dropout: on the MCA residual branch.
+        brain_dropout: in training, the share of items (per step) whose MCA branch is left out: the policy
+            learns to decide without the brains too, and leans less on what their states tell about the
+            train houses alone.
         brain_tokens: P > 0 mean-pools each brain's states into P segments first (:func:`pool_tokens`).
     ``forward(node_emb [B, S, H], tokens: BrainTokens, mask=None)`` -> [B, S, H]. With ``record = True``
     the last call's SGCA attention maps are kept in ``last_attentions`` (list per layer of [B, Nq, Mkv]).
@@ -237,10 +240,12 @@ class ATDInjection(nn.Module):
         dropout: float = 0.0,
         brain_tokens: int = 0,
         sgca_form: str = "residual_ln",
+        brain_dropout: float = 0.0,
     ):
         super().__init__()
         if brain_tokens < 0:
             raise ValueError(f"policy.brain_tokens must be >= 0, got {brain_tokens}")
+        self.brain_dropout = brain_dropout
         self.brain_tokens = brain_tokens
         if mode not in BRAIN_MODES[1:]:
             raise ValueError(f"ATD injection needs brains state, imagination or both, got {mode!r}")
@@ -283,6 +288,9 @@ class ATDInjection(nn.Module):
     def forward(self, node_emb: torch.Tensor, tokens: BrainTokens, mask: torch.Tensor | None = None) -> torch.Tensor:
         kv_tokens, kv_mask = self.fused_tokens(tokens)
         fused = self.mca(self.norm_q(node_emb), context=kv_tokens, bias=additive_mask(kv_mask, node_emb.dtype))
+        if self.training and self.brain_dropout > 0:  # the brains left out for a share of the items
+            keep = torch.rand(fused.shape[0], device=fused.device) >= self.brain_dropout
+            fused = fused * keep[:, None, None].to(fused.dtype)
         return node_emb + self.drop(fused)
 
 
@@ -303,4 +311,5 @@ def make_injection(cfg, brain_dim: int | None) -> ATDInjection | None:
         cfg.dropout,
         cfg.brain_tokens,
         cfg.sgca_form,
+        cfg.brain_dropout,
     )
