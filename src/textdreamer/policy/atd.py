@@ -220,9 +220,8 @@ class ATDInjection(nn.Module):
         sgca_layers, sgca_variant, sgca_tau, sgca_form: SGCA depth, structure, initial temperature
             (``residual_ln`` only) and layer form (``both``).
         dropout: on the MCA residual branch.
-        brain_dropout: in training, the share of items (per step) whose MCA branch is left out: the policy
-            learns to decide without the brains too, and leans less on what their states tell about the
-            train houses alone.
+        brain_dropout: in training, the share of items (per step) whose MCA branch is left out (a
+            regulariser: the policy also learns to decide without the brains).
         brain_tokens: P > 0 mean-pools each brain's states into P segments first (:func:`pool_tokens`).
     ``forward(node_emb [B, S, H], tokens: BrainTokens, mask=None)`` -> [B, S, H]. With ``record = True``
     the last call's SGCA attention maps are kept in ``last_attentions`` (list per layer of [B, Nq, Mkv]).
