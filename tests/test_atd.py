@@ -434,3 +434,22 @@ def test_brains_naming_their_lm_relative_to_themselves_serve_the_oracle_and_the_
 
     assert train_blind_twin(moved["state"], tmp_path / "twin", root.path, "R2R") == "trained"
     assert json.loads((tmp_path / "twin" / STATE).read_text())["lm_fingerprint"] == fp
+
+
+def test_injection_lr_scale_gives_the_injection_its_own_learning_rate(brains, tmp_path):
+    """train.injection_lr_scale: the injection's parameters (SGCA, MCA, projections) learn at lr * scale,
+    the rest at lr; at 1 the optimizer keeps its two groups (the layout of stored optimizer states)."""
+    root = brains[0]
+    plain = PolicyTrainer(_cfg(brains), root, "R2R", tmp_path / "a", progress=False)
+    assert len(plain.optimizer.param_groups) == 2
+    tr = PolicyTrainer(_cfg(brains, "train.injection_lr_scale=0.1"), root, "R2R", tmp_path / "b", progress=False)
+    lr = tr.tc.lr
+    group_lr = {id(p): g["initial_lr"] for g in tr.optimizer.param_groups for p in g["params"]}
+    named = dict(tr.model.named_parameters())
+    assert len(group_lr) == len(named)  # every parameter is in exactly one group
+    for n, p in named.items():
+        assert group_lr[id(p)] == pytest.approx(lr * (0.1 if n.startswith("injection.") else 1.0)), n
+    with pytest.raises(ConfigError, match="train.injection_lr_scale"):
+        load_config("tiny", ["train.injection_lr_scale=0"])
+    plain.brains.close()
+    tr.brains.close()

@@ -132,6 +132,7 @@ class TrainConfig:
     grad_clip: float = 5.0  # max gradient norm (DUET: 40)
     bc_weight: float = 0.2  # lambda in L = lambda * BC + PID (DUET ml_weight 0.2)
     pid_weight: float = 1.0  # weight of the PID term (1 in the paper; 0 turns it off for ablations)
+    injection_lr_scale: float = 1.0  # learning rate of the ATD injection (SGCA, MCA, projections) / train.lr
     bc_warmup_iters: int = 0  # first iterations with the teacher-forced BC rollout alone (no sampled PID rollout)
     val_every: int = 200  # iterations between validations on val_seen and val_unseen (0: only at the end)
     val_splits: list[str] = field(
@@ -168,7 +169,7 @@ class TrainConfig:
         ):
             if getattr(self, key) < 0:
                 raise ConfigError(f"config key train.{key}: must be >= 0, got {getattr(self, key)}")
-        for key in ("lr", "grad_clip"):
+        for key in ("lr", "grad_clip", "injection_lr_scale"):
             if not getattr(self, key) > 0:  # (a negative clip norm would flip the gradient)
                 raise ConfigError(f"config key train.{key}: must be > 0, got {getattr(self, key)}")
         if self.bc_weight < 0 or self.pid_weight < 0 or self.bc_weight + self.pid_weight == 0:

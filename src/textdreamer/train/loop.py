@@ -81,6 +81,19 @@ def decay_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     return [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
 
 
+def scale_lr(groups: list[dict], model: torch.nn.Module, prefix: str, lr: float, scale: float) -> list[dict]:
+    """``groups`` with the parameters named ``{prefix}*`` moved into copies of their group at ``lr * scale``
+    (unchanged, so an optimizer's state keeps its layout, when ``scale`` is 1 or none is so named)."""
+    picked = {id(p) for n, p in model.named_parameters() if n.startswith(prefix)}
+    if scale == 1.0 or not picked:
+        return groups
+    out = []
+    for g in groups:
+        out.append({**g, "params": [p for p in g["params"] if id(p) not in picked]})
+        out.append({**g, "params": [p for p in g["params"] if id(p) in picked], "lr": lr * scale})
+    return [g for g in out if g["params"]]
+
+
 def trim_log(path: Path, key: str, step: int) -> None:
     """Drop the JSON lines of ``path`` whose ``key`` is past ``step`` (written after the resumed
     checkpoint) and lines cut by a kill."""

@@ -62,7 +62,7 @@ from ..errors import ConfigError, DataError
 from ..eval.scorer import score
 from ..policy_config import TrainConfig, stored_policy
 from . import distributed
-from .loop import TrainLoop, adamw, decay_groups, lr_schedule
+from .loop import TrainLoop, adamw, decay_groups, lr_schedule, scale_lr
 from .run_log import METRICS_FILE
 
 RUN_FILE = "run.json"
@@ -164,7 +164,9 @@ class PolicyTrainer:
             distributed.broadcast_module(self.model)  # rank 0's initial weights everywhere
             if self.rank > 0:
                 seed_everything(distributed.rank_seed(self.tc.seed))  # own sampling/dropout stream
-        self.optimizer = adamw(decay_groups(self.model, self.tc.weight_decay), self.tc.lr)
+        groups = decay_groups(self.model, self.tc.weight_decay)
+        groups = scale_lr(groups, self.model, "injection.", self.tc.lr, self.tc.injection_lr_scale)
+        self.optimizer = adamw(groups, self.tc.lr)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lr_lambda(self.tc.warmup_iters, self.tc.iterations, self.tc.schedule)
         )
