@@ -436,6 +436,24 @@ def test_brains_naming_their_lm_relative_to_themselves_serve_the_oracle_and_the_
     assert json.loads((tmp_path / "twin" / STATE).read_text())["lm_fingerprint"] == fp
 
 
+def test_atd_of_a_seed_starts_with_the_baseline_weights_and_decisions_of_that_seed(brains, tmp_path):
+    """The injection draws from a forked RNG and is initialised last, and its MCA output is zero: a
+    seed's ATD policy and baseline have equal initial tensors (but the injection's) and equal first logits."""
+    root = brains[0]
+    base = PolicyTrainer(load_config("tiny", ["train.iterations=2"]), root, "R2R", tmp_path / "b", progress=False)
+    atd = PolicyTrainer(_cfg(brains, "policy.text_encoder=minilm"), root, "R2R", tmp_path / "a", progress=False)
+    own, other = base.model.state_dict(), atd.model.state_dict()
+    assert set(other) - set(own) and all(k.startswith("injection.") for k in set(other) - set(own))
+    assert all(torch.equal(own[k], other[k]) for k in own)
+    ep = atd.train_eps[0]
+    for tr in (base, atd):
+        tr.texts.add([(ep.instr_id, ep.instruction)])
+        tr.model.eval()
+    first = [tr.agent.decode(tr.env, [ep])[ep.instr_id] for tr in (base, atd)]
+    assert first[0] == first[1]  # the same greedy walk (its logits equal at every step)
+    atd.brains.close()
+
+
 def test_injection_lr_scale_gives_the_injection_its_own_learning_rate(brains, tmp_path):
     """train.injection_lr_scale: the injection's parameters (SGCA, MCA, projections) learn at lr * scale,
     the rest at lr; at 1 the optimizer keeps its two groups (the layout of stored optimizer states)."""

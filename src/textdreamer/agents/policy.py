@@ -134,13 +134,18 @@ class PolicyAgent(Agent):
 
         The instruction encoder (``encoder``, default the one ``cfg.text_encoder`` names) caches in
         ``root.work``; the brains of ``cfg.brains`` load frozen; then ``seed_everything(seed)`` and the
-        policy's initial weights (after the brains: building them draws from torch's RNG).
+        policy's initial weights (after the brains: building them draws from torch's RNG). The injection
+        is built on a forked RNG and initialised after the rest (GraphPolicy registers it last), so an
+        ATD policy of a seed has the baseline's initial weights of that seed, and, its MCA output being
+        zero, the baseline's first decisions: the rows of an ablation differ by the injection alone.
         """
         encoder = encoder or make_instruction_encoder(cfg.text_encoder, cfg.text_max_len, cfg)
         texts = instruction_cache(encoder, root.work)
         brains = BrainSource(cfg, root, features) if cfg.brains != "none" else None
         seed_everything(seed)
-        model = GraphPolicy(cfg, features.dim, texts.dim, injection=make_injection(cfg, brains.dim if brains else None))
+        with torch.random.fork_rng(devices=[]):  # the injection's draws leave the policy's stream alone
+            injection = make_injection(cfg, brains.dim if brains else None)
+        model = GraphPolicy(cfg, features.dim, texts.dim, injection=injection)
         return cls(model, cfg, features, texts, name=name, brains=brains)
 
     def decode(self, env, episodes: Sequence[Episode], device: str | torch.device = "cpu") -> dict[str, Trajectory]:
