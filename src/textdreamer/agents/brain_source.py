@@ -80,7 +80,7 @@ def carry_brains(cfg, run_dir: Path) -> None:
         shutil.rmtree(stage, ignore_errors=True)
         (stage / best).parent.mkdir(parents=True, exist_ok=True)
         (shutil.copytree if (Path(src) / best).is_dir() else shutil.copy2)(Path(src) / best, stage / best)
-        write_json_atomic(stage / STATE, {**st, "lm": str(lm_path(src, st).resolve())}, indent=1)
+        write_json_atomic(stage / STATE, {**st, "lm": str(lm_path(src, st))}, indent=1)
         shutil.rmtree(dst, ignore_errors=True)
         stage.rename(dst)
 

@@ -147,7 +147,7 @@ class OracleSource:
         by_lm: dict[str, LMTextEncoder] = {}
         for kind, d in dirs.items():
             meta = read_json(Path(d) / "state.json")
-            lm = str(lm_path(d, meta).resolve())  # a saved agent's brains name their LM relative to themselves
+            lm = str(lm_path(d, meta))  # a saved agent's brains name their LM relative to themselves
             if lm not in by_lm:
                 backbone = load_backbone(lm)
                 if backbone.fingerprint != meta["lm_fingerprint"]:

@@ -26,9 +26,10 @@ STATE = "state.json"
 
 def lm_path(brain_dir: str | Path, meta: dict) -> Path:
     """The LM directory of a brain's ``state.json`` ``meta``: relative to ``brain_dir`` where it holds a
-    checkpoint there (a saved agent's brains), else the recorded path as it is."""
+    checkpoint there (a saved agent's brains), else the recorded path as it is; resolved, so that one LM
+    has one spelling wherever its brains lie (its encoder and fingerprint are shared by path)."""
     inside = Path(brain_dir) / meta["lm"]
-    return inside if (inside / "config.json").is_file() else Path(meta["lm"])
+    return (inside if (inside / "config.json").is_file() else Path(meta["lm"])).resolve()
 
 
 def brain_digest(weights_file: Path, lm_fingerprint: str, kind: str) -> str:
