@@ -4,6 +4,7 @@ that skips every finished stage."""
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import pytest
 
@@ -56,6 +57,38 @@ def test_tiny_pipeline_report_and_figures(tiny_run):
     assert {c["train"]["iterations"] for c in runs.values()} == {4}
     assert report["training"]["ATD"] == {"iterations": 4, "init_from": pre, "init_iteration": 20}
     assert f"- ATD: 4 iterations fine-tuned from {pre} (iteration 20)" in md
+
+
+def test_trained_rows_are_scored_on_their_own_validation_and_read_the_instructions_encoded_ahead(tiny_run):
+    """The evaluate stage scores baseline and ATD on the greedy trajectories their best checkpoint's
+    validation stored (best_N/predictions, the whole splits), which equal decoding that checkpoint
+    again; the featurize stage encoded every instruction the policy runs read."""
+    from textdreamer.agents.base import run_agent
+    from textdreamer.agents.policy import resolve_checkpoint
+    from textdreamer.agents.registry import make_agent
+    from textdreamer.data.root import DatasetRoot
+    from textdreamer.eval.leaderboard import read_leaderboard
+    from textdreamer.policy.instruction import InstructionStore, MiniLMInstructionEncoder
+    from textdreamer.train.policy_trainer import PREDICTIONS, instruction_items, run_episodes
+
+    root = DatasetRoot(tiny_run / "world")
+
+    def steps(trajs):
+        return {i: [(vp, round(h, 5), round(e, 5)) for vp, h, e in t] for i, t in trajs.items()}
+
+    for label, run_dir in (("baseline", "baseline_ft"), ("ATD", "atd_ft")):
+        run_dir = tiny_run / "policy" / run_dir
+        for split in ("val_seen", "val_unseen"):
+            episodes = root.episodes("SYN", split)
+            stored = read_leaderboard(resolve_checkpoint(run_dir) / PREDICTIONS / f"{split}.json")
+            assert list(stored) == [ep.instr_id for ep in episodes]
+            assert read_leaderboard(tiny_run / "eval" / f"{label}_{split}.json") == stored
+            fresh = run_agent(make_agent(str(run_dir), root), root, episodes, progress=False)
+            assert steps(fresh) == steps(stored), (label, split)
+    cfg = json.loads((tiny_run / "policy" / "baseline" / "run.json").read_text())["config"]
+    ids = {iid for iid, _ in instruction_items(*run_episodes(root, "SYN", SimpleNamespace(**cfg["train"])))}
+    store = InstructionStore.for_root(root.work, MiniLMInstructionEncoder(max_len=cfg["policy"]["text_max_len"]))
+    assert ids and set(store.read(ids)) == ids
 
 
 def test_rerun_skips_finished_stages(tiny_run, capsys):

@@ -88,7 +88,7 @@ def test_first_run_runs_everything_and_a_rerun_nothing(tmp_path, ran):
         ([], ["policy.dropout=0.2"], LM),
         ([], ["train.iterations=5"], LM),
         (["train.lr=0.002"], [], LM),  # dropping an override is a change too
-        ([], ["run.fine_tune=5"], "fine-tune"),
+        ([], ["run.fine_tune=5"], "brains + cache"),  # the train episodes cached ahead: those the ATD row draws
     ],
     ids=lambda v: ",".join(v) or "none" if isinstance(v, list) else v,
 )
@@ -244,3 +244,32 @@ def test_lm_and_baseline_rerun_only_their_own_side(tmp_path, monkeypatch):
     stage({"lm": {"steps": 2}, "policy": {}, "train": {"lr": 2}})  # only the LM changed: the same run resumes
     assert calls == ["lm", "policy resume=False", "policy resume=False", "lm", "policy resume=True"]
     assert any(p.name.startswith("pre.old-") for p in tmp_path.iterdir())  # the other run kept aside
+
+
+def test_a_change_of_what_is_cached_keeps_the_trained_brains(tmp_path, monkeypatch):
+    """The brains + cache stage reruns when only the cache's inputs changed, but a finished brain of
+    the same brain inputs is resumed (kept, its cache filled), not moved aside and retrained."""
+    from textdreamer.config import load_config
+
+    jobs: list[dict] = []
+    monkeypatch.setattr(pipeline, "run_jobs", lambda j, log_dir, width: jobs.append(j))
+    cfg = load_config("tiny", pipeline=True)
+    dirs = {"state": tmp_path / "brains" / "state"}
+    draws = {"seed": 0, "iterations": 4, "batch_size": 4, "train_max_episodes": 0}
+    inputs = {"brain": {"lr": 0.001}, "cache": {"hops": 1, "draws": draws}, "after": []}
+
+    def stage(**changed):
+        pipeline.brains_and_caches(
+            {**inputs, **changed}, tmp_path, "SYN", tmp_path / "lm", tmp_path / "f.h5", cfg, dirs, tmp_path
+        )
+        (dirs["state"] / "state.json").parent.mkdir(parents=True, exist_ok=True)
+        (dirs["state"] / "state.json").write_text("{}")  # the brain finished
+        (train, train_kw), (fill, fill_kw) = jobs[-1]["brain_state"]
+        assert fill is pipeline.fill_cache and fill_kw["draws"] == {**inputs, **changed}["cache"]["draws"]
+        return train_kw["resume"]
+
+    assert stage() is False
+    assert stage(cache={"hops": 2, "draws": {**draws, "iterations": 8}}) is True
+    assert not list(dirs["state"].parent.glob("state.old-*"))
+    assert stage(brain={"lr": 0.002}) is False  # other brain inputs: a fresh brain, the old one kept aside
+    assert len(list(dirs["state"].parent.glob("state.old-*"))) == 1

@@ -1,8 +1,8 @@
 """``textdreamer run``: the whole paper pipeline in one command, skipping finished stages.
 
-world -> featurize -> labels -> LM pretrain -> brains + caches -> baseline and ATD policies ->
-evaluation (-> zero-shot on R2R roots) -> figures -> ``DIR/report.md`` + ``DIR/report.json``
-(textdreamer.report).
+world -> featurize (+ the instructions' tokens) -> labels -> LM pretrain -> brains + caches -> baseline
+and ATD policies -> evaluation (-> zero-shot on R2R roots) -> figures -> ``DIR/report.md`` +
+``DIR/report.json`` (textdreamer.report).
 
 The stages are data: ``stages(...)`` lists each one's name, inputs (config sections and arguments),
 outputs and work, a package function and its arguments (the sections of one Config, built once by
@@ -241,14 +241,33 @@ def make_world(root: Path, world) -> None:
     generate_world(root, world, overwrite=True)
 
 
-def featurize_captions(root: Path, features: Path) -> None:
+def featurize_captions(root: Path, features: Path, dataset: str | None = None, cfg: Config | None = None) -> None:
     """The root's work folder is shared by every run on it: a finished feature file is reused
-    (featurize writes it atomically: present means complete)."""
+    (featurize writes it atomically: present means complete). With ``cfg``, the instructions its
+    policies read are encoded ahead too (:func:`encode_instructions`)."""
     from .data.featurize import featurize
 
     if not features.is_file():
         stats = featurize(DatasetRoot(root), "captions")
         print(json.dumps(stats.to_dict()))
+    if cfg is not None:
+        encode_instructions(root, dataset, cfg)
+
+
+def encode_instructions(root: Path, dataset: str, cfg: Config) -> None:
+    """Encode into the root's instruction store the instructions of the episodes ``cfg``'s policy runs
+    train and validate on, in their order, so that no policy job spends its start encoding them (two
+    jobs in parallel would each encode them). Only for ``policy.text_encoder=minilm``: the ``lm`` encoder
+    is the brains' LM, trained later."""
+    if cfg.policy.text_encoder != "minilm":
+        return
+    from .policy.instruction import instruction_cache, make_instruction_encoder
+    from .train.policy_trainer import instruction_items, run_episodes
+
+    droot = DatasetRoot(root)
+    texts = instruction_cache(make_instruction_encoder("minilm", cfg.policy.text_max_len), droot.work)
+    texts.add(instruction_items(*run_episodes(droot, dataset, cfg.train)), progress=True)
+    print(json.dumps({"instructions": len(texts), "encoded": texts.encoded}))
 
 
 def pretrain(root: Path, dataset: str, lm, out: Path, resume: bool = False) -> None:
@@ -288,20 +307,31 @@ def train_brain(kind: str, root: Path, dataset: str, lm_dir: Path, features: Pat
     print(json.dumps({"out": str(out), "step": meta["step"], "best": meta["best"]}))
 
 
-def fill_cache(brain_dir: Path, root: Path, dataset: str, run: RunConfig, pool: int = 0) -> None:
-    """Encode ahead, into ``brain_dir/cache.h5``, the brain states of run.cache_splits (no cache is
-    deleted: its keys carry the brain digest, so a resumed brain reuses its entries)."""
+def fill_cache(brain_dir: Path, root: Path, dataset: str, run: RunConfig, draws: dict, pool: int = 0) -> None:
+    """Encode ahead, into ``brain_dir/cache.h5``, the brain states of run.cache_splits; of the train
+    split, the episodes the ATD row will draw (``draws``: its seed, iterations, batch_size,
+    train_max_episodes). No cache is deleted: its keys carry the brain digest, so a resumed brain
+    reuses its entries."""
     from .brains.cache import EmbeddingCache
     from .brains.inputs import Observer
     from .brains.trained import load_brain
     from .data.features import FeatureFile
+    from .train.policy_trainer import drawn_episodes
 
     droot = DatasetRoot(root)
     brain, meta = load_brain(brain_dir)
     obs = Observer(droot, FeatureFile(meta["features"]))
+
+    def episodes(split: str) -> list:
+        eps = droot.episodes(dataset, split)
+        if split != "train":
+            return eps
+        eps = eps[: draws["train_max_episodes"]] if draws["train_max_episodes"] > 0 else eps
+        return drawn_episodes(eps, draws["seed"], draws["iterations"], draws["batch_size"])
+
     with EmbeddingCache(brain_dir / "cache.h5", brain, obs, mode="a", pool=pool) as cache:
         n = sum(
-            cache.fill(droot.episodes(dataset, s), k_hops=run.cache_hops, path_headings=run.cache_path_headings)
+            cache.fill(episodes(s), k_hops=run.cache_hops, path_headings=run.cache_path_headings)
             for s in run.cache_splits
         )
         print(json.dumps({"brain": brain.digest, "computed": n, "entries": len(cache)}))
@@ -311,10 +341,12 @@ def brains_and_caches(
     inputs: dict, root: Path, dataset: str, lm_dir: Path, features: Path, cfg: Config, brain_dirs: dict, log_dir: Path
 ) -> None:
     """Both brains side by side (run.jobs), each trained then cached; a brain of other inputs starts in
-    a fresh directory (the old one is kept), an interrupted one of the same inputs resumes."""
+    a fresh directory (the old one is kept), an interrupted one of the same inputs resumes (a finished
+    one, when only what is cached changed, is kept and its cache filled)."""
     jobs = {}
+    brain_inputs = {k: v for k, v in inputs.items() if k != "cache"}
     for kind, d in brain_dirs.items():
-        resume = _fresh_or_resume(d, _digest({**inputs, "kind": kind}))
+        resume = _fresh_or_resume(d, _digest({**brain_inputs, "kind": kind}))
         jobs[f"brain_{kind}"] = [
             (
                 train_brain,
@@ -329,7 +361,17 @@ def brains_and_caches(
                     resume=resume,
                 ),
             ),
-            (fill_cache, dict(brain_dir=d, root=root, dataset=dataset, run=cfg.run, pool=cfg.policy.cache_pool)),
+            (
+                fill_cache,
+                dict(
+                    brain_dir=d,
+                    root=root,
+                    dataset=dataset,
+                    run=cfg.run,
+                    draws=inputs["cache"]["draws"],
+                    pool=cfg.policy.cache_pool,
+                ),
+            ),
         ]
     run_jobs(jobs, log_dir, cfg.run.jobs)
 
@@ -456,6 +498,8 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
         out.append(Stage(name, inputs, outputs, partial(fn, **kwargs)))
 
     d = cfg.to_dict()
+    base = copy.deepcopy(cfg)
+    base.train.seed = seed
     if world:
         world_preset = WORLD_PRESET.get(cfg.preset, cfg.preset)
         add(
@@ -473,9 +517,9 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
         featurize_captions,
         root=p.root,
         features=p.features,
+        dataset=dataset,
+        cfg=base,
     )
-    base = copy.deepcopy(cfg)
-    base.train.seed = seed
     policy_inputs = {"policy": dataclasses.asdict(base.policy), "train": dataclasses.asdict(base.train)}
     # ---- stage 1: labels (the LM's corpus holds their train texts: lm.corpus_labels), the embedded LM
     # (beside the baseline with run.fine_tune), both brains, caches
@@ -513,6 +557,12 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
         "splits": rc.cache_splits,
         "path_headings": rc.cache_path_headings,
         "pool": cfg.policy.cache_pool,
+        "draws": {  # the train episodes the ATD row draws (fine-tune or from scratch)
+            "seed": seed,
+            "iterations": rc.fine_tune or base.train.iterations,
+            "batch_size": base.train.batch_size,
+            "train_max_episodes": base.train.train_max_episodes,
+        },
     }
     add(
         "brains + cache",
@@ -662,21 +712,42 @@ def _evaluate(
     progress: bool = True,
     splits: tuple[str, ...] = SPLITS,
 ) -> dict:
-    """Run each agent on ``splits`` (default val_seen and val_unseen); {label: {split: summary}}."""
+    """Run each agent on ``splits`` (default val_seen and val_unseen); {label: {split: summary}}. A
+    trained policy whose best checkpoint holds the greedy trajectories of its own validation on a whole
+    split (``best_N/predictions``, what ``eval --agent`` would decode again) is scored on those."""
     from .agents.base import run_agent
     from .agents.registry import make_agent
 
     root = DatasetRoot(root_dir)
     table: dict[str, dict[str, dict]] = {}
     for label, agent_name in agents.items():
-        agent = make_agent(agent_name, root, seed=seed)
+        agent = None
         for split in splits:
             episodes = root.episodes(dataset, split)
-            trajs = run_agent(agent, root, episodes, desc=f"eval {label} {dataset} {split}", progress=progress)
+            trajs = validated_trajectories(agent_name, split, episodes)
+            if trajs is None:
+                agent = agent or make_agent(agent_name, root, seed=seed)
+                trajs = run_agent(agent, root, episodes, desc=f"eval {label} {dataset} {split}", progress=progress)
             write_leaderboard(out_dir / f"{label}_{split}.json", trajs)
             summary, _ = score(root, dataset, split, {i: [s[0] for s in t] for i, t in trajs.items()})
             table.setdefault(label, {})[split] = summary
     return table
+
+
+def validated_trajectories(agent: str, split: str, episodes: list) -> dict | None:
+    """The trajectories on ``split`` stored with the best checkpoint of the policy run ``agent``
+    (``ckpt/best_N/predictions/{split}.json``), when they cover exactly ``episodes``; else None."""
+    from .agents.policy import resolve_checkpoint
+    from .eval.leaderboard import read_leaderboard
+    from .train.policy_trainer import PREDICTIONS
+
+    if not (Path(agent) / "checkpoints.json").is_file():
+        return None
+    stored = resolve_checkpoint(agent) / PREDICTIONS / f"{split}.json"
+    if not stored.is_file():
+        return None
+    trajs = read_leaderboard(stored)
+    return trajs if list(trajs) == [ep.instr_id for ep in episodes] else None
 
 
 def _figures(fig_dir: Path, root: Path, dataset: str, policy_dirs: dict[str, Path]) -> None:

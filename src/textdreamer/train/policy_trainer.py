@@ -33,7 +33,8 @@ Run directory::
                         best score, ...}
     ckpt/iter_N/        resumable checkpoints, the last two (weights, optimizer, scheduler, RNG, episode order);
                         ``--resume`` falls back to the previous one when the last is damaged
-    ckpt/best_N/        weights of the best validation
+    ckpt/best_N/        weights of the best validation; predictions/{split}.json: its greedy trajectories
+                        on each whole validation split (leaderboard format; the pipeline's evaluate reads them)
     brains/{kind}/      ATD: copies of the frozen brains (best weights, state.json; not the LM or cache),
                         used where the brains the config names are gone (loading: or retrained), so the
                         run evaluates, explains and resumes after its brains folder moved
@@ -59,6 +60,7 @@ from ..data.jsonio import read_json, write_json_atomic
 from ..data.root import DatasetRoot
 from ..env.graph_env import NavBatchEnv
 from ..errors import ConfigError, DataError
+from ..eval.leaderboard import write_leaderboard
 from ..eval.scorer import score
 from ..policy_config import TrainConfig, stored_policy
 from . import distributed
@@ -66,6 +68,7 @@ from .loop import TrainLoop, adamw, decay_groups, lr_schedule, scale_lr
 from .run_log import METRICS_FILE
 
 RUN_FILE = "run.json"
+PREDICTIONS = "predictions"  # in ckpt/best_N: that checkpoint's greedy trajectories, {split}.json
 
 
 class EpisodeSampler:
@@ -95,6 +98,36 @@ class EpisodeSampler:
 
     def state(self) -> dict:
         return {"epoch": self.epoch, "pos": self.pos}
+
+
+def run_episodes(root: DatasetRoot, dataset: str, tc: TrainConfig) -> tuple[list, dict[str, list]]:
+    """The episodes a run of ``tc`` trains on (the first ``train_max_episodes``, 0: all) and validates
+    on ({split: its first ``val_max_episodes``, 0: all})."""
+    train = root.episodes(dataset, "train")
+    if tc.train_max_episodes > 0:
+        train = train[: tc.train_max_episodes]
+    val = {}
+    for split in tc.val_splits:
+        eps = root.episodes(dataset, split)
+        val[split] = eps[: tc.val_max_episodes] if tc.val_max_episodes > 0 else eps
+    return train, val
+
+
+def instruction_items(train_eps: list, val_eps: dict[str, list]) -> list[tuple[str, str]]:
+    """(instr_id, instruction) of a run's episodes, in the order its instruction cache encodes them."""
+    return [(ep.instr_id, ep.instruction) for eps in (train_eps, *val_eps.values()) for ep in eps]
+
+
+def drawn_episodes(train_eps: list, seed: int, iterations: int, batch_size: int) -> list:
+    """The training episodes a fresh run of ``iterations`` x ``batch_size`` draws (:class:`EpisodeSampler`
+    of ``seed``), each once, in first-drawn order."""
+    sampler = EpisodeSampler(len(train_eps), seed)
+    order: dict[int, None] = {}
+    for _ in range(iterations):
+        order.update(dict.fromkeys(sampler.next(batch_size)))
+        if len(order) == len(train_eps):
+            break
+    return [train_eps[i] for i in order]
 
 
 def lr_lambda(warmup: int, total: int, schedule: str):
@@ -140,9 +173,7 @@ class PolicyTrainer:
         if self.tc.threads > 0:
             torch.set_num_threads(self.tc.threads)
         self.features = open_features(self.root, features)
-        self.train_eps = self.root.episodes(dataset, "train")
-        if self.tc.train_max_episodes > 0:
-            self.train_eps = self.train_eps[: self.tc.train_max_episodes]
+        self.train_eps, self.val_eps = run_episodes(self.root, dataset, self.tc)
         if not self.train_eps:
             raise DataError(self.root.path / "annotations", f"{dataset}_train", "no training episodes")
         if any(not ep.has_goal for ep in self.train_eps):
@@ -152,10 +183,6 @@ class PolicyTrainer:
                 f"config key train.batch_size: {self.tc.batch_size} episodes per batch "
                 f"({len(self.train_eps)} training episodes) cannot be split over {self.world} processes"
             )
-        self.val_eps = {}
-        for split in self.tc.val_splits:
-            eps = self.root.episodes(dataset, split)
-            self.val_eps[split] = eps[: self.tc.val_max_episodes] if self.tc.val_max_episodes > 0 else eps
         self.pc = with_carried_brains(self.pc, self.out, missing_only=True)  # a resume's copies where its brains went
         self.agent = PolicyAgent.build(self.pc, self.root, self.features, encoder, seed=self.tc.seed)
         self.model, self.texts, self.brains = self.agent.model, self.agent.texts, self.agent.brains
@@ -195,6 +222,7 @@ class PolicyTrainer:
         self.env = NavBatchEnv(self.root, self.features, max_steps=None)
         self.sampler = EpisodeSampler(len(self.train_eps), self.tc.seed)
         self.last_val: dict[str, dict] = {}
+        self.val_trajectories: dict[str, dict] = {}  # the last validation's, of each whole split
 
     def _check_config(self) -> None:
         tc, pc = self.tc, self.pc
@@ -323,7 +351,7 @@ class PolicyTrainer:
         Under torchrun each rank decodes ``episodes[r::N]``; rank 0 gathers the trajectories, puts
         them back in the split's order, scores them once and broadcasts the summary to all ranks."""
         saved = rng_state()  # validation must not change the training RNG stream
-        res = {}
+        res, self.val_trajectories = {}, {}
         for split, eps in self.val_eps.items():
             if not eps:
                 continue
@@ -332,6 +360,8 @@ class PolicyTrainer:
             if self.rank == 0:
                 trajs = {k: v for part in parts for k, v in part.items()}
                 trajs = {ep.instr_id: trajs[ep.instr_id] for ep in eps if ep.instr_id in trajs}
+                if len(trajs) == len(self.root.episodes(self.dataset, split)):  # the whole split
+                    self.val_trajectories[split] = trajs
                 summary, _ = score(
                     self.root,
                     self.dataset,
@@ -349,8 +379,14 @@ class PolicyTrainer:
         return {"sampler": self.sampler.state(), "last_val": self.last_val}
 
     def save(self, new_best: bool = False) -> None:
-        """The loop's checkpoint ``ckpt/iter_N`` (and ``ckpt/best_N``); rank 0 writes."""
-        self.loop.save(self.model, self.meta(), self._trainer_state(), new_best)
+        """The loop's checkpoint ``ckpt/iter_N`` (and ``ckpt/best_N``, with the greedy trajectories of the
+        validation that chose it on each whole split: ``best_N/predictions/{split}.json``); rank 0 writes."""
+
+        def predictions(pointer: dict) -> None:
+            for split, trajs in self.val_trajectories.items() if new_best else ():
+                write_leaderboard(self.out / pointer["best"] / PREDICTIONS / f"{split}.json", trajs)
+
+        self.loop.save(self.model, self.meta(), self._trainer_state(), new_best, on_saved=predictions)
 
     def _resume(self) -> bool:
         """Restore the last intact checkpoint of ``out`` (:meth:`TrainLoop.resume`); False when the
@@ -432,9 +468,8 @@ class PolicyTrainer:
         resumed = resume and self._resume()
         if not resumed and self.tc.init_from:
             self.init_weights(self.tc.init_from)
-        items = [(ep.instr_id, ep.instruction) for ep in self.train_eps]
-        items += [(ep.instr_id, ep.instruction) for eps in self.val_eps.values() for ep in eps]
-        self.texts.add(items, progress=self.progress)  # fixed order: identical tokens on resume
+        # fixed order: identical tokens on resume (and from the pipeline's encoding ahead)
+        self.texts.add(instruction_items(self.train_eps, self.val_eps), progress=self.progress)
         writer = SummaryWriter(str(self.out / "tb"), purge_step=self.iteration + 1) if self.rank == 0 else None
         done_eps = 0
 
