@@ -244,15 +244,18 @@ def run_eval(args) -> int:
 
 
 def run_cache(args) -> int:
-    from ..brains.cache import brain_cache_writer
+    from ..brains.cache import EmbeddingCache
+    from ..brains.inputs import Observer
+    from ..brains.trained import load_brain
 
     root = DatasetRoot(args.root)
+    brain, meta = load_brain(args.brain)
+    obs = Observer(root, FeatureFile(args.features and root.feature_file(args.features) or meta["features"]))
     splits = args.split or root.datasets().get(args.dataset, [])
     pool = args.pool
     if pool < 0:
         raise ConfigError(f"--pool must be >= 0, got {pool}")
-    features = args.features and root.feature_file(args.features)
-    with brain_cache_writer(args.brain, root, pool=pool, path=args.out, features=features) as cache:
+    with EmbeddingCache(args.out, brain, obs, mode="a", pool=pool) as cache:
         moved = cache.repack() if args.repack else 0
         n = sum(
             cache.fill(root.episodes(args.dataset, s), k_hops=args.hops, path_headings=args.path_headings)
@@ -262,7 +265,7 @@ def run_cache(args) -> int:
             json.dumps(
                 {
                     "out": args.out,
-                    "brain": cache.brain.digest,
+                    "brain": brain.digest,
                     "pool": pool,
                     "repacked": moved,
                     "computed": n,
