@@ -103,19 +103,13 @@ def main(argv=None) -> int:
 
 def fill_ahead(args, episodes: list, pool: int) -> dict:
     """Fill both brains' caches ``args.fill_hops`` hops around the paths of ``episodes``; entries and seconds."""
-    from textdreamer.brains.cache import EmbeddingCache
-    from textdreamer.brains.inputs import Observer
-    from textdreamer.brains.trained import load_brain
-    from textdreamer.data.features import FeatureFile
+    from textdreamer.brains.cache import brain_cache_writer
     from textdreamer.data.root import DatasetRoot
 
     root, out = DatasetRoot(args.root), {"hops": args.fill_hops, "episodes": len({e.instr_id for e in episodes})}
     for kind, brain_dir in (("state", args.state_brain), ("imagination", args.imagination_brain)):
-        brain, meta = load_brain(brain_dir)
         t = time.perf_counter()
-        with EmbeddingCache(
-            Path(brain_dir) / "cache.h5", brain, Observer(root, FeatureFile(meta["features"])), mode="a", pool=pool
-        ) as c:
+        with brain_cache_writer(brain_dir, root, pool=pool) as c:
             n = c.fill(episodes, k_hops=args.fill_hops, progress=False)
         out[kind] = {"computed": n, "seconds": round(time.perf_counter() - t, 1)}
     return out

@@ -181,10 +181,8 @@ def train_blind_twin(sighted: Path, twin: Path, root: Path, dataset: str, pool: 
     Returns "skipped", "resumed" or "trained". The twin's inputs are the sighted brain's (stored config
     with ``zero_visual=true``, LM, labels, features); a twin of other inputs is moved aside."""
     from .brain_config import BrainConfig
-    from .brains.cache import EmbeddingCache
-    from .brains.inputs import Observer
-    from .brains.trained import STATE, lm_path, load_brain
-    from .data.features import FeatureFile
+    from .brains.cache import brain_cache_writer
+    from .brains.trained import STATE, lm_path
     from .data.root import DatasetRoot
     from .train.brain_trainer import train_brain
 
@@ -207,9 +205,7 @@ def train_blind_twin(sighted: Path, twin: Path, root: Path, dataset: str, pool: 
             bool(state),
             log=lambda *_: None,
         )
-    brain, _ = load_brain(twin)
-    obs = Observer(droot, FeatureFile(meta["features"]))
-    with EmbeddingCache(twin / "cache.h5", brain, obs, mode="a", pool=pool) as cache:
+    with brain_cache_writer(twin, droot, pool=pool, features=meta["features"]) as cache:
         for split in droot.datasets().get(dataset, []):
             # the paths' own (viewpoint, heading) pairs, as make run fills the sighted brains' caches:
             # the rest is encoded on demand (the same states, only later)

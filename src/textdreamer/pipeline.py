@@ -312,15 +312,10 @@ def fill_cache(brain_dir: Path, root: Path, dataset: str, run: RunConfig, draws:
     split, the episodes the ATD row will draw (``draws``: its seed, iterations, batch_size,
     train_max_episodes). No cache is deleted: its keys carry the brain digest, so a resumed brain
     reuses its entries."""
-    from .brains.cache import EmbeddingCache
-    from .brains.inputs import Observer
-    from .brains.trained import load_brain
-    from .data.features import FeatureFile
+    from .brains.cache import brain_cache_writer
     from .train.policy_trainer import drawn_episodes
 
     droot = DatasetRoot(root)
-    brain, meta = load_brain(brain_dir)
-    obs = Observer(droot, FeatureFile(meta["features"]))
 
     def episodes(split: str) -> list:
         eps = droot.episodes(dataset, split)
@@ -329,12 +324,12 @@ def fill_cache(brain_dir: Path, root: Path, dataset: str, run: RunConfig, draws:
         eps = eps[: draws["train_max_episodes"]] if draws["train_max_episodes"] > 0 else eps
         return drawn_episodes(eps, draws["seed"], draws["iterations"], draws["batch_size"])
 
-    with EmbeddingCache(brain_dir / "cache.h5", brain, obs, mode="a", pool=pool) as cache:
+    with brain_cache_writer(brain_dir, droot, pool=pool) as cache:
         n = sum(
             cache.fill(episodes(s), k_hops=run.cache_hops, path_headings=run.cache_path_headings)
             for s in run.cache_splits
         )
-        print(json.dumps({"brain": brain.digest, "computed": n, "entries": len(cache)}))
+        print(json.dumps({"brain": cache.brain.digest, "computed": n, "entries": len(cache)}))
 
 
 def brains_and_caches(

@@ -424,3 +424,21 @@ class EmbeddingCache:
         for i in tqdm(range(0, len(items), step), desc="cache fill", unit="chunk", disable=not progress or not items):
             self._compute(items[i : i + step])
         return len(items)
+
+
+def brain_cache_writer(
+    brain_dir: str | Path,
+    root,
+    pool: int = 0,
+    path: str | Path | None = None,
+    features: str | Path | None = None,
+) -> EmbeddingCache:
+    """The writer of a trained brain's embedding cache (``path``, default ``brain_dir/cache.h5``): the
+    brain loaded frozen from ``brain_dir``, observing ``root`` (a DatasetRoot) through ``features``
+    (default: the feature file the brain was trained on)."""
+    from ..data.features import FeatureFile
+    from .trained import load_brain
+
+    brain, meta = load_brain(brain_dir)
+    obs = Observer(root, FeatureFile(features or meta["features"]))
+    return EmbeddingCache(path or Path(brain_dir) / "cache.h5", brain, obs, mode="a", pool=pool)

@@ -244,18 +244,15 @@ def run_eval(args) -> int:
 
 
 def run_cache(args) -> int:
-    from ..brains.cache import EmbeddingCache
-    from ..brains.inputs import Observer
-    from ..brains.trained import load_brain
+    from ..brains.cache import brain_cache_writer
 
     root = DatasetRoot(args.root)
-    brain, meta = load_brain(args.brain)
-    obs = Observer(root, FeatureFile(args.features and root.feature_file(args.features) or meta["features"]))
     splits = args.split or root.datasets().get(args.dataset, [])
     pool = args.pool
     if pool < 0:
         raise ConfigError(f"--pool must be >= 0, got {pool}")
-    with EmbeddingCache(args.out, brain, obs, mode="a", pool=pool) as cache:
+    features = args.features and root.feature_file(args.features)
+    with brain_cache_writer(args.brain, root, pool=pool, path=args.out, features=features) as cache:
         moved = cache.repack() if args.repack else 0
         n = sum(
             cache.fill(root.episodes(args.dataset, s), k_hops=args.hops, path_headings=args.path_headings)
@@ -265,7 +262,7 @@ def run_cache(args) -> int:
             json.dumps(
                 {
                     "out": args.out,
-                    "brain": brain.digest,
+                    "brain": cache.brain.digest,
                     "pool": pool,
                     "repacked": moved,
                     "computed": n,
