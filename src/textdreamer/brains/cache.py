@@ -50,10 +50,12 @@ import torch
 from tqdm import tqdm
 
 from ..data.annotations import Episode
+from ..data.features import FeatureFile
 from ..errors import ConfigError, DataError
 from .brain import Brain
 from .directions import heading_bin, move_heading, snap_heading
 from .inputs import Observer, Sample
+from .trained import load_brain
 
 
 class SlotStore:
@@ -436,9 +438,6 @@ def brain_cache_writer(
     """The writer of a trained brain's embedding cache (``path``, default ``brain_dir/cache.h5``): the
     brain loaded frozen from ``brain_dir``, observing ``root`` (a DatasetRoot) through ``features``
     (default: the feature file the brain was trained on)."""
-    from ..data.features import FeatureFile
-    from .trained import load_brain
-
     brain, meta = load_brain(brain_dir)
     obs = Observer(root, FeatureFile(features or meta["features"]))
     return EmbeddingCache(path or Path(brain_dir) / "cache.h5", brain, obs, mode="a", pool=pool)
