@@ -178,7 +178,7 @@ def test_run_presets_set_the_budgets_in_their_sections():
 def test_a_failed_side_by_side_job_stops_the_other_and_names_its_log(tmp_path):
     """run_jobs spawns a function and its arguments per job (no CLI strings); a failure terminates the
     other job and aborts with the failed job's log and last line."""
-    import os
+    import multiprocessing.connection
     import time
 
     from textdreamer.errors import ConfigError
@@ -186,13 +186,17 @@ def test_a_failed_side_by_side_job_stops_the_other_and_names_its_log(tmp_path):
     t0 = time.perf_counter()
     with pytest.raises(ConfigError, match=r"stage job bad failed .*bad\.log.*unknown preset 'nope'"):
         pipeline.run_jobs(
-            {"slow": [(os.system, {"command": "sleep 120"})], "bad": [(main, {"argv": ["run", "--config", "nope"]})]},
+            {
+                "slow": [(multiprocessing.connection.wait, {"object_list": [], "timeout": 900})],
+                "bad": [(main, {"argv": ["run", "--config", "nope"]})],
+            },
             tmp_path / "logs",
             2,
         )
-    # terminated, not awaited: far below the slow job's 120 s even when the bad job's imports are slow
-    # (under a full suite on a loaded 2-core machine they once took more than the 15 s allowed before)
-    assert time.perf_counter() - t0 < 60 and (tmp_path / "logs" / "slow.log").is_file()
+    # terminated, not awaited (the wait runs in the job's own process, gone with it): far below its 900 s
+    # even when the bad job's imports are slow (under a full suite on a loaded 2-core machine they took
+    # more than the 15 s, then the 60 s, allowed before)
+    assert time.perf_counter() - t0 < 450 and (tmp_path / "logs" / "slow.log").is_file()
 
 
 def test_without_fine_tune_the_rows_train_from_scratch_after_the_lm(tmp_path, ran):
