@@ -313,7 +313,7 @@ def main() -> None:
                 for p in m.parameters()
             )
             + brain.query_tokens.numel(),
-            "max_new_tokens": brain.cfg.max_new_tokens,
+            "max_new_tokens": brain.generation_tokens,
         },
         "visual_head": {
             **head_info,

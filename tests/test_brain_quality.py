@@ -140,13 +140,16 @@ def test_eval_cli_scores_a_brain_against_its_blind_twin(tiny_brains, tmp_path, c
         assert rep["paired"][k]["vs_1"]["items"] == n
         assert all(0 <= b[k]["acc"] <= 1 for b in rep["brains"])
     assert len(rep["examples"]) == 3 and all(len(e["generated"]) == 2 for e in rep["examples"])
-    assert rep["decoding"] == {"no_repeat_ngram": 3, "repetition_penalty": 1.2}
-    plain = ["--no-repeat-ngram", "0", "--repetition-penalty", "1", "--out", str(tmp_path / "plain.json")]
+    # each brain writes as many tokens as its labels may have (tiny preset: max_target_tokens 48)
+    assert rep["decoding"] == {"no_repeat_ngram": 3, "repetition_penalty": 1.2, "max_new_tokens": [48, 48]}
+    plain = ["--no-repeat-ngram", "0", "--repetition-penalty", "1", "--max-new-tokens", "5"]
+    plain += ["--out", str(tmp_path / "plain.json")]
     with one_torch_thread():
         assert main([*argv, "--dataset", "R2R", "--max-records", "6", *plain]) == 0
     assert json.loads((tmp_path / "plain.json").read_text())["decoding"] == {
         "no_repeat_ngram": 0,
         "repetition_penalty": 1.0,
+        "max_new_tokens": [5, 5],
     }
 
 
@@ -157,6 +160,8 @@ def test_eval_cli_bad_input(tiny_brains, capsys):
     assert "--max-records must be >= 1" in capsys.readouterr().err
     assert main([*base, "--repetition-penalty", "0"]) == 2
     assert "--repetition-penalty > 0" in capsys.readouterr().err
+    assert main([*base, "--max-new-tokens", "-1"]) == 2
+    assert "--max-new-tokens must be >= 0" in capsys.readouterr().err
     assert main([*base, "--against", str(dirs["imagination"])]) == 2
     assert "must be too" in capsys.readouterr().err
 

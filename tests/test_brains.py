@@ -103,6 +103,27 @@ def test_encode_generate_shapes(setup):
     assert "Candidates: left, ahead" in brain.prompt_parts("x", ["left", "ahead"])[2]
 
 
+def test_generated_texts_are_as_long_as_the_labels_unless_told(setup, monkeypatch):
+    """brain.max_new_tokens 0 (every preset): greedy decoding may write max_target_tokens, the labels'
+    length the brain learnt; a set length (a stored brain's 48) or the caller's wins."""
+    root, lm = setup
+    _, inp = _batch(root)
+    asked: list[int] = []
+
+    def generate(**kw):
+        asked.append(kw["max_new_tokens"])
+        return torch.zeros(3, 1, dtype=torch.long)
+
+    for over, call, want in (((), None, 48), (("brain.max_new_tokens=20",), None, 20), ((), 4, 4)):
+        cfg = _cfg(*over)
+        assert cfg.max_target_tokens == 48
+        brain = make_brain("imagination", load_backbone(lm), cfg, DIM).eval()
+        monkeypatch.setattr(brain.lm, "generate", generate)
+        brain.generate(inp, max_new_tokens=call)
+        assert asked[-1] == want
+    assert load_config("paper", []).brain.max_new_tokens == 0 and load_config("cpu", []).brain.max_new_tokens == 0
+
+
 def test_prompt_token_ids_are_memoised_per_text_and_budget(setup):
     """The memoised ids equal a fresh tokenization, for a changed budget too (no stale entry)."""
     root, lm = setup

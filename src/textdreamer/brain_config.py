@@ -67,5 +67,5 @@ class BrainConfig:
     val_split: str = "val_unseen"  # labels split used for validation
     max_val_records: int = 256  # validation records (a fixed, seeded sample)
     max_train_records: int = 0  # cap on training records (0: all)
-    max_new_tokens: int = 48  # generation length for explain and text metrics
+    max_new_tokens: int = 0  # generation length for explain and text metrics (0: max_target_tokens, the labels' length)
     seed: int = 0  # seed of initialisation, sampling order and validation subset

@@ -313,6 +313,11 @@ class Brain(nn.Module):
         hidden = self.lm.get_encoder()(inputs_embeds=embeds, attention_mask=mask).last_hidden_state
         return hidden, mask
 
+    @property
+    def generation_tokens(self) -> int:
+        """Default greedy length: ``max_new_tokens``, or (0) the ``max_target_tokens`` it was trained on."""
+        return self.cfg.max_new_tokens or self.cfg.max_target_tokens
+
     @torch.no_grad()
     def generate(
         self,
@@ -331,7 +336,7 @@ class Brain(nn.Module):
             attention_mask=mask,
             do_sample=False,
             num_beams=1,
-            max_new_tokens=max_new_tokens or self.cfg.max_new_tokens,
+            max_new_tokens=max_new_tokens or self.generation_tokens,
             no_repeat_ngram_size=no_repeat_ngram,
             repetition_penalty=repetition_penalty,
         )

@@ -224,11 +224,13 @@ def evaluate_brains(
     no_repeat_ngram: int = 3,
     repetition_penalty: float = 1.2,
     probe: int = 0,
+    max_new_tokens: int = 0,
 ) -> dict:
     """Score the brains in ``brain_dirs`` (one kind; the first is the one compared) on the same seeded
     sample of ``max_records`` label records of ``split``; returns the report ``brain eval`` prints.
     ``probe`` > 0 (state brains): a linear probe of the now clause's position from E_t, fit on that many
-    train records, scored on the same sample (what the policy could read off the states)."""
+    train records, scored on the same sample (what the policy could read off the states). ``max_new_tokens``
+    > 0 sets every brain's greedy length (default: each brain's own, ``Brain.generation_tokens``)."""
     loaded = [load_brain(d) for d in brain_dirs]
     kind = loaded[0][1]["kind"]
     if any(m["kind"] != kind for _, m in loaded):
@@ -247,7 +249,8 @@ def evaluate_brains(
         gen: list[str] = []
         batches = range(0, len(samples), batch_size)
         for i in tqdm(batches, desc=f"brain eval {Path(brain_dir).name}", disable=not progress, leave=False):
-            gen += brain.generate(obs.batch(samples[i : i + batch_size]), None, no_repeat_ngram, repetition_penalty)
+            batch = obs.batch(samples[i : i + batch_size])
+            gen += brain.generate(batch, max_new_tokens or None, no_repeat_ngram, repetition_penalty)
         texts.append(gen)
         sc = [score(kind, r, g, clauses[r["instr_id"]]) for r, g in zip(chosen, gen, strict=True)]
         rows.append((str(brain_dir), meta, sc))
@@ -259,7 +262,11 @@ def evaluate_brains(
         "dataset": dataset,
         "split": split,
         "records": len(chosen),
-        "decoding": {"no_repeat_ngram": no_repeat_ngram, "repetition_penalty": repetition_penalty},
+        "decoding": {
+            "no_repeat_ngram": no_repeat_ngram,
+            "repetition_penalty": repetition_penalty,
+            "max_new_tokens": [max_new_tokens or b.generation_tokens for b, _ in loaded],
+        },
         "brains": [
             {
                 "brain": d,

@@ -130,6 +130,12 @@ def register(sub) -> None:
         "--repetition-penalty", type=float, default=1.2, help="greedy decoding: penalty of generated tokens (1: off)"
     )
     q.add_argument(
+        "--max-new-tokens",
+        type=int,
+        default=0,
+        help="greedy decoding: tokens written per text (0: each brain's brain.max_new_tokens, else its max_target_tokens)",
+    )
+    q.add_argument(
         "--probe",
         type=int,
         default=0,
@@ -222,8 +228,8 @@ def run_eval(args) -> int:
 
     if args.max_records < 1:
         raise ConfigError(f"--max-records must be >= 1, got {args.max_records}")
-    if args.no_repeat_ngram < 0 or args.repetition_penalty <= 0:
-        raise ConfigError("--no-repeat-ngram must be >= 0 and --repetition-penalty > 0")
+    if args.no_repeat_ngram < 0 or args.repetition_penalty <= 0 or args.max_new_tokens < 0:
+        raise ConfigError("--no-repeat-ngram and --max-new-tokens must be >= 0 and --repetition-penalty > 0")
     report = evaluate_brains(
         [args.brain, *args.against],
         DatasetRoot(args.root),
@@ -236,6 +242,7 @@ def run_eval(args) -> int:
         no_repeat_ngram=args.no_repeat_ngram,
         repetition_penalty=args.repetition_penalty,
         probe=args.probe,
+        max_new_tokens=args.max_new_tokens,
     )
     if args.out:
         write_json_atomic(args.out, report)

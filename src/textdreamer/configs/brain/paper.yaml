@@ -17,4 +17,3 @@ steps: 200000
 warmup: 1000
 eval_every: 5000
 max_val_records: 2000
-max_new_tokens: 96

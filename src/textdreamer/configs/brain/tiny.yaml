@@ -15,4 +15,3 @@ steps: 20
 warmup: 2
 eval_every: 10
 max_val_records: 32
-max_new_tokens: 24
