@@ -43,6 +43,17 @@ def test_tokenizer_t5_layout(tmp_path):
     assert back.decode(back(text)["input_ids"], skip_special_tokens=True) == text
 
 
+def test_tokenizer_keeps_the_corpus_words_whole():
+    """BPE merges a small corpus's frequent words into one piece each (the Unigram trainer, asked for 4,000
+    pieces, kept ~450 on SYN's labels and spelled "with" as "▁wi t h"), the same way in every process."""
+    texts = ["left: a kitchen with a large wooden table; behind: a hallway with a small plant"] * 50
+    tok = train_tokenizer(texts, vocab_size=4000, extra_ids=8)
+    assert tok.tokenize("a kitchen with a large wooden table") == [
+        "▁a", "▁kitchen", "▁with", "▁a", "▁large", "▁wooden", "▁table"
+    ]  # fmt: skip
+    assert tok.get_vocab() == train_tokenizer(list(texts), vocab_size=4000, extra_ids=8).get_vocab()
+
+
 def test_span_corruption_roundtrip():
     rng = np.random.default_rng(0)
     ids = np.arange(100, 160)

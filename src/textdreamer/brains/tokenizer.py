@@ -1,8 +1,8 @@
-"""Offline tokenizer for the embedded T5: a Unigram model trained with ``tokenizers`` on train text.
+"""Offline tokenizer for the embedded T5: a BPE model trained with ``tokenizers`` on train text.
 
-The vocabulary follows T5's layout: ``<pad>`` = 0, ``</s>`` = 1, ``<unk>`` = 2, the learned pieces, the
-characters of ``ALPHABET`` the pieces lack, then the sentinels ``<extra_id_{N-1}>`` ... ``<extra_id_0>``
-at the top (so ``<extra_id_0>`` is the last id, as in T5). Text is NFKC-normalised and lower-cased; every
+The vocabulary follows T5's layout: ``<pad>`` = 0, ``</s>`` = 1, ``<unk>`` = 2, the alphabet (the
+training text's characters and those of ``ALPHABET``), the learned merges, then the sentinels
+``<extra_id_{N-1}>`` ... ``<extra_id_0>`` at the top (so ``<extra_id_0>`` is the last id, as in T5). Text is NFKC-normalised and lower-cased; every
 encoded sequence ends with ``</s>``. It is saved in the Hugging Face format (``tokenizer.json`` +
 ``tokenizer_config.json``), so ``AutoTokenizer.from_pretrained(dir)`` loads it like any local checkpoint's
 tokenizer.
@@ -10,10 +10,9 @@ tokenizer.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable
 
-from tokenizers import AddedToken, Tokenizer, decoders, models, normalizers, pre_tokenizers, processors, trainers
+from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers, processors, trainers
 from transformers import PreTrainedTokenizerFast
 
 SPECIALS = ("<pad>", "</s>", "<unk>")
@@ -29,22 +28,32 @@ def sentinel(k: int) -> str:
 
 
 def train_tokenizer(texts: Iterable[str], vocab_size: int, extra_ids: int) -> PreTrainedTokenizerFast:
-    """Train a T5-style Unigram tokenizer of at most ``vocab_size`` tokens (sentinels included)."""
+    """Train a T5-layout BPE tokenizer of at most ``vocab_size`` tokens (sentinels included).
+
+    BPE, not the Unigram model of T5's SentencePiece: on the small, repetitive corpora here (SYN's labels
+    have ~330 distinct words) the ``tokenizers`` UnigramTrainer stops at ~450 pieces whatever
+    ``vocab_size`` asks and spells frequent words letter by letter ("with" -> "▁wi t h", "large" -> "▁ l a r
+    g e"), which makes every label two to three times longer; BPE merges up to whole words. Deterministic:
+    the alphabet is sorted and merge ties are broken by the pair, so the ids are a function of the texts."""
     if vocab_size <= len(SPECIALS) + extra_ids + len(ALPHABET) + 16:
         raise ValueError(f"vocab_size {vocab_size} leaves no room for pieces next to {extra_ids} sentinels")
-    tok = Tokenizer(models.Unigram())
+    tok = Tokenizer(models.BPE(unk_token="<unk>"))
     tok.normalizer = normalizers.Sequence([normalizers.NFKC(), normalizers.Lowercase()])
-    tok.pre_tokenizer = pre_tokenizers.Metaspace(replacement="▁", prepend_scheme="always", split=True)
+    # punctuation apart from its word ("table;" -> "▁table" ";"), so a word has one piece wherever it stands
+    tok.pre_tokenizer = pre_tokenizers.Sequence(
+        [
+            pre_tokenizers.Metaspace(replacement="▁", prepend_scheme="always", split=True),
+            pre_tokenizers.Punctuation(behavior="isolated"),
+        ]
+    )
     tok.decoder = decoders.Metaspace(replacement="▁", prepend_scheme="always", split=True)
-    trainer = trainers.UnigramTrainer(
-        vocab_size=vocab_size - extra_ids - len(ALPHABET),
+    trainer = trainers.BpeTrainer(
+        vocab_size=vocab_size - extra_ids,
         special_tokens=list(SPECIALS),
-        unk_token="<unk>",
+        initial_alphabet=list(ALPHABET),
         show_progress=False,
     )
     tok.train_from_iterator(texts, trainer)
-    tok.model = _canonical(tok)
-    tok.add_tokens([AddedToken(c, normalized=True) for c in ALPHABET if tok.token_to_id(c) is None])
     sentinels = [sentinel(k) for k in range(extra_ids)]
     tok.add_special_tokens(sentinels[::-1])  # <extra_id_0> gets the highest id
     tok.post_processor = processors.TemplateProcessing(
@@ -57,19 +66,6 @@ def train_tokenizer(texts: Iterable[str], vocab_size: int, extra_ids: int) -> Pr
         unk_token="<unk>",
         additional_special_tokens=sentinels,
     )
-
-
-def _canonical(tok: Tokenizer) -> models.Unigram:
-    """The trained Unigram model in a canonical form: scores rounded to 1e-6 and pieces ordered
-    specials first, then by (score desc, piece). The trainer sums in hash-map order, which varies
-    from run to run in the last bits of the scores and in the order of ties; this makes the ids
-    (and so the LM) a function of the texts alone."""
-    model = json.loads(tok.to_str())["model"]
-    vocab = [(piece, round(score, 6)) for piece, score in model["vocab"]]
-    head = [v for v in vocab if v[0] in SPECIALS]
-    head.sort(key=lambda v: SPECIALS.index(v[0]))
-    rest = sorted((v for v in vocab if v[0] not in SPECIALS), key=lambda v: (-v[1], v[0]))
-    return models.Unigram(head + rest, unk_id=SPECIALS.index("<unk>"), byte_fallback=False)
 
 
 def sentinel_ids(tokenizer, n: int) -> list[int]:

@@ -31,7 +31,7 @@ def register(sub) -> None:
     p = lsub.add_parser(
         "pretrain",
         help="train a tokenizer and a small T5 (span corruption) on train-split text",
-        description="Train a Unigram tokenizer and a small T5 with span corruption on the train "
+        description="Train a BPE tokenizer and a small T5 with span corruption on the train "
         "split's instructions and train-scan captions; save both with save_pretrained. With "
         "lm.encoder=minilm the encoder is the packaged pretrained MiniLM-L6 (frozen, its WordPiece "
         "tokenizer) and only a T5 decoder is trained.",
