@@ -2,10 +2,10 @@
 
 The vocabulary follows T5's layout: ``<pad>`` = 0, ``</s>`` = 1, ``<unk>`` = 2, the alphabet (the
 training text's characters and those of ``ALPHABET``), the learned merges, then the sentinels
-``<extra_id_{N-1}>`` ... ``<extra_id_0>`` at the top (so ``<extra_id_0>`` is the last id, as in T5). Text is NFKC-normalised and lower-cased; every
-encoded sequence ends with ``</s>``. It is saved in the Hugging Face format (``tokenizer.json`` +
-``tokenizer_config.json``), so ``AutoTokenizer.from_pretrained(dir)`` loads it like any local checkpoint's
-tokenizer.
+``<extra_id_{N-1}>`` ... ``<extra_id_0>`` at the top (so ``<extra_id_0>`` is the last id, as in T5).
+Text is NFKC-normalised and lower-cased; every encoded sequence ends with ``</s>``. It is saved in the
+Hugging Face format (``tokenizer.json`` + ``tokenizer_config.json``), so ``AutoTokenizer.from_pretrained(dir)``
+loads it like any local checkpoint's tokenizer.
 """
 
 from __future__ import annotations
@@ -32,9 +32,9 @@ def train_tokenizer(texts: Iterable[str], vocab_size: int, extra_ids: int) -> Pr
 
     BPE, not the Unigram model of T5's SentencePiece: on the small, repetitive corpora here (SYN's labels
     have ~330 distinct words) the ``tokenizers`` UnigramTrainer stops at ~450 pieces whatever
-    ``vocab_size`` asks and spells frequent words letter by letter ("with" -> "▁wi t h", "large" -> "▁ l a r
-    g e"), which makes every label two to three times longer; BPE merges up to whole words. Deterministic:
-    the alphabet is sorted and merge ties are broken by the pair, so the ids are a function of the texts."""
+    ``vocab_size`` asks and spells frequent words letter by letter ("with" -> "▁wi t h", "large" ->
+    "▁ l a r g e"), so most imagination labels outran the brains' ``max_target_tokens``; BPE merges up to
+    whole words. The same texts give the same ids in every process (the alphabet is sorted)."""
     if vocab_size <= len(SPECIALS) + extra_ids + len(ALPHABET) + 16:
         raise ValueError(f"vocab_size {vocab_size} leaves no room for pieces next to {extra_ids} sentinels")
     tok = Tokenizer(models.BPE(unk_token="<unk>"))
