@@ -141,14 +141,14 @@ def test_eval_cli_scores_a_brain_against_its_blind_twin(tiny_brains, tmp_path, c
         assert all(0 <= b[k]["acc"] <= 1 for b in rep["brains"])
     assert len(rep["examples"]) == 3 and all(len(e["generated"]) == 2 for e in rep["examples"])
     # each brain writes as many tokens as its labels may have (tiny preset: max_target_tokens 48)
-    assert rep["decoding"] == {"no_repeat_ngram": 3, "repetition_penalty": 1.2, "max_new_tokens": [48, 48]}
-    plain = ["--no-repeat-ngram", "0", "--repetition-penalty", "1", "--max-new-tokens", "5"]
-    plain += ["--out", str(tmp_path / "plain.json")]
+    assert rep["decoding"] == {"no_repeat_ngram": 0, "repetition_penalty": 1.0, "max_new_tokens": [48, 48]}
+    told = ["--no-repeat-ngram", "3", "--repetition-penalty", "1.2", "--max-new-tokens", "5"]
+    told += ["--out", str(tmp_path / "told.json")]
     with one_torch_thread():
-        assert main([*argv, "--dataset", "R2R", "--max-records", "6", *plain]) == 0
-    assert json.loads((tmp_path / "plain.json").read_text())["decoding"] == {
-        "no_repeat_ngram": 0,
-        "repetition_penalty": 1.0,
+        assert main([*argv, "--dataset", "R2R", "--max-records", "6", *told]) == 0
+    assert json.loads((tmp_path / "told.json").read_text())["decoding"] == {
+        "no_repeat_ngram": 3,
+        "repetition_penalty": 1.2,
         "max_new_tokens": [5, 5],
     }
 

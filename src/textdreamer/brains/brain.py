@@ -323,13 +323,14 @@ class Brain(nn.Module):
         self,
         inp: BrainInput,
         max_new_tokens: int | None = None,
-        no_repeat_ngram: int = 3,
-        repetition_penalty: float = 1.2,
+        no_repeat_ngram: int = 0,
+        repetition_penalty: float = 1.0,
     ) -> list[str]:
-        """Greedy decoding of the state / imagination text; B strings. By default a trigram never repeats
-        and a token already generated is penalised (x1/1.2): a small frozen LM steered by a few query
-        tokens otherwise loops on its most frequent word ("a a a ..."). Labels repeat trigrams ("a hallway
-        with" toward two directions): ``no_repeat_ngram=0, repetition_penalty=1.0`` decodes plainly."""
+        """Greedy decoding of the state / imagination text; B strings. Plain by default: the labels repeat
+        trigrams ("a hallway with" toward two directions), which ``no_repeat_ngram=3`` forbids (on SYN
+        val_seen it cut the imagination brain's room per direction from 0.42 to 0.24); a brain that loops
+        on its most frequent word ("a a a ...") can be decoded with ``no_repeat_ngram`` and a
+        ``repetition_penalty`` > 1."""
         embeds, mask = self.lm_inputs(inp)
         ids = self.lm.generate(
             inputs_embeds=embeds,

@@ -221,8 +221,8 @@ def evaluate_brains(
     batch_size: int = 32,
     features: str | None = None,
     progress: bool = False,
-    no_repeat_ngram: int = 3,
-    repetition_penalty: float = 1.2,
+    no_repeat_ngram: int = 0,
+    repetition_penalty: float = 1.0,
     probe: int = 0,
     max_new_tokens: int = 0,
 ) -> dict:

@@ -125,9 +125,14 @@ def register(sub) -> None:
     q.add_argument("--max-records", type=int, default=256, help="label records scored (a fixed, seeded sample)")
     q.add_argument("--seed", type=int, default=0, help="seed of the sample and the bootstrap")
     q.add_argument("--features", default=None, help="feature file (default: the one the brain was trained on)")
-    q.add_argument("--no-repeat-ngram", type=int, default=3, help="greedy decoding: n-grams that never repeat (0: off)")
     q.add_argument(
-        "--repetition-penalty", type=float, default=1.2, help="greedy decoding: penalty of generated tokens (1: off)"
+        "--no-repeat-ngram", type=int, default=0, help="greedy decoding: n-grams that never repeat (default 0: off)"
+    )
+    q.add_argument(
+        "--repetition-penalty",
+        type=float,
+        default=1.0,
+        help="greedy decoding: penalty of generated tokens (default 1: off)",
     )
     q.add_argument(
         "--max-new-tokens",
