@@ -492,7 +492,11 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
             kwargs["inputs"] = inputs  # the same dict: a rewritten "after" reaches the training tags
         out.append(Stage(name, inputs, outputs, partial(fn, **kwargs)))
 
+    from .brains.tokenizer import MODEL as TOKENIZER
+
     d = cfg.to_dict()
+    if cfg.lm.encoder == "t5":  # an LM stored with the tokenizer of older code is retrained, not reused
+        d["lm"] = {**d["lm"], "tokenizer": TOKENIZER}
     base = copy.deepcopy(cfg)
     base.train.seed = seed
     if world:

@@ -15,6 +15,7 @@ from collections.abc import Iterable
 from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers, processors, trainers
 from transformers import PreTrainedTokenizerFast
 
+MODEL = "bpe"  # the tokenizer model train_tokenizer trains; make run's LM stage inputs carry it (an LM of another is retrained)
 SPECIALS = ("<pad>", "</s>", "<unk>")
 # characters the vocabulary holds whether the training text has them or not: the brains' labels and
 # prompts are written with them ("done: ...; now: ...", "left: a kitchen; ahead: ..."), and an <unk> in
