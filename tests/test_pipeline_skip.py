@@ -106,16 +106,16 @@ def test_changed_override_reruns_its_stage_and_the_later_ones(tmp_path, ran, fir
 def test_an_lm_of_another_tokenizer_model_is_retrained(tmp_path, ran, monkeypatch):
     """The LM stage's inputs name the tokenizer model (BPE since the Unigram trainer spelled SYN's words
     letter by letter): a run whose LM was trained with another reruns the LM and every later stage."""
-    from textdreamer.brains import tokenizer
+    from textdreamer import brain_config
 
     out = tmp_path / "run"
     with monkeypatch.context() as older:
-        older.setattr(tokenizer, "MODEL", "unigram")
+        older.setattr(brain_config, "TOKENIZER_MODEL", "unigram")
         assert run(out, ran)[0] == list(STAGES)
-    assert tokenizer.MODEL == "bpe"
+    assert brain_config.TOKENIZER_MODEL == "bpe"
     assert run(out, ran)[0] == list(STAGES[STAGES.index(LM) :])
     assert run(out, ran, "lm.encoder=minilm")[0] == list(STAGES[STAGES.index(LM) :])
-    monkeypatch.setattr(tokenizer, "MODEL", "unigram")  # MiniLM's own WordPiece: no tokenizer is trained
+    monkeypatch.setattr(brain_config, "TOKENIZER_MODEL", "unigram")  # MiniLM's own WordPiece: no tokenizer is trained
     assert run(out, ran, "lm.encoder=minilm")[0] == []
 
 

@@ -205,7 +205,7 @@ def train_blind_twin(sighted: Path, twin: Path, root: Path, dataset: str, pool: 
             bool(state),
             log=lambda *_: None,
         )
-    with brain_cache_writer(twin, droot, pool=pool, features=meta["features"]) as cache:
+    with brain_cache_writer(twin, droot, pool=pool) as cache:  # the twin was trained on the sighted one's features
         for split in droot.datasets().get(dataset, []):
             # the paths' own (viewpoint, heading) pairs, as make run fills the sighted brains' caches:
             # the rest is encoded on demand (the same states, only later)

@@ -2,6 +2,10 @@
 
 from dataclasses import dataclass
 
+# The tokenizer model brains.tokenizer.train_tokenizer trains for the embedded T5. make run's LM stage
+# inputs carry it, so an LM trained by code with another (Unigram, before) is retrained, not reused.
+TOKENIZER_MODEL = "bpe"
+
 
 @dataclass
 class LMConfig:

@@ -492,11 +492,11 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
             kwargs["inputs"] = inputs  # the same dict: a rewritten "after" reaches the training tags
         out.append(Stage(name, inputs, outputs, partial(fn, **kwargs)))
 
-    from .brains.tokenizer import MODEL as TOKENIZER
+    from .brain_config import TOKENIZER_MODEL  # read at each call (tests change it)
 
     d = cfg.to_dict()
     if cfg.lm.encoder == "t5":  # an LM stored with the tokenizer of older code is retrained, not reused
-        d["lm"] = {**d["lm"], "tokenizer": TOKENIZER}
+        d["lm"] = {**d["lm"], "tokenizer": TOKENIZER_MODEL}
     base = copy.deepcopy(cfg)
     base.train.seed = seed
     if world:

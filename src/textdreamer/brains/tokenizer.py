@@ -5,7 +5,7 @@ training text's characters and those of ``ALPHABET``), the learned merges, then 
 ``<extra_id_{N-1}>`` ... ``<extra_id_0>`` at the top (so ``<extra_id_0>`` is the last id, as in T5).
 Text is NFKC-normalised and lower-cased; every encoded sequence ends with ``</s>``. It is saved in the
 Hugging Face format (``tokenizer.json`` + ``tokenizer_config.json``), so ``AutoTokenizer.from_pretrained(dir)``
-loads it like any local checkpoint's tokenizer.
+loads it like any local checkpoint's tokenizer. ``brain_config.TOKENIZER_MODEL`` names the model trained here.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from collections.abc import Iterable
 from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers, processors, trainers
 from transformers import PreTrainedTokenizerFast
 
-MODEL = "bpe"  # the tokenizer model train_tokenizer trains; make run's LM stage inputs carry it (an LM of another is retrained)
 SPECIALS = ("<pad>", "</s>", "<unk>")
 # characters the vocabulary holds whether the training text has them or not: the brains' labels and
 # prompts are written with them ("done: ...; now: ...", "left: a kitchen; ahead: ..."), and an <unk> in
