@@ -92,7 +92,7 @@ def _call(fn: Callable, kwargs: dict) -> None:
 def _job_main(calls: list[Call], log_path: str) -> None:
     """A spawned job: its stdout and stderr (file descriptors too) go to ``log_path``; exit 1 on an error,
     the error's one line last in the log."""
-    log = open(log_path, "w", buffering=1)  # noqa: SIM115 (kept open until the process exits)
+    log = open(log_path, "a", buffering=1)  # noqa: SIM115 (kept open until the process exits; the parent made it)
     os.dup2(log.fileno(), 1)
     os.dup2(log.fileno(), 2)
     sys.stdout = sys.stderr = log
@@ -128,7 +128,9 @@ def run_jobs(jobs: dict[str, list[Call]], log_dir: Path, width: int) -> None:
         while (pending or running) and failed is None:
             while pending and len(running) < width:
                 name, calls = pending.pop(0)
-                running[name] = ctx.Process(target=_job_main, args=(calls, str(log_dir / f"{name}.log")))
+                log = log_dir / f"{name}.log"
+                log.write_text("")  # there from the start, even for a job stopped before its interpreter is up
+                running[name] = ctx.Process(target=_job_main, args=(calls, str(log)))
                 running[name].start()
             multiprocessing.connection.wait([p.sentinel for p in running.values()])
             for name, proc in list(running.items()):
