@@ -24,6 +24,8 @@ from textdreamer.viz.figures import (
     plot_attention,
     plot_curves,
     prompt_token_groups,
+    state_steering,
+    swap_state,
     val_curves,
 )
 from tinyroot import ROOM
@@ -70,8 +72,17 @@ def test_attention_maps_per_layer_rows_normalised_and_labelled(runs, tmp_path):
     for s in maps.steps:
         assert {c for c in s.cols if " → " in c} == set(trace.steps[s.step].candidate_names)
         assert 0.0 <= s.row_difference(0) <= 1.0
+    for s, other in zip(maps.steps, (1, 0)):  # the counterfactual: the other step's state on these keys
+        assert s.swapped_from == other and len(s.swapped) == 2 and s.swapped_rows[0] == f"t{other} q0"
+        assert all(a.shape == (len(s.swapped_rows), len(s.cols)) for a in s.swapped)
+        assert all(np.allclose(a.sum(1), 1.0, atol=1e-5) for a in s.swapped)
+        assert 0.0 <= s.steering <= 1.0
     title = attention_title(maps, 200)
     assert "max row difference" in title and "max difference between steps" in title
+    assert (
+        f"state steering (a step's keys with another step's state, mean query row) {max(s.steering for s in maps.steps):.3f}"
+        in title
+    )
     out = plot_attention(maps, tmp_path / "attn.png")
     assert out.read_bytes()[:8] == PNG
     attention = ["plot", "attention", "--run", str(atd), "--root", str(root.path), "--dataset", "R2R"]
@@ -111,6 +122,29 @@ def test_a_long_system_prompt_gives_way_to_the_instruction_and_candidates(runs):
     assert "The imagination prompt is cut at brain.max_prompt_tokens=6" in attention_title(maps, 500)
 
 
+def test_a_steps_own_state_swapped_in_gives_its_own_attention_and_another_state_its_own_change(runs):
+    """swap_state recombines SGCA's recorded inputs: a step's own state on its own keys reproduces the
+    attention the policy computed; state_steering is the largest change of the mean query row."""
+    root, atd, _ = runs
+    agent = load_policy_agent(atd, root)
+    try:
+        trace = trace_episode(agent, root, root.episodes("R2R", "val_unseen")[0], texts=False)
+        s0, s1 = trace.steps[0], trace.steps[1]
+        own = swap_state(agent.model.injection, s0.sgca_inputs, s0.sgca_inputs)
+        assert all(np.allclose(a, b, atol=1e-6) for a, b in zip(own, s0.attentions))
+        assert state_steering(s0.attentions, own) < 1e-6
+        other = swap_state(agent.model.injection, s1.sgca_inputs, s0.sgca_inputs)
+        assert [a.shape for a in other] == [(s1.attentions[0].shape[0], s0.attentions[0].shape[1])] * 2
+        want = max(float(np.abs(a.mean(0) - b.mean(0)).max()) for a, b in zip(s0.attentions, other))
+        assert state_steering(s0.attentions, other) == pytest.approx(want)
+    finally:
+        agent.brains.close()
+    a = np.array([[1.0, 0.0], [0.0, 1.0], [0.5, 0.5]], dtype=np.float32)  # by hand: mean rows 0.5 / 0.5
+    b = np.array([[0.9, 0.1]], dtype=np.float32)
+    assert state_steering([a], [b]) == pytest.approx(0.4)
+    assert state_steering([a], [b], own_rows=np.array([True, False, False])) == pytest.approx(0.1)
+
+
 def test_attention_title_says_when_every_row_is_identical():
     same = np.full((3, 4), 0.25, dtype=np.float32)
     step = StepAttention(0, "kitchen (a0)", "STOP", 0.9, [same, same], ["t0 q0"] * 3, ["q0"] * 4)
@@ -118,6 +152,10 @@ def test_attention_title_says_when_every_row_is_identical():
     title = attention_title(maps, 300)
     assert "max row difference 0.000 (every row identical)" in title
     assert "max difference between steps (shared tokens) 0.000 (identical)" in title
+    steered = [replace(step, steering=0.0), replace(step, step=1, steering=0.0)]
+    assert "mean query row) 0.000 (none: the state does not change what is attended)" in attention_title(
+        AttentionMaps(steered, "state", "imagination", "4_0", "Go."), 400
+    )
     varied = StepAttention(0, "kitchen (a0)", "STOP", 0.9, [np.eye(3, 4, dtype=np.float32)], ["t0 q0"] * 3, ["q0"] * 4)
     assert varied.row_difference(0) == 1.0
     assert "identical" not in attention_title(AttentionMaps([varied], "state", "imagination", "4_0", "Go."), 300)

@@ -50,6 +50,8 @@ class ExplainStep:
         candidates: [(neighbour viewpoint, direction word)] at the brains' snapped heading.
         state, imagination: the brains' generated texts (None where that brain is off).
         attentions: SGCA attention per layer, [Nq, Mkv] float32 (None without SGCA).
+        sgca_inputs: SGCA's inputs here, (state [Ns, H], imagine [Mi, H], state_mask [Ns], imagine_mask
+            [Mi]) tensors (None without SGCA): another step's state can be tried on these keys.
         name, choice_name, candidate_names: ``viewpoint``, ``choice`` and the candidates by what they are
             (``kitchen (…7006)``, ``STOP``, ``left → kitchen (…7006)``).
         on_path: the agent's moves so far are the first ones of the ground-truth path (False without one).
@@ -67,6 +69,7 @@ class ExplainStep:
     state: str | None = None
     imagination: str | None = None
     attentions: list[np.ndarray] | None = None
+    sgca_inputs: tuple | None = None
     name: str = ""
     choice_name: str = ""
     candidate_names: list[str] = field(default_factory=list)
@@ -150,13 +153,17 @@ def trace_episode(
         raise ConfigError(f"explain: --max-steps must be >= 1, got {steps_cap}")
     rec = _Recorder(agent.brains)
     attentions: list[list[np.ndarray]] = []
+    sgca_inputs: list[tuple] = []
     inj = agent.model.injection
     hook = None
+
+    def keep(m, _i, _o):
+        attentions.append([a[0].float().cpu().numpy() for a in m.last_attentions])
+        sgca_inputs.append(tuple(x[0] if x is not None else None for x in m.last_sgca_inputs))
+
     if inj is not None and has_sgca(cfg):
         inj.record = True
-        hook = inj.register_forward_hook(
-            lambda m, _i, _o: attentions.append([a[0].float().cpu().numpy() for a in m.last_attentions])
-        )
+        hook = inj.register_forward_hook(keep)
     env = NavBatchEnv(root, agent.features, max_steps=None)
     try:
         with torch.no_grad():
@@ -205,6 +212,7 @@ def trace_episode(
             state=generated["state"][t] if "state" in generated else None,
             imagination=generated["imagination"][t] if "imagination" in generated else None,
             attentions=attentions[t] if attentions else None,
+            sgca_inputs=sgca_inputs[t] if sgca_inputs else None,
             name=describe.name(scan, o.viewpoint, path[k - 1] if k else None, o.heading),
             choice_name=describe.name(scan, nxt, path[at[t + 1] - 1] if nxt is not None else None),
             candidate_names=describe.candidates(scan, o.viewpoint, cands),

@@ -224,7 +224,9 @@ class ATDInjection(nn.Module):
             regulariser: the policy also learns to decide without the brains).
         brain_tokens: P > 0 mean-pools each brain's states into P segments first (:func:`pool_tokens`).
     ``forward(node_emb [B, S, H], tokens: BrainTokens, mask=None)`` -> [B, S, H]. With ``record = True``
-    the last call's SGCA attention maps are kept in ``last_attentions`` (list per layer of [B, Nq, Mkv]).
+    the last call's SGCA attention maps are kept in ``last_attentions`` (list per layer of [B, Nq, Mkv])
+    and SGCA's inputs in ``last_sgca_inputs`` (state [B, Ns, H], imagine [B, Mi, H] and their masks), which
+    :meth:`sgca_attentions` can recombine (another step's state on these keys).
     """
 
     def __init__(
@@ -258,6 +260,7 @@ class ATDInjection(nn.Module):
         self.drop = nn.Dropout(dropout)
         self.record = False
         self.last_attentions: list[torch.Tensor] = []
+        self.last_sgca_inputs: tuple[torch.Tensor, ...] = ()
 
     def start_as_identity(self) -> None:
         """Zero MCA's output projection: ``forward`` then returns ``node_emb`` unchanged until it trains."""
@@ -277,12 +280,17 @@ class ATDInjection(nn.Module):
             return self.state_in(tokens.state), tokens.state_mask
         if self.mode == "imagination":
             return self.imagine_in(tokens.imagine), tokens.imagine_mask
-        out, mask, attentions = self.sgca(
-            self.state_in(tokens.state), self.imagine_in(tokens.imagine), tokens.state_mask, tokens.imagine_mask
-        )
+        inputs = (self.state_in(tokens.state), self.imagine_in(tokens.imagine), tokens.state_mask, tokens.imagine_mask)
+        out, mask, attentions = self.sgca(*inputs)
         if self.record:
             self.last_attentions = [a.detach() for a in attentions]
+            self.last_sgca_inputs = tuple(x.detach() if x is not None else None for x in inputs)
         return out, mask
+
+    def sgca_attentions(self, state, imagine, state_mask=None, imagine_mask=None) -> list[torch.Tensor]:
+        """SGCA's attention maps (per layer [B, Nq, Mkv]) for SGCA inputs as ``last_sgca_inputs`` holds them,
+        e.g. one step's state with another step's imagination."""
+        return self.sgca(state, imagine, state_mask, imagine_mask)[2]
 
     def forward(self, node_emb: torch.Tensor, tokens: BrainTokens, mask: torch.Tensor | None = None) -> torch.Tensor:
         kv_tokens, kv_mask = self.fused_tokens(tokens)

@@ -8,7 +8,9 @@
   tokenizer on its prompt, as the LM encoder saw them), where the tokens of a candidate's direction
   word are labelled with the candidate (``left → kitchen (…7006)``). Each panel's title gives its
   largest row difference and the figure's title the largest of all (``max row difference 0.000``:
-  every query token attends alike, which the figure then says).
+  every query token attends alike, which the figure then says). A last row of panels shows each step's
+  keys attended by another plotted step's state (the counterfactual: does the state steer SGCA?), with
+  its ``state steering`` (:func:`state_steering`) in the panel's and the figure's titles.
 * :func:`val_curves` / :func:`plot_curves` (paper Fig. 4): SR and SPL over training iterations from
   the ``val`` events of runs' ``metrics.jsonl`` (e.g. baseline vs ATD).
 """
@@ -44,6 +46,10 @@ class StepAttention:
         layers: per SGCA layer, [Nq, Mkv] float32 (each row sums to 1).
         rows, cols: Nq and Mkv token labels (rows carry the step: ``t1 q0``; a key token spelling a
             candidate's direction word names the candidate: ``left → kitchen (…7006)``).
+        swapped_from, swapped, swapped_rows: the counterfactual: these keys attended by the state of step
+            ``swapped_from`` (per layer [Ns', Mkv], rows labelled ``t0 q0``); steering: the largest change
+            of the mean query row it makes (:func:`state_steering`). None: one step plotted, or the
+            imagination gives the queries (``sgca_variant=right_to_left``).
     """
 
     step: int
@@ -53,6 +59,10 @@ class StepAttention:
     layers: list[np.ndarray]
     rows: list[str]
     cols: list[str]
+    swapped_from: int | None = None
+    swapped: list[np.ndarray] | None = None
+    swapped_rows: list[str] = field(default_factory=list)
+    steering: float | None = None
 
     def row_difference(self, layer: int) -> float:
         """The largest difference between two rows of a layer's map, over the columns (0: every query
@@ -180,10 +190,11 @@ def attention_maps(
         query_kind = "state" if cfg.sgca_variant == "left_to_right" else "imagination"
         key_kind = "imagination" if query_kind == "state" else "state"
         src = agent.brains
-        out, notes = [], {}
-        for k in sorted(set(wanted)):
+        notes, groups = {}, {}
+        wanted = sorted(set(wanted))
+        for k in wanted:
             s, ob = trace.steps[k], trace.observations[k]
-            groups = {}
+            groups[k] = {}
             for kind, n in zip((query_kind, key_kind), s.attentions[0].shape):
                 labels, of, note = (
                     prompt_token_groups(src.brains[kind], src.observer, ob, s.candidate_names)
@@ -192,49 +203,116 @@ def attention_maps(
                 )
                 if len(of) != n:  # oracle serving or pooled tokens (policy.brain_tokens): numbered
                     labels, of = [str(i) for i in range(n)], list(range(n))
-                groups[kind] = labels, of
+                groups[k][kind] = labels, of
                 notes.update({note: None} if note else {})
-            (rows, row_of), (cols, col_of) = groups[query_kind], groups[key_kind]
+        out = []
+        for i, k in enumerate(wanted):
+            s = trace.steps[k]
+            (rows, row_of), (cols, col_of) = groups[k][query_kind], groups[k][key_kind]
             layers = [group_attention(a, row_of, col_of) for a in s.attentions]
-            rows = [f"t{k} {r}" for r in rows]
-            out.append(StepAttention(k, s.name, s.choice_name, s.stop_prob, layers, rows, cols))
+            step = StepAttention(k, s.name, s.choice_name, s.stop_prob, layers, [f"t{k} {r}" for r in rows], cols)
+            if query_kind == "state" and len(wanted) > 1:  # the state of the step before (the first: after)
+                j = wanted[i - 1] if i else wanted[1]
+                swapped = swap_state(agent.model.injection, trace.steps[j].sgca_inputs, s.sgca_inputs)
+                j_rows, j_row_of = groups[j]["state"]
+                masks = [
+                    None if m is None else m.cpu().numpy() for m in (s.sgca_inputs[2], trace.steps[j].sgca_inputs[2])
+                ]
+                step.swapped_from, step.steering = j, state_steering(s.attentions, swapped, *masks)
+                step.swapped = [group_attention(a, j_row_of, col_of) for a in swapped]
+                step.swapped_rows = [f"t{j} {r}" for r in j_rows]
+            out.append(step)
     finally:
         if agent.brains is not None:
             agent.brains.close()
     return AttentionMaps(out, query_kind, key_kind, instr_id, episode.instruction, list(notes))
 
 
+def swap_state(injection, other: tuple, own: tuple) -> list[np.ndarray]:
+    """SGCA attention (per layer [Ns', Mi]) of one step's imagination keys ``own`` attended by another
+    step's state ``other`` (each ``ExplainStep.sgca_inputs``: state [Ns, H], imagine [Mi, H], their masks)."""
+    import torch
+
+    state, _, state_mask, _ = other
+    _, imagine, _, imagine_mask = own
+    with torch.no_grad():
+        maps = injection.sgca_attentions(
+            state[None],
+            imagine[None],
+            None if state_mask is None else state_mask[None],
+            None if imagine_mask is None else imagine_mask[None],
+        )
+    return [a[0].float().cpu().numpy() for a in maps]
+
+
+def state_steering(
+    own: list[np.ndarray],
+    swapped: list[np.ndarray],
+    own_rows: np.ndarray | None = None,
+    swapped_rows: np.ndarray | None = None,
+) -> float:
+    """How much the state steers SGCA: the largest change, over layers and key tokens, of the mean query
+    row (the attention the state as a whole gives each key; ``*_rows``: bool masks of the real query rows)
+    when another step's state attends these keys (0: the keys are attended alike whatever the state)."""
+
+    def mean_row(a, rows):
+        return (a if rows is None else a[rows]).mean(0)
+
+    return max(float(np.abs(mean_row(a, own_rows) - mean_row(b, swapped_rows)).max()) for a, b in zip(own, swapped))
+
+
 def plot_attention(maps: AttentionMaps, out: str | Path) -> Path:
     """Heat maps of SGCA attention: one column of panels per step, one row per layer (rows: query token
-    groups, columns: key token groups); each panel's title gives its largest row difference, the figure's
-    title the largest over all panels (and between steps) and says so when every row is identical."""
+    groups, columns: key token groups), and a last row with each step's keys under another step's state
+    (when computed); each panel's title gives its largest row difference (or state steering), the
+    figure's title the largest over all panels (and between steps) and says so when every row is identical."""
     nq = max(s.layers[0].shape[0] for s in maps.steps)
     mk = max(s.layers[0].shape[1] for s in maps.steps)
     n_layers, n_steps = len(maps.steps[0].layers), len(maps.steps)
+    swaps = any(s.swapped for s in maps.steps)  # a last row of panels: the last layer, another step's state
     cell = 0.14 if max(nq, mk) <= 60 else 0.09  # inches per token group
     font = 6.0 if cell > 0.1 else 4.5
     w, h = max(3.0, mk * cell) + 2.6, max(2.5, nq * cell) + 2.4  # tick labels, titles, colour bar
     fig_w = w * n_steps
     title = attention_title(maps, int(fig_w * 14))
     top = 0.25 + 0.16 * (title.count("\n") + 1)  # inches of the figure's title
-    fig, axes = plt.subplots(n_layers, n_steps, figsize=(fig_w, h * n_layers + top), squeeze=False)
+    n_rows = n_layers + swaps
+    fig, axes = plt.subplots(n_rows, n_steps, figsize=(fig_w, h * n_rows + top), squeeze=False)
     for j, s in enumerate(maps.steps):
-        for layer, a in enumerate(s.layers):
-            ax = axes[layer, j]
+        panels = [
+            (
+                a,
+                s.rows,
+                f"at step {s.step}",
+                f"SGCA layer {layer + 1}, max row difference {s.row_difference(layer):.3f}",
+            )
+            for layer, a in enumerate(s.layers)
+        ]
+        if s.swapped:
+            panels.append(
+                (
+                    s.swapped[-1],
+                    s.swapped_rows,
+                    f"of step {s.swapped_from}",
+                    f"layer {n_layers}, these keys with step {s.swapped_from}'s state: steering {s.steering:.3f}",
+                )
+            )
+        for r in range(n_rows):
+            ax = axes[r, j]
+            if r >= len(panels):
+                ax.axis("off")
+                continue
+            a, rows, of_step, what = panels[r]
             im = ax.imshow(
                 a, aspect="auto", cmap="viridis", vmin=0.0, vmax=float(a.max()) or 1.0, interpolation="nearest"
             )
             ax.set_xticks(range(a.shape[1]))
             ax.set_xticklabels(s.cols, rotation=90, fontsize=font)
             ax.set_yticks(range(a.shape[0]))
-            ax.set_yticklabels(s.rows, fontsize=font)
-            ax.set_xlabel(f"{maps.col_kind} tokens (keys)", fontsize=7)
-            ax.set_ylabel(f"{maps.row_kind} tokens (queries) at step {s.step}", fontsize=7)
-            ax.set_title(
-                f"step {s.step}: {s.name} -> {s.choice_name}, P(STOP) {s.stop_prob:.2f}\n"
-                f"SGCA layer {layer + 1}, max row difference {s.row_difference(layer):.3f}",
-                fontsize=7,
-            )
+            ax.set_yticklabels(rows, fontsize=font)
+            ax.set_xlabel(f"{maps.col_kind} tokens (keys) at step {s.step}", fontsize=7)
+            ax.set_ylabel(f"{maps.row_kind} tokens (queries) {of_step}", fontsize=7)
+            ax.set_title(f"step {s.step}: {s.name} -> {s.choice_name}, P(STOP) {s.stop_prob:.2f}\n{what}", fontsize=7)
             bar = fig.colorbar(im, ax=ax, fraction=0.04, pad=0.02)
             bar.ax.tick_params(labelsize=6)
             bar.set_label("attention", fontsize=7)
@@ -252,6 +330,11 @@ def attention_title(maps: AttentionMaps, width: int) -> str:
     if between is not None:
         head += f", max difference between steps (shared tokens) {between:.3f}" + (
             " (identical)" if between < 5e-4 else ""
+        )
+    steering = [s.steering for s in maps.steps if s.steering is not None]
+    if steering:
+        head += f", state steering (a step's keys with another step's state, mean query row) {max(steering):.3f}" + (
+            " (none: the state does not change what is attended)" if max(steering) < 5e-4 else ""
         )
     text = ". ".join([head, *(n[0].upper() + n[1:] for n in maps.notes), maps.instruction])
     return "\n".join(textwrap.wrap(text, width=width))
