@@ -40,7 +40,7 @@ def build_brains(base: Path, brain_extra: tuple[str, ...] = ()) -> tuple[Dataset
     root = DatasetRoot(make_tiny_root(base / "root"))
     write_random_features(root, DIM)
     for kind in ("state", "imagination"):
-        collect_labels(root, "R2R", kind, ["train", "val_unseen"])
+        collect_labels(root, "R2R", kind, ["train", "val_seen", "val_unseen"])
     lm = base / "lm"
     pretrain_lm(root, "R2R", load_config("tiny", ["lm.steps=30"]).lm, lm, log=lambda *_: None)
     dirs = {}

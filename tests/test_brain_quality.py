@@ -104,7 +104,7 @@ def tiny_brains(tmp_path_factory):
         root = DatasetRoot(make_tiny_root(base / "root"))
         write_random_features(root, 16)
         for brain in ("state", "imagination"):
-            collect_labels(root, "R2R", brain, ["train", "val_unseen"])
+            collect_labels(root, "R2R", brain, ["train", "val_seen", "val_unseen"])
         lm = base / "lm"
         pretrain_lm(root, "R2R", load_config("tiny", ["lm.steps=30"]).lm, lm, log=lambda *_: None)
         out = {}

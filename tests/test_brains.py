@@ -58,7 +58,7 @@ def setup(tmp_path_factory, one_thread):
     root = DatasetRoot(make_tiny_root(base / "root"))
     write_random_features(root, DIM)
     for brain in ("state", "imagination"):
-        collect_labels(root, "R2R", brain, ["train", "val_unseen"])
+        collect_labels(root, "R2R", brain, ["train", "val_seen", "val_unseen"])
     lm = base / "lm"
     pretrain_lm(root, "R2R", load_config("tiny", ["lm.steps=100", "lm.dropout=0.0"]).lm, lm, log=_quiet)
     return root, lm
