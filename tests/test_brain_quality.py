@@ -140,6 +140,9 @@ def test_eval_cli_scores_a_brain_against_its_blind_twin(tiny_brains, tmp_path, c
         assert rep["paired"][k]["vs_1"]["items"] == n
         assert all(0 <= b[k]["acc"] <= 1 for b in rep["brains"])
     assert len(rep["examples"]) == 3 and all(len(e["generated"]) == 2 for e in rep["examples"])
+    # another record's panorama: the sighted brain's outputs move, the blind twin's (no view input) do not
+    sighted, blind = (b["view_change"] for b in rep["brains"])
+    assert all(blind[k] < 1e-12 < sighted[k] for k in ("queries", "states"))  # (blind: float64 rounding)
     # each brain writes as many tokens as its labels may have (tiny preset: max_target_tokens 48)
     assert rep["decoding"] == {"no_repeat_ngram": 0, "repetition_penalty": 1.0, "max_new_tokens": [48, 48]}
     told = ["--no-repeat-ngram", "3", "--repetition-penalty", "1.2", "--max-new-tokens", "5"]

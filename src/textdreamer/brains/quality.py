@@ -17,6 +17,9 @@ position in the episode, their most frequent landmark, their most frequent room.
 (``--against``, e.g. the blind twin) is scored on the same items; the difference gets a paired
 bootstrap 95% interval.
 
+Whether a brain looks at all: ``view_change`` (:func:`view_change`), the cosine distance between its
+outputs for a record's own panorama and another record's (0 for a blind twin).
+
 The texts are what a person reads; the policy reads E_t. ``--probe N`` (state brains) fits a linear
 probe (multinomial logistic regression, :func:`fit_probe`) of the now clause's position in its episode
 from E_t (mean over the valid states and over the query rows, :func:`probe_features`) on N train
@@ -26,6 +29,7 @@ instruction, next to the majority position and the ``--against`` brains.
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections import Counter
 from pathlib import Path
@@ -203,6 +207,35 @@ def probe_features(brain, obs: Observer, records: list[dict], batch_size: int = 
     return torch.cat(rows).float()
 
 
+@torch.no_grad()
+def view_change(brain, obs: Observer, samples: list[Sample], batch_size: int = 32) -> dict[str, float]:
+    """Does the brain look? Each sample encoded twice: with its own panorama and with the next sample's
+    (its instruction, heading and candidates kept); the mean cosine distance (1 - cos) between the two
+    Q-Former query outputs ([n, d_lm], per query) and between the two E_t (mean over the valid states).
+    0: the brain's outputs do not depend on what it sees (a blind twin's: 0 but for float64 rounding)."""
+    if len(samples) < 2:
+        return {"queries": 0.0, "states": 0.0}
+    out = {"queries": [], "states": []}
+    for i in range(0, len(samples), batch_size):
+        batch = obs.batch(samples[i : i + batch_size])
+        if len(batch) < 2:
+            break
+        swapped = dataclasses.replace(batch, views=batch.views.roll(1, 0))
+        for key, fn in (("queries", brain.queries), ("states", _mean_state(brain))):
+            a, b = fn(batch).double(), fn(swapped).double()  # float64: the tiny distances above rounding
+            out[key] += (1 - F.cosine_similarity(a, b, dim=-1)).reshape(len(batch), -1).mean(1).tolist()
+    return {k: float(f"{np.mean(v):.4g}") for k, v in out.items()}  # 4 significant digits: often tiny
+
+
+def _mean_state(brain):
+    def mean_state(batch):
+        hidden, mask = brain.encode(batch)
+        m = mask.float()[..., None]
+        return (hidden * m).sum(1) / m.sum(1)
+
+    return mean_state
+
+
 def now_positions(records: list[dict], clauses: dict[str, list[str]]) -> torch.Tensor:
     """[N] the position of each state record's now clause among its episode's ``clauses`` (those of the whole
     split, :func:`now_clauses`), capped at PROBE_CLASSES - 1."""
@@ -273,8 +306,9 @@ def evaluate_brains(
                 "digest": m["best"]["digest"],
                 "blind": bool(m["config"].get("zero_visual")),
                 **summarize(s, kind),
+                "view_change": view_change(b, obs, samples, batch_size),
             }
-            for d, m, s in rows
+            for (d, m, s), (b, _) in zip(rows, loaded, strict=True)
         ],
         "most_frequent": summarize(mf_scores, kind),
         "paired": {
