@@ -103,7 +103,8 @@ def test_rerun_skips_finished_stages(tiny_run, capsys):
 def test_rerun_after_a_new_config_key_at_its_off_default_skips(tiny_run, capsys):
     """Markers written before a config key existed still count when the key is at its off default;
     a key set away from it (or any changed value) reruns the stage."""
-    from textdreamer.pipeline import Stage, _compatible
+    from textdreamer.config import compatible
+    from textdreamer.pipeline import Stage
 
     marker = tiny_run / ".stages" / "brains + cache.json"
     done = json.loads(marker.read_text())
@@ -126,9 +127,9 @@ def test_rerun_after_a_new_config_key_at_its_off_default_skips(tiny_run, capsys)
     report = json.loads((tiny_run / "report.json").read_text())
     assert all(s["skipped"] for s in report["stages"].values()), report["stages"]
     assert "[brains + cache] up to date, skipped" in capsys.readouterr().out
-    assert _compatible({"a": 1}, {"a": 1, "new": False}) and _compatible({"a": [1]}, {"a": [1], "new": []})
-    assert not _compatible({"a": 1}, {"a": 1, "new": True}) and not _compatible({"a": 1}, {"a": 2})
-    assert not _compatible({"a": 1, "gone": 0}, {"a": 1})
+    assert compatible({"a": 1}, {"a": 1, "new": False}) and compatible({"a": [1]}, {"a": [1], "new": []})
+    assert not compatible({"a": 1}, {"a": 1, "new": True}) and not compatible({"a": 1}, {"a": 2})
+    assert not compatible({"a": 1, "gone": 0}, {"a": 1})
 
 
 # R2R on the hand-made root: scanA paths whose end lies 2 m from another's start, so that the zero-shot

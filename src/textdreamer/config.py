@@ -201,3 +201,20 @@ def load_config(preset: str = "cpu", overrides: list[str] | tuple[str, ...] = ()
         if hasattr(section, "validate"):
             section.validate()
     return Config(preset=path.stem, sections=sections)
+
+
+def is_off(value) -> bool:
+    """A config value that switches nothing on."""
+    return value is None or value == 0 or value == "" or value == []  # (False == 0)
+
+
+def compatible(done, now) -> bool:
+    """True when ``now`` (a stage's inputs, a config as a dict) equals the stored ``done`` but for keys
+    ``done`` lacks whose value is off (False, 0, "", [], None): a config key added since, at a default
+    that keeps the old behaviour. Anything else (a changed value, a removed key, a new key switched on)
+    is a difference."""
+    if isinstance(done, dict) and isinstance(now, dict):
+        if done.keys() - now.keys() or any(not is_off(now[k]) for k in now.keys() - done.keys()):
+            return False
+        return all(compatible(done[k], now[k]) for k in done)
+    return done == now

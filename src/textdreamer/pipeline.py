@@ -31,7 +31,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from .config import Config, load_config
+from .config import Config, compatible, load_config
 from .data.jsonio import write_json_atomic
 from .data.root import DatasetRoot, default_work_dir
 from .errors import ConfigError
@@ -155,21 +155,6 @@ def run_jobs(jobs: dict[str, list[Call]], log_dir: Path, width: int) -> None:
         raise ConfigError(f"stage job {name} failed (exit {code}; log {log}): {lines[-1] if lines else ''}")
 
 
-def _is_off(value) -> bool:
-    return value is None or value == 0 or value == "" or value == []  # (False == 0)
-
-
-def _compatible(done, now) -> bool:
-    """True when the stage inputs ``now`` equal the stored ``done`` but for keys ``done`` lacks whose
-    value is off (False, 0, "", [], None): a config key added since, at a default that keeps the old
-    behaviour. Anything else (a changed value, a removed key, a new key switched on) is a difference."""
-    if isinstance(done, dict) and isinstance(now, dict):
-        if done.keys() - now.keys() or any(not _is_off(now[k]) for k in now.keys() - done.keys()):
-            return False
-        return all(_compatible(done[k], now[k]) for k in done)
-    return done == now
-
-
 def _run_stage(stage: Stage, marker_dir: Path, bar: tqdm, later: list[Stage]) -> None:
     """Skip the stage when its marker says it finished with the same (or compatible) inputs; else run it.
 
@@ -199,7 +184,7 @@ def _skip_or_run(stage: Stage, marker_dir: Path, bar: tqdm) -> None:
             not same
             and done.get("digest")
             and "inputs" in done
-            and _compatible(done["inputs"], json.loads(json.dumps(stage.inputs, default=str)))
+            and compatible(done["inputs"], json.loads(json.dumps(stage.inputs, default=str)))
         ):
             stage.inputs, same = done["inputs"], True  # its digest stays the stored one (the later stages get it)
         if same:

@@ -40,6 +40,7 @@ from ..brains.inputs import Observer, Sample
 from ..brains.labels import labels_path, read_labels
 from ..brains.trained import STATE, brain_digest, load_trainable
 from ..checkpoint import MODEL_FILE, STATE_FILE, read_tensors, safetensors_metadata
+from ..config import compatible
 from ..data.features import FeatureFile
 from ..data.jsonio import read_json, write_json_atomic
 from ..data.root import DatasetRoot
@@ -154,7 +155,7 @@ def train_brain(
     resumed = False
     if resume and state_file.is_file():
         meta = read_json(state_file)
-        if meta.get("config") != dataclasses.asdict(cfg) or meta.get("kind") != kind:
+        if not compatible(meta.get("config"), dataclasses.asdict(cfg)) or meta.get("kind") != kind:
             raise ConfigError(f"{state_file}: --resume with a different brain or config than the checkpoint's")
         meta, resumed = _resume(brain, loop, out, meta), True
         log(f"brain train: resuming {kind} at step {meta['step']}")
