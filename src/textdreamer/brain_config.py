@@ -68,9 +68,7 @@ class BrainConfig:
     warmup: int = 50  # linear warmup steps
     grad_clip: float = 1.0  # gradient norm clip
     eval_every: int = 250  # steps between validation and checkpoint
-    val_split: str = (
-        "val_seen"  # labels split of the validation that picks the best checkpoint (never val_unseen: it reports)
-    )
+    val_split: str = "val_seen"  # labels split of the validation picking the best checkpoint (not val_unseen)
     max_val_records: int = 256  # validation records (a fixed, seeded sample)
     max_train_records: int = 0  # cap on training records (0: all)
     max_new_tokens: int = 0  # generation length for explain and text metrics (0: max_target_tokens, the labels' length)
