@@ -79,7 +79,7 @@ def format_report(table: dict, stages: list, title: str, result: dict | None = N
         for kind, b in (result.get("brains") or {}).items():
             if b and b.get("val_loss") is not None:
                 lines.append(
-                    f"- {kind} brain: val_unseen loss {b['val_loss']:.3f}, token accuracy "
+                    f"- {kind} brain: {b.get('val_split', 'val_unseen')} loss {b['val_loss']:.3f}, token accuracy "
                     f"{100 * b['val_token_acc']:.1f}% after {b['step']} steps"
                 )
     if result.get("zero_shot"):
@@ -179,13 +179,15 @@ def _json_or_none(path: Path, keys: tuple[str, ...]) -> dict | None:
 
 
 def _brain_summary(brain_dir: Path) -> dict | None:
-    """Best validation of a trained brain (loss and token accuracy on val_unseen labels)."""
-    st = _json_or_none(brain_dir / "state.json", ("step", "best", "wall_s"))
+    """Best validation of a trained brain (loss and token accuracy on its ``brain.val_split`` labels;
+    val_unseen for brains trained before that default became val_seen)."""
+    st = _json_or_none(brain_dir / "state.json", ("step", "best", "wall_s", "config"))
     if st is None or not st.get("best"):
-        return st
+        return st and {k: v for k, v in st.items() if k != "config"}
     best = st["best"]
     return {
         "step": st["step"],
+        "val_split": (st.get("config") or {}).get("val_split", "val_unseen"),
         "val_loss": best.get("val_loss"),
         "val_token_acc": best.get("val_token_acc"),
         "wall_s": st.get("wall_s"),
