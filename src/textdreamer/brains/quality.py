@@ -202,9 +202,14 @@ def probe_features(brain, obs: Observer, records: list[dict], batch_size: int = 
         hidden, mask = brain.encode(
             obs.batch([Sample(r["instruction"], r["scan"], r["viewpoint"], float(r["heading"])) for r in rs])
         )
-        m = mask.float()[..., None]
-        rows.append(torch.cat([(hidden * m).sum(1) / m.sum(1), hidden[:, : brain.num_queries].mean(1)], 1))
+        rows.append(torch.cat([masked_mean(hidden, mask), hidden[:, : brain.num_queries].mean(1)], 1))
     return torch.cat(rows).float()
+
+
+def masked_mean(hidden: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """[B, d] the mean of hidden [B, m, d] over the valid rows of mask [B, m]."""
+    m = mask.to(hidden.dtype)[..., None]
+    return (hidden * m).sum(1) / m.sum(1)
 
 
 @torch.no_grad()
@@ -221,19 +226,14 @@ def view_change(brain, obs: Observer, samples: list[Sample], batch_size: int = 3
         if len(batch) < 2:
             break
         swapped = dataclasses.replace(batch, views=batch.views.roll(1, 0))
-        for key, fn in (("queries", brain.queries), ("states", _mean_state(brain))):
-            a, b = fn(batch).double(), fn(swapped).double()  # float64: the tiny distances above rounding
-            out[key] += (1 - F.cosine_similarity(a, b, dim=-1)).reshape(len(batch), -1).mean(1).tolist()
+        pairs = {
+            "queries": (brain.queries(batch), brain.queries(swapped)),
+            "states": (masked_mean(*brain.encode(batch)), masked_mean(*brain.encode(swapped))),
+        }
+        for key, (a, b) in pairs.items():  # float64: the tiny distances above rounding
+            dist = 1 - F.cosine_similarity(a.double(), b.double(), dim=-1)
+            out[key] += dist.reshape(len(batch), -1).mean(1).tolist()
     return {k: float(f"{np.mean(v):.4g}") for k, v in out.items()}  # 4 significant digits: often tiny
-
-
-def _mean_state(brain):
-    def mean_state(batch):
-        hidden, mask = brain.encode(batch)
-        m = mask.float()[..., None]
-        return (hidden * m).sum(1) / m.sum(1)
-
-    return mean_state
 
 
 def now_positions(records: list[dict], clauses: dict[str, list[str]]) -> torch.Tensor:

@@ -226,7 +226,7 @@ class ATDInjection(nn.Module):
     ``forward(node_emb [B, S, H], tokens: BrainTokens, mask=None)`` -> [B, S, H]. With ``record = True``
     the last call's SGCA attention maps are kept in ``last_attentions`` (list per layer of [B, Nq, Mkv])
     and SGCA's inputs in ``last_sgca_inputs`` (state [B, Ns, H], imagine [B, Mi, H] and their masks), which
-    :meth:`sgca_attentions` can recombine (another step's state on these keys).
+    ``sgca`` can be called on recombined (another step's state on these keys).
     """
 
     def __init__(
@@ -286,11 +286,6 @@ class ATDInjection(nn.Module):
             self.last_attentions = [a.detach() for a in attentions]
             self.last_sgca_inputs = tuple(x.detach() if x is not None else None for x in inputs)
         return out, mask
-
-    def sgca_attentions(self, state, imagine, state_mask=None, imagine_mask=None) -> list[torch.Tensor]:
-        """SGCA's attention maps (per layer [B, Nq, Mkv]) for SGCA inputs as ``last_sgca_inputs`` holds them,
-        e.g. one step's state with another step's imagination."""
-        return self.sgca(state, imagine, state_mask, imagine_mask)[2]
 
     def forward(self, node_emb: torch.Tensor, tokens: BrainTokens, mask: torch.Tensor | None = None) -> torch.Tensor:
         kv_tokens, kv_mask = self.fused_tokens(tokens)

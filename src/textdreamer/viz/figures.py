@@ -27,6 +27,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 from ..agents.explain import has_sgca, trace_episode
 from ..agents.policy import init_source, load_policy_agent
@@ -231,12 +232,10 @@ def attention_maps(
 def swap_state(injection, other: tuple, own: tuple) -> list[np.ndarray]:
     """SGCA attention (per layer [Ns', Mi]) of one step's imagination keys ``own`` attended by another
     step's state ``other`` (each ``ExplainStep.sgca_inputs``: state [Ns, H], imagine [Mi, H], their masks)."""
-    import torch
-
     state, _, state_mask, _ = other
     _, imagine, _, imagine_mask = own
     with torch.no_grad():
-        maps = injection.sgca_attentions(
+        _, _, maps = injection.sgca(
             state[None],
             imagine[None],
             None if state_mask is None else state_mask[None],
