@@ -363,6 +363,36 @@ def test_embedding_cache_hits_identical(setup, tmp_path):
         assert hidden.shape[0] == len(qs) and mask.sum(1).tolist() == [len(g) for g in got]
 
 
+def test_embedding_cache_keys_hold_the_instruction_text(setup, tmp_path, capsys):
+    """R4R's ``0_0`` is not R2R's ``0_0``: a query of the same instr_id with another text is a miss and
+    gets its own states (keyed by instr_id alone it was served the first text's); entries written with
+    keys of instr_id alone are not read, with one notice."""
+    brain, obs, ep, qs = _cached_brain(setup, tmp_path / "b", 4)
+    other = "Go up the stairs, then wait by the blue door."
+    twins = [Query(q.instr_id, other, q.scan, q.viewpoint, q.heading) for q in qs]
+    path = tmp_path / "cache.h5"
+    with EmbeddingCache(path, brain, obs, mode="a") as cache:
+        first = cache.get(qs)
+        second = cache.get(twins)
+        assert (cache.hits, cache.misses) == (0, 2 * len(qs))
+        direct = brain.encode(obs.batch([Sample(other, q.scan, q.viewpoint, q.heading) for q in twins[:1]]))[0][0]
+        assert torch.allclose(second[0], direct[: len(second[0])], atol=1e-2)
+        assert not torch.allclose(first[0][-4:], second[0][-4:], atol=1e-2)  # (same length: the prompt's end differs)
+    with h5py.File(path, "a") as f:  # the file as written before the text keys: bare instr_ids
+        part = f[f"{brain.digest}/@packed/000000"]
+        keys = [k.split("#", 1)[0] + "/" + k.split("/", 1)[1] for k in part["keys"].asstr()[()]]
+        del part["keys"]
+        part["keys"] = np.array(keys, dtype=h5py.string_dtype())
+        del f[f"{brain.digest}/@packed/000001"]
+    capsys.readouterr()
+    with EmbeddingCache(path, brain, obs, mode="r") as r:
+        got = r.get(twins)
+        assert (r.hits, r.misses) == (0, len(qs)) and r.old_keys == len(qs)
+        assert all(torch.equal(a, b) for a, b in zip(got, second))
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "keyed by instr_id alone" in err and str(path) in err
+
+
 def test_pooled_cache_holds_the_states_the_policy_pools(setup, tmp_path, capsys):
     """``pool=P`` keeps each entry pooled into P segments in a group of its own: pooling it again (what
     ATDInjection does with policy.brain_tokens = P) changes nothing, and it matches pooling the unpooled

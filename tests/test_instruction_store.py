@@ -39,8 +39,8 @@ def test_second_cache_reads_the_store_and_encodes_nothing(tmp_path):
     second = instruction_cache(enc, tmp_path)
     second.add(ITEMS)
     assert enc.calls == 0 and second.encoded == 0
-    a, ma = first.batch([i for i, _ in ITEMS])
-    b, mb = second.batch([i for i, _ in ITEMS])
+    a, ma = first.batch([i for i, _ in ITEMS], [t for _, t in ITEMS])
+    b, mb = second.batch([i for i, _ in ITEMS], [t for _, t in ITEMS])
     assert torch.equal(a, b) and torch.equal(ma, mb)
     assert ma.sum(1).tolist() == [4, 7, 4]
 
@@ -61,7 +61,8 @@ def test_fingerprint_change_reencodes(tmp_path):
     assert enc.calls == 3  # nothing of enc-a's store was read
     fresh = InstructionCache(CountingEncoder("enc-b", scale=2.0))
     fresh.add(ITEMS)
-    assert torch.equal(cache.batch(["1_1"])[0], fresh.batch(["1_1"])[0])
+    text = [ITEMS[1][1]]
+    assert torch.equal(cache.batch(["1_1"], text)[0], fresh.batch(["1_1"], text)[0])
 
 
 def test_batch_time_misses_are_not_stored(tmp_path):
@@ -82,12 +83,12 @@ def test_bad_part_is_one_line_naming_the_file(tmp_path):
 
 def test_part_of_another_encoder_is_rejected(tmp_path):
     store = InstructionStore(tmp_path / "s", "enc-a", 8)
-    store.write({"1_0": torch.zeros(2, 8, dtype=torch.float16)})
+    store.write({"1_0#x": torch.zeros(2, 8, dtype=torch.float16)})
     part = store.parts()[0]
     with h5py.File(part, "a") as f:
         f.attrs["fingerprint"] = "enc-z"
     with pytest.raises(DataError, match="fingerprint"):
-        store.read({"1_0"})
+        store.read({"1_0#x"})
 
 
 def test_weights_fingerprint_sees_same_size_weight_changes(tmp_path):
@@ -97,3 +98,30 @@ def test_weights_fingerprint_sees_same_size_weight_changes(tmp_path):
         (d / "config.json").write_text("{}")
         (d / "model.safetensors").write_bytes(name.encode() * 100)
     assert weights_fingerprint(str(tmp_path / "a")) != weights_fingerprint(str(tmp_path / "b"))
+
+
+def test_same_instr_id_of_another_dataset_gets_its_own_tokens(tmp_path):
+    """R4R numbers its paths like R2R (``0_0``): with the store filled by one dataset, the other dataset's
+    instruction of the same id must be encoded from its own text (keyed by instr_id alone, it was served
+    the first text's tokens)."""
+    r2r, r4r = [("0_0", "walk past the sofa")], [("0_0", "go up the stairs and wait by the door")]
+    instruction_cache(CountingEncoder(), tmp_path).add(r2r)
+    enc = CountingEncoder()
+    cache = instruction_cache(enc, tmp_path)
+    cache.add(r4r)
+    assert enc.calls == 1
+    own, mask = cache.batch(["0_0"], [r4r[0][1]])
+    fresh = InstructionCache(CountingEncoder())
+    assert torch.equal(own, fresh.batch(["0_0"], [r4r[0][1]])[0]) and int(mask.sum()) == 9
+    assert int(cache.batch(["0_0"], [r2r[0][1]])[1].sum()) == 4  # both texts, side by side
+
+
+def test_parts_keyed_by_instr_id_alone_are_not_read(tmp_path, capsys):
+    """A part written before the text keys (bare instr_ids, no ``keys`` attribute) is ignored with one notice."""
+    store = InstructionStore(tmp_path / "s", "enc-a", 8)
+    store.write({"0_0#x": torch.zeros(2, 8, dtype=torch.float16)})
+    with h5py.File(store.parts()[0], "a") as f:
+        del f.attrs["keys"]
+    assert store.read({"0_0#x"}) == {}
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "keyed by instr_id alone" in err and str(store.parts()[0]) in err

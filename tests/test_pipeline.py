@@ -68,6 +68,7 @@ def test_trained_rows_are_scored_on_their_own_validation_and_read_the_instructio
     from textdreamer.agents.base import run_agent
     from textdreamer.agents.policy import resolve_checkpoint
     from textdreamer.agents.registry import make_agent
+    from textdreamer.data.annotations import text_key
     from textdreamer.data.root import DatasetRoot
     from textdreamer.eval.leaderboard import read_leaderboard
     from textdreamer.policy.instruction import InstructionStore, MiniLMInstructionEncoder
@@ -88,7 +89,7 @@ def test_trained_rows_are_scored_on_their_own_validation_and_read_the_instructio
             fresh = run_agent(make_agent(str(run_dir), root), root, episodes, progress=False)
             assert steps(fresh) == steps(stored), (label, split)
     cfg = json.loads((tiny_run / "policy" / "baseline" / "run.json").read_text())["config"]
-    ids = {iid for iid, _ in instruction_items(*run_episodes(root, "SYN", SimpleNamespace(**cfg["train"])))}
+    ids = {text_key(*item) for item in instruction_items(*run_episodes(root, "SYN", SimpleNamespace(**cfg["train"])))}
     store = InstructionStore.for_root(root.work, MiniLMInstructionEncoder(max_len=cfg["policy"]["text_max_len"]))
     assert ids and set(store.read(ids)) == ids
 

@@ -9,7 +9,7 @@ import stat
 import pytest
 
 from textdreamer.cli import main
-from textdreamer.data.r4r import make_r4r_split
+from textdreamer.data.r4r import PATH_ID_BASE, make_r4r_split
 from textdreamer.data.root import DatasetRoot, default_work_dir
 from textdreamer.errors import ConfigError, DataError
 
@@ -69,7 +69,7 @@ def test_hand_checked_join(r2r_root):
     assert len(out) == len(EXPECTED)
     for k, (rec, (first, second, path, dist, instrs, sp)) in enumerate(zip(out, EXPECTED)):
         assert list(rec) == sorted(rec)
-        assert rec["path_id"] == k and (rec["first_path_id"], rec["second_path_id"]) == (first, second)
+        assert rec["path_id"] == PATH_ID_BASE + k and (rec["first_path_id"], rec["second_path_id"]) == (first, second)
         assert rec["path"] == path and rec["instructions"] == instrs
         assert rec["shortest_path"] in (sp if isinstance(sp[0], list) else [sp])
         assert rec["distance"] == pytest.approx(dist)
@@ -97,7 +97,7 @@ def test_loads_through_root_and_deterministic(r2r_root, capsys):
     root = DatasetRoot(r2r_root)
     assert "val_seen" in root.datasets()["R4R"]
     eps = root.episodes("R4R", "val_seen")  # validates every step as an edge
-    assert [e.instr_id for e in eps][:4] == ["0_0", "1_0", "1_1", "2_0"]
+    assert [e.instr_id for e in eps][:4] == ["100000_0", "100001_0", "100001_1", "100002_0"]  # never R2R's ids
     assert eps[1].instruction == "A1. B." and eps[1].extra["first_path_id"] == 10
 
 
@@ -108,7 +108,7 @@ def test_max_per_split_subset(r2r_root):
     b = _read(make_r4r_split(root, "val_seen", seed=3, max_paths=3).file)
     assert a == b and len(a) == 3
     ids = [r["path_id"] for r in a]
-    assert ids == sorted(ids) and all(r == full[r["path_id"]] for r in a)
+    assert ids == sorted(ids) and all(r == full[r["path_id"] - PATH_ID_BASE] for r in a)
     assert _read(make_r4r_split(root, "val_seen", max_paths=100).file) == full
 
 

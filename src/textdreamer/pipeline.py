@@ -539,6 +539,7 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
         )
     rc = cfg.run
     cache = {
+        "keys": "text",  # entries keyed by instruction text (brains.cache.Query.key): older caches are refilled
         "hops": rc.cache_hops,
         "splits": rc.cache_splits,
         "path_headings": rc.cache_path_headings,

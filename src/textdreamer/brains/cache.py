@@ -1,7 +1,8 @@
 """Persistent cache of brain encoder states (State E_t / Imagine E_t) for stage 2.
 
 A brain's ``encode`` depends only on (instruction, viewpoint, heading bin) (see :mod:`inputs`), so its
-output is stored once per key ``{instr_id}/{scan}_{viewpoint}_{heading bin}``, packed: every write of
+output is stored once per key ``{instr_id}#{text digest}/{scan}_{viewpoint}_{heading bin}`` (the
+instruction's text in the key: an instr_id alone names other texts in other datasets), packed: every write of
 the one writer adds a *part*, three contiguous datasets::
 
     /{brain digest}/@packed/{part:06d}/rows     [R, d_lm] float16   the entries' rows, one after another
@@ -49,7 +50,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..data.annotations import Episode
+from ..data.annotations import Episode, text_key
 from ..data.features import FeatureFile
 from ..errors import ConfigError, DataError
 from .brain import Brain
@@ -95,8 +96,9 @@ class Query:
     heading: float
 
     def key(self) -> str:
-        """The entry's key within one brain's entries: ``{instr_id}/{scan}_{viewpoint}_{heading bin}``."""
-        iid = self.instr_id.replace("/", "|")
+        """The entry's key within one brain's entries: ``{text key}/{scan}_{viewpoint}_{heading bin}``, the
+        text key ``{instr_id}#{text digest}`` (:func:`~textdreamer.data.annotations.text_key`)."""
+        iid = text_key(self.instr_id, self.instruction).replace("/", "|")
         return f"{iid}/{self.scan}_{self.viewpoint}_{heading_bin(self.heading)}"
 
     def path(self, digest: str) -> str:
@@ -165,6 +167,7 @@ class EmbeddingCache:
         self.unpooled: dict[str, tuple[int, int, int]] = {}  # pool > 0: the brain's unpooled entries, by their key
         self.parts: list = []  # each part's rows: np.memmap (reader) or h5py.Dataset (writer)
         self.legacy = False  # the file holds per-key datasets of this brain (earlier versions)
+        self.old_keys = 0  # indexed entries keyed by instr_id alone (before the text digest): never asked for
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = open(f"{self.path}.lock", "a+")
         try:
@@ -192,7 +195,7 @@ class EmbeddingCache:
         cache also indexes the brain's unpooled entries (``unpooled``): they serve it, pooled on read."""
         group = self._h5.get(self.group)
         if group is not None:
-            self.legacy = any(name != PACKED for name in group)
+            self.legacy = any(name != PACKED and "#" in name for name in group)  # (older per-key groups: not asked for)
             self._index_parts(group, self.group, self.index, drop_incomplete=self.mode == "a")
         plain = self._h5.get(self.brain.digest) if self.pool else None
         if plain is not None:
@@ -227,6 +230,14 @@ class EmbeddingCache:
         prefix = f"{name}/"
         for k, a, b in zip(keys, offsets[:-1].tolist(), offsets[1:].tolist()):
             index[prefix + k] = (ix, a, b)
+        old = sum("#" not in k.split("/", 1)[0] for k in keys)
+        if old and not self.old_keys:
+            print(
+                f"textdreamer: {self.path}: entries keyed by instr_id alone (written before 2026-12-21) are not "
+                "read; their states are encoded again on demand",
+                file=sys.stderr,
+            )
+        self.old_keys += old
 
     def repack(self, chunk: int = 4096, progress: bool = True) -> int:
         """Move this brain's per-key entries (the layout of earlier versions) into packed parts, ``chunk``

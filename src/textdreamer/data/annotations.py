@@ -7,6 +7,7 @@ is ``{path_id}_{objId}``). SYN records also carry ``sub_instructions``: one list
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,6 +40,17 @@ class Episode:
     @property
     def goal(self) -> str:
         return self.path[-1]
+
+
+def text_digest(text: str) -> str:
+    """sha256 (12 hex) of an instruction's text: part of every key of what is computed from it."""
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def text_key(instr_id: str, text: str) -> str:
+    """``{instr_id}#{text digest}``: the key of an instruction's cached encodings. An instr_id alone is not
+    one (R4R's ``0_0`` and R2R's ``0_0`` are other instructions; two datasets can share a root's caches)."""
+    return f"{instr_id}#{text_digest(text)}"
 
 
 def annotation_file(root: str | Path, dataset: str, split: str) -> Path:

@@ -24,8 +24,9 @@ threshold). Written here from that description, not copied:
 7. ``instructions``: every pairing ``a + b`` for ``a`` in first's and ``b`` in second's instructions,
    first-major (3 x 3 = 9 for most R2R paths), concatenated with no separator: R2R instructions mostly
    end in ``". "``, so the seam reads ``"... stop. Walk ..."``.
-8. ``heading = first.heading``; ``scan``; ``path_id`` = index of the record in the split's full output
-   (0, 1, ...), so instr_ids are ``{path_id}_{j}``; extra fields ``shortest_path_distance`` and
+8. ``heading = first.heading``; ``scan``; ``path_id`` = :data:`PATH_ID_BASE` + the index of the record in
+   the split's full output (100000, 100001, ...; the reference numbers them 0, 1, ..., which R2R's own
+   path_ids reuse: R2R and R4R instr_ids ``{path_id}_{j}`` never meet here); extra fields ``shortest_path_distance`` and
    ``shortest_path`` (from the joined path's start to its goal), ``first_path_id``, ``second_path_id``.
    Keys are written in sorted order, like the reference's ``json.dump(sort_keys=True)``.
 
@@ -94,15 +95,21 @@ def _r2r_records(root: DatasetRoot, split: str) -> list[dict]:
     return records
 
 
+PATH_ID_BASE = 100_000  # R4R's first path_id: above every R2R path_id (at most 7,323), so no instr_id is shared
+
+
 def join_r2r(
     root: DatasetRoot, records: list[dict], threshold: float = DISTANCE_THRESHOLD, desc: str = "r4r"
 ) -> tuple[list[dict], int]:
     """Join R2R path records into R4R records (module docstring, rules 2-8).
 
     Returns:
-        the joined records (``path_id`` = 0, 1, ... in generation order) and the number of ordered pairs
-        considered.
+        the joined records (``path_id`` = PATH_ID_BASE + 0, 1, ... in generation order) and the number of
+        ordered pairs considered.
     """
+    top = max((int(r["path_id"]) for r in records), default=-1)
+    if top >= PATH_ID_BASE:
+        raise DataError(f"R2R path_id {top}: not below {PATH_ID_BASE}, R4R's first path_id (they would collide)")
     by_scan: dict[str, list[dict]] = {}
     for rec in records:
         by_scan.setdefault(rec["scan"], []).append(rec)
@@ -123,7 +130,7 @@ def join_r2r(
                 "distance": float(first["distance"]) + float(gap[a, b]) + float(second["distance"]),
                 "instructions": [x + y for x in first["instructions"] for y in second["instructions"]],
                 "heading": first["heading"],
-                "path_id": len(out),
+                "path_id": PATH_ID_BASE + len(out),
                 "scan": scan,
                 "shortest_path_distance": g.distance(path[0], path[-1]),
                 "shortest_path": g.shortest_path(path[0], path[-1]),

@@ -1,10 +1,11 @@
-"""Instruction encoders behind one interface, and a per-instr_id cache of their tokens.
+"""Instruction encoders behind one interface, and a cache of their tokens keyed by instruction text.
 
 The policy never sees an encoder directly: it gets token states [B, L, D_txt] and a mask from an
 :class:`InstructionEncoder` (frozen: no gradients flow back). The baseline uses frozen MiniLM token
 states; ATD will plug in the brains' LM encoder with the same two members (``dim``, ``encode``).
-Because the encoder is frozen, tokens are computed once per instruction and cached by instr_id
-(trimmed to their length, float16 on the host). With a store directory (:class:`InstructionStore`,
+Because the encoder is frozen, tokens are computed once per instruction and cached by
+``{instr_id}#{text digest}`` (:func:`~textdreamer.data.annotations.text_key`; trimmed to their length, float16
+on the host): an instr_id alone names another text in another dataset (R4R's ``0_0`` is not R2R's). With a store directory (:class:`InstructionStore`,
 ``{root work}/instructions/{encoder fingerprint}/``) they are computed once per dataset split and
 machine, like the view features: every later run and evaluation reads them from HDF5.
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import uuid
 from functools import cache
 from pathlib import Path
@@ -26,6 +28,7 @@ from tqdm import tqdm
 
 from ..brains.backbone import load_backbone
 from ..brains.trained import lm_path
+from ..data.annotations import text_key
 from ..data.text_encoder import MiniLMEncoder
 from ..errors import ConfigError, DataError
 from ..policy_config import TEXT_ENCODERS as ENCODERS
@@ -132,18 +135,24 @@ def make_instruction_encoder(name: str, max_len: int, cfg=None) -> InstructionEn
     raise ConfigError(f"policy.text_encoder: unknown instruction encoder {name!r} (choose from {', '.join(ENCODERS)})")
 
 
+KEYS = "instr_id#text-sha256"  # what a store part's ids are (the ``keys`` attribute of the parts written since)
+
+
 class InstructionStore:
     """Instruction token states of one encoder on disk: a directory of HDF5 parts, each written once
     (atomically) and never changed, so several processes can share it.
 
-    Part layout: ``ids`` [n] utf-8 strings, ``offsets`` [n + 1] int64, ``tokens`` [sum L_i, D] float16
-    (instruction i = ``tokens[offsets[i]:offsets[i+1]]``); attributes ``fingerprint`` and ``dim``.
-    The directory name is the encoder's fingerprint: another encoder (or other weights) never
-    reads these entries. A part that is not readable is a one-line :class:`DataError` naming it.
+    Part layout: ``ids`` [n] utf-8 strings (text keys ``{instr_id}#{text digest}``), ``offsets`` [n + 1]
+    int64, ``tokens`` [sum L_i, D] float16 (instruction i = ``tokens[offsets[i]:offsets[i+1]]``); attributes
+    ``fingerprint``, ``dim`` and ``keys`` (= :data:`KEYS`). The directory name is the encoder's fingerprint:
+    another encoder (or other weights) never reads these entries. A part written before the keys held the
+    text (no ``keys`` attribute: bare instr_ids, which R2R and R4R share) is not read: its instructions are
+    encoded again, with a one-line notice. A part that is not readable is a one-line :class:`DataError`.
     """
 
     def __init__(self, path: str | Path, fingerprint: str, dim: int):
         self.path, self.fingerprint, self.dim = Path(path), fingerprint, dim
+        self._old_parts_noted = False
 
     @classmethod
     def for_root(cls, work_dir: str | Path, encoder) -> InstructionStore:
@@ -162,6 +171,9 @@ class InstructionStore:
             try:
                 with h5py.File(part, "r") as f:
                     fp, dim = f.attrs.get("fingerprint"), int(f.attrs.get("dim", -1))
+                    if f.attrs.get("keys") != KEYS:
+                        self._note_old_part(part)
+                        continue
                     ids = [x.decode() if isinstance(x, bytes) else str(x) for x in f["ids"][()]]
                     offsets = f["offsets"][()]
                     rows = [k for k, i in enumerate(ids) if i in wanted and i not in out]
@@ -180,8 +192,17 @@ class InstructionStore:
                 out[ids[k]] = torch.from_numpy(tokens[offsets[k] : offsets[k + 1]].copy())
         return out
 
+    def _note_old_part(self, part: Path) -> None:
+        if not self._old_parts_noted:
+            print(
+                f"textdreamer: {part}: keyed by instr_id alone (written before 2026-12-21); not read, "
+                "its instructions are encoded again",
+                file=sys.stderr,
+            )
+        self._old_parts_noted = True
+
     def write(self, entries: dict[str, torch.Tensor]) -> Path | None:
-        """Write ``entries`` ({instr_id: [L, D] float16}) as a new part; returns its path."""
+        """Write ``entries`` ({text key: [L, D] float16}) as a new part; returns its path."""
         if not entries:
             return None
         self.path.mkdir(parents=True, exist_ok=True)
@@ -195,7 +216,7 @@ class InstructionStore:
                 f.create_dataset("ids", data=np.array(ids, dtype=h5py.string_dtype()))
                 f.create_dataset("offsets", data=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64))
                 f.create_dataset("tokens", data=torch.cat([entries[i] for i in ids]).numpy())
-                f.attrs["fingerprint"], f.attrs["dim"] = self.fingerprint, self.dim
+                f.attrs["fingerprint"], f.attrs["dim"], f.attrs["keys"] = self.fingerprint, self.dim, KEYS
             os.replace(tmp, final)
         finally:
             if tmp.exists():
@@ -204,7 +225,7 @@ class InstructionStore:
 
 
 class InstructionCache:
-    """Encoded instructions by instr_id; ``batch`` pads a list of them.
+    """Encoded instructions by text key (``{instr_id}#{text digest}``); ``batch`` pads a list of them.
 
     Args:
         encoder: any :class:`InstructionEncoder`.
@@ -216,7 +237,7 @@ class InstructionCache:
     def __init__(self, encoder: InstructionEncoder, batch_size: int = 128, store: InstructionStore | None = None):
         self.encoder, self.batch_size, self.store = encoder, batch_size, store
         self.dim = encoder.dim
-        self._tokens: dict[str, torch.Tensor] = {}  # instr_id -> [L_i, D_txt] float16
+        self._tokens: dict[str, torch.Tensor] = {}  # text key -> [L_i, D_txt] float16
         self.encoded = 0  # instructions this cache ran the encoder on (the rest came from the store)
 
     def __len__(self) -> int:
@@ -225,10 +246,10 @@ class InstructionCache:
     def add(self, items: list[tuple[str, str]], progress: bool = False, persist: bool = True) -> None:
         """Encode the (instr_id, text) pairs not cached yet (reading the store first, when there is one;
         ``persist``: write what was encoded to the store)."""
-        todo_map = {iid: text for iid, text in items if iid not in self._tokens}
+        todo_map = {k: text for k, text in ((text_key(i, t), t) for i, t in items) if k not in self._tokens}
         if self.store is not None and todo_map:
             self._tokens.update(self.store.read(set(todo_map)))
-            todo_map = {iid: text for iid, text in todo_map.items() if iid not in self._tokens}
+            todo_map = {k: text for k, text in todo_map.items() if k not in self._tokens}
         todo = sorted(todo_map.items(), key=lambda kv: len(kv[1]))  # similar lengths per call: less padding
         bar = tqdm(
             total=len(todo), desc="encode instructions", unit="instr", disable=not progress or not todo, mininterval=2.0
@@ -238,8 +259,8 @@ class InstructionCache:
             chunk = todo[start : start + self.batch_size]
             with torch.no_grad():
                 tokens, mask = self.encoder.encode([text for _, text in chunk])
-            for (iid, _), tok, m in zip(chunk, tokens, mask):
-                new[iid] = tok[m].to(torch.float16).cpu()
+            for (key, _), tok, m in zip(chunk, tokens, mask):
+                new[key] = tok[m].to(torch.float16).cpu()
             bar.update(len(chunk))
         bar.close()
         self._tokens.update(new)
@@ -247,14 +268,14 @@ class InstructionCache:
         if self.store is not None and persist:
             self.store.write(new)
 
-    def batch(self, instr_ids: list[str], texts: list[str] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(tokens [B, L, D_txt] float32, mask [B, L] bool) for ``instr_ids``; encodes missing ones
-        from ``texts`` (KeyError when one is missing and no text is given)."""
-        if texts is not None:
-            missing = [(i, t) for i, t in zip(instr_ids, texts) if i not in self._tokens]
-            if missing:  # e.g. a custom instruction: kept in memory, not stored
-                self.add(missing, persist=False)
-        rows = [self._tokens[i] for i in instr_ids]
+    def batch(self, instr_ids: list[str], texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(tokens [B, L, D_txt] float32, mask [B, L] bool) of the instructions (instr_id, text); the ones
+        not cached yet (e.g. a custom instruction) are encoded and kept in memory, not stored."""
+        keys = [text_key(i, t) for i, t in zip(instr_ids, texts, strict=True)]
+        missing = [(i, t) for i, t, k in zip(instr_ids, texts, keys) if k not in self._tokens]
+        if missing:
+            self.add(missing, persist=False)
+        rows = [self._tokens[k] for k in keys]
         length = max(r.shape[0] for r in rows)
         out = torch.zeros(len(rows), length, self.dim)
         mask = torch.zeros(len(rows), length, dtype=torch.bool)
