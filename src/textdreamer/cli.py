@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "textdreamer.commands.viz",  # plot house, plot episode
     "textdreamer.commands.policy",  # policy train
     "textdreamer.commands.explain",  # explain
+    "textdreamer.commands.view",  # view (HTML episode viewer)
     "textdreamer.commands.brains",  # lm pretrain, labels collect, brain train, brain explain
     "textdreamer.pipeline",  # run
     "textdreamer.ablate",  # ablate
