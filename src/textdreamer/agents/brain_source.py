@@ -22,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+from ..brains.backbone import lm_width
 from ..brains.cache import EmbeddingCache, Query
 from ..brains.inputs import Observer, Sample
 from ..brains.trained import STATE, lm_path, load_brain
@@ -139,7 +140,7 @@ class BrainSource:
             if self.serve == "cache":
                 cache_file = cfg.brain_cache or str(Path(path) / "cache.h5")
                 self.caches[kind] = EmbeddingCache(cache_file, brain, self.observer, mode="r", pool=cfg.cache_pool)
-        dims = {b.lm.config.d_model for b in self.brains.values()}
+        dims = {lm_width(b.lm) for b in self.brains.values()}
         if len(dims) > 1:
             raise ConfigError("policy.state_brain and policy.imagination_brain sit on LMs of different widths")
         self.dim = dims.pop() if dims else 0

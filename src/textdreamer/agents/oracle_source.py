@@ -28,7 +28,7 @@ from pathlib import Path
 
 import torch
 
-from ..brains.backbone import load_backbone
+from ..brains.backbone import lm_states, load_backbone
 from ..brains.directions import candidates, heading_bin, snap_heading
 from ..brains.labels import CaptionTeacher, make_teacher, oracle_step, path_items, read_labels
 from ..brains.trained import lm_path
@@ -47,8 +47,8 @@ class LMTextEncoder:
     """Frozen T5 encoder states of texts, memoised per text (LRU of ``memo_bytes``)."""
 
     def __init__(self, backbone, memo_bytes: int = MEMO_BYTES):
-        self.tokenizer, self.encoder = backbone.tokenizer, backbone.lm.get_encoder()
-        self.dim, self.memo_bytes = backbone.lm.config.d_model, memo_bytes
+        self.tokenizer, self.lm = backbone.tokenizer, backbone.lm
+        self.dim, self.memo_bytes = backbone.d_model, memo_bytes
         self._memo: OrderedDict[str, torch.Tensor] = OrderedDict()
         self._bytes = 0
         self.hits = self.misses = 0
@@ -57,9 +57,9 @@ class LMTextEncoder:
     def _encode(self, texts: list[str]) -> list[torch.Tensor]:
         """Per text its states [L_i, d_lm] (L_i: its tokens, </s> included; no truncation)."""
         enc = self.tokenizer(texts, padding=True, return_tensors="pt")
-        dev = next(self.encoder.parameters()).device
+        dev = next(self.lm.parameters()).device
         ids, mask = enc["input_ids"].to(dev), enc["attention_mask"].to(dev)
-        hidden = self.encoder(input_ids=ids, attention_mask=mask).last_hidden_state.float().cpu()
+        hidden = lm_states(self.lm, mask, input_ids=ids).float().cpu()
         return [hidden[b, : int(n)].clone() for b, n in enumerate(mask.sum(1).tolist())]
 
     def _put(self, text: str, states: torch.Tensor) -> None:

@@ -1,4 +1,9 @@
-"""The frozen LM backbone: one loader for a Flan-T5, an InstructBLIP-Flan-T5 or a MiniLM-T5 checkpoint directory.
+"""The frozen LM backbone: one loader for every LM a brain runs on.
+
+Encoder-decoder: a Flan-T5, an InstructBLIP-Flan-T5 or a MiniLM-T5 checkpoint directory. Decoder-only
+(InstructBLIP-Vicuna's layout, :mod:`.brain`): any local causal-LM directory transformers knows
+(``model_type`` llama, mistral, gemma3_text, qwen2, ...: SmolLM2, Vicuna, Gemma; the packaged LLMs
+converted by :mod:`.llm_sources`) and InstructBLIP-Vicuna checkpoints (a causal ``text_config``).
 
 Two sources, one code path: the embedded LM (``textdreamer lm pretrain``) is saved with
 ``save_pretrained`` as a plain ``T5ForConditionalGeneration`` directory, exactly like a downloaded
@@ -11,7 +16,8 @@ cross-attend to pre-extracted view features instead). A ``model_type: "minilm_t5
 MiniLM WordPiece tokenizer) loads as a :class:`~.minilm_lm.MiniLMT5ForConditionalGeneration`, which the
 brains use exactly like a T5.
 
-The returned LM is frozen: ``requires_grad`` False on every parameter and eval mode.
+The returned LM is frozen: ``requires_grad`` False on every parameter and eval mode. :func:`lm_width`,
+:func:`is_decoder_only` and :func:`lm_states` read any of them the same way.
 """
 
 from __future__ import annotations
@@ -24,6 +30,8 @@ from pathlib import Path
 import torch
 from safetensors import safe_open
 from transformers import (
+    AutoConfig,
+    AutoModelForCausalLM,
     AutoTokenizer,
     InstructBlipConfig,
     InstructBlipQFormerConfig,
@@ -31,11 +39,13 @@ from transformers import (
     T5ForConditionalGeneration,
 )
 from transformers.activations import GELUTanh, NewGELUActivation
+from transformers.models.auto.modeling_auto import MODEL_FOR_CAUSAL_LM_MAPPING_NAMES as CAUSAL_LMS
 
 from ..checkpoint import check_safetensors
 from ..errors import DataError
+from .llm_sources import is_source, source_dir
 from .minilm_lm import MODEL_TYPE as MINILM_T5
-from .minilm_lm import MiniLMT5ForConditionalGeneration, load_minilm_t5
+from .minilm_lm import load_minilm_t5
 
 
 @dataclass
@@ -65,16 +75,38 @@ class Backbone:
     """
 
     tokenizer: object
-    lm: T5ForConditionalGeneration | MiniLMT5ForConditionalGeneration
+    lm: torch.nn.Module  # T5ForConditionalGeneration, MiniLMT5ForConditionalGeneration or a *ForCausalLM
     qformer_init: QFormerInit | None
     qformer_tokenizer: object
-    kind: str  # "t5", "instructblip" or "minilm_t5"
+    kind: str  # "t5", "instructblip", "minilm_t5", or a causal LM's model_type ("llama", "gemma3_text", ...)
     path: Path
     fingerprint: str
 
     @property
     def d_model(self) -> int:
-        return self.lm.config.d_model
+        return lm_width(self.lm)
+
+    @property
+    def decoder_only(self) -> bool:
+        return is_decoder_only(self.lm)
+
+
+def lm_width(lm: torch.nn.Module) -> int:
+    """d_lm: the width of the LM's token states (T5 ``d_model``, a causal LM's ``hidden_size``)."""
+    return getattr(lm.config, "d_model", None) or lm.config.hidden_size
+
+
+def is_decoder_only(lm: torch.nn.Module) -> bool:
+    """A causal LM (no encoder): E_t are its hidden states over the input, text continues it."""
+    return not getattr(lm.config, "is_encoder_decoder", False)
+
+
+def lm_states(lm: torch.nn.Module, attention_mask: torch.Tensor, **inputs) -> torch.Tensor:
+    """The frozen LM's states of an input (``input_ids`` or ``inputs_embeds`` [B, L, d_lm]): the T5 encoder's
+    output, or a causal LM's last hidden states (after its final norm); [B, L, d_lm]."""
+    if is_decoder_only(lm):
+        return lm.base_model(attention_mask=attention_mask, use_cache=False, **inputs).last_hidden_state
+    return lm.get_encoder()(attention_mask=attention_mask, **inputs).last_hidden_state
 
 
 def _weight_files(path: Path) -> list[Path]:
@@ -134,9 +166,27 @@ def _load_tokenizer(path: Path, where: str):
         ) from None
 
 
+def _causal_language_model(path: Path, cfg, files: list[Path]) -> torch.nn.Module:
+    """The causal LM of an InstructBLIP-Vicuna checkpoint from its ``language_model.*`` weights."""
+    lm = AutoModelForCausalLM.from_config(cfg.text_config, dtype=torch.float32)
+    sd = _strip(_read_prefixed(files, ("language_model.",)), "language_model.")
+    missing, unexpected = lm.load_state_dict(sd, strict=False)
+    bad = [k for k in missing if not (k == "lm_head.weight" and cfg.text_config.tie_word_embeddings)]
+    if bad or unexpected:
+        raise DataError(
+            path,
+            "model.safetensors",
+            f"incomplete language_model weights (missing {bad[:3]}, unexpected {unexpected[:3]})",
+        )
+    lm.tie_weights()
+    return lm
+
+
 def load_backbone(path: str | Path) -> Backbone:
-    """Load a local Flan-T5, InstructBLIP-Flan-T5 or MiniLM-T5 checkpoint directory (tokenizer included)."""
-    path = Path(path)
+    """Load a local LM checkpoint directory (tokenizer included): Flan-T5, InstructBLIP (Flan-T5 or Vicuna),
+    MiniLM-T5, or any causal LM (``*ForCausalLM``: LLaMA, Vicuna, SmolLM, Gemma, ...); or the name of a packaged
+    LLM (:mod:`.llm_sources`: ``smollm2``, ``gemma3-270m``), converted once into a directory of the work dir."""
+    path = source_dir(str(path)) if is_source(path) else Path(path)
     cfg_file = path / "config.json"
     if not cfg_file.is_file():
         raise DataError(path, "config.json", "not a checkpoint directory")
@@ -147,9 +197,10 @@ def load_backbone(path: str | Path) -> Backbone:
     kind = raw.get("model_type")
     files = _weight_files(path)
     tokenizer = _load_tokenizer(path, "tokenizer")
-    if kind in ("t5", "instructblip", MINILM_T5):
-        for f in files:  # a truncated or damaged weight file: one line naming it
-            check_safetensors(f)
+    for f in files:  # a truncated or damaged weight file: one line naming it
+        check_safetensors(f)
+    if tokenizer.pad_token_id is None and tokenizer.eos_token_id is not None:
+        tokenizer.pad_token = tokenizer.eos_token  # (causal LM tokenizers often have none; pads are masked)
     if kind == "t5":
         lm = T5ForConditionalGeneration.from_pretrained(str(path), dtype=torch.float32)
         qinit, qtok = None, tokenizer
@@ -159,19 +210,30 @@ def load_backbone(path: str | Path) -> Backbone:
             raise DataError(
                 path, "tokenizer", "MiniLM-T5 tokenizer has no eos token (minilm_lm.minilm_tokenizer sets [SEP])"
             )
+    elif kind in CAUSAL_LMS:
+        try:
+            AutoConfig.from_pretrained(str(path))
+        except (ValueError, KeyError, TypeError) as e:
+            raise DataError(cfg_file, "model_type", f"not a {kind} config ({str(e).splitlines()[0][:160]})") from None
+        lm, qinit, qtok = AutoModelForCausalLM.from_pretrained(str(path), dtype=torch.float32), None, tokenizer
     elif kind == "instructblip":
         cfg = InstructBlipConfig.from_pretrained(str(path))
-        if not isinstance(cfg.text_config, T5Config):
-            raise DataError(cfg_file, "text_config.model_type", f"expected t5, got {cfg.text_config.model_type}")
-        sd = _read_prefixed(files, ("language_model.", "qformer.", "query_tokens", "language_projection."))
-        lm = T5ForConditionalGeneration(cfg.text_config)
-        lm_sd = _strip(sd, "language_model.")
-        missing, unexpected = lm.load_state_dict(lm_sd, strict=False)
-        tied = {"encoder.embed_tokens.weight", "decoder.embed_tokens.weight"}
-        if cfg.text_config.tie_word_embeddings:
-            tied.add("lm_head.weight")
-        lm.tie_weights()
-        bad = [k for k in missing if k not in tied]
+        text_kind = cfg.text_config.model_type
+        if not isinstance(cfg.text_config, T5Config) and text_kind not in CAUSAL_LMS:
+            raise DataError(cfg_file, "text_config.model_type", f"expected t5 or a causal LM, got {text_kind}")
+        sd = _read_prefixed(files, ("qformer.", "query_tokens", "language_projection."))
+        bad, unexpected = [], []
+        if text_kind in CAUSAL_LMS:  # InstructBLIP-Vicuna
+            lm = _causal_language_model(path, cfg, files)
+        else:
+            lm = T5ForConditionalGeneration(cfg.text_config)
+            lm_sd = _strip(_read_prefixed(files, ("language_model.",)), "language_model.")
+            missing, unexpected = lm.load_state_dict(lm_sd, strict=False)
+            tied = {"encoder.embed_tokens.weight", "decoder.embed_tokens.weight"}
+            if cfg.text_config.tie_word_embeddings:
+                tied.add("lm_head.weight")
+            lm.tie_weights()
+            bad = [k for k in missing if k not in tied]
         if bad or unexpected or "query_tokens" not in sd:
             raise DataError(
                 path,
@@ -188,7 +250,9 @@ def load_backbone(path: str | Path) -> Backbone:
         qdir = path / "qformer_tokenizer"
         qtok = _load_tokenizer(qdir, "qformer_tokenizer") if qdir.is_dir() else tokenizer
     else:
-        raise DataError(cfg_file, "model_type", f"expected t5, instructblip or {MINILM_T5}, got {kind!r}")
+        raise DataError(
+            cfg_file, "model_type", f"expected t5, instructblip, {MINILM_T5} or a causal LM (llama, ...), got {kind!r}"
+        )
     lm = freeze(lm.float())
     if tokenizer.pad_token_id is None:
         raise DataError(path, "tokenizer", "tokenizer has no pad token")

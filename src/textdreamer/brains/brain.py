@@ -1,4 +1,4 @@
-"""The two brains (paper Sec. 3.1, Eqs. 1-4): a Q-Former over the panorama + a frozen T5.
+"""The two brains (paper Sec. 3.1, Eqs. 1-4): a Q-Former over the panorama + a frozen LM (T5 or a causal LLM).
 
 Both brains are one :class:`Brain`; :class:`StateEstimationBrain` (left) and :class:`ImaginationBrain`
 (right) differ only in their prompt. Per sample (InstructBLIP style, joined by hand):
@@ -10,8 +10,13 @@ Both brains are one :class:`Brain`; :class:`StateEstimationBrain` (left) and :cl
     text          R_t / I_t = T5(X) (generate), loss = CE(T5(X), target)  (Eqs. 2, 4, 5)
     State E_t / Imagine E_t = T5.encoder(X)                         [B, n + L, d_lm]
 
+A decoder-only LM (InstructBLIP-Vicuna's layout: SmolLM2, Gemma, LLaMA) reads the same input as one causal
+sequence, ``[<bos> ; W_p Q' ; prompt ; "\n" ; target </s>]``: the loss is the cross-entropy of the target
+tokens only (logits computed at those positions alone), State / Imagine E_t are the LM's last hidden states
+over queries + prompt (``<bos>`` left out) [B, n + L, d_lm], and ``generate`` continues the prompt.
+
 Only the query tokens Q, the Q-Former, ``language_projection`` (W_p) and the view-input projection
-W_v (which maps the features to the Q-Former's ``encoder_hidden_size``) have gradients; the T5 stays
+W_v (which maps the features to the Q-Former's ``encoder_hidden_size``) have gradients; the LM stays
 frozen in eval mode. With an InstructBLIP backbone, Q, the Q-Former and W_p start from its weights.
 """
 
@@ -26,7 +31,7 @@ from transformers import InstructBlipQFormerConfig, InstructBlipQFormerModel
 
 from ..brain_config import BrainConfig
 from ..errors import ConfigError
-from .backbone import Backbone, freeze
+from .backbone import Backbone, freeze, is_decoder_only, lm_states, lm_width
 from .directions import DIRECTIONS
 
 BRAIN_KINDS = ("state", "imagination")
@@ -85,6 +90,11 @@ class Brain(nn.Module):
         self.digest: str | None = None  # set by brains.trained.load_brain: keys the embedding cache
         self.tokenizer, self.qformer_tokenizer = backbone.tokenizer, backbone.qformer_tokenizer
         self.lm = freeze(backbone.lm)
+        self.decoder_only = is_decoder_only(self.lm)
+        tok = self.tokenizer
+        # after the prompt: </s> closes T5's encoder input; a causal LM's answer starts on a new line
+        self._prompt_end = tok("\n", add_special_tokens=False)["input_ids"] if self.decoder_only else [tok.eos_token_id]
+        self._bos = [tok.bos_token_id] if self.decoder_only and tok.bos_token_id is not None else []
         init = backbone.qformer_init
         if init is not None:
             qcfg = InstructBlipQFormerConfig(
@@ -126,7 +136,7 @@ class Brain(nn.Module):
         self.visual_gate = nn.Parameter(torch.zeros(())) if cfg.visual_gate else None
         self.query_tokens = nn.Parameter(torch.randn(1, n, qcfg.hidden_size) * qcfg.initializer_range)
         self.qformer = InstructBlipQFormerModel(qcfg)
-        self.language_projection = nn.Linear(qcfg.hidden_size, self.lm.config.d_model)
+        self.language_projection = nn.Linear(qcfg.hidden_size, lm_width(self.lm))
         if init is not None:
             self._load_init(init, qcfg)
 
@@ -179,7 +189,7 @@ class Brain(nn.Module):
 
     def _prompt_row(self, instruction: str, candidates: list[str] | None, spans: bool = False):
         """Token ids of one prompt; with ``spans`` also, per token, its (part 0-2, start, end) characters in
-        :meth:`prompt_parts` (the closing ``</s>``: part 3).
+        :meth:`prompt_parts` (the closing ``</s>``, or a causal LM's newline: part 3).
 
         Over ``brain.max_prompt_tokens`` the system prompt gives way first (its start is cut, so its
         closing "Instruction:" stays): the instruction (at most ``brain.max_instruction_tokens``) and
@@ -195,16 +205,17 @@ class Brain(nn.Module):
                     for text in parts
                 ]
             }
-        budget = cfg.max_prompt_tokens - 1
+        end = self._prompt_end
+        budget = cfg.max_prompt_tokens - len(end)
         n_instr = min(len(enc["input_ids"][1]), cfg.max_instruction_tokens)
         room = max(0, budget - n_instr - len(enc["input_ids"][2]))
         keep = (slice(max(0, len(enc["input_ids"][0]) - room), None), slice(0, n_instr), slice(None))
         ids = [i for k in range(3) for i in enc["input_ids"][k][keep[k]]][:budget]
-        ids.append(tok.eos_token_id)
+        ids.extend(end)
         if not spans:
             return ids
-        where = [(k, *se) for k in range(3) for se in enc["offset_mapping"][k][keep[k]]][: len(ids) - 1]
-        return ids, [*where, (3, 0, 0)]
+        where = [(k, *se) for k in range(3) for se in enc["offset_mapping"][k][keep[k]]][: len(ids) - len(end)]
+        return ids, [*where, *[(3, 0, 0)] * len(end)]
 
     def _memo(self, key: tuple, make):
         """``make()`` once per key (token ids depend only on the text and the token budgets): a rollout
@@ -246,14 +257,17 @@ class Brain(nn.Module):
         rows = [self._memo(("qformer", i, n), lambda i=i: qt(i)["input_ids"][:n]) for i in inp.instructions]
         return _pad(rows, qt.pad_token_id, self.device)
 
-    def _target_ids(self, targets: list[str]) -> torch.Tensor:
-        """[B, T] target ids ending in </s>, padded with -100."""
+    def _target_rows(self, targets: list[str]) -> list[list[int]]:
+        """Per target its ids (at most ``max_target_tokens``) ending in </s> (the LM's eos)."""
         tok = self.tokenizer
-        rows = [
+        return [
             ids[: self.cfg.max_target_tokens - 1] + [tok.eos_token_id]
             for ids in tok(list(targets), add_special_tokens=False)["input_ids"]
         ]
-        ids, mask = _pad(rows, tok.pad_token_id, self.device)
+
+    def _target_ids(self, targets: list[str]) -> torch.Tensor:
+        """[B, T] target ids ending in </s>, padded with -100."""
+        ids, mask = _pad(self._target_rows(targets), self.tokenizer.pad_token_id, self.device)
         return ids.masked_fill(mask == 0, -100)
 
     # ---- model --------------------------------------------------------------------------------------
@@ -285,12 +299,16 @@ class Brain(nn.Module):
         return self.language_projection(out.last_hidden_state[:, : self.num_queries])
 
     def lm_inputs(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
-        """LM encoder input ``[projected queries ; prompt embeddings]``: embeds [B, n + L, d_lm], mask [B, n + L]."""
+        """LM input ``[<bos> ; projected queries ; prompt embeddings]`` (``<bos>``: a causal LM's, when its
+        tokenizer has one), right-padded: embeds [B, b + n + L, d_lm], mask [B, b + n + L]."""
         q = self.queries(inp)
         p_ids, p_mask = self._prompt_ids(inp)
-        emb = self.lm.get_input_embeddings()(p_ids)
-        mask = torch.cat([torch.ones(q.shape[:2], dtype=p_mask.dtype, device=self.device), p_mask], 1)
-        return torch.cat([q, emb], 1), mask
+        embed = self.lm.get_input_embeddings()
+        parts = [q, embed(p_ids)]
+        if self._bos:
+            parts.insert(0, embed(torch.tensor(self._bos, device=self.device)).expand(len(inp), -1, -1))
+        ones = torch.ones(len(inp), len(self._bos) + q.shape[1], dtype=p_mask.dtype, device=self.device)
+        return torch.cat(parts, 1), torch.cat([ones, p_mask], 1)
 
     def forward(self, inp: BrainInput) -> torch.Tensor:
         """Mean token cross-entropy of the targets (Eq. 5); scalar."""
@@ -301,17 +319,47 @@ class Brain(nn.Module):
         if inp.targets is None:
             raise ValueError("BrainInput.targets is required for the loss")
         embeds, mask = self.lm_inputs(inp)
+        if self.decoder_only:
+            return self._causal_loss(embeds, mask, self._target_rows(inp.targets))
         labels = self._target_ids(inp.targets)
         out = self.lm(inputs_embeds=embeds, attention_mask=mask, labels=labels)
         valid = labels != -100
         correct = int(((out.logits.argmax(-1) == labels) & valid).sum())
         return out.loss, correct, int(valid.sum())
 
+    def _causal_loss(
+        self, embeds: torch.Tensor, mask: torch.Tensor, targets: list[list[int]]
+    ) -> tuple[torch.Tensor, int, int]:
+        """A causal LM's target cross-entropy: each row's target embeddings follow its own prompt (embeds
+        [B, S, d_lm], mask [B, S] right-padded), logits only where a target token is predicted."""
+        lengths = mask.sum(1).tolist()
+        t_ids, t_mask = _pad(targets, self.tokenizer.pad_token_id, self.device)
+        t_emb = self.lm.get_input_embeddings()(t_ids)  # [B, T, d_lm]
+        width = max(n + len(t) for n, t in zip(lengths, targets))
+        seq = embeds.new_zeros(len(targets), width, embeds.shape[-1])
+        seq_mask = torch.zeros(len(targets), width, dtype=mask.dtype, device=self.device)
+        labels = torch.full((len(targets), width), -100, dtype=torch.long, device=self.device)
+        for b, (n, t) in enumerate(zip(lengths, targets)):
+            seq[b, :n], seq[b, n : n + len(t)] = embeds[b, :n], t_emb[b, : len(t)]
+            seq_mask[b, : n + len(t)] = 1
+            labels[b, n : n + len(t)] = t_ids[b, : len(t)]
+        hidden = lm_states(self.lm, seq_mask, inputs_embeds=seq)  # [B, S', d_lm]
+        at = labels[:, 1:] != -100  # position p - 1 predicts the token at p
+        logits = self.lm.get_output_embeddings()(hidden[:, :-1][at])  # [N, vocab]
+        cap = getattr(self.lm.config, "final_logit_softcapping", None)  # (Gemma)
+        if cap:
+            logits = torch.tanh(logits / cap) * cap
+        gold = labels[:, 1:][at]
+        loss = nn.functional.cross_entropy(logits.float(), gold)
+        return loss, int((logits.argmax(-1) == gold).sum()), int(gold.numel())
+
     def encode(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
-        """State E_t / Imagine E_t: frozen T5 encoder states of the prompt, hidden [B, m, d_lm], mask [B, m]."""
+        """State E_t / Imagine E_t: the frozen LM's states of queries + prompt (T5: its encoder's; a causal
+        LM: its last hidden states, ``<bos>`` left out), hidden [B, m, d_lm], mask [B, m] (a prefix per row)."""
         embeds, mask = self.lm_inputs(inp)
-        hidden = self.lm.get_encoder()(inputs_embeds=embeds, attention_mask=mask).last_hidden_state
-        return hidden, mask
+        hidden = lm_states(self.lm, mask, inputs_embeds=embeds)
+        b = len(self._bos)
+        return hidden[:, b:], mask[:, b:]
 
     @property
     def generation_tokens(self) -> int:
@@ -332,9 +380,13 @@ class Brain(nn.Module):
         on its most frequent word ("a a a ...") can be decoded with ``no_repeat_ngram`` and a
         ``repetition_penalty`` > 1."""
         embeds, mask = self.lm_inputs(inp)
+        if self.decoder_only:  # a causal LM continues each row: pads go to the left
+            embeds, mask = _left_align(embeds, mask)
         ids = self.lm.generate(
             inputs_embeds=embeds,
             attention_mask=mask,
+            pad_token_id=self.tokenizer.pad_token_id,
+            eos_token_id=self.tokenizer.eos_token_id,
             do_sample=False,
             num_beams=1,
             max_new_tokens=max_new_tokens or self.generation_tokens,
@@ -376,6 +428,15 @@ def make_brain(kind: str, backbone: Backbone, cfg: BrainConfig, feature_dim: int
         raise ValueError(f"unknown brain {kind!r} (choose from {', '.join(BRAINS)})")
     torch.manual_seed(cfg.seed)
     return BRAINS[kind](backbone, cfg, feature_dim)
+
+
+def _left_align(embeds: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Right-padded rows [B, S, d] / [B, S] moved to the right end (pads first), as causal generation wants."""
+    out, out_mask = torch.zeros_like(embeds), torch.zeros_like(mask)
+    for b, n in enumerate(mask.sum(1).tolist()):
+        if n:
+            out[b, -n:], out_mask[b, -n:] = embeds[b, :n], 1
+    return out, out_mask
 
 
 def _pad(rows: list[list[int]], pad: int, device) -> tuple[torch.Tensor, torch.Tensor]:

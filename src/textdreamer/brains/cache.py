@@ -53,6 +53,7 @@ from tqdm import tqdm
 from ..data.annotations import Episode, text_key
 from ..data.features import FeatureFile
 from ..errors import ConfigError, DataError
+from .backbone import lm_width
 from .brain import Brain
 from .directions import heading_bin, move_heading, snap_heading
 from .inputs import Observer, Sample
@@ -159,7 +160,7 @@ class EmbeddingCache:
         self.mem_limit = mem_limit
         self.slots = SlotStore(
             pool or brain.num_queries + brain.cfg.max_prompt_tokens,
-            brain.lm.config.d_model,
+            lm_width(brain.lm),
             getattr(torch, self.dtype.name),
         )
         self._h5: h5py.File | None = None

@@ -1,6 +1,7 @@
-"""Tiny random-weight checkpoints of both kinds the backbone loader accepts (for tests and benchmarks).
+"""Tiny random-weight checkpoints of the kinds the backbone loader accepts (for tests and benchmarks).
 
-``save_tiny_t5`` writes a ``T5ForConditionalGeneration`` directory and ``save_tiny_instructblip`` an
+``save_tiny_t5`` writes a ``T5ForConditionalGeneration`` directory, ``save_tiny_llama`` a
+``LlamaForCausalLM`` one (the decoder-only layout of SmolLM2 / Vicuna) and ``save_tiny_instructblip`` an
 ``InstructBlipForConditionalGeneration`` one (with a tiny vision tower, and a ``qformer_tokenizer/``
 like InstructBLIP's processor saves), each with a tokenizer trained on ``texts``.
 """
@@ -15,6 +16,8 @@ from transformers import (
     InstructBlipForConditionalGeneration,
     InstructBlipQFormerConfig,
     InstructBlipVisionConfig,
+    LlamaConfig,
+    LlamaForCausalLM,
     T5Config,
     T5ForConditionalGeneration,
 )
@@ -54,6 +57,31 @@ def save_tiny_t5(out: str | Path, texts: list[str] = DEFAULT_TEXTS, seed: int = 
     tok = train_tokenizer(texts, vocab_size=160, extra_ids=8)
     torch.manual_seed(seed)
     T5ForConditionalGeneration(_t5_config(tok, d_model)).save_pretrained(str(out))
+    tok.save_pretrained(str(out))
+    return out
+
+
+def save_tiny_llama(out: str | Path, texts: list[str] = DEFAULT_TEXTS, seed: int = 0, hidden: int = 32) -> Path:
+    """A random 2-layer LLaMA causal LM of width ``hidden`` plus its tokenizer (with a ``<s>`` bos added),
+    saved with save_pretrained."""
+    out = Path(out)
+    tok = train_tokenizer(texts, vocab_size=160, extra_ids=0)
+    tok.add_special_tokens({"bos_token": "<s>"})
+    cfg = LlamaConfig(
+        vocab_size=len(tok),
+        hidden_size=hidden,
+        intermediate_size=2 * hidden,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_key_value_heads=1,
+        max_position_embeddings=512,
+        tie_word_embeddings=True,
+        pad_token_id=tok.pad_token_id,
+        bos_token_id=tok.bos_token_id,
+        eos_token_id=tok.eos_token_id,
+    )
+    torch.manual_seed(seed)
+    LlamaForCausalLM(cfg).save_pretrained(str(out))
     tok.save_pretrained(str(out))
     return out
 

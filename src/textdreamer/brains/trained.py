@@ -20,6 +20,7 @@ from ..data.jsonio import read_json
 from ..errors import DataError
 from .backbone import load_backbone
 from .brain import Brain, make_brain
+from .llm_sources import is_source, source_dir
 
 STATE = "state.json"
 
@@ -27,7 +28,10 @@ STATE = "state.json"
 def lm_path(brain_dir: str | Path, meta: dict) -> Path:
     """The LM directory of a brain's ``state.json`` ``meta``: relative to ``brain_dir`` where it holds a
     checkpoint there (a saved agent's brains), else the recorded path as it is; resolved, so that one LM
-    has one spelling wherever its brains lie (its encoder and fingerprint are shared by path)."""
+    has one spelling wherever its brains lie (its encoder and fingerprint are shared by path). A packaged LLM's
+    name (``smollm2``) is its converted directory, made from the package where it is not yet."""
+    if is_source(meta["lm"]):
+        return source_dir(meta["lm"]).resolve()
     inside = Path(brain_dir) / meta["lm"]
     return (inside if (inside / "config.json").is_file() else Path(meta["lm"])).resolve()
 

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..brains.backbone import load_backbone
+from ..brains.backbone import lm_states, load_backbone
 from ..brains.trained import lm_path
 from ..data.annotations import text_key
 from ..data.text_encoder import MiniLMEncoder
@@ -82,12 +82,13 @@ class MiniLMInstructionEncoder:
 
 
 class LMInstructionEncoder:
-    """The frozen T5 encoder of an LM checkpoint (the brains' backbone), D_txt = d_model (paper Sec. 3.2)."""
+    """The frozen LM of the brains (its T5 encoder's states, or a causal LM's hidden states), D_txt = d_lm
+    (paper Sec. 3.2)."""
 
     def __init__(self, lm_dir: str, max_len: int = 80):
         backbone = load_backbone(lm_dir)
         self.tokenizer, self.max_len = backbone.tokenizer, max_len
-        self.encoder = backbone.lm.get_encoder().eval()
+        self.lm = backbone.lm
         self.dim = backbone.d_model
         self.path = backbone.path
 
@@ -98,7 +99,7 @@ class LMInstructionEncoder:
     @torch.no_grad()
     def encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         enc = self.tokenizer(list(texts), padding=True, truncation=True, max_length=self.max_len, return_tensors="pt")
-        hidden = self.encoder(input_ids=enc["input_ids"], attention_mask=enc["attention_mask"]).last_hidden_state
+        hidden = lm_states(self.lm, enc["attention_mask"], input_ids=enc["input_ids"])
         return hidden.float(), enc["attention_mask"].bool()
 
 

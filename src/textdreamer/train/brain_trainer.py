@@ -38,6 +38,7 @@ from ..brains.backbone import load_backbone
 from ..brains.brain import Brain, make_brain
 from ..brains.inputs import Observer, Sample
 from ..brains.labels import labels_path, read_labels
+from ..brains.llm_sources import is_source
 from ..brains.trained import STATE, brain_digest, load_trainable
 from ..checkpoint import MODEL_FILE, STATE_FILE, read_tensors, safetensors_metadata
 from ..config import compatible
@@ -139,7 +140,7 @@ def train_brain(
     meta = {
         "kind": kind,
         "dataset": dataset,
-        "lm": str(Path(lm_dir).resolve()),
+        "lm": str(lm_dir) if is_source(lm_dir) else str(Path(lm_dir).resolve()),  # a packaged LLM: by name
         "lm_fingerprint": backbone.fingerprint,
         "lm_kind": backbone.kind,
         "features": str(feats.path.resolve()),
