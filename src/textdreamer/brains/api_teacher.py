@@ -1,11 +1,15 @@
 """State labels from a teacher model behind an OpenAI-compatible chat-completions API (``--teacher api``).
 
-:class:`ChatClient` POSTs ``{base_url}/chat/completions`` with ``urllib.request``. The API key is read
-from the environment variable named by ``api_key_env`` (default ``OPENAI_API_KEY``) and only ever put in
-the Authorization header: never logged, cached or written. 429, 5xx, connection errors and timeouts
-are retried with exponential backoff (``backoff * 2**attempt`` seconds, or the server's
-``Retry-After``), at most ``max_retries`` times; other 4xx fail at once. Answers are cached on disk,
-one JSON file per sha256 of (model, messages), so a rerun makes no request for what it has seen.
+:class:`ChatClient` speaks through the ``openai`` client (the optional extra ``api``:
+``pip install 'textdreamer[api]'``), POSTing ``{base_url}/chat/completions``. The API key is read from
+the environment variable named by ``api_key_env`` (default ``OPENAI_API_KEY``) and only ever put in the
+Authorization header: never logged, cached or written; without it no Authorization header is sent (a
+local server). Each request has a ``timeout`` (seconds; ``connect_timeout`` to open the connection);
+408, 409, 429, 5xx, connection errors and timeouts are retried by the client, at most ``max_retries``
+times, after the server's ``retry-after-ms`` / ``Retry-After`` or an exponential backoff (0.5 s
+doubling, at most 8 s); other 4xx fail at once. Every failure is a one-line :class:`TeacherError`
+naming the URL. Answers are cached on disk, one JSON file per sha256 of (model, messages), so a rerun
+makes no request for what it has seen.
 
 :class:`ApiStateTeacher` follows the paper's prompt structure (supplementary Sec. A): a system prompt
 making the model a navigation state estimator; a user message with the instruction, the observation
@@ -19,17 +23,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import random
-import time
-import urllib.error
-import urllib.request
+import threading
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
-from threading import Lock
 
 from ..data.connectivity import nearest_view
-from ..errors import TextdreamerError
+from ..errors import ConfigError, TextdreamerError
 from .directions import candidates, direction_word, move_heading
 
 SYSTEM_PROMPT = (
@@ -46,7 +46,10 @@ class TeacherError(TextdreamerError):
 
 
 class ChatClient:
-    """Minimal OpenAI-compatible chat-completions client with retries and an on-disk cache."""
+    """OpenAI-compatible chat completions through the ``openai`` client, with an on-disk answer cache.
+
+    ``requests`` counts the HTTP requests sent (retries included), ``retries`` the retries among them,
+    ``cache_hits`` the answers served from the cache."""
 
     def __init__(
         self,
@@ -55,19 +58,39 @@ class ChatClient:
         api_key_env: str = "OPENAI_API_KEY",
         cache_dir: str | Path | None = None,
         timeout: float = 60.0,
+        connect_timeout: float = 10.0,
         max_retries: int = 5,
-        backoff: float = 1.0,
-        max_backoff: float = 60.0,
         temperature: float = 0.0,
         max_tokens: int = 96,
     ):
-        self.url = base_url.rstrip("/") + "/chat/completions"
+        try:
+            import openai
+        except ImportError:
+            raise ConfigError("--teacher api needs the openai package: pip install 'textdreamer[api]'") from None
+        self._openai = openai
+        self.url = base_url.rstrip("/")
         self.model, self.api_key_env = model, api_key_env
         self.cache_dir = Path(cache_dir) if cache_dir else None
-        self.timeout, self.max_retries, self.backoff, self.max_backoff = timeout, max_retries, backoff, max_backoff
+        self.timeout, self.connect_timeout, self.max_retries = timeout, connect_timeout, max_retries
         self.temperature, self.max_tokens = temperature, max_tokens
         self.requests = self.retries = self.cache_hits = 0
-        self._lock = Lock()
+        self._lock = threading.Lock()
+        self._last = threading.local()  # this thread's last call: retries taken (on_call_finished)
+        key = os.environ.get(api_key_env)
+        self._headers = None if key else {"Authorization": openai.Omit()}
+        self._client = openai.OpenAI(
+            base_url=self.url,
+            api_key=key or "unused",  # no key: the Authorization header is omitted from each request
+            timeout=openai.Timeout(timeout, connect=min(connect_timeout, timeout)),
+            max_retries=max_retries,
+            on_call_finished=self._call_finished,
+        )
+
+    def _call_finished(self, event) -> None:
+        self._last.retries = event.retries_sent
+        with self._lock:
+            self.requests += event.attempts_sent
+            self.retries += event.retries_sent
 
     def cache_key(self, messages: list[dict]) -> str:
         return hashlib.sha256(
@@ -87,60 +110,62 @@ class ChatClient:
                 with self._lock:
                     self.cache_hits += 1
                 return text
-            except (json.JSONDecodeError, KeyError):
+            except (json.JSONDecodeError, KeyError, TypeError):
                 pass  # a damaged cache entry is fetched again
         text = self._post(messages)
         if cf is not None:
             cf.parent.mkdir(parents=True, exist_ok=True)
-            tmp = cf.with_name(f"{cf.name}.{os.getpid()}.tmp")
+            tmp = cf.with_name(f"{cf.name}.{os.getpid()}.{threading.get_ident()}.tmp")
             tmp.write_text(json.dumps({"model": self.model, "content": text}))
             tmp.replace(cf)
         return text
 
     def _post(self, messages: list[dict]) -> str:
-        body = json.dumps(
-            {"model": self.model, "messages": messages, "temperature": self.temperature, "max_tokens": self.max_tokens}
-        ).encode()
-        headers = {"Content-Type": "application/json"}
-        key = os.environ.get(self.api_key_env)
-        if key:
-            headers["Authorization"] = f"Bearer {key}"
-        for attempt in range(self.max_retries + 1):
-            req = urllib.request.Request(self.url, data=body, headers=headers, method="POST")
-            with self._lock:
-                self.requests += 1
-            wait = None
-            try:
-                with urllib.request.urlopen(req, timeout=self.timeout) as resp:
-                    payload = json.loads(resp.read().decode())
-                try:
-                    return str(payload["choices"][0]["message"]["content"]).strip()
-                except (KeyError, IndexError, TypeError):
-                    raise TeacherError(f"{self.url}: response without choices[0].message.content") from None
-            except urllib.error.HTTPError as e:
-                if e.code != 429 and e.code < 500:
-                    raise TeacherError(f"{self.url}: HTTP {e.code} {e.reason}") from None
-                wait = _retry_after(e.headers.get("Retry-After"))
-                err = f"HTTP {e.code}"
-            except (urllib.error.URLError, TimeoutError, ConnectionError) as e:
-                err = type(e).__name__
-            except json.JSONDecodeError:
-                err = "malformed JSON"
-            if attempt == self.max_retries:
-                raise TeacherError(f"{self.url}: failed after {self.max_retries} retries (last: {err})")
-            with self._lock:
-                self.retries += 1
-            if wait is None:
-                wait = min(self.backoff * 2**attempt, self.max_backoff) * (1 + 0.1 * random.random())
-            time.sleep(min(wait, self.max_backoff))
-        raise AssertionError("unreachable")
+        oa = self._openai
+        self._last.retries = 0
+        try:
+            reply = self._client.chat.completions.create(
+                model=self.model,
+                messages=messages,
+                temperature=self.temperature,
+                max_tokens=self.max_tokens,
+                extra_headers=self._headers,
+            )
+        except oa.APIStatusError as e:
+            raise TeacherError(self._failure(f"HTTP {e.status_code}{_reason(e)}")) from None
+        except oa.APITimeoutError:
+            raise TeacherError(self._failure(f"timed out ({self.timeout:g} s)")) from None
+        except oa.APIConnectionError as e:
+            raise TeacherError(self._failure(f"connection failed ({type(e.__cause__ or e).__name__})")) from None
+        except oa.APIError as e:  # e.g. a 200 whose body is not JSON
+            raise TeacherError(f"{self.url}/chat/completions: bad response ({type(e).__name__})") from None
+        try:
+            content = reply.choices[0].message.content
+        except (AttributeError, IndexError, KeyError, TypeError):
+            content = None
+        if not isinstance(content, str):
+            raise TeacherError(f"{self.url}/chat/completions: response without choices[0].message.content")
+        return content.strip()
+
+    def _failure(self, what: str) -> str:
+        retries = getattr(self._last, "retries", 0)
+        if retries:
+            n = f"{retries} retr{'y' if retries == 1 else 'ies'}"
+            return f"{self.url}/chat/completions: failed after {n} (last: {what})"
+        return f"{self.url}/chat/completions: {what}"
 
 
-def _retry_after(value: str | None) -> float | None:
-    try:
-        return max(float(value), 0.0) if value is not None else None
-    except ValueError:
-        return None
+def _reason(e) -> str:
+    """' Reason phrase: the server's error message' of a status error, on one line, at most 200 characters."""
+    phrase = getattr(getattr(e, "response", None), "reason_phrase", "") or ""
+    body = getattr(e, "body", None)
+    msg = body.get("message") if isinstance(body, dict) else None
+    if isinstance(body, dict) and isinstance(body.get("error"), dict):
+        msg = body["error"].get("message")
+    text = f" {phrase}" if phrase else ""
+    if isinstance(msg, str) and msg.strip():
+        text += ": " + " ".join(msg.split())[:200]
+    return text
 
 
 def parse_state(reply: str) -> str:
