@@ -132,3 +132,5 @@ def test_current_part_is_the_clause_the_state_text_names():
     a, b = current_part(instr, "done: walk past the sofa; now: turn left into the kitchen; next landmark: fridge")
     assert instr[a:b] == "turn left into the kitchen"
     assert current_part(instr, "a wooden clock") is None and current_part(instr, None) is None
+    a, b = current_part(instr, "done: nothing yet; now: walk past the sofa, turn left into the kitchen; next")
+    assert instr[a:b] == "Walk past the sofa, turn left into the kitchen"  # two clauses it covers

@@ -740,7 +740,7 @@ def validated_trajectories(agent: str, split: str, episodes: list) -> dict | Non
 def _figures(fig_dir: Path, root: Path, dataset: str, policy_dirs: dict[str, Path]) -> None:
     """Fig. 4 (SR/SPL over iterations, baseline vs ATD), Fig. 3 (SGCA attention at the first decision steps
     of the first val_unseen episode) and that episode's trajectory with the per-step state and
-    imagination texts beside their labels."""
+    imagination texts beside their labels; viewer.html steps through the first three val_unseen episodes."""
     from .viz.episode import plot_episode
     from .viz.figures import attention_maps, plot_attention, plot_curves
 
@@ -755,6 +755,9 @@ def _figures(fig_dir: Path, root: Path, dataset: str, policy_dirs: dict[str, Pat
         fig_dir / "sgca_attention.png",
     )
     plot_episode(droot, dataset, "val_unseen", policy_dirs["ATD"], episode.instr_id, fig_dir / "episode_atd.png")
+    from .viz.viewer import view_episodes, write_viewer  # the same episode and the next two, to step through
+
+    write_viewer(view_episodes(policy_dirs["ATD"], droot, dataset, "val_unseen"), fig_dir / "viewer.html")
 
 
 def register(sub) -> None:

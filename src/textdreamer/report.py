@@ -48,6 +48,7 @@ def write_report(
         "brains": {k: _brain_summary(d) for k, d in brain_dirs.items()},
         "lm": _json_or_none(lm_dir / "pretrain_metrics.json", ("heldout_loss", "unigram_baseline", "steps")),
         "figures": sorted(str(p) for p in (out / "figures").glob("*.png")),
+        "viewer": "figures/viewer.html" if (out / "figures" / "viewer.html").is_file() else None,
     }
     write_json_atomic(out / "report.json", result, indent=2)
     (out / "report.md").write_text(format_report(table, stages, title, result))
@@ -122,6 +123,11 @@ def format_report(table: dict, stages: list, title: str, result: dict | None = N
         ]
     if result.get("figures"):
         lines += ["", "## Figures", ""] + [f"- {f}" for f in result["figures"]]
+    if result.get("viewer"):  # relative to report.md; opens offline from file://
+        lines += [
+            "",
+            f"Episode viewer (open in a browser, step with the arrow keys): [{result['viewer']}]({result['viewer']})",
+        ]
     lines += ["", "## Stages", "", "| stage | wall time (s) | status |", "|---|---|---|"]
     lines += [f"| {s.name} | {s.seconds:.1f} | {'skipped (up to date)' if s.skipped else 'ran'} |" for s in stages]
     return "\n".join(lines) + "\n"

@@ -37,6 +37,7 @@ from .viewer_page import PAGE, SCRIPT, STYLE
 
 PANEL_PX = 420  # the largest side of one floor's map, in pixels
 WORD = re.compile(r"[a-z]+")
+STOPWORDS = {"a", "an", "the", "and", "then", "to", "of", "in", "on", "at", "by", "into", "you", "your"}
 
 
 @contextmanager
@@ -61,19 +62,28 @@ def recorded_scores(model):
 
 
 def current_part(instruction: str, state_text: str | None) -> list[int] | None:
-    """[start, end] of the instruction clause sharing most words with the ``now:`` part of a state text
-    (None: no such part, or no clause shares a word with it)."""
+    """[start, end] of the instruction clauses (:func:`split_instruction`) the ``now:`` part of a state text
+    covers: the clause whose content words it holds most, widened to its neighbours held as well (at
+    least half of each clause's words); None: no ``now:`` part, or no clause half held."""
     m = re.search(r"now:\s*([^;]*)", state_text or "")
-    said = set(WORD.findall(m.group(1).lower())) if m else set()
+    said = _content(m.group(1)) if m else set()
     if not said:
         return None
-    best, span = 0.0, None
-    for a, b in split_instruction(instruction):
-        words = set(WORD.findall(instruction[a:b].lower()))
-        overlap = len(words & said) / len(words | said) if words else 0.0
-        if overlap > best:
-            best, span = overlap, [a, b]
-    return span
+    spans = split_instruction(instruction)
+    held = [len(w & said) / len(w) if (w := _content(instruction[a:b])) else 0.0 for a, b in spans]
+    best = max(range(len(spans)), key=held.__getitem__)
+    if held[best] < 0.5:
+        return None
+    lo = hi = best
+    while lo > 0 and held[lo - 1] >= 0.5:
+        lo -= 1
+    while hi + 1 < len(spans) and held[hi + 1] >= 0.5:
+        hi += 1
+    return [spans[lo][0], spans[hi][1]]
+
+
+def _content(text: str) -> set[str]:
+    return {w for w in WORD.findall(text.lower()) if w not in STOPWORDS}
 
 
 def _attention(agent, trace, k: int) -> dict | None:

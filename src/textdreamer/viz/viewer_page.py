@@ -4,7 +4,8 @@ The script reads the episodes' JSON from ``<script id="data">`` and draws, for t
 the step slider (or the arrow keys): the house map with the ground truth, the agent's path so far, the
 agent (``#agent``, ``data-vp``: its viewpoint) and the scored actions; the instruction with the state
 brain's current part marked; the action scores; the brains' texts beside their labels (``#details``);
-the SGCA attention of one layer. No external resource is loaded.
+the SGCA attention of one layer. ``#episode=K&step=T`` in the URL opens that decision. No external
+resource is loaded.
 """
 
 PAGE = """<!doctype html>
@@ -63,7 +64,8 @@ main { display: flex; gap: 18px; align-items: flex-start; }
 #side { flex: 1; min-width: 360px; }
 table { border-collapse: collapse; margin: 4px 0; width: 100%; }
 td, th { padding: 2px 6px; text-align: left; vertical-align: top; border-bottom: 1px solid #eee; }
-#details td.what { white-space: nowrap; color: #555; width: 1%; }
+#details { table-layout: fixed; } #details td.what { white-space: nowrap; color: #555; width: 8.5em; }
+#details td.text, #actions td { overflow-wrap: anywhere; }
 tr.chosen td { font-weight: bold; }
 .bar { height: 9px; background: #1f5fbf; display: inline-block; }
 #legend span { margin-right: 12px; white-space: nowrap; }
@@ -167,7 +169,7 @@ function drawStep() {
   const agent = svg("circle", {id: "agent", cx: at.x, cy: at.y, r: 6, fill: C.agent, stroke: "#000",
     "data-vp": at.id, "data-step": s.t}, dyn);
   svg("title", {}, agent, "agent at " + s.name);
-  svg("text", {x: at.x + 9, y: at.y - 8, "font-weight": "bold", fill: C.agent}, dyn, s.name);
+  svg("text", {x: at.x + 9, y: at.y + 16, "font-weight": "bold", fill: C.agent}, dyn, s.name);
   if (last) {
     const e = nodes[ep.end];
     svg("text", {x: e.x, y: e.y + 4, "text-anchor": "middle", "font-size": 14, "font-weight": "bold"}, dyn, "\u2715");
@@ -297,5 +299,11 @@ document.addEventListener("keydown", (e) => {
   if (e.key === "Home") go(0);
   if (e.key === "End") go(ep.steps.length - 1);
 });
-if (DATA.episodes.length) show(0);
+if (DATA.episodes.length) {  // a link may name its place: viewer.html#episode=1&step=3
+  const at = Object.fromEntries(location.hash.slice(1).split("&").map((kv) => kv.split("=")));
+  const k = Math.max(0, Math.min(DATA.episodes.length - 1, +at.episode || 0));
+  $("episode").value = k;
+  show(k);
+  go(+at.step || 0);
+}
 """
