@@ -26,7 +26,8 @@ def page(tmp_path_factory):
     iterations, the first val_unseen episodes with at least two decisions."""
     base = tmp_path_factory.mktemp("viewer")
     with one_torch_thread():
-        root, atd, _ = atd_and_baseline_runs(base)
+        root, atd, baseline = atd_and_baseline_runs(base)
+        write_viewer(view_episodes(baseline, root, "R2R", "val_unseen", episodes=2), base / "baseline.html")
         views = view_episodes(atd, root, "R2R", "val_unseen", episodes=3)
         views = [v for v in views if len(v["steps"]) >= 2]
         assert views, "no traced episode has two decisions"
@@ -98,6 +99,20 @@ def test_viewer_loads_offline_and_steps_through_the_trace(page, browser):
     probs = [float(td.text) for td in browser.find_elements(by.CSS_SELECTOR, "#actions tbody tr td:nth-child(2)")]
     assert probs and abs(sum(probs) - 1.0) < 0.01
     assert browser.find_elements(by.CSS_SELECTOR, "#attention rect"), "no SGCA attention drawn"
+    assert [e for e in browser.get_log("browser") if e["level"] == "SEVERE"] == []
+
+
+def test_viewer_of_a_baseline_has_no_texts_and_switches_episodes(page, browser):
+    """A policy without brains: no texts, no SGCA map; the episode menu redraws the page."""
+    by = pytest.importorskip("selenium.webdriver.common.by").By
+    select = pytest.importorskip("selenium.webdriver.support.ui").Select
+    browser.get((page[0].parent / "baseline.html").resolve().as_uri())
+    assert _shown(browser)["details"] == []
+    assert "none at this step" in browser.find_element(by.ID, "attention-title").text
+    menu = select(browser.find_element(by.ID, "episode"))
+    assert len(menu.options) == 2
+    menu.select_by_index(1)
+    assert browser.find_element(by.ID, "title").text.startswith(menu.options[1].text.split(":")[0])
     assert [e for e in browser.get_log("browser") if e["level"] == "SEVERE"] == []
 
 
