@@ -23,6 +23,7 @@ import json
 import os
 import random
 import shutil
+import sys
 import uuid
 from pathlib import Path
 
@@ -112,7 +113,7 @@ def file_sha256(path: str | Path) -> str:
 
 def _read_bytes(f: Path) -> bytes:
     if not f.is_file():
-        raise DataError(f, None, "checkpoint file missing")
+        raise DataError(f, None, "a directory, expected a checkpoint file" if f.is_dir() else "checkpoint file missing")
     try:
         return f.read_bytes()
     except OSError as e:
@@ -134,7 +135,7 @@ def check_safetensors(file: str | Path) -> None:
     missing, truncated or damaged file is a one-line DataError naming it."""
     f = Path(file)
     if not f.is_file():
-        raise DataError(f, None, "checkpoint file missing")
+        raise DataError(f, None, "a directory, expected a checkpoint file" if f.is_dir() else "checkpoint file missing")
     try:
         with safe_open(str(f), framework="pt"):
             pass
@@ -300,7 +301,11 @@ def restore(ck: Checkpoint, optimizer=None, scheduler=None, restore_rng: bool = 
 
 
 def load_into(model: torch.nn.Module, ck: Checkpoint) -> None:
-    """Load a read checkpoint's weights into ``model`` (strict); DataError naming the file on a mismatch."""
+    """Load a read checkpoint's weights into ``model`` (strict); DataError naming the file on a mismatch
+    or on weights holding NaN (a diverged run's)."""
+    nan = next((k for k, v in ck.weights.items() if v.is_floating_point() and bool(torch.isnan(v).any())), None)
+    if nan is not None:
+        raise DataError(ck.path / MODEL_FILE, nan, "weights hold NaN")
     try:
         model.load_state_dict(ck.weights, strict=True)
     except RuntimeError as e:
@@ -339,11 +344,59 @@ KEPT = ("last", "previous", "best")  # pointer keys naming the checkpoint dirs t
 def read_pointer(run_dir: str | Path) -> dict:
     """``{"last": rel path | None, "previous": rel path | None, "best": rel path | None, ...}`` of a run
     directory ({} when absent). ``previous``, the periodic checkpoint before ``last``, is absent in
-    pointers written before it existed."""
+    pointers written before it existed. A damaged pointer (unreadable, not an object, a kept key that
+    is not a path) is rebuilt from the ``ckpt/`` directories (:func:`rebuild_pointer`) with a one-line
+    warning, and written back where it can be."""
     f = Path(run_dir) / POINTER
-    ptr = read_json(f) if f.is_file() else {}
-    if not isinstance(ptr, dict):
-        raise DataError(f, None, "expected a JSON object")
+    if not f.exists():
+        return {}
+    try:
+        ptr = read_json(f)
+        if not isinstance(ptr, dict):
+            raise DataError(f, None, "expected a JSON object")
+        bad = next((k for k in KEPT if not isinstance(ptr.get(k), (str, type(None)))), None)
+        if bad is not None:
+            raise DataError(f, bad, f"expected a checkpoint path, got {ptr[bad]!r}"[:200])
+        return ptr
+    except DataError as e:
+        ptr = rebuild_pointer(run_dir)
+        try:
+            if f.is_file():  # (a directory in its place is left there: the rebuilt pointer serves this command)
+                write_json_atomic(f, ptr)
+        except OSError:
+            pass
+        found = ", ".join(f"{k} {ptr[k]}" for k in KEPT if ptr.get(k)) or "no checkpoints"
+        print(f"textdreamer: warning: {e}; rebuilt from {Path(run_dir) / 'ckpt'} ({found})", file=sys.stderr)
+        return ptr
+
+
+def _step_of(name: str) -> int:
+    tail = name.rsplit("_", 1)[-1]
+    return int(tail) if tail.isdigit() else -1
+
+
+def rebuild_pointer(run_dir: str | Path) -> dict:
+    """A pointer from the checkpoint directories under ``run_dir/ckpt``: ``last`` and ``previous`` the
+    two periodic ones (``{prefix}_N``) of the highest N, ``best`` the ``best_N`` of the highest N, and
+    ``best_score`` / ``best_{step key}`` from the trainer state of the newest readable periodic one."""
+    ck = Path(run_dir) / "ckpt"
+    dirs = sorted((d for d in ck.iterdir() if is_checkpoint(d)), key=lambda d: _step_of(d.name)) if ck.is_dir() else []
+    periodic = [f"ckpt/{d.name}" for d in dirs if not d.name.startswith("best_")]
+    best = [f"ckpt/{d.name}" for d in dirs if d.name.startswith("best_")]
+    ptr: dict = {
+        "last": periodic[-1] if periodic else None,
+        "previous": periodic[-2] if len(periodic) > 1 else None,
+        "best": best[-1] if best else None,
+    }
+    for rel in reversed(periodic):
+        try:
+            st = read_json(Path(run_dir) / rel / STATE_FILE)
+            rec = st["trainer"]["best"]
+            step_key = next(k for k in rec if k != "score")
+            ptr |= {"best_score": rec["score"], f"best_{step_key}": rec[step_key]}
+            break
+        except (DataError, KeyError, TypeError, AttributeError, StopIteration):
+            continue
     return ptr
 
 

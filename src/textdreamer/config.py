@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -93,6 +94,8 @@ def _coerce(value, tp, key: str):
                 pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"config key {key}: expected a number, got {value!r}")
+        if math.isnan(value):
+            raise ConfigError(f"config key {key}: expected a number, got NaN")
         return float(value)
     if tp is str:
         return str(value)
@@ -122,9 +125,11 @@ def _apply(section_obj, values: dict, where: str, section: str):
 
 def _read_yaml(path: Path) -> dict:
     try:
-        raw = yaml.safe_load(path.read_text())
+        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as e:
         raise ConfigError(f"{path}: malformed YAML ({e.__class__.__name__})") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: unreadable ({type(e).__name__}: {e})") from None
     if raw is not None and not isinstance(raw, dict):
         raise ConfigError(f"{path}: expected a mapping")
     return raw or {}
@@ -157,7 +162,9 @@ def load_config(preset: str = "cpu", overrides: list[str] | tuple[str, ...] = ()
         raw["run"], where["run"] = run_raw.pop("run", {}), run_where.get("run", "run")
     else:
         if not path.is_file():
-            raise ConfigError(f"{path}: preset file not found")
+            raise ConfigError(
+                f"{path}: {'a directory, expected a YAML file' if path.is_dir() else 'preset file not found'}"
+            )
         raw = _read_yaml(path)
         where = {name: f"{path.name}:{name}" for name in sections}
         run_raw, run_where = {}, {}

@@ -234,9 +234,14 @@ def load_policy_agent(
     ckpt = resolve_checkpoint(path)
     ck = read_checkpoint(ckpt)  # every file checked before the features load
     meta = ck.meta
+    for key in ("policy", "feat_dim", "text_dim"):
+        if key not in meta:
+            raise DataError(ckpt / "meta.json", key, "missing")
+        if key != "policy" and (isinstance(meta[key], bool) or not isinstance(meta[key], int)):
+            raise DataError(ckpt / "meta.json", key, f"expected an integer, got {meta[key]!r}"[:200])
     try:
         cfg = PolicyConfig.from_stored(meta["policy"])  # a key the run predates keeps the run's old form
-    except TypeError as e:
+    except (TypeError, AttributeError) as e:
         raise DataError(ckpt / "meta.json", "policy", f"does not match this version's PolicyConfig ({e})") from None
     if PRETRAINED in meta:  # a save_pretrained directory: brains, caches and LM inside it
         cfg = dataclasses.replace(cfg, **{k: str(ckpt / v) if v else "" for k, v in meta[PRETRAINED].items()})

@@ -39,6 +39,7 @@ C heap to several times the entries' size.
 from __future__ import annotations
 
 import fcntl
+import os
 import sys
 from collections import OrderedDict
 from collections.abc import Iterable
@@ -58,6 +59,19 @@ from .brain import Brain
 from .directions import heading_bin, move_heading, snap_heading
 from .inputs import Observer, Sample
 from .trained import load_brain
+
+_WARNED: set[tuple[str, str]] = set()  # (file, message) said once per process (two brains read one file)
+
+
+def _warn_once(path: Path, what: str) -> None:
+    key = (str(path), what)
+    if key not in _WARNED:
+        _WARNED.add(key)
+        print(f"textdreamer: warning: {path}: {what}", file=sys.stderr)
+
+
+def _first_line(e: Exception) -> str:
+    return (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
 
 
 class SlotStore:
@@ -169,6 +183,9 @@ class EmbeddingCache:
         self.parts: list = []  # each part's rows: np.memmap (reader) or h5py.Dataset (writer)
         self.legacy = False  # the file holds per-key datasets of this brain (earlier versions)
         self.old_keys = 0  # indexed entries keyed by instr_id alone (before the text digest): never asked for
+        self._damaged: list[str] = []  # one line each: parts of this brain's entries that could not be read
+        if mode == "a" and self.path.is_dir():
+            raise DataError(self.path, None, "a directory, expected an embedding cache file (HDF5)")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = open(f"{self.path}.lock", "a+")
         try:
@@ -180,16 +197,67 @@ class EmbeddingCache:
             if not locked:
                 self._lock.close()
                 raise ConfigError(f"{self.path}: the embedding cache is being written by another process")
-            self._h5 = h5py.File(self.path, "a")
-            self._read_index()
+            self._open_writer()
         elif not locked:
             print(
                 f"textdreamer: {self.path} is being written by another process; using an in-memory cache",
                 file=sys.stderr,
             )
+        elif self.path.is_dir():
+            _warn_once(
+                self.path,
+                "a directory, expected an embedding cache file (HDF5); not read, states are encoded on demand in memory",
+            )
         elif self.path.is_file():
+            self._open_reader()
+        if self._damaged:
+            what = "dropped" if mode == "a" else "not read"
+            more = f" (and {len(self._damaged) - 1} more)" if len(self._damaged) > 1 else ""
+            _warn_once(self.path, f"damaged cache part {self._damaged[0]}{more}; {what}, its states are encoded again")
+
+    def _open_writer(self) -> None:
+        """Open the file to append and index it; a file that is not a readable HDF5 cache is moved aside
+        to ``{name}.damaged`` (one warning line) and a new one started."""
+        try:
+            self._h5 = h5py.File(self.path, "a")
+            self._read_index()
+            return
+        except (OSError, KeyError, ValueError) as e:
+            if isinstance(e, PermissionError) or not self.path.is_file():
+                raise DataError(self.path, None, f"unreadable ({_first_line(e)})") from None
+            reason = _first_line(e)
+        self._reset()
+        aside = self.path.with_name(self.path.name + ".damaged")
+        os.replace(self.path, aside)
+        _warn_once(
+            self.path, f"damaged cache, not a readable HDF5 file ({reason}); moved to {aside.name}, rebuilding it"
+        )
+        self._h5 = h5py.File(self.path, "a")
+        self._read_index()
+
+    def _open_reader(self) -> None:
+        """Open the file read-only and index it; a file that is not a readable HDF5 cache is bypassed (one
+        warning line): misses are encoded into the in-memory layer."""
+        try:
             self._h5 = h5py.File(self.path, "r")
             self._read_index()
+        except (OSError, KeyError, ValueError) as e:
+            self._reset()
+            _warn_once(
+                self.path,
+                f"damaged cache, not a readable HDF5 file ({_first_line(e)}); not read, states are encoded on demand in memory",
+            )
+
+    def _reset(self) -> None:
+        """Forget what was indexed and close the file (after a failed open)."""
+        self.parts, self.index, self.unpooled, self.legacy, self.old_keys = [], {}, {}, False, 0
+        self._damaged = []
+        if self._h5 is not None:
+            try:
+                self._h5.close()
+            except Exception:  # (a damaged file may not close cleanly; it is not used again)
+                pass
+            self._h5 = None
 
     def _read_index(self) -> None:
         """Index every complete part of this brain; note whether per-key entries exist too. A pooled
@@ -205,12 +273,17 @@ class EmbeddingCache:
     def _index_parts(self, group: h5py.Group, name: str, index: dict, drop_incomplete: bool) -> None:
         packed = group.get(PACKED)
         for part_name in sorted(packed) if packed is not None else ():
-            part = packed[part_name]
-            if "keys" not in part:  # interrupted before its keys: never indexed, the writer drops it
-                if drop_incomplete:
+            try:
+                part = packed[part_name]
+                if "keys" not in part:  # interrupted before its keys: never indexed, the writer drops it
+                    if drop_incomplete:
+                        del packed[part_name]
+                    continue
+                self._add_part(part, name, index)
+            except (DataError, OSError, KeyError, ValueError) as e:  # damaged: skipped (the writer drops it)
+                self._damaged.append(f"{name}/{PACKED}/{part_name} ({_first_line(e)})")
+                if drop_incomplete and part_name in packed:
                     del packed[part_name]
-                continue
-            self._add_part(part, name, index)
 
     def _add_part(self, part: h5py.Group, name: str | None = None, index: dict | None = None) -> None:
         """Index one packed part under ``{name}/`` (default: this cache's group and index)."""
@@ -220,12 +293,15 @@ class EmbeddingCache:
             offsets = part["offsets"][()]
             rows = part["rows"]
         except (KeyError, OSError) as e:
-            raise DataError(f"{self.path}: damaged cache part {part.name} ({e})") from None
+            raise DataError(self.path, part.name, f"damaged cache part ({_first_line(e)})") from None
         if len(offsets) != len(keys) + 1 or offsets[-1] != rows.shape[0]:
-            raise DataError(f"{self.path}: cache part {part.name} has {len(keys)} keys for {len(offsets)} offsets")
+            raise DataError(self.path, part.name, f"{len(keys)} keys for {len(offsets)} offsets")
         at = rows.id.get_offset() if self.mode == "r" else None
         if at is not None:  # contiguous: map it, the OS page cache is shared by every reader
-            rows = np.memmap(self.path, dtype=rows.dtype, mode="r", offset=at, shape=rows.shape)
+            try:
+                rows = np.memmap(self.path, dtype=rows.dtype, mode="r", offset=at, shape=rows.shape)
+            except (OSError, ValueError) as e:  # (a truncated file: the rows lie past its end)
+                raise DataError(self.path, part.name, f"rows not in the file ({_first_line(e)})") from None
         ix = len(self.parts)
         self.parts.append(rows)
         prefix = f"{name}/"
@@ -265,7 +341,8 @@ class EmbeddingCache:
     def _write_part(self, entries: dict[str, np.ndarray]) -> None:
         """Append ``entries`` ({full key: [m, d] array}) as one part (the writer)."""
         packed = self._h5.require_group(f"{self.group}/{PACKED}")
-        part = packed.create_group(f"{len(packed):06d}")
+        # after the newest part (a dropped damaged part leaves a gap: len(packed) could name an existing one)
+        part = packed.create_group(f"{max((int(n) for n in packed if n.isdigit()), default=-1) + 1:06d}")
         arrays = list(entries.values())
         offsets = np.zeros(len(arrays) + 1, dtype=np.int64)
         offsets[1:] = np.cumsum([len(a) for a in arrays])

@@ -31,6 +31,7 @@ last line is cut off (and redone), and keys already present are skipped.
 from __future__ import annotations
 
 import json
+import math
 import re
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -207,19 +208,27 @@ class ResumableJSONL:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.done: set[str] = set()
         self.dropped = 0
+        if self.path.is_dir():
+            raise DataError(self.path, None, "a directory, expected a labels file")
         if self.path.is_file():
             self._recover()
         self._f = open(self.path, "a", encoding="utf-8")
 
     def _recover(self) -> None:
-        data = self.path.read_bytes()
+        try:
+            data = self.path.read_bytes()
+        except OSError as e:
+            raise DataError(self.path, None, f"unreadable ({type(e).__name__}: {e})") from None
         good = 0
-        for line in data.splitlines(keepends=True):
+        lines = data.splitlines(keepends=True)
+        for n, line in enumerate(lines, 1):
             try:
                 if not line.endswith(b"\n"):
                     raise ValueError("truncated")
                 self.done.add(json.loads(line)["key"])
             except (ValueError, KeyError, TypeError):
+                if n < len(lines):  # only the last line is cut off (an interrupted write); others are damage
+                    raise DataError(self.path, f"line {n}", "malformed label record") from None
                 break
             good += len(line)
         if good < len(data):
@@ -246,24 +255,34 @@ def read_labels(path: str | Path, dataset: str | None = None) -> list[dict]:
     """Records of a labels file (of one dataset when given); DataError on a malformed line."""
     path = Path(path)
     if not path.is_file():
-        raise DataError(path, None, "labels file not found (run textdreamer labels collect)")
+        what = "a directory, expected a labels file" if path.is_dir() else "labels file not found"
+        raise DataError(path, None, f"{what} (run textdreamer labels collect)")
     out = []
-    with open(path, encoding="utf-8") as f:
-        for n, line in enumerate(f, 1):
-            rec = _label_record(line, path, n)
-            if dataset is None or rec.get("dataset") == dataset:
-                out.append(rec)
+    try:
+        with open(path, encoding="utf-8") as f:
+            for n, line in enumerate(f, 1):
+                rec = _label_record(line, path, n)
+                if dataset is None or rec.get("dataset") == dataset:
+                    out.append(rec)
+    except (OSError, UnicodeDecodeError) as e:
+        raise DataError(path, None, f"unreadable ({type(e).__name__}: {e})") from None
     return out
 
 
 def _label_record(line: str, path: Path, n: int) -> dict:
-    """Line ``n`` of a labels file as a record; DataError when it is malformed."""
+    """Line ``n`` of a labels file as a record; DataError when it is malformed (a missing key, text that
+    is not a string, a heading that is not a finite number)."""
     try:
         rec = json.loads(line)
         for k in ("key", "instr_id", "scan", "viewpoint", "heading", "instruction", "target"):
             rec[k]
     except (json.JSONDecodeError, KeyError, TypeError):
         raise DataError(path, f"line {n}", "malformed label record") from None
+    if not all(isinstance(rec[k], str) for k in ("key", "instr_id", "scan", "viewpoint", "instruction", "target")):
+        raise DataError(path, f"line {n}", "malformed label record (key, ids and texts must be strings)")
+    h = rec["heading"]
+    if isinstance(h, bool) or not isinstance(h, (int, float)) or not math.isfinite(h):
+        raise DataError(path, f"line {n}.heading", f"expected a finite number (radians), got {h!r}"[:200])
     return rec
 
 

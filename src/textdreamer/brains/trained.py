@@ -56,8 +56,15 @@ def load_brain(brain_dir: str | Path, lm_dir: str | Path | None = None) -> tuple
     and the best weights' digest)."""
     brain_dir = Path(brain_dir)
     meta = read_json(brain_dir / STATE)
+    if not isinstance(meta, dict):
+        raise DataError(brain_dir / STATE, None, "expected a JSON object")
+    for key in ("kind", "lm", "lm_fingerprint", "config", "feature_dim"):
+        if key not in meta:
+            raise DataError(brain_dir / STATE, key, "missing")
     if not meta.get("best"):
         raise DataError(brain_dir / STATE, "best", "no validated checkpoint yet")
+    if not isinstance(meta["best"], dict) or not isinstance(meta["best"].get("file"), str):
+        raise DataError(brain_dir / STATE, "best.file", "missing or not a path")
     backbone = load_backbone(lm_dir or lm_path(brain_dir, meta))
     if backbone.fingerprint != meta["lm_fingerprint"]:
         raise DataError(

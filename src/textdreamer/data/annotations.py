@@ -8,6 +8,7 @@ is ``{path_id}_{objId}``). SYN records also carry ``sub_instructions``: one list
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -73,6 +74,11 @@ def parse_episodes(data, path: Path, dataset: str, split: str) -> list[Episode]:
         for key in ("scan", "path", "heading", "instructions") + (() if pid is not None else ("path_id",)):
             if key not in item:
                 raise DataError(path, f"{where}.{key}", "missing")
+        if not isinstance(item["scan"], str):
+            raise DataError(path, f"{where}.scan", f"expected a string, got {item['scan']!r}"[:200])
+        h = item["heading"]
+        if isinstance(h, bool) or not isinstance(h, (int, float)) or not math.isfinite(h):
+            raise DataError(path, f"{where}.heading", f"expected a finite number (radians), got {h!r}"[:200])
         if not isinstance(item["path"], list) or not item["path"]:
             raise DataError(path, f"{where}.path", "expected a non-empty list of viewpoints")
         if not isinstance(item["instructions"], list) or not all(isinstance(s, str) for s in item["instructions"]):

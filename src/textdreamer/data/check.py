@@ -56,7 +56,7 @@ def check_root(
 
     vt = ViewText(root, cache_scans=1)
     # 3. objects
-    if root.bboxes_file.is_file():
+    if root.bboxes_file.exists():  # (a directory there is read, and named as one)
         bboxes = root.bboxes
         known = set(keys)
         for key in bboxes:
@@ -79,7 +79,7 @@ def check_root(
     if cap_dir.is_dir():
         for scan in scans:
             f = root.captions_file(scan)
-            if not f.is_file():
+            if not f.exists():  # (a directory there is read when parsed, and named as one)
                 raise DataError(f, scan, "captions file not found")
         if captions:
             n_views, n_dense, distinct = 0, 0, set()

@@ -139,12 +139,18 @@ def load_scan_graph(path: str | Path, scan: str | None = None) -> ScanGraph:
         for key in ("image_id", "pose", "included", "unobstructed"):
             if not isinstance(item, dict) or key not in item:
                 raise DataError(path, f"[{k}].{key}", "missing")
-        if len(item["pose"]) != 16:
-            raise DataError(path, f"{item['image_id']}.pose", f"expected 16 numbers, got {len(item['pose'])}")
-        if len(item["unobstructed"]) != n_all:
-            raise DataError(
-                path, f"{item['image_id']}.unobstructed", f"expected {n_all} entries, got {len(item['unobstructed'])}"
-            )
+        if not isinstance(item["image_id"], str):
+            raise DataError(path, f"[{k}].image_id", f"expected a string, got {item['image_id']!r}"[:200])
+        pose = item["pose"]
+        if not isinstance(pose, list) or len(pose) != 16:
+            got = len(pose) if isinstance(pose, list) else type(pose).__name__
+            raise DataError(path, f"{item['image_id']}.pose", f"expected 16 numbers, got {got}")
+        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in pose):
+            raise DataError(path, f"{item['image_id']}.pose", "expected 16 finite numbers")
+        unob = item["unobstructed"]
+        if not isinstance(unob, list) or len(unob) != n_all:
+            got = len(unob) if isinstance(unob, list) else type(unob).__name__
+            raise DataError(path, f"{item['image_id']}.unobstructed", f"expected a list of {n_all} entries, got {got}")
     keep = [k for k, item in enumerate(data) if item["included"]]
     if not keep:
         raise DataError(path, None, "no included viewpoints")

@@ -47,14 +47,18 @@ class FeatureFile:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         if not self.path.is_file():
-            raise DataError(self.path, None, "feature file not found")
+            what = "a directory, expected a feature file" if self.path.is_dir() else "feature file not found"
+            raise DataError(self.path, None, what)
         self._h5: h5py.File | None = None
         self._mem: dict[str, np.ndarray] | None = None
         f = self._file()
         self.attrs = {k: _plain(v) for k, v in f.attrs.items()}
         self.name = str(self.attrs.get("name", self.path.stem))
         if "dim" in self.attrs:
-            self.dim = int(self.attrs["dim"])
+            try:
+                self.dim = int(self.attrs["dim"])
+            except (TypeError, ValueError):
+                raise DataError(self.path, "dim", f"attribute is not an integer ({self.attrs['dim']!r})") from None
         else:
             first = next(iter(f.keys()), None)
             if first is None:
@@ -103,18 +107,32 @@ class FeatureFile:
         key = feature_key(scan, vp)
         if self._mem is not None:
             arr = self._mem.get(key)
-        else:
-            ds = self._file().get(key)
-            arr = ds[()] if ds is not None else None
-        if arr is None:
+            if arr is None:
+                raise DataError(self.path, key, "no features for this viewpoint")
+            return np.asarray(arr, dtype=np.float32)
+        ds = self._file().get(key)
+        if ds is None:
             raise DataError(self.path, key, "no features for this viewpoint")
-        return np.asarray(arr, dtype=np.float32)
+        return self._read(key, ds, np.float32)
+
+    def _read(self, key: str, ds, dtype) -> np.ndarray:
+        """One dataset as ``dtype``: a DataError naming the file and key when it cannot be read, holds
+        no numbers, or holds NaN or infinite values."""
+        try:
+            raw = np.asarray(ds[()])
+        except (OSError, ValueError, TypeError) as e:
+            raise DataError(self.path, key, f"unreadable ({type(e).__name__}: {e})"[:300]) from None
+        if raw.dtype.kind not in "fiu":
+            raise DataError(self.path, key, f"expected numbers, got dtype {raw.dtype}")
+        if raw.dtype.kind == "f" and not np.isfinite(raw).all():
+            raise DataError(self.path, key, "holds NaN or infinite values")
+        return raw.astype(dtype, copy=False)
 
     def preload(self) -> dict[str, np.ndarray]:
         """Read every key into memory as float16 [36, D] (then ``get`` reads from memory); returns the dict."""
         if self._mem is None:
             f = self._file()
-            self._mem = {k: np.asarray(f[k][()], dtype=np.float16) for k in f.keys()}
+            self._mem = {k: self._read(k, f[k], np.float16) for k in f.keys()}
             self.close()
         return self._mem
 

@@ -13,7 +13,7 @@ def read_json(path: str | Path):
     """Read a JSON (or .json.gz) file; raise DataError naming the file and position on failure."""
     path = Path(path)
     if not path.is_file():
-        raise DataError(path, None, "file not found")
+        raise DataError(path, None, "a directory, expected a file" if path.is_dir() else "file not found")
     try:
         if path.suffix == ".gz":
             with gzip.open(path, "rt", encoding="utf-8") as f:

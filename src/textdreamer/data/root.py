@@ -70,7 +70,11 @@ class DatasetRoot:
         """Scan ids from connectivity/scans.txt, or every *_connectivity.json when it is absent."""
         txt = self.path / "connectivity" / "scans.txt"
         if txt.is_file():
-            return [s.strip() for s in txt.read_text().splitlines() if s.strip()]
+            try:
+                text = txt.read_text(encoding="utf-8")
+            except (OSError, UnicodeDecodeError) as e:
+                raise DataError(txt, None, f"unreadable ({type(e).__name__}: {e})") from None
+            return [s.strip() for s in text.splitlines() if s.strip()]
         return sorted(
             p.name.replace("_connectivity.json", "") for p in (self.path / "connectivity").glob("*_connectivity.json")
         )
@@ -83,7 +87,7 @@ class DatasetRoot:
         g = self._graphs.get(scan)
         if g is None:
             f = self.graph_file(scan)
-            if not f.is_file():
+            if not f.exists():  # (a directory there is read, and named as one)
                 raise DataError(f, scan, "scan has no connectivity graph")
             g = self._graphs[scan] = load_scan_graph(f, scan)
         return g
@@ -122,7 +126,7 @@ class DatasetRoot:
             if ep.path_id in seen:
                 continue
             seen.add(ep.path_id)
-            if not self.graph_file(ep.scan).is_file():
+            if not isinstance(ep.scan, str) or not self.graph_file(ep.scan).exists():
                 raise DataError(file, f"path_id {ep.path_id}", f"scan {ep.scan} has no connectivity graph")
             g = self.graph(ep.scan)
             for vp in ep.path:
@@ -149,7 +153,7 @@ class DatasetRoot:
     @cached_property
     def bboxes(self) -> dict[str, dict]:
         """``"{scan}_{vp}" -> {objId: {name, visible_pos, bbox2d}}`` (empty dict if the file is absent)."""
-        if not self.bboxes_file.is_file():
+        if not self.bboxes_file.exists():  # (a directory there is read, and named as one)
             return {}
         data = read_json(self.bboxes_file)
         if not isinstance(data, dict):
@@ -197,7 +201,9 @@ class DatasetRoot:
                 cands = [d / f"{name}.hdf5" for d in (self.features_dir(), self.path / "features")]
                 p = next((c for c in cands if c.is_file()), cands[0])
             if not p.is_file():
-                raise DataError(p, None, "feature file not found")
+                raise DataError(
+                    p, None, "a directory, expected a feature file" if p.is_dir() else "feature file not found"
+                )
             return p
         files = self.feature_files()
         if len(files) != 1:

@@ -14,6 +14,7 @@ file and the key (``{vp}.{ix}.global_cap``, ``{scan}_{vp}.{objId}.bbox2d``...).
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
@@ -58,7 +59,7 @@ class ViewText:
             self._captions.move_to_end(scan)
             return self._captions[scan]
         path = self.root.captions_file(scan)
-        if not path.is_file():
+        if not path.exists():  # (a directory there is read, and named as one)
             raise DataError(path, scan, "captions file not found")
         data = read_json(path)
         if not isinstance(data, dict):
@@ -136,7 +137,11 @@ class ViewText:
             for ix, box in zip(pos, boxes):
                 if not (isinstance(ix, int) and 0 <= ix < NUM_VIEWS):
                     raise DataError(file, f"{where}.visible_pos", f"bad view index {ix!r}")
-                if not (isinstance(box, list) and len(box) == 4 and all(isinstance(x, (int, float)) for x in box)):
+                if not (
+                    isinstance(box, list)
+                    and len(box) == 4
+                    and all(isinstance(x, (int, float)) and math.isfinite(x) for x in box)
+                ):
                     raise DataError(file, f"{where}.bbox2d", f"expected [x, y, w, h], got {box!r}")
                 views[ix].append((name, float(box[2]) * float(box[3])))
         self._objects[key] = views
