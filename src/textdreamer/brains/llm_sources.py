@@ -105,9 +105,7 @@ def gguf_file(name: str) -> Path:
     found = next((f for f in dist.files or () if f.as_posix() == src.member), None)
     path = Path(dist.locate_file(found)) if found is not None else None
     if path is None or not path.is_file():
-        raise DataError(
-            f"{src.distribution} {dist.version}: its file {src.member} is missing (reinstall: {src.install})"
-        )
+        raise DataError(f"{src.distribution} {dist.version}", src.member, f"missing (reinstall: {src.install})")
     return path
 
 
