@@ -16,8 +16,16 @@ from textdreamer.cli import main
 
 LM = "lm pretrain + baseline"  # run.fine_tune (tiny: 4): the LM pretrains beside the baseline both rows fine-tune
 STAGES = ("world", "featurize", "labels", LM, "brains + cache", "fine-tune", "evaluate", "figures")
+ROOT_STAGES = (*STAGES[1:-1], "zero-shot", "figures")  # on an R2R root (--root): no world, the zero-shot rows
 LM_METRICS = {"heldout_loss": 1.0, "unigram_baseline": 2.0, "steps": 1}
 TABLE = {"shortest": {s: {m: 0.0 for m in pipeline.TABLE_METRICS} for s in pipeline.SPLITS}}
+CAPTIONS = "captions/langnav/r2r_blip_DETR_vis2text"
+# what the stand-in world stage writes besides its output: one scan's files, as the stages' reads list them
+WORLD_FILES = {
+    "connectivity/s1_connectivity.json": "[]",
+    f"{CAPTIONS}/s1.json.gz": "{}",
+    **{f"annotations/SYN_{s}.json": "[]" for s in ("train", "val_seen", "val_unseen")},
+}
 
 
 @pytest.fixture
@@ -31,6 +39,11 @@ def ran(monkeypatch) -> list[str]:
 
         def fake_run():
             names.append(stage.name)
+            if stage.name == "world":
+                root = stage.outputs[0].parents[1]
+                for rel, text in WORLD_FILES.items():
+                    (root / rel).parent.mkdir(parents=True, exist_ok=True)
+                    (root / rel).write_text(text)
             for p in stage.outputs:
                 if p.suffix:  # a file: JSON ones hold an object (the report reads state.json and the LM metrics)
                     p.parent.mkdir(parents=True, exist_ok=True)
@@ -45,6 +58,8 @@ def ran(monkeypatch) -> list[str]:
                     (p.parent / "metrics.jsonl").write_text("")  # a policy run's log (the step cost reads it)
             if stage.name == "evaluate":
                 stage.extra = {"table": TABLE}
+            if stage.name == "world":
+                stage.outputs[0].write_text("s1\n")
 
         stage.run = fake_run
 
@@ -52,17 +67,20 @@ def ran(monkeypatch) -> list[str]:
     return names
 
 
-def run(out, ran: list[str], *overrides: str) -> tuple[list[str], dict]:
-    """Run the pipeline; (the stages that ran, the stages' statuses from report.json)."""
+def run(out, ran: list[str], *overrides: str, root=None) -> tuple[list[str], dict]:
+    """Run the pipeline (on the generated world, or on ``root``); (the stages that ran, the stages'
+    statuses from report.json)."""
     ran.clear()
-    assert main(["run", "--config", "tiny", "--out", str(out), *overrides]) == 0
+    where = ["--root", str(root)] if root else []
+    assert main(["run", "--config", "tiny", "--out", str(out), *where, *overrides]) == 0
     report = json.loads((out / "report.json").read_text())
-    assert tuple(report["stages"]) == STAGES and report["table"] == TABLE
+    stages = ROOT_STAGES if root else STAGES
+    assert tuple(report["stages"]) == stages and report["table"] == TABLE
     status = {name: "skipped" if s["skipped"] else "ran" for name, s in report["stages"].items()}
-    assert [n for n in STAGES if status[n] == "ran"] == ran  # the report says what ran
+    assert [n for n in stages if status[n] == "ran"] == ran  # the report says what ran
     md = (out / "report.md").read_text()
     assert all(
-        f"| {n} |" in md and ("| skipped (up to date) |" in md) == ("skipped" in status.values()) for n in STAGES
+        f"| {n} |" in md and ("| skipped (up to date) |" in md) == ("skipped" in status.values()) for n in stages
     )
     return list(ran), status
 
@@ -293,3 +311,231 @@ def test_a_change_of_what_is_cached_keeps_the_trained_brains(tmp_path, monkeypat
     assert not list(dirs["state"].parent.glob("state.old-*"))
     assert stage(brain={"lr": 0.002}) is False  # other brain inputs: a fresh brain, the old one kept aside
     assert len(list(dirs["state"].parent.glob("state.old-*"))) == 1
+
+
+# ---- stages keyed by their data: the files each stage reads ---------------------------------------------
+
+
+def edit(path, text: str | None = None) -> None:
+    """Change a file's content (``text``, else one byte more), keeping its size's digest honest."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text if text is not None else (path.read_text() if path.is_file() else "") + " ")
+
+
+@pytest.mark.parametrize(
+    "file, rerun_from",
+    [
+        (f"world/{CAPTIONS}/s1.json.gz", "featurize"),  # the features are made of the captions
+        ("world/connectivity/s1_connectivity.json", "featurize"),
+        ("world/connectivity/scans.txt", "featurize"),
+        ("world/annotations/SYN_val_seen.json", "featurize"),  # its instructions are encoded ahead there
+        ("world/rooms.json", "labels"),  # a new file the labels read (the oracle teacher's rooms)
+        ("world/features/captions.hdf5", LM),  # featurize's output, read first by the baseline beside the LM
+        ("world/labels/state_train.jsonl", LM),  # the LM's corpus holds the train labels
+        ("world/labels/imagination_val_seen.jsonl", "brains + cache"),  # a brain's validation labels only
+    ],
+)
+def test_a_changed_file_reruns_the_first_stage_that_reads_it_and_the_later_ones(tmp_path, ran, file, rerun_from):
+    out = tmp_path / "run"
+    run(out, ran)
+    edit(out / file)
+    done, status = run(out, ran)
+    assert done == list(STAGES[STAGES.index(rerun_from) :]), status
+    assert run(out, ran)[0] == []  # the markers hold the file's new digest
+
+
+def test_a_file_rewritten_with_the_same_bytes_reruns_nothing(tmp_path, ran):
+    """The digests are of the content: a rewrite (a new mtime) of the same bytes is no change."""
+    out = tmp_path / "run"
+    run(out, ran)
+    for rel in WORLD_FILES:
+        path = out / "world" / rel
+        path.write_bytes(path.read_bytes())
+    assert run(out, ran)[0] == []
+
+
+def test_a_moved_run_folder_stays_up_to_date(tmp_path, ran):
+    """No stage input holds the run folder's absolute path (the generated world, the compared rows'
+    directories, the files are named relative to it): the moved run reruns nothing."""
+    out = tmp_path / "run"
+    run(out, ran)
+    for marker in (out / ".stages").glob("*.json"):
+        assert str(tmp_path) not in json.dumps(json.loads(marker.read_text())["inputs"]), marker.name
+    moved = tmp_path / "elsewhere" / "moved"
+    moved.parent.mkdir()
+    shutil.move(out, moved)
+    assert run(moved, ran)[0] == []
+    edit(moved / "world" / CAPTIONS / "s1.json.gz")  # and its files are still watched where they now are
+    assert run(moved, ran)[0] == list(STAGES[1:])
+
+
+@pytest.mark.parametrize(
+    "file, rerun_from",
+    [
+        ("annotations/REVERIE_val_unseen.json", "zero-shot"),  # read by the zero-shot rows alone
+        ("annotations/R2R_val_unseen.json", "featurize"),  # R2R's: the policies' (R4R joins its paths too)
+        ("objects/REVERIE_BBoxes.json", "labels"),  # the views' objects: the labels' texts
+    ],
+)
+def test_on_a_dataset_root_only_the_stages_that_read_a_changed_file_rerun(tmp_path, ran, tiny_root, file, rerun_from):
+    out = tmp_path / "run"
+    assert run(out, ran, root=tiny_root)[0] == list(ROOT_STAGES)
+    assert run(out, ran, root=tiny_root)[0] == []
+    edit(tiny_root / file, (tiny_root / file).read_text() + "\n")
+    assert run(out, ran, root=tiny_root)[0] == list(ROOT_STAGES[ROOT_STAGES.index(rerun_from) :])
+    moved = tmp_path / "moved"  # the run folder moves; the root (outside it) stays where it is
+    shutil.move(out, moved)
+    assert run(moved, ran, root=tiny_root)[0] == []
+
+
+def legacy_markers(out) -> None:
+    """Rewrite a run's markers as the code before the data digests wrote them: no "data", the world's
+    and the rows' absolute paths, each digest over those inputs (and the later stages' "after" lists
+    holding them)."""
+    old_of: dict[str, str] = {}
+    for name in STAGES:
+        marker = out / ".stages" / f"{name}.json"
+        done = json.loads(marker.read_text())
+        inputs = {k: v for k, v in done["inputs"].items() if k != "data"}
+        if name == "featurize":
+            inputs["root"] = str(out / "world")
+        if "agents" in inputs:
+            inputs["agents"] = {k: str(out / v[4:]) if v.startswith("out:") else v for k, v in inputs["agents"].items()}
+        if "after" in inputs:
+            inputs["after"] = [old_of[d] for d in inputs["after"]]
+        old_of[done["digest"]] = pipeline._digest(inputs)
+        marker.write_text(json.dumps({**done, "digest": old_of[done["digest"]], "inputs": inputs}))
+
+
+def test_markers_written_before_the_data_digests_are_kept_and_then_watch_the_files(tmp_path, ran):
+    """A run made before the stages read their files' digests reruns nothing (nothing retrains): its
+    markers are taken as made from today's files and given their digests, so a later change is seen."""
+    out = tmp_path / "run"
+    run(out, ran)
+    legacy_markers(out)
+    assert run(out, ran)[0] == []
+    upgraded = {m.stem for m in (out / ".stages").glob("*.json") if "data" in json.loads(m.read_text())["inputs"]}
+    assert upgraded == set(STAGES) - {"world", "figures"}  # (these two read no file of the root)
+    assert run(out, ran)[0] == []
+    edit(out / "world" / "labels" / "state_train.jsonl")
+    assert run(out, ran)[0] == list(STAGES[STAGES.index(LM) :])
+    legacy_markers(out)  # an old marker that differs otherwise still reruns
+    assert run(out, ran, "brain.lr=0.002")[0] == list(STAGES[STAGES.index("brains + cache") :])
+
+
+def test_a_training_tag_written_before_the_data_digests_resumes_and_is_rewritten(tmp_path):
+    run_dir = tmp_path / "brain"
+    run_dir.mkdir()
+    (run_dir / "state.json").write_text("{}")
+    tag = tmp_path / "brain.inputs"
+    tag.write_text("old")
+    assert pipeline._fresh_or_resume(run_dir, "new", legacy="old") is True and tag.read_text() == "new"
+    assert pipeline._fresh_or_resume(run_dir, "new", legacy="old") is True  # the new tag matches itself
+    assert pipeline._fresh_or_resume(run_dir, "other", legacy="old") is False  # other files: a fresh run
+    assert [p.name.startswith("brain.old-") for p in tmp_path.iterdir() if p.is_dir()].count(True) == 1
+
+
+def test_the_lm_and_the_baseline_retrain_when_the_files_they_read_change(tmp_path, monkeypatch):
+    """lm_and_baseline's two tags hold the digests of their own side's files: a changed labels file
+    retrains the LM (not the baseline), a changed feature file the baseline (not the LM)."""
+    from textdreamer.config import load_config
+
+    calls: list[str] = []
+
+    def fake_pretrain(root, dataset, lm, out, resume=False):
+        calls.append("lm")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "pretrain_metrics.json").write_text("{}")
+
+    def fake_policy(cfg, root, dataset, features, out, resume):
+        calls.append(f"policy resume={resume}")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "checkpoints.json").write_text("{}")
+
+    monkeypatch.setattr(pipeline, "pretrain", fake_pretrain)
+    monkeypatch.setattr(pipeline, "train_policy", fake_policy)
+    cfg = load_config("tiny", ["run.jobs=1"], pipeline=True)
+
+    def stage(lm_data, base_data):
+        inputs = {"lm": {"steps": 1}, "policy": {}, "train": {}, "data": {"lm": lm_data, "baseline": base_data}}
+        args = (tmp_path, "SYN", cfg.lm, tmp_path / "lm", tmp_path / "f.h5", cfg, tmp_path / "pre", tmp_path / "logs")
+        pipeline.lm_and_baseline(inputs, *args)
+
+    stage({"labels": "a"}, {"features": "x"})
+    stage({"labels": "a"}, {"features": "x"})  # the same files: the finished LM is kept, the baseline resumes
+    stage({"labels": "b"}, {"features": "x"})
+    stage({"labels": "b"}, {"features": "y"})
+    assert calls == ["lm", "policy resume=False", "policy resume=True", "lm", "policy resume=True"] + [
+        "policy resume=False"
+    ]
+
+
+def test_featurize_rebuilds_a_feature_file_of_other_captions(tmp_path, monkeypatch, capsys):
+    """The features (shared by the runs on a root) are rebuilt when the captions or connectivity they
+    were made of changed (their tag); a file without a tag (older code's) is kept and tagged."""
+    import textdreamer.data.featurize as featurize_mod
+
+    built: list[int] = []
+
+    class Stats:
+        def to_dict(self):
+            return {}
+
+    def fake_featurize(root, source):
+        built.append(1)
+        (tmp_path / "features.hdf5").write_text(f"built {len(built)}")
+        return Stats()
+
+    monkeypatch.setattr(featurize_mod, "featurize", fake_featurize)
+    monkeypatch.setattr(pipeline, "DatasetRoot", lambda root: root)
+    features = tmp_path / "features.hdf5"
+
+    def stage(captions):
+        pipeline.featurize_captions(tmp_path, features, inputs={"data": {"features": {"captions": captions}}})
+
+    features.write_text("older code's")
+    stage("a")
+    assert built == [] and features.read_text() == "older code's"  # kept and tagged
+    stage("a")
+    assert built == []
+    stage("b")
+    assert built == [1] and features.read_text() == "built 1"
+    assert "built from other captions or connectivity files; featurizing again" in capsys.readouterr().out
+    stage("b")
+    assert built == [1]
+
+
+def test_labels_of_a_split_whose_files_changed_are_collected_again(tmp_path, monkeypatch):
+    """The labels stage drops the dataset's records of a split whose annotation (or the shared files)
+    changed since they were written, keeps the other splits' and other datasets' records, then collects."""
+    import textdreamer.brains.labels as labels_mod
+
+    seen: list[dict] = []
+    root = type("Root", (), {"labels_dir": lambda self: tmp_path / "labels"})()
+    monkeypatch.setattr(pipeline, "DatasetRoot", lambda path: root)
+    monkeypatch.setattr(labels_mod, "default_splits", lambda r, ds: ["train", "val_seen"])
+    monkeypatch.setattr(labels_mod, "labels_path", lambda r, kind, s: tmp_path / "labels" / f"{kind}_{s}.jsonl")
+
+    def fake_collect(r, dataset, kind, splits):
+        seen.append({s: (tmp_path / "labels" / f"{kind}_{s}.jsonl").read_text().count("\n") for s in splits})
+        return {}
+
+    monkeypatch.setattr(labels_mod, "collect_labels", fake_collect)
+    (tmp_path / "labels").mkdir()
+    for kind in pipeline.BRAIN_KINDS:
+        for s in ("train", "val_seen"):
+            lines = [{"dataset": "SYN", "key": "x"}, {"dataset": "R2R", "key": "y"}]
+            (tmp_path / "labels" / f"{kind}_{s}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+
+    def stage(train, val_seen, shared="s"):
+        seen.clear()
+        pipeline.collect(
+            tmp_path, "SYN", {"data": {"shared": shared, "splits": {"train": train, "val_seen": val_seen}}}
+        )
+        return seen[0]
+
+    assert stage("t", "v") == {"train": 2, "val_seen": 2}  # no tag (older code's labels): kept
+    assert stage("t", "v") == {"train": 2, "val_seen": 2}
+    assert stage("t", "v2") == {"train": 2, "val_seen": 1}  # SYN's val_seen records dropped, R2R's kept
+    assert json.loads((tmp_path / "labels" / "imagination_val_seen.jsonl").read_text())["dataset"] == "R2R"
+    assert stage("t", "v2", shared="s2") == {"train": 1, "val_seen": 1}  # the shared files: every split's

@@ -8,7 +8,11 @@ The stages are data: ``stages(...)`` lists each one's name, inputs (config secti
 outputs and work, a package function and its arguments (the sections of one Config, built once by
 ``load_config(preset, overrides, pipeline=True)``). A stage is skipped when its marker
 ``DIR/.stages/{name}.json`` records the same inputs digest and its outputs still exist; change the
-preset or an override and the affected stages rerun. Side-by-side work (the two brains; baseline and
+preset or an override and the affected stages rerun. A stage's inputs also hold the digests of the
+files its work reads (``Stage.reads``: annotations, captions, connectivity, the feature file, labels;
+size and content hash, named relative to the dataset root or the run folder, :class:`FileDigests`),
+so a changed file under the same root reruns the first stage that reads it and the ones after it, and
+a moved ``run --out`` folder stays up to date. Side-by-side work (the two brains; baseline and
 ATD) runs as spawned processes, a function and its picklable arguments each, logs in ``DIR/logs``.
 """
 
@@ -21,6 +25,7 @@ import json
 import multiprocessing
 import multiprocessing.connection
 import os
+import stat
 import sys
 import time
 import traceback
@@ -61,16 +66,121 @@ class Stage:
     seconds: float = 0.0
     skipped: bool = False
     extra: dict = field(default_factory=dict)
+    # the files its work reads, listed when the stage is checked (the world stage writes them first):
+    # {label: a Path, a list of Paths (one digest) or a nested dict}; their digests become inputs["data"]
+    reads: Callable[[], dict] | None = None
+    # the fields of its inputs as the code before the data digests wrote them (absolute paths): a marker
+    # of that code, without "data", is up to date when it holds these (it is trusted once, and upgraded)
+    legacy: dict = field(default_factory=dict)
+    pinned: str | None = None  # a skipped stage's digest: its marker's (an upgraded marker keeps the old one)
 
     def __post_init__(self):
         self.built_digest = self.digest()  # what the later stages' "after" lists hold
 
     def digest(self) -> str:
-        return _digest(self.inputs)
+        return self.pinned or _digest(self.inputs)
 
 
-def _digest(inputs: dict) -> str:
+def _digest(inputs) -> str:
     return hashlib.sha256(json.dumps(inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+# ---- the files a stage reads ----------------------------------------------------------------------
+
+
+class FileDigests:
+    """Digests of the files the stages read: ``{size}:{sha256 of the content, 16 hex}`` (no mtime, no
+    absolute path: a copied or moved file keeps its digest; None: absent), cached by (absolute path,
+    size, mtime_ns) in ``cache_file`` so that checking an unchanged run hashes nothing (a file modified
+    in the last 2 s is not cached: it may change again within its mtime's tick). Files are named
+    relative to the first of ``bases`` ((prefix, folder): the dataset root, its work folder, the run
+    folder) holding them."""
+
+    def __init__(self, cache_file: Path, bases: list[tuple[str, Path]]):
+        self.cache_file = cache_file
+        self.bases = [(prefix, b.resolve()) for prefix, b in bases]
+        try:
+            self.cache = json.loads(cache_file.read_text()) if cache_file.is_file() else {}
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            self.cache = {}  # a damaged cache only costs hashing again
+        if not isinstance(self.cache, dict):
+            self.cache = {}
+        self.dirty = False
+
+    def name(self, path: Path) -> str:
+        full = path.resolve()
+        for prefix, base in self.bases:
+            if full.is_relative_to(base):
+                return prefix + full.relative_to(base).as_posix()
+        return str(full)
+
+    def file(self, path: Path) -> str | None:
+        try:
+            st = path.stat()
+        except OSError:
+            return None
+        if not stat.S_ISREG(st.st_mode):
+            return "not a file"
+        key = str(path.resolve())
+        hit = self.cache.get(key)
+        if isinstance(hit, list) and len(hit) == 3 and hit[:2] == [st.st_size, st.st_mtime_ns]:
+            return hit[2]
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            while chunk := f.read(1 << 20):
+                h.update(chunk)
+        digest = f"{st.st_size}:{h.hexdigest()[:16]}"
+        if time.time() - st.st_mtime > 2:
+            self.cache[key], self.dirty = [st.st_size, st.st_mtime_ns, digest], True
+        return digest
+
+    def __call__(self, reads):
+        """The digests of ``reads``: a Path's own; a list's one, over its files' names and digests (None
+        when empty); a dict's, key by key."""
+        if isinstance(reads, dict):
+            return {k: self(v) for k, v in reads.items()}
+        if isinstance(reads, Path):
+            return self.file(reads)
+        items = sorted((self.name(p), self.file(p)) for p in reads)
+        return f"{len(items)} files {_digest(items)}" if items else None
+
+    def save(self) -> None:
+        if self.dirty:
+            write_json_atomic(self.cache_file, self.cache)
+            self.dirty = False
+
+
+class RootFiles:
+    """The files of a dataset root that the stages read (listed when asked: the world stage makes them)."""
+
+    def __init__(self, p: Paths):
+        self.p = p
+
+    def _root(self) -> DatasetRoot | None:
+        return DatasetRoot(self.p.root, self.p.work) if (self.p.root / "connectivity").is_dir() else None
+
+    def connectivity(self) -> list[Path]:
+        r = self._root()
+        return [] if r is None else [r.path / "connectivity" / "scans.txt", *(r.graph_file(s) for s in r.scans)]
+
+    def captions(self) -> list[Path]:
+        r = self._root()
+        return [] if r is None else [r.captions_file(s) for s in r.scans]
+
+    def objects(self) -> Path:
+        return self.p.root / "objects" / "REVERIE_BBoxes.json"
+
+    def rooms(self) -> Path:
+        return self.p.root / "rooms.json"
+
+    def annotations(self, dataset: str, splits=("train", "val_seen", "val_unseen")) -> dict[str, Path]:
+        r = self._root()
+        if r is None:
+            return {s: self.p.root / "annotations" / f"{dataset}_{s}.json" for s in splits}
+        return {s: r.annotation_file(dataset, s) for s in splits}
+
+    def labels(self, kind: str, splits) -> dict[str, Path]:
+        return {s: self.p.work / "labels" / f"{kind}_{s}.jsonl" for s in splits}
 
 
 # ---- side-by-side jobs: a job is a list of calls (a module-level function and its keyword arguments) --
@@ -155,14 +265,18 @@ def run_jobs(jobs: dict[str, list[Call]], log_dir: Path, width: int) -> None:
         raise ConfigError(f"stage job {name} failed (exit {code}; log {log}): {lines[-1] if lines else ''}")
 
 
-def _run_stage(stage: Stage, marker_dir: Path, bar: tqdm, later: list[Stage]) -> None:
+def _run_stage(stage: Stage, marker_dir: Path, bar: tqdm, later: list[Stage], files: FileDigests | None = None) -> None:
     """Skip the stage when its marker says it finished with the same (or compatible) inputs; else run it.
 
-    A stage skipped as compatible keeps its stored digest. Whenever a stage's final digest differs from
-    the one it was built with (compatible, or an earlier stage's digest changed in its ``after``), the
+    First the digests of the files it reads (``stage.reads``, by ``files``) join its inputs as "data".
+    A skipped stage keeps its stored digest. Whenever a stage's final digest differs from the one it
+    was built with (its data, compatible, or an earlier stage's digest changed in its ``after``), the
     ``after`` lists of the ``later`` stages are rewritten to it, so they (and the training directories'
     resume tags) match their markers as before."""
     try:
+        if stage.reads is not None and files is not None:
+            stage.inputs["data"] = files(stage.reads())
+            files.save()
         _skip_or_run(stage, marker_dir, bar)
     finally:
         final = stage.digest()
@@ -177,19 +291,25 @@ def _skip_or_run(stage: Stage, marker_dir: Path, bar: tqdm) -> None:
     if marker.is_file() and all(p.exists() for p in stage.outputs):
         try:
             done = json.loads(marker.read_text())
-        except json.JSONDecodeError:
+        except (UnicodeDecodeError, json.JSONDecodeError):
             done = {}
-        same = done.get("digest") == stage.digest()
-        if (
-            not same
-            and done.get("digest")
-            and "inputs" in done
-            and compatible(done["inputs"], json.loads(json.dumps(stage.inputs, default=str)))
-        ):
-            stage.inputs, same = done["inputs"], True  # its digest stays the stored one (the later stages get it)
+        if not isinstance(done, dict):
+            done = {}
+        same, upgrade = done.get("digest") == stage.digest(), False
+        stored, now = done.get("inputs"), json.loads(json.dumps(stage.inputs, default=str))
+        if not same and done.get("digest") and isinstance(stored, dict):
+            if compatible(stored, now):
+                stage.inputs, same = stored, True
+            elif "data" in now and "data" not in stored and compatible(stored, _legacy_inputs(stage, now)):
+                # a marker of the code before the data digests: trusted (the files are taken to be the ones it
+                # ran on) and given the digests of today's files, so that a later change of them is seen
+                same = upgrade = True
         if same:
+            stage.pinned = done["digest"]  # the later stages' "after" and the training tags hold it
             stage.skipped, stage.seconds = True, float(done.get("seconds", 0.0))
             stage.extra = done.get("extra", {})
+            if upgrade:
+                write_json_atomic(marker, {**done, "inputs": now})
             bar.write(f"[{stage.name}] up to date, skipped")
             return
     bar.write(f"[{stage.name}] running")
@@ -206,11 +326,22 @@ def _skip_or_run(stage: Stage, marker_dir: Path, bar: tqdm) -> None:
     )
 
 
-def _fresh_or_resume(run_dir: Path, digest: str) -> bool:
+def _legacy_inputs(stage: Stage, now: dict) -> dict:
+    """``now`` as the code before the data digests wrote a stage's inputs: no "data", ``stage.legacy``'s fields."""
+    old = {k: v for k, v in now.items() if k != "data"}
+    return {**old, **json.loads(json.dumps(stage.legacy, default=str))}
+
+
+def _fresh_or_resume(run_dir: Path, digest: str, legacy: str | None = None) -> bool:
     """True (resume) when run_dir holds an interrupted run of the same stage inputs; a run of other
-    inputs is moved aside to ``{run_dir}.old-{time}`` (kept, never deleted) and training starts fresh."""
+    inputs is moved aside to ``{run_dir}.old-{time}`` (kept, never deleted) and training starts fresh.
+    ``legacy``: the digest that the code before the data digests wrote for the same inputs (no file
+    digests): such a run is taken as the same, and its tag rewritten to ``digest``."""
     tag = run_dir.with_name(run_dir.name + ".inputs")
-    if run_dir.exists() and tag.is_file() and tag.read_text().strip() == digest:
+    held = tag.read_text().strip() if run_dir.exists() and tag.is_file() else None
+    if held is not None and held in (digest, legacy):
+        if held != digest:
+            tag.write_text(digest)
         return (run_dir / "checkpoints.json").is_file() or (run_dir / "state.json").is_file()
     if run_dir.exists():
         run_dir.rename(run_dir.with_name(f"{run_dir.name}.old-{time.strftime('%Y%m%d-%H%M%S')}"))
@@ -228,15 +359,26 @@ def make_world(root: Path, world) -> None:
     generate_world(root, world, overwrite=True)
 
 
-def featurize_captions(root: Path, features: Path, dataset: str | None = None, cfg: Config | None = None) -> None:
+def featurize_captions(
+    root: Path, features: Path, dataset: str | None = None, cfg: Config | None = None, inputs: dict | None = None
+) -> None:
     """The root's work folder is shared by every run on it: a finished feature file is reused
-    (featurize writes it atomically: present means complete). With ``cfg``, the instructions its
-    policies read are encoded ahead too (:func:`encode_instructions`)."""
+    (featurize writes it atomically: present means complete) unless its tag ``{file}.inputs`` names
+    other captions or connectivity than the stage's (``inputs["data"]["features"]``); a file without
+    a tag (written before the tags) is taken as built from today's files. With ``cfg``, the
+    instructions its policies read are encoded ahead too (:func:`encode_instructions`)."""
     from .data.featurize import featurize
 
-    if not features.is_file():
+    tag = features.with_name(features.name + ".inputs")
+    want = _digest(inputs["data"]["features"]) if inputs and "data" in inputs else None
+    stale = want is not None and features.is_file() and tag.is_file() and tag.read_text().strip() != want
+    if stale:
+        print(f"{features}: built from other captions or connectivity files; featurizing again")
+    if stale or not features.is_file():
         stats = featurize(DatasetRoot(root), "captions")
         print(json.dumps(stats.to_dict()))
+    if want is not None:
+        tag.write_text(want)
     if cfg is not None:
         encode_instructions(root, dataset, cfg)
 
@@ -269,22 +411,68 @@ def lm_and_baseline(
     """run.fine_tune: the LM pretrains beside the baseline that both rows fine-tune later (the baseline
     needs no LM). Each side reruns only when its own inputs changed; an interrupted one resumes."""
     jobs = {}
-    resume_lm = _fresh_or_resume(lm_dir, _digest(inputs["lm"]))  # an LM of other inputs is moved aside
+    data = inputs.get("data") or {}  # each side's tag holds the digests of the files it reads
+    lm_tag = _digest({"lm": inputs["lm"], "data": data.get("lm")})
+    resume_lm = _fresh_or_resume(lm_dir, lm_tag, _digest(inputs["lm"]))  # an LM of other inputs is moved aside
     if not (lm_dir / "pretrain_metrics.json").is_file():  # finished LMs write it last
         jobs["lm"] = [(pretrain, dict(root=root, dataset=dataset, lm=lm, out=lm_dir, resume=resume_lm))]
-    resume = _fresh_or_resume(out, _digest({k: inputs[k] for k in ("policy", "train")}))
+    base = {k: inputs[k] for k in ("policy", "train")}
+    resume = _fresh_or_resume(out, _digest({**base, "data": data.get("baseline")}), _digest(base))
     jobs["policy_baseline_pretrain"] = [
         (train_policy, dict(cfg=cfg, root=root, dataset=dataset, features=features, out=out, resume=resume))
     ]
     run_jobs(jobs, log_dir, cfg.run.jobs)
 
 
-def collect(root: Path, dataset: str) -> None:
-    from .brains.labels import collect_labels, default_splits
+def collect(root: Path, dataset: str, inputs: dict | None = None) -> None:
+    """Collect (or complete) both brains' labels of the dataset's splits. The labels folder is the root's,
+    shared by the runs on it, and records are appended by key: with ``inputs["data"]`` (the files the
+    labels of each split are made of) a split whose files changed since its labels were written (the
+    tag ``labels/{dataset}.inputs``) has the dataset's records of that split dropped first; a folder
+    without a tag (written before the tags) is taken as made from today's files."""
+    from .brains.labels import collect_labels, default_splits, labels_path
 
     droot = DatasetRoot(root)
+    splits = default_splits(droot, dataset)
+    data = (inputs or {}).get("data")
+    tag = droot.labels_dir() / f"{dataset}.inputs"
+    if data is not None:
+        want = {s: _digest({"shared": data["shared"], "split": data["splits"].get(s)}) for s in splits}
+        held = _read_tag(tag)
+        for s in splits:
+            if held is not None and held.get(s) not in (None, want[s]):
+                print(f"{tag.parent}: {dataset} {s} labels made from other files; collecting them again")
+                for kind in BRAIN_KINDS:
+                    _drop_records(labels_path(droot, kind, s), dataset)
     for kind in BRAIN_KINDS:
-        print(json.dumps(collect_labels(droot, dataset, kind, default_splits(droot, dataset))))
+        print(json.dumps(collect_labels(droot, dataset, kind, splits)))
+    if data is not None:
+        write_json_atomic(tag, {**(_read_tag(tag) or {}), **want})
+
+
+def _read_tag(tag: Path) -> dict | None:
+    try:
+        held = json.loads(tag.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    return held if isinstance(held, dict) else None
+
+
+def _drop_records(path: Path, dataset: str) -> None:
+    """Rewrite a labels JSONL file without the records of ``dataset`` (and without a truncated last line)."""
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text(encoding="utf-8").splitlines(keepends=True):
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if not (isinstance(rec, dict) and rec.get("dataset") == dataset):
+            keep.append(line if line.endswith("\n") else line + "\n")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(keep), encoding="utf-8")
+    tmp.replace(path)
 
 
 def train_brain(kind: str, root: Path, dataset: str, lm_dir: Path, features: Path, brain, out: Path, resume: bool):
@@ -326,9 +514,11 @@ def brains_and_caches(
     a fresh directory (the old one is kept), an interrupted one of the same inputs resumes (a finished
     one, when only what is cached changed, is kept and its cache filled)."""
     jobs = {}
-    brain_inputs = {k: v for k, v in inputs.items() if k != "cache"}
-    for kind, d in brain_dirs.items():
-        resume = _fresh_or_resume(d, _digest({**brain_inputs, "kind": kind}))
+    data = inputs.get("data") or {}
+    brain_inputs = {k: v for k, v in inputs.items() if k not in ("cache", "data")}
+    for kind, d in brain_dirs.items():  # a brain's tag: its inputs and the files it reads (not the cache's)
+        tag = _digest({**brain_inputs, "kind": kind, "data": data.get(kind)})
+        resume = _fresh_or_resume(d, tag, _digest({**brain_inputs, "kind": kind}))
         jobs[f"brain_{kind}"] = [
             (
                 train_brain,
@@ -407,9 +597,9 @@ def train_policies(
     atd = atd_config(cfg, brain_dirs)
     atd_inputs = {**inputs, "atd": {k: getattr(atd.policy, k) for k in PIPELINE_KEYS}}
     jobs = {}
-    for label, c, digest in (("baseline", cfg, _digest(inputs)), ("ATD", atd, _digest(atd_inputs))):
+    for label, c, tagged in (("baseline", cfg, inputs), ("ATD", atd, atd_inputs)):
         d = policy_dirs[label]
-        resume = _fresh_or_resume(d, digest)
+        resume = _fresh_or_resume(d, _digest(tagged), _digest({k: v for k, v in tagged.items() if k != "data"}))
         jobs[f"policy_{label.lower()}"] = [
             (train_policy, dict(cfg=c, root=root, dataset=dataset, features=features, out=d, resume=resume))
         ]
@@ -469,15 +659,22 @@ def agents_of(p: Paths) -> dict[str, str]:
 
 def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[Stage]:
     """The pipeline's stages in order. Each one's inputs end with ``after``: the digests of the stages
-    before it, so that a change reruns its stage and every later one."""
+    before it, so that a change reruns its stage and every later one; and, when it is checked, "data":
+    the digests of the files it reads (``reads``). No input holds an absolute path under ``p.out``."""
     out: list[Stage] = []
+    files = RootFiles(p)
 
-    def add(name: str, inputs: dict, outputs: list[Path], fn: Callable, /, **kwargs) -> None:
+    def add(name: str, inputs: dict, outputs: list[Path], fn: Callable, /, reads=None, legacy=None, **kwargs) -> None:
         if name != "world":
             inputs["after"] = [st.digest() for st in out]
         if "inputs" in kwargs:
-            kwargs["inputs"] = inputs  # the same dict: a rewritten "after" reaches the training tags
-        out.append(Stage(name, inputs, outputs, partial(fn, **kwargs)))
+            kwargs["inputs"] = inputs  # the same dict: a rewritten "after" and the data reach the training tags
+        out.append(Stage(name, inputs, outputs, partial(fn, **kwargs), reads=reads, legacy=legacy or {}))
+
+    def where(path: Path) -> str:
+        """A path as the inputs name it: relative to the run folder when under it (a moved run stays up to date)."""
+        full, top = path.resolve(), p.out.resolve()
+        return f"out:{full.relative_to(top).as_posix()}" if full.is_relative_to(top) else str(path)
 
     from .brain_config import TOKENIZER_MODEL  # read at each call (tests change it)
 
@@ -486,6 +683,18 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
         d["lm"] = {**d["lm"], "tokenizer": TOKENIZER_MODEL}
     base = copy.deepcopy(cfg)
     base.train.seed = seed
+    val_splits = list(base.train.val_splits)
+    policy_splits = ("train", *val_splits)
+    shared = lambda: {"connectivity": files.connectivity(), "captions": files.captions()}  # noqa: E731
+    instructions = (lambda: files.annotations(dataset, policy_splits)) if base.policy.text_encoder == "minilm" else dict
+
+    def policy_reads() -> dict:  # what a policy run reads of the root (the brains and the LM: their stages')
+        return {
+            "features": p.features,
+            "connectivity": files.connectivity(),
+            **files.annotations(dataset, policy_splits),
+        }
+
     if world:
         world_preset = WORLD_PRESET.get(cfg.preset, cfg.preset)
         add(
@@ -498,9 +707,12 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
         )
     add(
         "featurize",
-        {"root": str(p.root), "source": "captions"},
+        {"root": where(p.root), "source": "captions"},
         [p.features],
         featurize_captions,
+        reads=lambda: {"features": shared(), "instructions": instructions()},
+        legacy={"root": str(p.root)},
+        inputs=None,
         root=p.root,
         features=p.features,
         dataset=dataset,
@@ -509,13 +721,31 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
     policy_inputs = {"policy": dataclasses.asdict(base.policy), "train": dataclasses.asdict(base.train)}
     # ---- stage 1: labels (the LM's corpus holds their train texts: lm.corpus_labels), the embedded LM
     # (beside the baseline with run.fine_tune), both brains, caches
-    add("labels", {"dataset": dataset}, [p.work / "labels"], collect, root=p.root, dataset=dataset)
+    add(
+        "labels",
+        {"dataset": dataset},
+        [p.work / "labels"],
+        collect,
+        reads=lambda: {
+            "shared": {**shared(), "objects": files.objects(), "rooms": files.rooms()},
+            "splits": files.annotations(dataset),
+        },
+        inputs=None,
+        root=p.root,
+        dataset=dataset,
+    )
+    lm_reads = lambda: {  # noqa: E731 (the LM's corpus: train instructions, captions, both brains' train labels)
+        "captions": files.captions(),
+        "instructions": files.annotations(dataset, ("train",)),
+        **{k: files.labels(k, ("train",)) for k in BRAIN_KINDS},
+    }
     if p.pretrained is None:
         add(
             "lm pretrain",
             {"lm": d["lm"]},
             [p.lm / "pretrain_metrics.json"],
             pretrain,
+            reads=lambda: {"lm": lm_reads()},
             root=p.root,
             dataset=dataset,
             lm=cfg.lm,
@@ -527,6 +757,7 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
             {"lm": d["lm"], **policy_inputs},
             [p.lm / "pretrain_metrics.json", p.pretrained / "checkpoints.json"],
             lm_and_baseline,
+            reads=lambda: {"lm": lm_reads(), "baseline": policy_reads()},
             inputs=None,
             root=p.root,
             dataset=dataset,
@@ -551,11 +782,16 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
             "train_max_episodes": base.train.train_max_episodes,
         },
     }
+    brain_splits = ("train", cfg.brain.val_split)
     add(
         "brains + cache",
         {"brain": d["brain"], "cache": cache},
         [f for b in p.brains.values() for f in (b / "state.json", b / "cache.h5")],
         brains_and_caches,
+        reads=lambda: {
+            **{k: {"features": p.features, **files.labels(k, brain_splits)} for k in BRAIN_KINDS},
+            "cache": {"connectivity": files.connectivity(), **files.annotations(dataset, tuple(rc.cache_splits))},
+        },
         inputs=None,
         root=p.root,
         dataset=dataset,
@@ -571,6 +807,7 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
         {**policy_inputs, **({} if p.pretrained is None else {"fine_tune": rc.fine_tune})},
         [q / "checkpoints.json" for q in p.policies.values()],
         train_policies,
+        reads=policy_reads,
         inputs=None,
         root=p.root,
         dataset=dataset,
@@ -582,11 +819,14 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
         source=p.pretrained,
     )
     agents = agents_of(p)
+    named = {k: where(Path(v)) if k in p.policies else v for k, v in agents.items()}  # (relative to the run)
     add(
         "evaluate",
-        {"agents": agents, "seed": seed},
+        {"agents": named, "seed": seed},
         [p.out / "eval"],
         evaluate,
+        reads=lambda: {**shared(), **files.annotations(dataset, SPLITS)},
+        legacy={"agents": agents},
         root=p.root,
         dataset=dataset,
         agents=agents,
@@ -595,11 +835,18 @@ def stages(cfg: Config, p: Paths, dataset: str, seed: int, world: bool) -> list[
     )
     if dataset == "R2R" and rc.zero_shot:
         zs_agents = {k: v for k, v in agents.items() if k != "greedy"}
+        zs_named = {k: v for k, v in named.items() if k != "greedy"}
         add(
             "zero-shot",
-            {"agents": zs_agents, "datasets": rc.zero_shot, "r4r_paths": rc.r4r_paths, "seed": seed},
+            {"agents": zs_named, "datasets": rc.zero_shot, "r4r_paths": rc.r4r_paths, "seed": seed},
             [p.out / "zero_shot"],
             zero_shot,
+            reads=lambda: {  # REVERIE's own split and boxes; R4R joins R2R's val_unseen paths
+                **shared(),
+                "objects": files.objects(),
+                **{ds: files.annotations("R2R" if ds == "R4R" else ds, ("val_unseen",)) for ds in rc.zero_shot},
+            },
+            legacy={"agents": zs_agents},
             root=p.root,
             agents=zs_agents,
             out_dir=p.out / "zero_shot",
@@ -648,10 +895,11 @@ def run_pipeline(
     out.mkdir(parents=True, exist_ok=True)
     paths = Paths.of(out, root, fine_tune=cfg.run.fine_tune > 0)
     todo = stages(cfg, paths, dataset, seed, world)
+    files = FileDigests(out / ".stages" / "files.digests", [("", paths.root), ("work:", paths.work), ("out:", out)])
     bar = tqdm(todo, desc="textdreamer run", unit="stage")
     for i, stage in enumerate(bar):
         bar.set_postfix_str(stage.name)
-        _run_stage(stage, out / ".stages", bar, todo[i + 1 :])
+        _run_stage(stage, out / ".stages", bar, todo[i + 1 :], files)
     extra = {k: v for st in todo for k, v in st.extra.items()}
     return write_report(
         out,
