@@ -437,7 +437,7 @@ CASES: list[Case] = [
     _c("config", "section not a mapping", lambda w: w.train(config=str(yaml_file(w, "train: 5\n"))), "my.yaml", "expected a mapping"),
     _c("config", "a directory", lambda w: (to_dir(w.ws / "my.yaml"), w.train(config=str(w.ws / "my.yaml")))[1], "my.yaml", "a directory"),
     _c("config", "not UTF-8", lambda w: w.train(config=str(yaml_file(w, b"train:\n  lr: \xff\xfe\n"))), "my.yaml", "unreadable"),
-    _c("config", "malformed YAML (subprocess)", lambda w: w.train(config=str(yaml_file(w, "train: [1, 2\n"))), "my.yaml", "malformed YAML", proc=True),
+    _c("config", "malformed YAML, run (subprocess)", lambda w: ["run", "--config", str(yaml_file(w, "train: [1, 2\n")), "--out", str(w.ws / "new_run")], "my.yaml", "malformed YAML", proc=True),
     # key=value overrides (policy train)
     _c("overrides", "value of the wrong type", lambda w: w.train("train.iterations=abc"), "override train.iterations", "expected an integer"),
     _c("overrides", "unknown section", lambda w: w.train("nosuch.key=1"), "unknown config section 'nosuch'"),
