@@ -109,7 +109,7 @@ def test_resume_after_interruption(syn_root, monkeypatch):
         if count["n"] == 7:
             raise RuntimeError("killed")
 
-    with pytest.raises(RuntimeError):
+    with pytest.raises(RuntimeError, match="killed"):
         collect_labels(syn_root, "SYN", "imagination", ["train"], on_record=boom)
     assert len(_lines(path)) == 7
     # A crash in the middle of a write leaves a truncated line: it is dropped and redone.

@@ -161,17 +161,62 @@ def test_errors(r2r_root, capsys):
         make_r4r_split(DatasetRoot(r2r_root), "val_seen")
 
 
+def _independent_r4r_counts(real_root, split: str) -> tuple[int, int, int]:
+    """(ordered pairs, joined paths, instructions) of R4R's join rules re-implemented on the raw files:
+    a scan's graph from its connectivity JSON (included viewpoints, ``unobstructed`` edges weighted by
+    the 3-D distance of the poses' positions), all-pairs shortest paths by scipy, every ordered pair of
+    the split's R2R paths in a scan (a path with itself too) kept when the gap from the first's end to
+    the second's start is <= 3 m, each kept pair giving len(a) * len(b) instructions."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import shortest_path
+
+    by_scan: dict[str, list[dict]] = {}
+    for rec in json.loads((real_root / "annotations" / f"R2R_{split}.json").read_text()):
+        by_scan.setdefault(rec["scan"], []).append(rec)
+    pairs = paths = instructions = 0
+    for scan, recs in by_scan.items():
+        nodes = json.loads((real_root / "connectivity" / f"{scan}_connectivity.json").read_text())
+        kept = [n for n in nodes if n["included"]]
+        index = {n["image_id"]: k for k, n in enumerate(kept)}
+        pos = [(n["pose"][3], n["pose"][7], n["pose"][11]) for n in kept]
+        rows, cols, metres = [], [], []
+        for k, n in enumerate(kept):
+            for j, free in enumerate(n["unobstructed"]):
+                if free and nodes[j]["included"]:
+                    other = index[nodes[j]["image_id"]]
+                    rows.append(k)
+                    cols.append(other)
+                    metres.append(math.dist(pos[k], pos[other]))
+        dist = shortest_path(csr_matrix((metres, (rows, cols)), shape=(len(kept), len(kept))))
+        for a in recs:
+            for b in recs:
+                pairs += 1
+                if dist[index[a["path"][-1]], index[b["path"][0]]] <= 3.0:
+                    paths += 1
+                    instructions += len(a["instructions"]) * len(b["instructions"])
+    return pairs, paths, instructions
+
+
 def test_real_r4r(real_root, tmp_path):
-    """val_seen matches the R4R README exactly (115 paths, 1,035 instructions); val_unseen gives 5,026 paths
-    and 45,234 instructions here against the README's 5,018 and 45,162 (see the report)."""
+    """The counts are derived independently (:func:`_independent_r4r_counts`, the join rules written
+    again on the raw files) and equal the generator's: val_seen 115 paths and 1,035 instructions, as
+    the R4R README gives; val_unseen 5,026 paths and 45,234 instructions, against the README's 5,018
+    and 45,162. The gap, 8 paths of 3 x 3 instructions (72), is not the threshold's floating-point
+    edge (the nearest val_unseen gaps above 3 m are 3.00019 m, the nearest below 2.99995 m: both far
+    from a rounding), nor the edges' direction (the connectivity files are symmetric: directed, either
+    or both directions give the same graph), nor a 2-D distance (5,128 paths); it is taken to be a
+    different R2R val_unseen or connectivity release than the one the README was counted on (not
+    verifiable offline)."""
     from textdreamer.eval.scorer import score
 
     root = DatasetRoot(real_root, work=tmp_path)
     seen = make_r4r_split(root, "val_seen")
     assert (seen.pairs, seen.paths, seen.instructions, seen.filtered_distance) == (2384, 115, 1035, 2269)
     assert seen.mean_steps == pytest.approx(12.2173913043) and seen.mean_shortest_path_steps == 7.0
+    assert (seen.pairs, seen.paths, seen.instructions) == _independent_r4r_counts(real_root, "val_seen")
     unseen = make_r4r_split(root, "val_unseen")
-    assert (unseen.pairs, unseen.paths, unseen.instructions) == (68419, 5026, 45234)
+    assert (unseen.pairs, unseen.paths, unseen.instructions) == _independent_r4r_counts(real_root, "val_unseen")
+    assert (unseen.paths, unseen.instructions) == (5026, 45234)  # the README: 5,018 and 45,162 (docstring)
     r2r = {r["path_id"]: r for r in _read(root.annotation_file("R2R", "val_unseen"))}
     for rec in _read(unseen.file)[::97]:
         g, a, b = root.graph(rec["scan"]), r2r[rec["first_path_id"]], r2r[rec["second_path_id"]]

@@ -171,7 +171,90 @@ def test_variants_roles(form):
     a, _, _ = m(state, imagine, smask, imask)
     b, _, _ = m(state, imagine.flip(1), smask, imask)
     torch.testing.assert_close(a[0], b[0])  # item 0 (no padding) is order-free: a uniform, unfiltered sum
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="unknown SGCA variant 'sideways'"):
         SGCA(16, 1, "sideways")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="unknown SGCA form 'layernorm'"):
         SGCA(16, 1, form="layernorm")
+
+
+# distinct, non-symmetric projections: swapping any two of W_q, W_k, W_v changes the result
+W_Q = [[1.0, 2.0], [0.0, 1.0]]
+W_K = [[0.0, 1.0], [-1.0, 0.5]]
+W_V = [[2.0, 0.0], [1.0, -1.0]]
+
+
+def _matvec(w, x):
+    return [w[0][0] * x[0] + w[0][1] * x[1], w[1][0] * x[0] + w[1][1] * x[1]]
+
+
+def _by_hand(queries, keys, w_q, w_k, w_v, tau=1.0, mask=None):
+    """Per query: a_i = softmax_i(cos(W_q q, W_k k_i) / tau) over the real keys, out = sum_i a_i W_v k_i."""
+    real = [i for i in range(len(keys)) if mask is None or mask[i]]
+    outs, attns = [], []
+    for q in queries:
+        qp = _matvec(w_q, q)
+        cos = {}
+        for i in real:
+            kp = _matvec(w_k, keys[i])
+            cos[i] = (qp[0] * kp[0] + qp[1] * kp[1]) / (math.hypot(*qp) * math.hypot(*kp))
+        z = sum(math.exp(c / tau) for c in cos.values())
+        a = [math.exp(cos[i] / tau) / z if i in cos else 0.0 for i in range(len(keys))]
+        vs = [_matvec(w_v, k) for k in keys]
+        outs.append([sum(a[i] * vs[i][d] for i in real) for d in (0, 1)])
+        attns.append(a)
+    return outs, attns
+
+
+def _set(layer, w_q, w_k, w_v):
+    with torch.no_grad():
+        for lin, w in ((layer.w_q, w_q), (layer.w_k, w_k), (layer.w_v, w_v)):
+            lin.weight.copy_(torch.tensor(w))
+            if lin.bias is not None:
+                lin.bias.zero_()
+
+
+QUERIES = [[1.0, 0.0], [0.5, -1.0], [-1.0, 2.0]]  # three state tokens
+KEYS = [[1.0, 1.0], [2.0, -1.0], [0.0, 1.5], [-1.0, -0.5]]  # four imagination tokens
+
+
+def test_paper_form_distinct_projections_several_queries_by_hand():
+    """W_q projects the queries (the state), W_k and W_v the keys (the imagination): the output and
+    the attention of three queries over four keys (one of them padded) equal the hand computation,
+    and would not with any two of the projections' roles swapped."""
+    m = SGCA(2, 1, form="paper")
+    _set(m.layers[0], W_Q, W_K, W_V)
+    mask = [True, True, True, False]
+    out, _, (attn,) = m(torch.tensor([QUERIES]), torch.tensor([KEYS]), imagine_mask=torch.tensor([mask]))
+    want, want_a = _by_hand(QUERIES, KEYS, W_Q, W_K, W_V, mask=mask)
+    torch.testing.assert_close(attn, torch.tensor([want_a]))
+    torch.testing.assert_close(out, torch.tensor([want]))
+    for swapped in ((W_K, W_Q, W_V), (W_Q, W_V, W_K), (W_V, W_K, W_Q)):
+        other, other_a = _by_hand(QUERIES, KEYS, *swapped, mask=mask)
+        assert not torch.allclose(out, torch.tensor([other]), atol=1e-3), swapped
+    # the roles of the inputs too: right_to_left lets the imagination query the state
+    r2l = SGCA(2, 1, "right_to_left", form="paper")
+    _set(r2l.layers[0], W_Q, W_K, W_V)
+    out, mask_out, (attn,) = r2l(torch.tensor([QUERIES]), torch.tensor([KEYS]))
+    want, want_a = _by_hand(KEYS, QUERIES, W_Q, W_K, W_V)
+    torch.testing.assert_close(out, torch.tensor([want]))
+    torch.testing.assert_close(attn, torch.tensor([want_a]))
+    assert attn.shape == (1, 4, 3) and mask_out.shape == (1, 4)
+
+
+def test_residual_ln_distinct_projections_several_queries_by_hand():
+    """residual_ln: LN(q + sum_i a_i W_v k_i) with a_i = softmax(cos(W_q q, W_k k_i) / tau), by hand."""
+    layer = CosineCrossAttentionLayer(2, init_tau=0.5)
+    _set(layer, W_Q, W_K, W_V)
+    out, attn = layer(torch.tensor([QUERIES]), torch.tensor([KEYS]))
+    want, want_a = _by_hand(QUERIES, KEYS, W_Q, W_K, W_V, tau=0.5)
+    torch.testing.assert_close(attn, torch.tensor([want_a]))
+    # LayerNorm of a 2-vector x: (x - mean) / sqrt(var + eps), then its (default 1, 0) affine
+    eps, expect = layer.norm.eps, []
+    for q, o in zip(QUERIES, want, strict=True):
+        x = [q[0] + o[0], q[1] + o[1]]
+        mean = (x[0] + x[1]) / 2
+        var = ((x[0] - mean) ** 2 + (x[1] - mean) ** 2) / 2
+        expect.append([(v - mean) / math.sqrt(var + eps) for v in x])
+    torch.testing.assert_close(out, torch.tensor([expect]))
+    _, swapped = _by_hand(QUERIES, KEYS, W_K, W_Q, W_V, tau=0.5)  # W_q and W_k swapped: other attention
+    assert not torch.allclose(attn, torch.tensor([swapped]), atol=1e-3)

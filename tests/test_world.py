@@ -310,7 +310,7 @@ def test_failure_leaves_nothing_behind(tmp_path, monkeypatch):
         raise RuntimeError("disk full")
 
     monkeypatch.setattr(gen, "_write_root", boom)
-    with pytest.raises(RuntimeError):
+    with pytest.raises(RuntimeError, match="disk full"):
         gen.generate_world(tmp_path / "root", world_config("tiny", []), progress=False)
     assert list(tmp_path.iterdir()) == []
 
