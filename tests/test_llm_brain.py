@@ -242,6 +242,47 @@ def test_generate_batched_equals_one_by_one(setup):
     assert [brain.generate(_row(inp, b), max_new_tokens=6)[0] for b in range(3)] == texts
 
 
+def test_prompt_first_reuses_the_prefix_and_equals_one_sequence(setup):
+    """``brain.prompt_first``: [<bos>; system + instruction] runs once per distinct instruction, without
+    gradient, as a KV cache; the loss, E_t (rows: queries, prefix, rest) and texts equal those of the
+    same sequence in one forward, and gradients still reach the queries."""
+    root, lm = setup
+    brain = _brain(lm, "imagination", "brain.prompt_first=true").eval()
+    obs, inp = _batch(root)
+    inp = obs.batch([*[Sample(inp.instructions[0], s.scan, s.viewpoint, s.heading) for s in _samples(root)], *[]])
+    inp.targets = ["left: a kitchen", "ahead: a hall", "right: stairs with a rug"][: len(inp)]
+    calls = []
+    hook = brain.lm.base_model.register_forward_pre_hook(
+        lambda m, a, kw: calls.append(kw["attention_mask"].shape[0]), with_kwargs=True
+    )
+    with torch.no_grad():
+        loss, _, total = brain.loss_and_accuracy(inp)
+        hidden, mask = brain.encode(inp)
+    hook.remove()
+    assert calls == [1, len(inp), 1, len(inp)]  # one instruction: one prefix row for the whole batch
+    embeds, full_mask = brain.lm_inputs(inp)  # the same sequence in one piece
+    with torch.no_grad():
+        want, _, n = brain._causal_loss(embeds, full_mask, brain._target_rows(inp.targets))
+        full = lm_states(brain.lm, full_mask, inputs_embeds=embeds)
+    assert total == n and float(loss) == pytest.approx(float(want), rel=1e-5)
+    nq = brain.num_queries
+    for k in range(len(inp)):
+        rows = full[k, 1 : int(full_mask[k].sum())]  # <bos> left out: prefix, queries, rest
+        p = len(brain._split_rows(inp)[k][0])
+        expect = torch.cat([rows[p : p + nq], rows[:p], rows[p + nq :]])
+        assert int(mask[k].sum()) == len(expect) and torch.allclose(hidden[k, : len(expect)], expect, atol=1e-4)
+    texts = brain.generate(inp, max_new_tokens=5)
+    assert [brain.generate(_row(inp, b), max_new_tokens=5)[0] for b in range(len(inp))] == texts
+    brain.train()
+    brain(inp).backward()
+    assert brain.query_tokens.grad is not None and float(brain.query_tokens.grad.norm()) > 0
+
+
+def _samples(root: DatasetRoot) -> list[Sample]:
+    ep = root.episodes("R2R", "train")[0]
+    return [Sample(ep.instruction, ep.scan, vp, 0.5 * i) for i, vp in enumerate(ep.path[:3])]
+
+
 def test_brain_train_cli_on_a_causal_lm_then_cache(setup, tmp_path):
     root, lm = setup
     before = load_file(str(lm / "model.safetensors"))

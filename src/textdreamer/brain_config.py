@@ -61,6 +61,9 @@ class BrainConfig:
     visual_gate: bool = (
         False  # scale the view tokens by tanh(g), g learnable from 0: the brain starts as its blind twin
     )
+    # a causal LM reads [<bos>; system prompt + instruction; queries; the rest]: the frozen LM's states of
+    # that prefix need no gradient and are computed once per instruction of a batch (False: queries first)
+    prompt_first: bool = False
     lr: float = 3e-4  # AdamW learning rate (paper: 1e-5)
     weight_decay: float = 0.05  # AdamW weight decay (paper: 0.05)
     batch_size: int = 16  # records per step (paper: 1)

@@ -14,6 +14,11 @@ A decoder-only LM (InstructBLIP-Vicuna's layout: SmolLM2, Gemma, LLaMA) reads th
 sequence, ``[<bos> ; W_p Q' ; prompt ; "\n" ; target </s>]``: the loss is the cross-entropy of the target
 tokens only (logits computed at those positions alone), State / Imagine E_t are the LM's last hidden states
 over queries + prompt (``<bos>`` left out) [B, n + L, d_lm], and ``generate`` continues the prompt.
+With ``brain.prompt_first`` the sequence is ``[<bos> ; system prompt + instruction ; W_p Q' ; candidates +
+task ; "\n" ; target </s>]``: nothing trained comes before the queries, so the LM's states of that prefix
+are computed without gradient, once per distinct instruction of a batch (a rollout's or a cache fill's
+batch holds a few instructions at many poses), and reused as a KV cache; E_t rows stay in the order
+queries, prompt tokens (the prefix's, then the rest's).
 
 Only the query tokens Q, the Q-Former, ``language_projection`` (W_p) and the view-input projection
 W_v (which maps the features to the Q-Former's ``encoder_hidden_size``) have gradients; the LM stays
@@ -27,7 +32,7 @@ from typing import NamedTuple
 
 import torch
 from torch import nn
-from transformers import InstructBlipQFormerConfig, InstructBlipQFormerModel
+from transformers import DynamicCache, InstructBlipQFormerConfig, InstructBlipQFormerModel
 
 from ..brain_config import BrainConfig
 from ..errors import ConfigError
@@ -95,6 +100,7 @@ class Brain(nn.Module):
         # after the prompt: </s> closes T5's encoder input; a causal LM's answer starts on a new line
         self._prompt_end = tok("\n", add_special_tokens=False)["input_ids"] if self.decoder_only else [tok.eos_token_id]
         self._bos = [tok.bos_token_id] if self.decoder_only and tok.bos_token_id is not None else []
+        self.prompt_first = cfg.prompt_first and self.decoder_only
         init = backbone.qformer_init
         if init is not None:
             qcfg = InstructBlipQFormerConfig(
@@ -187,7 +193,7 @@ class Brain(nn.Module):
         """(prefix, instruction, suffix) of the LM prompt; only the instruction part is truncated."""
         return f"{self.system_prompt} Instruction:", instruction, self.task_prompt
 
-    def _prompt_row(self, instruction: str, candidates: list[str] | None, spans: bool = False):
+    def _prompt_row(self, instruction: str, candidates: list[str] | None, spans: bool = False, split: bool = False):
         """Token ids of one prompt; with ``spans`` also, per token, its (part 0-2, start, end) characters in
         :meth:`prompt_parts` (the closing ``</s>``, or a causal LM's newline: part 3).
 
@@ -212,6 +218,9 @@ class Brain(nn.Module):
         keep = (slice(max(0, len(enc["input_ids"][0]) - room), None), slice(0, n_instr), slice(None))
         ids = [i for k in range(3) for i in enc["input_ids"][k][keep[k]]][:budget]
         ids.extend(end)
+        if split:  # (prefix: system prompt + instruction; the rest: candidates, task, end)
+            n = min(len(enc["input_ids"][0][keep[0]]) + n_instr, len(ids) - len(end))
+            return tuple(ids[:n]), ids[n:]
         if not spans:
             return ids
         where = [(k, *se) for k in range(3) for se in enc["offset_mapping"][k][keep[k]]][: len(ids) - len(end)]
@@ -235,6 +244,15 @@ class Brain(nn.Module):
             for instr, c in zip(inp.instructions, cands)
         ]
         return _pad(rows, self.tokenizer.pad_token_id, self.device)
+
+    def _split_rows(self, inp: BrainInput) -> list[tuple[tuple[int, ...], list[int]]]:
+        """Per record (prefix ids, the rest's ids) of its prompt (``brain.prompt_first``)."""
+        cands = inp.candidates or [None] * len(inp)
+        budget = (self.cfg.max_prompt_tokens, self.cfg.max_instruction_tokens)
+        return [
+            self._memo(("split", i, c and tuple(c), budget), lambda i=i, c=c: self._prompt_row(i, c, split=True))
+            for i, c in zip(inp.instructions, cands)
+        ]
 
     def prompt_tokens(self, instruction: str, candidates: list[str] | None) -> list[PromptToken]:
         """The prompt's tokens as the LM encoder sees them (after the queries), with where each comes from
@@ -302,8 +320,13 @@ class Brain(nn.Module):
         """LM input ``[<bos> ; projected queries ; prompt embeddings]`` (``<bos>``: a causal LM's, when its
         tokenizer has one), right-padded: embeds [B, b + n + L, d_lm], mask [B, b + n + L]."""
         q = self.queries(inp)
-        p_ids, p_mask = self._prompt_ids(inp)
         embed = self.lm.get_input_embeddings()
+        if self.prompt_first:  # [<bos>; prefix; queries; rest] as one right-padded sequence
+            rows = self._split_rows(inp)
+            pre = [embed(torch.tensor(self._bos + list(p), device=self.device, dtype=torch.long)) for p, _ in rows]
+            post = [embed(torch.tensor(r, device=self.device, dtype=torch.long)) for _, r in rows]
+            return _stack([torch.cat([a, qb, c]) for a, qb, c in zip(pre, q, post)])
+        p_ids, p_mask = self._prompt_ids(inp)
         parts = [q, embed(p_ids)]
         if self._bos:
             parts.insert(0, embed(torch.tensor(self._bos, device=self.device)).expand(len(inp), -1, -1))
@@ -318,6 +341,9 @@ class Brain(nn.Module):
         """(mean token CE, correct argmax target tokens, target tokens) under teacher forcing."""
         if inp.targets is None:
             raise ValueError("BrainInput.targets is required for the loss")
+        if self.prompt_first:
+            hidden, _, labels = self._prefixed_states(inp, self._target_rows(inp.targets))
+            return self._target_loss(hidden, labels)
         embeds, mask = self.lm_inputs(inp)
         if self.decoder_only:
             return self._causal_loss(embeds, mask, self._target_rows(inp.targets))
@@ -343,7 +369,11 @@ class Brain(nn.Module):
             seq[b, :n], seq[b, n : n + len(t)] = embeds[b, :n], t_emb[b, : len(t)]
             seq_mask[b, : n + len(t)] = 1
             labels[b, n : n + len(t)] = t_ids[b, : len(t)]
-        hidden = lm_states(self.lm, seq_mask, inputs_embeds=seq)  # [B, S', d_lm]
+        return self._target_loss(lm_states(self.lm, seq_mask, inputs_embeds=seq), labels)
+
+    def _target_loss(self, hidden: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, int, int]:
+        """Cross-entropy of the labelled tokens (labels [B, S], -100 elsewhere) from the LM's hidden states
+        [B, S, d_lm] of the same positions; (loss, correct argmax tokens, tokens)."""
         at = labels[:, 1:] != -100  # position p - 1 predicts the token at p
         logits = self.lm.get_output_embeddings()(hidden[:, :-1][at])  # [N, vocab]
         cap = getattr(self.lm.config, "final_logit_softcapping", None)  # (Gemma)
@@ -353,9 +383,69 @@ class Brain(nn.Module):
         loss = nn.functional.cross_entropy(logits.float(), gold)
         return loss, int((logits.argmax(-1) == gold).sum()), int(gold.numel())
 
+    def _prefix_cache(self, prefixes: list[tuple[int, ...]]) -> tuple[DynamicCache, torch.Tensor, torch.Tensor]:
+        """The frozen LM over each row's ``[<bos>; prefix]``, without gradient, once per distinct prefix:
+        (its KV cache, expanded to the B rows; hidden [B, P, d_lm]; mask [B, P], left-padded)."""
+        unique = {p: k for k, p in enumerate(dict.fromkeys(prefixes))}
+        ids, mask = _pad([self._bos + list(p) for p in unique], self.tokenizer.pad_token_id, self.device, left=True)
+        with torch.no_grad():
+            out = self.lm.base_model(
+                input_ids=ids,
+                attention_mask=mask,
+                position_ids=(mask.cumsum(1) - 1).clamp(min=0),
+                cache=DynamicCache(config=self.lm.config),
+                use_cache=True,
+            )
+        rows = torch.tensor([unique[p] for p in prefixes], device=self.device)
+        cache = out.past_key_values
+        cache.batch_select_indices(rows)
+        return cache, out.last_hidden_state[rows], mask[rows]
+
+    def _prefixed_states(
+        self, inp: BrainInput, targets: list[list[int]] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """``brain.prompt_first``: the LM's states of each row's ``[queries; rest; target]`` after its cached
+        prefix: (hidden [B, R, d_lm], mask [B, R] right-padded, labels [B, R] of the targets or None), and
+        the prefix's (hidden, mask) kept in ``self._last_prefix`` for :meth:`encode`."""
+        rows = self._split_rows(inp)
+        cache, p_hidden, p_mask = self._prefix_cache([p for p, _ in rows])
+        q = self.queries(inp)
+        embed = self.lm.get_input_embeddings()
+        tails = [list(r) + (targets[b] if targets else []) for b, (_, r) in enumerate(rows)]
+        seqs = [
+            torch.cat([q[b], embed(torch.tensor(t, device=self.device, dtype=torch.long))]) for b, t in enumerate(tails)
+        ]
+        seq, mask = _stack(seqs)
+        labels = None
+        if targets:
+            labels = torch.full(mask.shape, -100, dtype=torch.long, device=self.device)
+            for b, ((_, r), t) in enumerate(zip(rows, targets)):
+                at = q.shape[1] + len(r)
+                labels[b, at : at + len(t)] = torch.tensor(t, device=self.device)
+        start = p_mask.sum(1, keepdim=True)  # [B, 1] the prefix's tokens
+        hidden = self.lm.base_model(
+            inputs_embeds=seq,
+            attention_mask=torch.cat([p_mask, mask], 1),
+            position_ids=start + torch.arange(seq.shape[1], device=self.device)[None],
+            cache=cache,
+            use_cache=True,
+        ).last_hidden_state
+        self._last_prefix = (p_hidden, p_mask)
+        return hidden, mask, labels
+
     def encode(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
         """State E_t / Imagine E_t: the frozen LM's states of queries + prompt (T5: its encoder's; a causal
         LM: its last hidden states, ``<bos>`` left out), hidden [B, m, d_lm], mask [B, m] (a prefix per row)."""
+        if self.prompt_first:  # rows: queries, the prefix's tokens (no <bos>), the rest's
+            hidden, mask, _ = self._prefixed_states(inp)
+            p_hidden, p_mask = self._last_prefix
+            n, b = self.num_queries, len(self._bos)
+            rows = []
+            for k in range(len(inp)):
+                pre = p_hidden[k][p_mask[k].bool()][b:]
+                rest = hidden[k][mask[k].bool()]
+                rows.append(torch.cat([rest[:n], pre, rest[n:]]))
+            return _stack(rows)
         embeds, mask = self.lm_inputs(inp)
         hidden = lm_states(self.lm, mask, inputs_embeds=embeds)
         b = len(self._bos)
@@ -439,12 +529,23 @@ def _left_align(embeds: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor,
     return out, out_mask
 
 
-def _pad(rows: list[list[int]], pad: int, device) -> tuple[torch.Tensor, torch.Tensor]:
-    """Right-pad id lists: ids [B, L] and mask [B, L]."""
+def _pad(rows: list[list[int]], pad: int, device, left: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Right-pad (``left``: left-pad) id lists: ids [B, L] and mask [B, L]."""
     width = max(1, max(len(r) for r in rows))
     ids = torch.full((len(rows), width), pad, dtype=torch.long)
     mask = torch.zeros((len(rows), width), dtype=torch.long)
     for b, r in enumerate(rows):
-        ids[b, : len(r)] = torch.tensor(r, dtype=torch.long)
-        mask[b, : len(r)] = 1
+        at = slice(width - len(r), width) if left else slice(0, len(r))
+        ids[b, at] = torch.tensor(r, dtype=torch.long)
+        mask[b, at] = 1
     return ids.to(device), mask.to(device)
+
+
+def _stack(rows: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Right-pad [L_i, d] rows into [B, L, d] and their mask [B, L] (long)."""
+    width = max(r.shape[0] for r in rows)
+    out = rows[0].new_zeros(len(rows), width, rows[0].shape[1])
+    mask = torch.zeros(len(rows), width, dtype=torch.long, device=rows[0].device)
+    for b, r in enumerate(rows):
+        out[b, : r.shape[0]], mask[b, : r.shape[0]] = r, 1
+    return out, mask

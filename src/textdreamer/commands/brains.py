@@ -90,7 +90,10 @@ def register(sub) -> None:
     t.add_argument("--root", required=True, help="dataset root folder")
     t.add_argument("--dataset", default="SYN", help="annotation set of the labels")
     t.add_argument(
-        "--lm", required=True, help="LM checkpoint directory (Flan-T5, InstructBLIP-Flan-T5, or lm pretrain)"
+        "--lm",
+        required=True,
+        help="LM: a packaged LLM by name (smollm2, gemma3-270m) or a checkpoint directory (Flan-T5, "
+        "InstructBLIP, any causal LM such as LLaMA / Vicuna / SmolLM / Gemma, or lm pretrain's)",
     )
     t.add_argument("--features", default=None, help="feature file name under ROOT/features (default: the only one)")
     t.add_argument("--out", required=True, help="brain checkpoint directory")
