@@ -453,7 +453,9 @@ def test_explain_prints_text_and_label(setup, tmp_path, capsys):
     cands = next(line for line in out.splitlines() if line.startswith("candidates:"))
     assert re.fullmatch(r"candidates: +(\w+ → [a-z ]+ \([a-z]\d\)(, )?)+", cands)
     rc = main([*explain, "--instr-id", "nope_0"])
-    assert rc == 2
+    err = [x for x in capsys.readouterr().err.splitlines() if x.startswith("textdreamer")]  # (not the bars)
+    assert rc == 2 and len(err) == 1 and err[0].startswith("textdreamer: error: "), err
+    assert err[0].endswith("annotations: nope_0: no R2R episode with this instr_id"), err
 
 
 def test_embedding_cache_memory_is_bounded(setup, tmp_path):

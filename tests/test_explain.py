@@ -217,7 +217,12 @@ def test_explain_baseline_has_no_brains(runs, capsys):
 
 
 @pytest.mark.parametrize(
-    "scan,start,name", [("scanA", "nowhere", "nowhere"), ("scanZ", "a0", "scanZ"), ("scanA", "aX", "aX")]
+    "scan,start,name",
+    [
+        ("scanA", "nowhere", "scanA_connectivity.json: nowhere: not a viewpoint of scan scanA"),
+        ("scanZ", "a0", "scans.txt: scanZ: unknown scan"),
+        ("scanA", "aX", "scanA_connectivity.json: aX: not a viewpoint of scan scanA"),  # an excluded one
+    ],
 )
 def test_explain_bad_scan_or_viewpoint(runs, capsys, scan, start, name):
     root, atd, _ = runs
@@ -239,7 +244,7 @@ def test_explain_bad_scan_or_viewpoint(runs, capsys, scan, start, name):
     )
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and name in err[0] and err[0].startswith("textdreamer: error:")
-    with pytest.raises(DataError):
+    with pytest.raises(DataError, match=re.escape(name)):
         custom_episode(DatasetRoot(root.path), scan, start, INSTR)
 
 

@@ -9,7 +9,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +24,7 @@ from textdreamer.data.features import write_features
 from textdreamer.data.root import DatasetRoot
 from textdreamer.errors import ConfigError
 from textdreamer.eval.scorer import score_file
+from textdreamer.train.loop import KILL_ENV
 from textdreamer.train.policy_trainer import PolicyTrainer
 from tinyroot import EXCLUDED, SCANS, make_tiny_root
 
@@ -147,31 +147,14 @@ def test_sigkill_and_resume_matches_uninterrupted_run(feat_root, tmp_path):
         str(run),
         "--quiet",
     ]
-    killed_at = None
-    # stderr goes to a file (a pipe nobody reads could fill and stall the child); at the deadline, or when
-    # the test fails or is interrupted, the child is killed and reaped
+    # the run kills itself (SIGKILL) right after its 2nd checkpoint (iteration 10: ckpt_every=5), a known
+    # point; stderr goes to a file (a pipe nobody reads could fill and stall the child)
+    env = {**os.environ, KILL_ENV: "2@killed"}
     with open(tmp_path / "stderr.log", "wb") as err:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
-        try:
-            deadline = time.time() + 120
-            while time.time() < deadline and proc.poll() is None:
-                last = read_pointer(run).get("last") if (run / "checkpoints.json").is_file() else None
-                if last and int(last.rsplit("_", 1)[1]) >= 10:
-                    os.kill(proc.pid, signal.SIGKILL)
-                    proc.wait()
-                    killed_at = int(read_pointer(run)["last"].rsplit("_", 1)[1])
-                    break
-                time.sleep(0.02)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env, timeout=300)
     stderr = (tmp_path / "stderr.log").read_text(errors="replace")[-2000:]
-    assert killed_at is not None, (
-        f"the run finished (exit {proc.returncode}) or hit the deadline before the kill; stderr:\n{stderr}"
-    )
-    assert 10 <= killed_at < 40, stderr
-    assert proc.returncode == -signal.SIGKILL  # it died of the kill, not of an error of its own
+    assert proc.returncode == -signal.SIGKILL, stderr  # it died of the kill, not of an error of its own
+    assert read_pointer(run)["last"] == "ckpt/iter_0000010", stderr
     res = PolicyTrainer(load_config("tiny", args), feat_root, "R2R", run, progress=False).run(resume=True)
     assert res["iteration"] == 40
     a, b = (
@@ -188,7 +171,7 @@ def test_sigkill_and_resume_matches_uninterrupted_run(feat_root, tmp_path):
     assert its == sorted(set(its)) and its[-1] == 40  # records after the checkpoint were dropped, not doubled
 
 
-def test_new_run_refuses_existing_dir_and_resume_checks_config(trained_run, tmp_path):
+def test_new_run_refuses_existing_dir_and_resume_checks_config(trained_run, tmp_path, capsys):
     root, run = trained_run
     copy = tmp_path / "run"
     shutil.copytree(run, copy)
@@ -206,7 +189,10 @@ def test_new_run_refuses_existing_dir_and_resume_checks_config(trained_run, tmp_
         "--quiet",
     ]
     assert main(base + ["train.iterations=12", "train.ckpt_every=6"]) == 2
+    assert f"{copy}: run directory already holds a run: pass --resume or choose another --out" in one_line_error(capsys)
     assert main(base + ["--resume", "policy.hidden_size=64"]) == 2
+    msg = one_line_error(capsys)
+    assert f"{copy / 'run.json'}: the run was started with other settings (" in msg and "policy.hidden_size" in msg, msg
 
 
 def test_loading_never_unpickles(trained_run, monkeypatch, tmp_path):

@@ -18,6 +18,10 @@ Run directory (one format for the three)::
 
 ``resume()`` restores the last checkpoint, or the previous one with a one-line warning naming the
 damaged file; DataError when every recorded one is damaged.
+
+For the resume tests, ``$TEXTDREAMER_KILL_AFTER_CHECKPOINT`` = ``N`` (or ``N@NAME``: only the run whose
+directory is named NAME) makes the process SIGKILL itself right after its Nth checkpoint of this
+process is complete (checkpoints.json written): a kill at a known point, not inside a time window.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -49,6 +54,18 @@ from ..errors import ConfigError
 from . import distributed
 
 SCHEDULES = ("constant", "cosine")
+KILL_ENV = "TEXTDREAMER_KILL_AFTER_CHECKPOINT"
+
+
+def _kill_after(out: Path) -> int | None:
+    """The N of ``$TEXTDREAMER_KILL_AFTER_CHECKPOINT`` for the run in ``out`` (None: not set, or another run's)."""
+    spec = os.environ.get(KILL_ENV, "").strip()
+    if not spec:
+        return None
+    n, _, name = spec.partition("@")
+    if not n.isdigit() or int(n) < 1:
+        raise ConfigError(f"${KILL_ENV}={spec!r}: expected N or N@RUN_DIR_NAME with N >= 1")
+    return int(n) if not name or name == out.name else None
 
 
 def lr_schedule(warmup: int, total: int, schedule: str = "cosine", floor: float = 0.0):
@@ -166,6 +183,7 @@ class TrainLoop:
         self.step = 0
         self.best = {"score": best_floor, step_key: None}
         self.last: str | None = None  # the last checkpoint written or resumed from (relative to out)
+        self.saves = 0  # checkpoints written by this process ($TEXTDREAMER_KILL_AFTER_CHECKPOINT counts them)
 
     # ---- one optimizer step ------------------------------------------------------------------------
     def optimize(self, losses: Callable[[], dict[str, torch.Tensor]], share: float = 1.0) -> dict[str, float]:
@@ -237,6 +255,11 @@ class TrainLoop:
             on_saved(pointer)
         write_pointer(self.out, pointer)  # deletes the periodic checkpoints before "previous"
         distributed.barrier()
+        self.saves += 1
+        if self.saves == _kill_after(self.out):  # the resume tests' kill at a known point
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os.kill(os.getpid(), signal.SIGKILL)
 
     def _better(self, scores: dict[str, dict]) -> bool:
         """Record a new best from the evaluation's ``best_metric`` ("name key"); True when it beats the last."""
