@@ -3,8 +3,10 @@
 For each setting (``brain.key=value`` overrides of the ``cpu`` preset; the default sweep: the preset, a
 short prompt, fewer queries, both) it measures on real R2R instructions and brain labels (the labels file
 of ``--labels``; without it, the tiny test texts):
-- ``train_step_s``: one optimizer step of ``--batch`` records (forward, backward to the Q-Former, AdamW);
-- ``encode_ms_per_entry``: ``Brain.encode`` in batches of 32 (what a cache miss costs), with the entry's
+- ``train_step_s``: one optimizer step of ``--batch`` records drawn at random (forward, backward to the
+  Q-Former, AdamW);
+- ``encode_ms_per_entry``: ``Brain.encode`` in batches of 32 consecutive records (a cache fill's batches:
+  an episode's poses together; what a cache miss costs), with the entry's
   positions and its size in the cache (float16, unpooled and pooled into ``--pool`` segments);
 - ``generate_s_per_record``: greedy text of ``--gen-tokens`` tokens, batches of 8.
 Random view features (the cost does not depend on their values).
@@ -24,9 +26,10 @@ from pathlib import Path
 OUT = Path(__file__).parent / "results" / "llm_brain_cost.json"
 SETTINGS = (
     "",
+    "brain.prompt_first=true",
     "brain.max_prompt_tokens=64",
-    "brain.num_query_tokens=4",
-    "brain.num_query_tokens=4 brain.max_prompt_tokens=64",
+    "brain.prompt_first=true brain.max_prompt_tokens=64",
+    "brain.prompt_first=true brain.max_prompt_tokens=64 brain.max_target_tokens=32 brain.num_query_tokens=4",
 )
 
 
@@ -73,8 +76,9 @@ def measure(lm: str, setting: str, kind: str, records: list, batch: int, pool: i
     opt = torch.optim.AdamW([p for p in brain.parameters() if p.requires_grad], lr=1e-4)
     brain.train()
     steps = []
-    for k in range(4):
-        x = inp(records[k * batch : (k + 1) * batch])
+    shuffled = [records[i] for i in torch.randperm(len(records), generator=torch.Generator().manual_seed(0))]
+    for k in range(4):  # training draws records at random: few share an instruction
+        x = inp(shuffled[k * batch : (k + 1) * batch])
         t = time.perf_counter()
         loss = brain(x)
         opt.zero_grad()
@@ -84,7 +88,7 @@ def measure(lm: str, setting: str, kind: str, records: list, batch: int, pool: i
     brain.eval()
     enc, positions = [], []
     with torch.no_grad():
-        for k in range(3):
+        for k in range(3):  # a cache fill's batches: consecutive records, an episode's poses together
             x = inp(records[k * 32 : (k + 1) * 32])
             t = time.perf_counter()
             hidden, mask = brain.encode(x)

@@ -482,3 +482,15 @@ def test_an_absent_llm_package_is_one_line(setup, tmp_path, monkeypatch, capsys)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "textdreamer-ghost-llm" in err[0] and "pip install textdreamer-ghost-llm==9.9" in err[0]
     assert not (tmp_path / "b" / "state.json").exists() and not (tmp_path / "work").exists()
+
+
+def test_report_names_the_lm_behind_each_brain(tmp_path):
+    """make run's report says which LM each brain runs on: a packaged LLM by its name, else kind + folder."""
+    from textdreamer.report import _brain_summary
+
+    for lm, kind, want in (("smollm2", "llama", "smollm2"), (str(tmp_path / "lm" / "15828bdf"), "t5", "t5 15828bdf")):
+        d = tmp_path / want.replace(" ", "_")
+        d.mkdir()
+        best = {"val_loss": 1.0, "val_token_acc": 0.5}
+        (d / "state.json").write_text(json.dumps({"step": 3, "best": best, "lm": lm, "lm_kind": kind, "config": {}}))
+        assert _brain_summary(d)["lm"] == want

@@ -80,8 +80,8 @@ def format_report(table: dict, stages: list, title: str, result: dict | None = N
         for kind, b in (result.get("brains") or {}).items():
             if b and b.get("val_loss") is not None:
                 lines.append(
-                    f"- {kind} brain: {b.get('val_split', 'val_unseen')} loss {b['val_loss']:.3f}, token accuracy "
-                    f"{100 * b['val_token_acc']:.1f}% after {b['step']} steps"
+                    f"- {kind} brain (LM: {b.get('lm', '?')}): {b.get('val_split', 'val_unseen')} loss "
+                    f"{b['val_loss']:.3f}, token accuracy {100 * b['val_token_acc']:.1f}% after {b['step']} steps"
                 )
     if result.get("zero_shot"):
         cols = {"REVERIE": ("OSR", "SR", "SPL"), "R4R": ("SR", "SPL", "nDTW", "sDTW", "CLS")}
@@ -184,16 +184,23 @@ def _json_or_none(path: Path, keys: tuple[str, ...]) -> dict | None:
     return {k: d.get(k) for k in keys}
 
 
+def _lm_name(state: dict) -> str:
+    """The LM behind a brain, in words: a packaged LLM by name (``smollm2``), else its kind and folder name."""
+    lm, kind = str(state.get("lm") or "?"), state.get("lm_kind") or "?"
+    return lm if "/" not in lm else f"{kind} {Path(lm).name}"
+
+
 def _brain_summary(brain_dir: Path) -> dict | None:
     """Best validation of a trained brain (loss and token accuracy on its ``brain.val_split`` labels;
     val_unseen for brains trained before that default became val_seen)."""
-    st = _json_or_none(brain_dir / "state.json", ("step", "best", "wall_s", "config"))
+    st = _json_or_none(brain_dir / "state.json", ("step", "best", "wall_s", "config", "lm", "lm_kind"))
     if st is None or not st.get("best"):
         return st and {k: v for k, v in st.items() if k != "config"}
     best = st["best"]
     return {
         "step": st["step"],
         "val_split": (st.get("config") or {}).get("val_split", "val_unseen"),
+        "lm": _lm_name(st),
         "val_loss": best.get("val_loss"),
         "val_token_acc": best.get("val_token_acc"),
         "wall_s": st.get("wall_s"),
