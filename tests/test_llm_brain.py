@@ -307,6 +307,31 @@ def test_brain_train_cli_on_a_causal_lm_then_cache(setup, tmp_path):
     assert torch.allclose(first[1].float(), direct[0, : len(first[1])], atol=1e-2)
 
 
+def test_atd_policy_trains_on_causal_lm_brains(setup, tmp_path):
+    """Stage 2 on decoder-only brains: both brains (one prompt-first) on the tiny LLaMA, their cache, an ATD
+    policy trained 2 iterations reading it, and the oracle serving through the same LM's states."""
+    root, lm = setup
+    args = ["--root", str(root.path), "--dataset", "R2R", "--config", "tiny"]
+    dirs = {"state": tmp_path / "state", "imagination": tmp_path / "imagination"}
+    for kind, extra in (("state", ["brain.prompt_first=true"]), ("imagination", [])):
+        train = ["brain", "train", "--brain", kind, *args, "--lm", str(lm), "--out", str(dirs[kind])]
+        assert main([*train, "brain.steps=2", "brain.eval_every=2", *extra]) == 0
+        cache = ["brain", "cache", "--brain", str(dirs[kind]), *args[:4], "--out", str(tmp_path / "cache.h5")]
+        assert main(cache) == 0
+    brains = [f"policy.state_brain={dirs['state']}", f"policy.imagination_brain={dirs['imagination']}"]
+    for name, extra in (
+        ("atd", [f"policy.brain_cache={tmp_path / 'cache.h5'}"]),
+        ("oracle", ["policy.brain_serve=oracle"]),
+    ):
+        run = ["policy", "train", *args, "--quiet", "--out", str(tmp_path / name), "train.iterations=2"]
+        assert main([*run, "policy.brains=both", *brains, *extra]) == 0
+        log = [json.loads(x) for x in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+        trained = [r for r in log if r.get("event") == "train"]
+        assert trained and all(r["total"] == r["total"] for r in trained)  # (a finite loss, not NaN)
+        if name == "atd":
+            assert trained[-1]["cache_hit_rate_state"] == trained[-1]["cache_hit_rate_imagination"] == 1.0
+
+
 # ---- GGUF -> safetensors ----------------------------------------------------------------------------
 
 H, LAYERS, HEADS, KV_HEADS, FF = 16, 2, 2, 1, 32

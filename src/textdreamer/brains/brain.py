@@ -397,7 +397,7 @@ class Brain(nn.Module):
                 use_cache=True,
             )
         rows = torch.tensor([unique[p] for p in prefixes], device=self.device)
-        cache = out.past_key_values
+        cache = out.cache
         cache.batch_select_indices(rows)
         return cache, out.last_hidden_state[rows], mask[rows]
 
