@@ -3,8 +3,8 @@
 For each setting (``brain.key=value`` overrides of the ``cpu`` preset; the default sweep: the preset, a
 short prompt, fewer queries, both) it measures on real R2R instructions and brain labels (the labels file
 of ``--labels``; without it, the tiny test texts):
-- ``train_step_s``: one optimizer step of ``--batch`` records drawn at random (forward, backward to the
-  Q-Former, AdamW);
+- ``train_step_s``: one optimizer step of ``--batch`` records drawn at random, or in the trainer's runs of
+  ``brain.records_per_instruction`` (forward, backward to the Q-Former, AdamW);
 - ``encode_ms_per_entry``: ``Brain.encode`` in batches of 32 consecutive records (a cache fill's batches:
   an episode's poses together; what a cache miss costs), with the entry's
   positions and its size in the cache (float16, unpooled and pooled into ``--pool`` segments);
@@ -29,6 +29,7 @@ SETTINGS = (
     "brain.prompt_first=true",
     "brain.max_prompt_tokens=64",
     "brain.prompt_first=true brain.max_prompt_tokens=64",
+    "brain.prompt_first=true brain.records_per_instruction=4",
     "brain.prompt_first=true brain.max_prompt_tokens=64 brain.max_target_tokens=32 brain.num_query_tokens=4",
 )
 
@@ -76,7 +77,16 @@ def measure(lm: str, setting: str, kind: str, records: list, batch: int, pool: i
     opt = torch.optim.AdamW([p for p in brain.parameters() if p.requires_grad], lr=1e-4)
     brain.train()
     steps = []
-    shuffled = [records[i] for i in torch.randperm(len(records), generator=torch.Generator().manual_seed(0))]
+    if cfg.records_per_instruction:  # the trainer's order: runs of records of one instruction
+        import numpy as np
+
+        from textdreamer.brains.inputs import Sample
+        from textdreamer.train.brain_trainer import _grouped_order, _instruction_groups
+
+        groups = _instruction_groups([Sample(r[0], "", "", 0.0) for r in records])
+        shuffled = [records[i] for i in _grouped_order(groups, cfg.records_per_instruction, np.random.default_rng(0))]
+    else:
+        shuffled = [records[i] for i in torch.randperm(len(records), generator=torch.Generator().manual_seed(0))]
     for k in range(4):  # training draws records at random: few share an instruction
         x = inp(shuffled[k * batch : (k + 1) * batch])
         t = time.perf_counter()

@@ -519,3 +519,20 @@ def test_report_names_the_lm_behind_each_brain(tmp_path):
         best = {"val_loss": 1.0, "val_token_acc": 0.5}
         (d / "state.json").write_text(json.dumps({"step": 3, "best": best, "lm": lm, "lm_kind": kind, "config": {}}))
         assert _brain_summary(d)["lm"] == want
+
+
+def test_records_per_instruction_orders_runs_of_one_instruction():
+    """``brain.records_per_instruction=K``: an epoch is every record once, in runs of <= K of one instruction."""
+    from textdreamer.train.brain_trainer import _grouped_order, _instruction_groups
+
+    samples = [Sample(f"instr {i % 5}", "s", f"v{i}", 0.0, "t") for i in range(23)]
+    order = _grouped_order(_instruction_groups(samples), 3, np.random.default_rng(0))
+    assert sorted(order.tolist()) == list(range(23))
+    runs, at = [], 0
+    while at < len(order):  # consecutive records of one instruction, cut at 3
+        n = 1
+        while at + n < len(order) and n < 3 and samples[order[at + n]].instruction == samples[order[at]].instruction:
+            n += 1
+        runs.append(n)
+        at += n
+    assert len(runs) <= sum(-(-len(range(k, 23, 5)) // 3) for k in range(5)) + 0 and max(runs) == 3

@@ -64,6 +64,9 @@ class BrainConfig:
     # a causal LM reads [<bos>; system prompt + instruction; queries; the rest]: the frozen LM's states of
     # that prefix need no gradient and are computed once per instruction of a batch (False: queries first)
     prompt_first: bool = False
+    # training batches of runs of this many records of one instruction (an epoch still sees each record once;
+    # 0: records drawn one by one): with prompt_first their prefix is computed once per run
+    records_per_instruction: int = 0
     lr: float = 3e-4  # AdamW learning rate (paper: 1e-5)
     weight_decay: float = 0.05  # AdamW weight decay (paper: 0.05)
     batch_size: int = 16  # records per step (paper: 1)
