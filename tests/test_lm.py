@@ -103,9 +103,12 @@ def test_both_checkpoint_kinds_load(tmp_path, kind):
 def test_loader_errors(tmp_path):
     with pytest.raises(DataError, match="config.json"):
         load_backbone(tmp_path)
-    (tmp_path / "config.json").write_text(json.dumps({"model_type": "gpt2"}))
+    (tmp_path / "config.json").write_text(json.dumps({"model_type": "vit"}))  # not a language model
     (tmp_path / "model.safetensors").write_bytes(b"")
-    with pytest.raises(DataError, match="model_type"):
+    with pytest.raises(DataError, match="model_type.*got 'vit'"):
+        load_backbone(tmp_path)
+    (tmp_path / "config.json").write_text(json.dumps({"model_type": "gpt2"}))  # a causal LM, its weights damaged
+    with pytest.raises(DataError, match="model.safetensors: truncated or damaged"):
         load_backbone(tmp_path)
 
 

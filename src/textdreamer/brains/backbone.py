@@ -195,6 +195,10 @@ def load_backbone(path: str | Path) -> Backbone:
     except json.JSONDecodeError as e:
         raise DataError(cfg_file, f"line {e.lineno}", "malformed JSON") from None
     kind = raw.get("model_type")
+    if kind not in ("t5", "instructblip", MINILM_T5) and kind not in CAUSAL_LMS:
+        raise DataError(
+            cfg_file, "model_type", f"expected t5, instructblip, {MINILM_T5} or a causal LM (llama, ...), got {kind!r}"
+        )
     files = _weight_files(path)
     tokenizer = _load_tokenizer(path, "tokenizer")
     for f in files:  # a truncated or damaged weight file: one line naming it
@@ -210,12 +214,6 @@ def load_backbone(path: str | Path) -> Backbone:
             raise DataError(
                 path, "tokenizer", "MiniLM-T5 tokenizer has no eos token (minilm_lm.minilm_tokenizer sets [SEP])"
             )
-    elif kind in CAUSAL_LMS:
-        try:
-            AutoConfig.from_pretrained(str(path))
-        except (ValueError, KeyError, TypeError) as e:
-            raise DataError(cfg_file, "model_type", f"not a {kind} config ({str(e).splitlines()[0][:160]})") from None
-        lm, qinit, qtok = AutoModelForCausalLM.from_pretrained(str(path), dtype=torch.float32), None, tokenizer
     elif kind == "instructblip":
         cfg = InstructBlipConfig.from_pretrained(str(path))
         text_kind = cfg.text_config.model_type
@@ -249,10 +247,12 @@ def load_backbone(path: str | Path) -> Backbone:
         )
         qdir = path / "qformer_tokenizer"
         qtok = _load_tokenizer(qdir, "qformer_tokenizer") if qdir.is_dir() else tokenizer
-    else:
-        raise DataError(
-            cfg_file, "model_type", f"expected t5, instructblip, {MINILM_T5} or a causal LM (llama, ...), got {kind!r}"
-        )
+    else:  # a causal LM
+        try:
+            AutoConfig.from_pretrained(str(path))
+        except (ValueError, KeyError, TypeError) as e:
+            raise DataError(cfg_file, "model_type", f"not a {kind} config ({str(e).splitlines()[0][:160]})") from None
+        lm, qinit, qtok = AutoModelForCausalLM.from_pretrained(str(path), dtype=torch.float32), None, tokenizer
     lm = freeze(lm.float())
     if tokenizer.pad_token_id is None:
         raise DataError(path, "tokenizer", "tokenizer has no pad token")
