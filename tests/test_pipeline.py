@@ -4,6 +4,7 @@ that skips every finished stage."""
 from __future__ import annotations
 
 import json
+import re
 from types import SimpleNamespace
 
 import pytest
@@ -43,7 +44,9 @@ def test_tiny_pipeline_report_and_figures(tiny_run):
     md = (tiny_run / "report.md").read_text()
     assert all(f"| {a} |" in md for a in AGENTS) and "| brains + cache |" in md
     # the brains' validation split, where their best checkpoint was chosen (never val_unseen)
-    assert report["brains"]["state"]["val_split"] == "val_seen" and "- state brain: val_seen loss " in md
+    assert report["brains"]["state"]["val_split"] == "val_seen" and re.search(
+        r"- state brain \(LM: t5 [^)]+\): val_seen loss ", md
+    )
     for name in ("curves_val_unseen.png", "sgca_attention.png", "episode_atd.png"):
         png = tiny_run / "figures" / name
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name

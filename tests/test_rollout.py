@@ -219,11 +219,11 @@ def test_twin_batch_losses_per_mode(world, env, eps, texts):
     assert res.decisions == dec["#bc"] + dec["#pid"]
     assert res.targets["teacher"] == dec["#bc"] == sum(len(e.path) for e in eps)
     assert 0 < res.targets["sample"] <= dec["#pid"]
-    # the instruction cache holds the original ids only (the twins share their tokens)
+    # the instruction cache holds the originals only (the twins share their tokens): asking for them encodes nothing
     assert len(texts) == b
-    texts.batch([e.instr_id for e in eps])  # no KeyError
-    with pytest.raises(KeyError):
-        texts.batch([both[0].instr_id])
+    encoded = texts.encoded
+    texts.batch([e.instr_id for e in eps], [e.instruction for e in eps])
+    assert texts.encoded == encoded and len(texts) == b
     res.loss.backward()
     grads = {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
     for prefix in ("text_proj.", "panorama.", "layers.", "head."):
