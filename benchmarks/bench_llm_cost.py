@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -144,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     records = _records(args.labels, 96)
+    load_before = os.getloadavg()
     rows = []
     for s in args.settings:
         rows.append(measure(args.lm, s, args.kind, records, args.batch, args.pool, args.gen_tokens))
@@ -155,6 +157,8 @@ def main(argv: list[str] | None = None) -> int:
         "labels": args.labels,
         "threads": args.threads,
         "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} thread(s), shared",
+        "load_avg_before": [round(x, 2) for x in load_before],
+        "load_avg_after": [round(x, 2) for x in os.getloadavg()],
         "rows": rows,
     }
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
