@@ -248,20 +248,7 @@ def test_lm_and_baseline_rerun_only_their_own_side(tmp_path, monkeypatch):
     """The stage's two jobs: an LM of the same lm inputs is kept when only the policy changed."""
     from textdreamer.config import load_config
 
-    calls: list[str] = []
-
-    def fake_pretrain(root, dataset, lm, out, resume=False):
-        calls.append("lm")
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "pretrain_metrics.json").write_text("{}")
-
-    def fake_policy(cfg, root, dataset, features, out, resume):
-        calls.append(f"policy resume={resume}")
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "checkpoints.json").write_text("{}")
-
-    monkeypatch.setattr(pipeline, "pretrain", fake_pretrain)
-    monkeypatch.setattr(pipeline, "train_policy", fake_policy)
+    calls = _fake_lm_and_policy(monkeypatch)
     cfg = load_config("tiny", ["run.jobs=1"], pipeline=True)
 
     def stage(inputs):
@@ -440,20 +427,7 @@ def test_the_lm_and_the_baseline_retrain_when_the_files_they_read_change(tmp_pat
     retrains the LM (not the baseline), a changed feature file the baseline (not the LM)."""
     from textdreamer.config import load_config
 
-    calls: list[str] = []
-
-    def fake_pretrain(root, dataset, lm, out, resume=False):
-        calls.append("lm")
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "pretrain_metrics.json").write_text("{}")
-
-    def fake_policy(cfg, root, dataset, features, out, resume):
-        calls.append(f"policy resume={resume}")
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "checkpoints.json").write_text("{}")
-
-    monkeypatch.setattr(pipeline, "pretrain", fake_pretrain)
-    monkeypatch.setattr(pipeline, "train_policy", fake_policy)
+    calls = _fake_lm_and_policy(monkeypatch)
     cfg = load_config("tiny", ["run.jobs=1"], pipeline=True)
 
     def stage(lm_data, base_data):
@@ -539,3 +513,23 @@ def test_labels_of_a_split_whose_files_changed_are_collected_again(tmp_path, mon
     assert stage("t", "v2") == {"train": 2, "val_seen": 1}  # SYN's val_seen records dropped, R2R's kept
     assert json.loads((tmp_path / "labels" / "imagination_val_seen.jsonl").read_text())["dataset"] == "R2R"
     assert stage("t", "v2", shared="s2") == {"train": 1, "val_seen": 1}  # the shared files: every split's
+
+
+def _fake_lm_and_policy(monkeypatch) -> list[str]:
+    """The pipeline's LM pretraining and policy training replaced by stubs that leave their outputs; the
+    returned list records their calls ("lm", "policy resume=...")."""
+    calls: list[str] = []
+
+    def fake_pretrain(root, dataset, lm, out, resume=False):
+        calls.append("lm")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "pretrain_metrics.json").write_text("{}")
+
+    def fake_policy(cfg, root, dataset, features, out, resume):
+        calls.append(f"policy resume={resume}")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "checkpoints.json").write_text("{}")
+
+    monkeypatch.setattr(pipeline, "pretrain", fake_pretrain)
+    monkeypatch.setattr(pipeline, "train_policy", fake_policy)
+    return calls

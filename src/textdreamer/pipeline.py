@@ -334,8 +334,7 @@ def _legacy_inputs(stage: Stage, now: dict) -> dict:
 
 def _fresh_or_resume(run_dir: Path, digest: str, legacy: str | None = None) -> bool:
     """True (resume) when run_dir holds an interrupted run of the same stage inputs; a run of other
-    inputs, or one stopped before its first checkpoint, is moved aside to ``{run_dir}.old-{time}`` (kept, never
-    deleted) and training starts fresh.
+    inputs is moved aside to ``{run_dir}.old-{time}`` (kept, never deleted) and training starts fresh.
     ``legacy``: the digest that the code before the data digests wrote for the same inputs (no file
     digests): such a run is taken as the same, and its tag rewritten to ``digest``."""
     tag = run_dir.with_name(run_dir.name + ".inputs")
@@ -343,9 +342,7 @@ def _fresh_or_resume(run_dir: Path, digest: str, legacy: str | None = None) -> b
     if held is not None and held in (digest, legacy):
         if held != digest:
             tag.write_text(digest)
-        if (run_dir / "checkpoints.json").is_file() or (run_dir / "state.json").is_file():
-            return True
-        # (stopped before its first checkpoint, e.g. beside a job that failed: nothing to resume, start over)
+        return (run_dir / "checkpoints.json").is_file() or (run_dir / "state.json").is_file()
     if run_dir.exists():
         run_dir.rename(run_dir.with_name(f"{run_dir.name}.old-{time.strftime('%Y%m%d-%H%M%S')}"))
     tag.parent.mkdir(parents=True, exist_ok=True)
@@ -555,6 +552,9 @@ def train_policy(cfg: Config, root: Path, dataset: str, features: Path, out: Pat
     from .train import distributed
     from .train.policy_trainer import PolicyTrainer
 
+    if not resume and (out / "run.json").is_file() and not (out / "checkpoints.json").is_file():
+        # started but stopped before its first checkpoint (e.g. beside a job that failed): nothing to resume
+        out.rename(out.with_name(f"{out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"))
     try:
         res = PolicyTrainer(cfg, root, dataset, out, features=str(features), progress=False).run(resume=resume)
     finally:
