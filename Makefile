@@ -71,7 +71,7 @@ run: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
-	$(BIN)/python -m pytest tests
+	$(BIN)/python -m pytest -n 2 --dist loadfile tests  # two workers, a test module stays on one
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.run_all
