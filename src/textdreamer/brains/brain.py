@@ -342,7 +342,7 @@ class Brain(nn.Module):
         if inp.targets is None:
             raise ValueError("BrainInput.targets is required for the loss")
         if self.prompt_first:
-            hidden, _, labels = self._prefixed_states(inp, self._target_rows(inp.targets))
+            hidden, _, labels, _ = self._prefixed_states(inp, self._target_rows(inp.targets))
             return self._target_loss(hidden, labels)
         embeds, mask = self.lm_inputs(inp)
         if self.decoder_only:
@@ -403,10 +403,10 @@ class Brain(nn.Module):
 
     def _prefixed_states(
         self, inp: BrainInput, targets: list[list[int]] | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, tuple[torch.Tensor, torch.Tensor]]:
         """``brain.prompt_first``: the LM's states of each row's ``[queries; rest; target]`` after its cached
-        prefix: (hidden [B, R, d_lm], mask [B, R] right-padded, labels [B, R] of the targets or None), and
-        the prefix's (hidden, mask) kept in ``self._last_prefix`` for :meth:`encode`."""
+        prefix: (hidden [B, R, d_lm], mask [B, R] right-padded, labels [B, R] of the targets or None, the
+        prefix's (hidden [B, P, d_lm], mask [B, P] left-padded))."""
         rows = self._split_rows(inp)
         cache, p_hidden, p_mask = self._prefix_cache([p for p, _ in rows])
         q = self.queries(inp)
@@ -430,15 +430,13 @@ class Brain(nn.Module):
             cache=cache,
             use_cache=True,
         ).last_hidden_state
-        self._last_prefix = (p_hidden, p_mask)
-        return hidden, mask, labels
+        return hidden, mask, labels, (p_hidden, p_mask)
 
     def encode(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
         """State E_t / Imagine E_t: the frozen LM's states of queries + prompt (T5: its encoder's; a causal
         LM: its last hidden states, ``<bos>`` left out), hidden [B, m, d_lm], mask [B, m] (a prefix per row)."""
         if self.prompt_first:  # rows: queries, the prefix's tokens (no <bos>), the rest's
-            hidden, mask, _ = self._prefixed_states(inp)
-            p_hidden, p_mask = self._last_prefix
+            hidden, mask, _, (p_hidden, p_mask) = self._prefixed_states(inp)
             n, b = self.num_queries, len(self._bos)
             rows = []
             for k in range(len(inp)):
