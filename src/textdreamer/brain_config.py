@@ -67,6 +67,11 @@ class BrainConfig:
     # training batches of runs of this many records of one instruction (an epoch still sees each record once;
     # 0: records drawn one by one): with prompt_first their prefix is computed once per run
     records_per_instruction: int = 0
+    # BLIP-2's first stage before the LM steps (brains/align.py): InfoNCE of the projected queries' mean
+    # against the frozen LM's embedding of the target words, batches of runs of one instruction; no LM pass
+    align_steps: int = 0
+    align_batch_size: int = 64  # records per alignment step
+    align_records_per_instruction: int = 8  # a run of one instruction's records: its other poses are the negatives
     lr: float = 3e-4  # AdamW learning rate (paper: 1e-5)
     weight_decay: float = 0.05  # AdamW weight decay (paper: 0.05)
     batch_size: int = 16  # records per step (paper: 1)

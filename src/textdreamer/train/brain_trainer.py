@@ -16,6 +16,9 @@ Brain directory (never pickle; checkpoints written by :mod:`textdreamer.checkpoi
     metrics.jsonl         {"step", "loss" (mean of the last LOG_EVERY steps), "lr", "grad_norm", ...} every
                           LOG_EVERY steps; {"step", "val_loss", "val_token_acc", "val_tokens", "val_s"} per validation
 
+With ``brain.align_steps`` a fresh run first aligns the Q-Former without the LM (:mod:`textdreamer.brains.align`,
+BLIP-2's first stage; records in ``align.jsonl``, its summary in state.json's "align"), then takes the LM steps.
+
 ``--resume`` continues from the last checkpoint, or from the previous one (a one-line warning naming
 the damaged file) when the last does not read whole; the batch order is a function of (seed, epoch),
 so a resumed run sees the batches an uninterrupted one would. Directories written before (flat
@@ -34,6 +37,7 @@ import numpy as np
 import torch
 
 from ..brain_config import BrainConfig
+from ..brains.align import align_qformer
 from ..brains.backbone import load_backbone
 from ..brains.brain import Brain, make_brain
 from ..brains.inputs import Observer, Sample
@@ -175,6 +179,8 @@ def train_brain(
             raise ConfigError(f"{state_file}: --resume with a different brain or config than the checkpoint's")
         meta, resumed = _resume(brain, loop, out, meta), True
         log(f"brain train: resuming {kind} at step {meta['step']}")
+    if cfg.align_steps and not resumed:
+        meta["align"] = _align(brain, obs, train, val_all, cfg, out, log)  # every val record: whole runs
     bs = cfg.batch_size
     per_epoch = max(len(train) // bs, 1)
     t0 = time.time() - meta["wall_s"]
@@ -213,6 +219,24 @@ def train_brain(
         f"(step {meta['best']['step']}; {meta['wall_s']:.0f} s) -> {out}"
     )
     return meta
+
+
+def _align(brain: Brain, obs: Observer, train: list, val: list, cfg: BrainConfig, out: Path, log) -> dict:
+    """The Q-Former alignment stage (``brain.align_steps``) of a fresh run; its records go to align.jsonl."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "align.jsonl", "w", encoding="utf-8") as fh:
+
+        def write(rec: dict) -> None:
+            fh.write(json.dumps(rec) + "\n")
+            fh.flush()
+
+        result = align_qformer(brain, obs, train, val, cfg, write)
+    v, b = result["val"], result["val_before"]
+    log(
+        f"brain train: aligned the Q-Former in {result['steps']} steps ({result['wall_s']:.0f} s): "
+        f"{cfg.val_split} pose retrieval {b['pose_acc']:.3f} -> {v['pose_acc']:.3f} (chance {v['pose_chance']:.3f})"
+    )
+    return result
 
 
 def _resume(brain: Brain, loop: TrainLoop, out: Path, meta: dict) -> dict:

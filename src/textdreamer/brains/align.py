@@ -1,0 +1,167 @@
+"""Q-Former alignment before the LM steps (``brain.align_steps``): BLIP-2's first stage, made cheap.
+
+A brain trained through a frozen pretrained LLM costs a forward and backward pass of the whole LM per
+step (SmolLM2 on one core: ~20 s a batch of 8), and for hundreds of such steps its Q-Former learns to
+say what the instruction alone tells (SYN, step 100: the state brain's ``now`` accuracy equals its blind
+twin's). BLIP-2 (Li et al. 2023, Sec. 3.2) first trains the Q-Former without the LLM, so that its queries
+already carry what the text needs of the image, then connects it to the LLM. Here that first stage is:
+
+    query summary  z = mean_n W_p Q'(views, instruction)            [B, d_lm]  (the brain's own projection)
+    target summary t = mean over the target tokens of Embed_LM(token) - mean row of Embed_LM   [U, d_lm]
+    loss           InfoNCE(z_b, t): cross-entropy of cos(z_b, t_u) / tau over the U distinct targets of
+                   the batch, tau learnable (CLIP's logit scale, not kept after the stage)
+
+Batches are runs of ``brain.align_records_per_instruction`` records of one instruction (the LLM stage's
+``records_per_instruction`` grouping): the instruction's other poses are the hard negatives, so the
+queries must tell the poses apart from the views; records of one instruction with the same target text
+share their column. No LM forward: the target summary reads the frozen input embedding table only, so a
+step costs the Q-Former's (milliseconds on the cpu preset). The LM stage then starts from these queries
+and projection (the projected queries already lie near the words of their answer).
+
+Measured by ``pose retrieval``: per validation record, the target of its own pose among the distinct
+targets of the records of the same instruction (chance: the mean of 1 / their number); a blind twin
+(``brain.zero_visual``) can only learn the instruction's most likely pose.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from ..brain_config import BrainConfig
+from .brain import Brain
+from .inputs import Observer, Sample
+
+INIT_TEMPERATURE = 0.07  # CLIP's initial tau
+MAX_LOGIT_SCALE = 100.0  # CLIP's clamp of 1 / tau
+
+
+class TargetEmbedder:
+    """Target summaries from the frozen LM's input embedding table: [U, d_lm] per list of texts."""
+
+    def __init__(self, brain: Brain):
+        self.brain = brain
+        with torch.no_grad():
+            self.table = brain.lm.get_input_embeddings().weight.detach()  # [V, d_lm]
+            self.center = self.table.mean(0)  # [d_lm]: the direction every mean of tokens shares
+
+    @torch.no_grad()
+    def __call__(self, texts: list[str]) -> torch.Tensor:
+        rows = [r[:-1] or r for r in self.brain._target_rows(texts)]  # without </s>
+        return torch.stack([self.table[torch.tensor(r)].mean(0) for r in rows]) - self.center
+
+
+def align_logits(brain: Brain, inp, targets: torch.Tensor, logit_scale: torch.Tensor) -> torch.Tensor:
+    """[B, U] scaled cosine similarities of the batch's query summaries to target summaries [U, d_lm]."""
+    z = nn.functional.normalize(brain.queries(inp).mean(1), dim=-1)  # [B, d_lm]
+    t = nn.functional.normalize(targets.to(z.device), dim=-1)
+    return logit_scale.exp().clamp(max=MAX_LOGIT_SCALE) * z @ t.T
+
+
+def _columns(texts: list[str]) -> tuple[list[str], torch.Tensor]:
+    """(the distinct texts in first-seen order, [B] the column of each text)."""
+    unique = list(dict.fromkeys(texts))
+    col = {t: i for i, t in enumerate(unique)}
+    return unique, torch.tensor([col[t] for t in texts])
+
+
+@torch.no_grad()
+def pose_retrieval(brain: Brain, obs: Observer, samples: list[Sample], embed: TargetEmbedder, batch: int) -> dict:
+    """Per record, is its own target the closest of the distinct targets of its instruction's records?
+    {"pose_acc", "pose_chance" (mean 1 / candidates), "records" (those of instructions with >= 2 targets)}."""
+    was = brain.training
+    brain.eval()
+    z = []
+    for i in range(0, len(samples), batch):
+        z.append(nn.functional.normalize(brain.queries(obs.batch(samples[i : i + batch])).mean(1), dim=-1))
+    z = torch.cat(z)
+    brain.train(was)
+    groups: dict[str, list[int]] = {}
+    for i, s in enumerate(samples):
+        groups.setdefault(s.instruction, []).append(i)
+    hits, chance, n = 0, 0.0, 0
+    for idx in groups.values():
+        unique, cols = _columns([samples[i].target for i in idx])
+        if len(unique) < 2:
+            continue
+        t = nn.functional.normalize(embed(unique), dim=-1)
+        hits += int(((z[idx] @ t.T).argmax(1) == cols).sum())
+        chance += len(idx) / len(unique)
+        n += len(idx)
+    return {"pose_acc": round(hits / max(n, 1), 5), "pose_chance": round(chance / max(n, 1), 5), "records": n}
+
+
+def grouped_batches(samples: list[Sample], k: int, batch: int, seed: int):
+    """Endless batches of ``batch`` records in runs of ``k`` records of one instruction, epoch by epoch
+    (each epoch: every record once, order a function of (seed, epoch))."""
+    groups: dict[str, list[int]] = {}
+    for i, s in enumerate(samples):
+        groups.setdefault(s.instruction, []).append(i)
+    groups = [np.array(g) for g in groups.values()]
+    epoch = 0
+    while True:
+        rng = np.random.default_rng([seed, 1_000_003, epoch])
+        runs = [g[i : i + k] for g in groups for g in [rng.permutation(g)] for i in range(0, len(g), k)]
+        order = np.concatenate([runs[i] for i in rng.permutation(len(runs))])
+        for j in range(0, len(order) - batch + 1, batch):
+            yield [samples[i] for i in order[j : j + batch]]
+        epoch += 1
+
+
+def align_qformer(
+    brain: Brain,
+    obs: Observer,
+    train: list[Sample],
+    val: list[Sample],
+    cfg: BrainConfig,
+    log_metrics: Callable[[dict], None] = lambda rec: None,
+) -> dict:
+    """``cfg.align_steps`` InfoNCE steps on the brain's trainable weights (AdamW at ``cfg.lr``, linear warmup
+    over a tenth of the steps, cosine decay); returns {"steps", "loss", "val": pose_retrieval before/after,
+    "wall_s"}. Seeded by ``cfg.seed``."""
+    torch.manual_seed(cfg.seed)
+    embed = TargetEmbedder(brain)
+    bs = cfg.align_batch_size
+    before = pose_retrieval(brain, obs, val, embed, bs)
+    logit_scale = nn.Parameter(torch.tensor(math.log(1 / INIT_TEMPERATURE)))
+    params = [p for p in brain.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW([{"params": params}, {"params": [logit_scale], "weight_decay": 0.0}], lr=cfg.lr)
+    warm = max(cfg.align_steps // 10, 1)
+
+    def lr_at(s: int) -> float:
+        return min((s + 1) / warm, 0.5 * (1 + math.cos(math.pi * min(s / cfg.align_steps, 1.0))))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
+    batches = grouped_batches(train, max(cfg.align_records_per_instruction, 1), bs, cfg.seed)
+    brain.train()
+    t0, window, acc = time.time(), [], []
+    bar = tqdm(range(cfg.align_steps), desc=f"align {brain.kind}", mininterval=2)
+    for s in bar:
+        samples = next(batches)
+        unique, cols = _columns([x.target for x in samples])
+        logits = align_logits(brain, obs.batch(samples), embed(unique), logit_scale)
+        loss = nn.functional.cross_entropy(logits, cols)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        sched.step()
+        window.append(loss.item())
+        acc.append(float((logits.argmax(1) == cols).float().mean()))
+        if (s + 1) % 50 == 0 or s + 1 == cfg.align_steps:
+            rec = {"align_step": s + 1, "align_loss": round(float(np.mean(window)), 5)}
+            rec["align_batch_acc"] = round(float(np.mean(acc)), 4)
+            rec["tau"] = round(1 / min(logit_scale.exp().item(), MAX_LOGIT_SCALE), 4)
+            log_metrics(rec)
+            bar.set_postfix(loss=f"{rec['align_loss']:.3f}", acc=f"{rec['align_batch_acc']:.2f}")
+            window, acc = [], []
+    after = pose_retrieval(brain, obs, val, embed, bs)
+    result = {"steps": cfg.align_steps, "val_before": before, "val": after, "wall_s": round(time.time() - t0, 1)}
+    log_metrics({"align_step": cfg.align_steps, "align_val": after, "align_val_before": before})
+    return result

@@ -1,0 +1,139 @@
+"""The Q-Former alignment stage before the LM steps (``brain.align_steps``, brains/align.py): its target
+summaries, its loss, pose retrieval, the blind twin's limit, and ``brain train`` running it first."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from atdfixture import one_torch_thread
+from textdreamer.brains.align import TargetEmbedder, align_logits, align_qformer, grouped_batches, pose_retrieval
+from textdreamer.brains.backbone import load_backbone
+from textdreamer.brains.brain import make_brain
+from textdreamer.brains.inputs import Observer, Sample
+from textdreamer.brains.labels import collect_labels
+from textdreamer.brains.testing import save_tiny_llama
+from textdreamer.brains.trained import load_brain
+from textdreamer.cli import main
+from textdreamer.config import load_config
+from textdreamer.data.features import FeatureFile
+from textdreamer.data.root import DatasetRoot
+from textdreamer.train.brain_trainer import _load_records, _samples
+from tinyroot import make_tiny_root, write_random_features
+
+DIM = 16
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    with one_torch_thread():
+        yield
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory, one_thread):
+    base = tmp_path_factory.mktemp("align")
+    root = DatasetRoot(make_tiny_root(base / "root"))
+    write_random_features(root, DIM)
+    collect_labels(root, "R2R", "state", ["train", "val_seen", "val_unseen"])
+    return root, save_tiny_llama(base / "llama"), Observer(root, FeatureFile(root.feature_file()))
+
+
+def _brain(lm, *ov):
+    cfg = load_config("tiny", ["brain.max_prompt_tokens=400", *ov]).brain
+    return make_brain("state", load_backbone(lm), cfg, DIM), cfg
+
+
+def _records(root, split):
+    return _samples(_load_records(root, "R2R", "state", split))
+
+
+def test_target_summary_is_the_centred_mean_of_the_lms_token_embeddings(setup):
+    _, lm, _ = setup
+    brain, _ = _brain(lm)
+    embed = TargetEmbedder(brain)
+    table = brain.lm.get_input_embeddings().weight
+    ids = brain.tokenizer("now: go left", add_special_tokens=False)["input_ids"]
+    got = embed(["now: go left", "now: go left", "done: stairs"])
+    assert got.shape == (3, table.shape[1]) and not got.requires_grad
+    assert torch.allclose(got[0], table[ids].mean(0) - table.mean(0), atol=1e-6)
+    assert torch.equal(got[0], got[1]) and not torch.allclose(got[0], got[2])
+
+
+def test_batches_are_runs_of_one_instruction_and_every_record_once_an_epoch(setup):
+    root, _, _ = setup
+    train = _records(root, "train")
+    k, bs = 3, 6
+    per_epoch = len(train) // bs
+    it = grouped_batches(train, k, bs, seed=0)
+    seen = [s for _ in range(per_epoch) for s in next(it)]
+    assert len({id(s) for s in seen}) == len(seen)  # no record twice within an epoch
+    runs = 0  # consecutive records share their instruction in runs of at most k
+    for a, b in zip(seen, seen[1:]):
+        runs += a.instruction != b.instruction
+    assert runs < len(seen) - 1  # runs longer than one record exist
+    again = grouped_batches(train, k, bs, seed=0)
+    assert [s.target for s in next(again)] == [s.target for s in seen[:bs]]  # seeded
+
+
+def test_alignment_lowers_its_loss_and_leaves_the_lm_alone(setup):
+    root, lm, obs = setup
+    brain, cfg = _brain(lm, "brain.align_steps=30", "brain.align_batch_size=8", "brain.lr=3e-3")
+    lm_before = {k: v.clone() for k, v in brain.lm.state_dict().items()}
+    train, val = _records(root, "train"), _records(root, "val_seen")
+    recs = []
+    torch.manual_seed(0)
+    samples = train[:8]
+    embed = TargetEmbedder(brain)
+    unique = list(dict.fromkeys(s.target for s in samples))
+    cols = torch.tensor([unique.index(s.target) for s in samples])
+    scale = torch.tensor(2.0)
+
+    def loss_now():
+        brain.eval()
+        with torch.no_grad():
+            return torch.nn.functional.cross_entropy(
+                align_logits(brain, obs.batch(samples), embed(unique), scale), cols
+            )
+
+    before = loss_now()
+    result = align_qformer(brain, obs, train, val, cfg, recs.append)
+    assert loss_now() < before
+    assert all(torch.equal(v, lm_before[k]) for k, v in brain.lm.state_dict().items())
+    assert result["steps"] == 30 and recs[-1]["align_val"] == result["val"]
+    assert [r["align_step"] for r in recs[:-1]] == [30] and recs[0]["align_loss"] > 0
+    v = result["val"]
+    assert v["records"] > 0 and 0 < v["pose_chance"] < 1 and 0 <= v["pose_acc"] <= 1
+
+
+def test_a_blind_twin_gives_every_pose_of_an_instruction_one_summary(setup):
+    root, lm, obs = setup
+    brain, _ = _brain(lm, "brain.zero_visual=true")
+    brain.eval()
+    ep = root.episodes("R2R", "val_seen")[0]
+    samples = [Sample(ep.instruction, ep.scan, vp, 0.5 * i, f"now: step {i}") for i, vp in enumerate(ep.path)]
+    with torch.no_grad():
+        z = brain.queries(obs.batch(samples)).mean(1)
+    assert torch.allclose(z, z[:1].expand_as(z), atol=1e-5)
+    # so it retrieves one target for all of them: right for one pose of each instruction at best
+    r = pose_retrieval(brain, obs, samples, TargetEmbedder(brain), batch=4)
+    assert r["records"] == len(samples) and r["pose_acc"] == pytest.approx(1 / len(samples), abs=1e-4)
+    assert r["pose_chance"] == pytest.approx(1 / len(samples), abs=1e-4)
+
+
+def test_brain_train_aligns_first_then_takes_the_lm_steps(setup, tmp_path):
+    root, lm, _ = setup
+    out = tmp_path / "brain"
+    args = ["--root", str(root.path), "--dataset", "R2R", "--lm", str(lm), "--config", "tiny", "--out", str(out)]
+    ov = ["brain.steps=2", "brain.eval_every=2", "brain.align_steps=4", "brain.align_batch_size=4"]
+    assert main(["brain", "train", "--brain", "state", *args, *ov]) == 0
+    lines = [json.loads(x) for x in (out / "align.jsonl").read_text().splitlines()]
+    assert lines[-1]["align_step"] == 4 and "pose_acc" in lines[-1]["align_val"]
+    brain, meta = load_brain(out)
+    assert meta["step"] == 2 and meta["align"]["steps"] == 4 and meta["align"]["val"] == lines[-1]["align_val"]
+    # a resumed run does not align again: its weights come from the checkpoint
+    (out / "align.jsonl").unlink()
+    assert main(["brain", "train", "--brain", "state", *args, *ov, "--resume"]) == 0
+    assert not (out / "align.jsonl").exists()
