@@ -120,7 +120,7 @@ def test_a_blind_twin_gives_every_pose_of_an_instruction_one_summary(setup):
     # so it retrieves one target for all of them: right for one pose of each instruction at best
     r = pose_retrieval(brain, obs, samples, TargetEmbedder(brain), batch=4)
     assert r["records"] == len(samples) and r["pose_acc"] == pytest.approx(1 / len(samples), abs=1e-4)
-    assert r["pose_chance"] == pytest.approx(1 / len(samples), abs=1e-4)
+    assert r["pose_chance"] == pytest.approx(1 / len(samples), abs=1e-4) and r["pose_acc"] <= r["blind_ceiling"]
 
 
 def test_brain_train_aligns_first_then_takes_the_lm_steps(setup, tmp_path):

@@ -74,7 +74,9 @@ def _columns(texts: list[str]) -> tuple[list[str], torch.Tensor]:
 @torch.no_grad()
 def pose_retrieval(brain: Brain, obs: Observer, samples: list[Sample], embed: TargetEmbedder, batch: int) -> dict:
     """Per record, is its own target the closest of the distinct targets of its instruction's records?
-    {"pose_acc", "pose_chance" (mean 1 / candidates), "records" (those of instructions with >= 2 targets)}."""
+    {"pose_acc", "pose_chance" (mean 1 / candidates), "blind_ceiling" (the share of records whose target is
+    their instruction's most frequent one: the best a view-blind summary can score), "records" (those of
+    instructions with >= 2 distinct targets)}."""
     was = brain.training
     brain.eval()
     z = []
@@ -85,7 +87,7 @@ def pose_retrieval(brain: Brain, obs: Observer, samples: list[Sample], embed: Ta
     groups: dict[str, list[int]] = {}
     for i, s in enumerate(samples):
         groups.setdefault(s.instruction, []).append(i)
-    hits, chance, n = 0, 0.0, 0
+    hits, chance, ceiling, n = 0, 0.0, 0, 0
     for idx in groups.values():
         unique, cols = _columns([samples[i].target for i in idx])
         if len(unique) < 2:
@@ -93,8 +95,14 @@ def pose_retrieval(brain: Brain, obs: Observer, samples: list[Sample], embed: Ta
         t = nn.functional.normalize(embed(unique), dim=-1)
         hits += int(((z[idx] @ t.T).argmax(1) == cols).sum())
         chance += len(idx) / len(unique)
+        ceiling += int(cols.bincount().max())
         n += len(idx)
-    return {"pose_acc": round(hits / max(n, 1), 5), "pose_chance": round(chance / max(n, 1), 5), "records": n}
+    return {
+        "pose_acc": round(hits / max(n, 1), 5),
+        "pose_chance": round(chance / max(n, 1), 5),
+        "blind_ceiling": round(ceiling / max(n, 1), 5),
+        "records": n,
+    }
 
 
 def grouped_batches(samples: list[Sample], k: int, batch: int, seed: int):
