@@ -80,7 +80,9 @@ def test_batches_are_runs_of_one_instruction_and_every_record_once_an_epoch(setu
 
 def test_alignment_lowers_its_loss_and_leaves_the_lm_alone(setup):
     root, lm, obs = setup
-    brain, cfg = _brain(lm, "brain.align_steps=30", "brain.align_batch_size=8", "brain.lr=3e-3")
+    brain, cfg = _brain(
+        lm, "brain.align_steps=30", "brain.align_batch_size=8", "brain.lr=3e-3", "brain.align_through_projection=true"
+    )
     lm_before = {k: v.clone() for k, v in brain.lm.state_dict().items()}
     train, val = _records(root, "train"), _records(root, "val_seen")
     recs = []
@@ -106,6 +108,17 @@ def test_alignment_lowers_its_loss_and_leaves_the_lm_alone(setup):
     assert [r["align_step"] for r in recs[:-1]] == [30] and recs[0]["align_loss"] > 0
     v = result["val"]
     assert v["records"] > 0 and 0 < v["pose_chance"] < 1 and 0 <= v["pose_acc"] <= 1
+
+
+def test_the_default_head_is_the_stages_alone(setup):
+    root, lm, obs = setup
+    brain, cfg = _brain(lm, "brain.align_steps=5", "brain.align_batch_size=8", "brain.lr=3e-3")
+    before = {k: v.clone() for k, v in brain.trainable_state_dict().items()}
+    align_qformer(brain, obs, _records(root, "train"), _records(root, "val_seen"), cfg)
+    after = brain.trainable_state_dict()
+    assert after.keys() == before.keys()  # nothing of the head is kept
+    assert all(torch.equal(after[k], before[k]) for k in after if k.startswith("language_projection."))
+    assert not torch.equal(after["query_tokens"], before["query_tokens"])
 
 
 def test_a_blind_twin_gives_every_pose_of_an_instruction_one_summary(setup):

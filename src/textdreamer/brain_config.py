@@ -72,6 +72,7 @@ class BrainConfig:
     align_steps: int = 0
     align_batch_size: int = 64  # records per alignment step
     align_records_per_instruction: int = 8  # a run of one instruction's records: its other poses are the negatives
+    align_through_projection: bool = False  # align W_p itself instead of a head of the stage alone (BLIP-2's)
     lr: float = 3e-4  # AdamW learning rate (paper: 1e-5)
     weight_decay: float = 0.05  # AdamW weight decay (paper: 0.05)
     batch_size: int = 16  # records per step (paper: 1)

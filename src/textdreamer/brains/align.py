@@ -6,7 +6,8 @@ say what the instruction alone tells (SYN, step 100: the state brain's ``now`` a
 twin's). BLIP-2 (Li et al. 2023, Sec. 3.2) first trains the Q-Former without the LLM, so that its queries
 already carry what the text needs of the image, then connects it to the LLM. Here that first stage is:
 
-    query summary  z = mean_n W_p Q'(views, instruction)            [B, d_lm]  (the brain's own projection)
+    query summary  z = mean_n H Q'(views, instruction)              [B, d_lm]  H: a linear head of the stage
+                   alone (BLIP-2's ITC head), dropped after it; ``brain.align_through_projection``: H = W_p
     target summary t = mean over the target tokens of Embed_LM(token) - mean row of Embed_LM   [U, d_lm]
     loss           InfoNCE(z_b, t): cross-entropy of cos(z_b, t_u) / tau over the U distinct targets of
                    the batch, tau learnable (CLIP's logit scale, not kept after the stage)
@@ -15,8 +16,10 @@ Batches are runs of ``brain.align_records_per_instruction`` records of one instr
 ``records_per_instruction`` grouping): the instruction's other poses are the hard negatives, so the
 queries must tell the poses apart from the views; records of one instruction with the same target text
 share their column. No LM forward: the target summary reads the frozen input embedding table only, so a
-step costs the Q-Former's (milliseconds on the cpu preset). The LM stage then starts from these queries
-and projection (the projected queries already lie near the words of their answer).
+step costs the Q-Former's (milliseconds on the cpu preset). The LM stage then starts from this Q-Former
+and queries, and a fresh W_p (BLIP-2's second stage). Aligning through W_p itself (the projected queries
+near the words of their answer) started the SmolLM2 state brain's LM stage worse: val_seen loss 0.994 /
+0.688 at LM steps 50 / 100 against 0.692 / 0.403 without alignment.
 
 Measured by ``pose retrieval``: per validation record, the target of its own pose among the distinct
 targets of the records of the same instruction (chance: the mean of 1 / their number); a blind twin
@@ -57,9 +60,16 @@ class TargetEmbedder:
         return torch.stack([self.table[torch.tensor(r)].mean(0) for r in rows]) - self.center
 
 
-def align_logits(brain: Brain, inp, targets: torch.Tensor, logit_scale: torch.Tensor) -> torch.Tensor:
+def query_summaries(brain: Brain, inp, head: nn.Module | None = None) -> torch.Tensor:
+    """[B, d_lm] mean over the queries of ``head`` (None: W_p) of the Q-Former's query outputs."""
+    return (brain.queries(inp) if head is None else head(brain.qformer_queries(inp))).mean(1)
+
+
+def align_logits(
+    brain: Brain, inp, targets: torch.Tensor, logit_scale: torch.Tensor, head: nn.Module | None = None
+) -> torch.Tensor:
     """[B, U] scaled cosine similarities of the batch's query summaries to target summaries [U, d_lm]."""
-    z = nn.functional.normalize(brain.queries(inp).mean(1), dim=-1)  # [B, d_lm]
+    z = nn.functional.normalize(query_summaries(brain, inp, head), dim=-1)  # [B, d_lm]
     t = nn.functional.normalize(targets.to(z.device), dim=-1)
     return logit_scale.exp().clamp(max=MAX_LOGIT_SCALE) * z @ t.T
 
@@ -72,7 +82,9 @@ def _columns(texts: list[str]) -> tuple[list[str], torch.Tensor]:
 
 
 @torch.no_grad()
-def pose_retrieval(brain: Brain, obs: Observer, samples: list[Sample], embed: TargetEmbedder, batch: int) -> dict:
+def pose_retrieval(
+    brain: Brain, obs: Observer, samples: list[Sample], embed: TargetEmbedder, batch: int, head: nn.Module | None = None
+) -> dict:
     """Per record, is its own target the closest of the distinct targets of its instruction's records?
     {"pose_acc", "pose_chance" (mean 1 / candidates), "blind_ceiling" (the share of records whose target is
     their instruction's most frequent one: the best a view-blind summary can score), "records" (those of
@@ -81,7 +93,7 @@ def pose_retrieval(brain: Brain, obs: Observer, samples: list[Sample], embed: Ta
     brain.eval()
     z = []
     for i in range(0, len(samples), batch):
-        z.append(nn.functional.normalize(brain.queries(obs.batch(samples[i : i + batch])).mean(1), dim=-1))
+        z.append(nn.functional.normalize(query_summaries(brain, obs.batch(samples[i : i + batch]), head), dim=-1))
     z = torch.cat(z)
     brain.train(was)
     groups: dict[str, list[int]] = {}
@@ -136,9 +148,11 @@ def align_qformer(
     torch.manual_seed(cfg.seed)
     embed = TargetEmbedder(brain)
     bs = cfg.align_batch_size
-    before = pose_retrieval(brain, obs, val, embed, bs)
+    w_p = brain.language_projection
+    head = None if cfg.align_through_projection else nn.Linear(w_p.in_features, w_p.out_features)
+    before = pose_retrieval(brain, obs, val, embed, bs, head)
     logit_scale = nn.Parameter(torch.tensor(math.log(1 / INIT_TEMPERATURE)))
-    params = [p for p in brain.parameters() if p.requires_grad]
+    params = [p for p in brain.parameters() if p.requires_grad] + ([] if head is None else list(head.parameters()))
     opt = torch.optim.AdamW([{"params": params}, {"params": [logit_scale], "weight_decay": 0.0}], lr=cfg.lr)
     warm = max(cfg.align_steps // 10, 1)
 
@@ -153,7 +167,7 @@ def align_qformer(
     for s in bar:
         samples = next(batches)
         unique, cols = _columns([x.target for x in samples])
-        logits = align_logits(brain, obs.batch(samples), embed(unique), logit_scale)
+        logits = align_logits(brain, obs.batch(samples), embed(unique), logit_scale, head)
         loss = nn.functional.cross_entropy(logits, cols)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -169,7 +183,7 @@ def align_qformer(
             log_metrics(rec)
             bar.set_postfix(loss=f"{rec['align_loss']:.3f}", acc=f"{rec['align_batch_acc']:.2f}")
             window, acc = [], []
-    after = pose_retrieval(brain, obs, val, embed, bs)
+    after = pose_retrieval(brain, obs, val, embed, bs, head)
     result = {"steps": cfg.align_steps, "val_before": before, "val": after, "wall_s": round(time.time() - t0, 1)}
     log_metrics({"align_step": cfg.align_steps, "align_val": after, "align_val_before": before})
     return result

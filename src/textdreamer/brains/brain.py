@@ -291,6 +291,10 @@ class Brain(nn.Module):
     # ---- model --------------------------------------------------------------------------------------
     def queries(self, inp: BrainInput) -> torch.Tensor:
         """Q-Former query outputs projected to the LM width: [B, n, d_lm] (Eqs. 1, 3)."""
+        return self.language_projection(self.qformer_queries(inp))
+
+    def qformer_queries(self, inp: BrainInput) -> torch.Tensor:
+        """The Q-Former's query outputs before W_p: [B, n, d1]."""
         vis = torch.cat([inp.views, inp.angles], -1).to(self.device, torch.float32)  # [B, 36, D + 4]
         if self.cfg.zero_visual:  # the blind twin: no view tokens at all (features, angles, markers)
             enc = self.view_proj(torch.zeros_like(vis))  # [B, 36, E]
@@ -314,7 +318,7 @@ class Brain(nn.Module):
             encoder_hidden_states=enc,
             encoder_attention_mask=torch.ones(enc.shape[:2], dtype=torch.long, device=self.device),
         )
-        return self.language_projection(out.last_hidden_state[:, : self.num_queries])
+        return out.last_hidden_state[:, : self.num_queries]
 
     def lm_inputs(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
         """LM input ``[<bos> ; projected queries ; prompt embeddings]`` (``<bos>``: a causal LM's, when its
