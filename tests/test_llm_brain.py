@@ -523,10 +523,10 @@ def test_report_names_the_lm_behind_each_brain(tmp_path):
 
 def test_records_per_instruction_orders_runs_of_one_instruction():
     """``brain.records_per_instruction=K``: an epoch is every record once, in runs of <= K of one instruction."""
-    from textdreamer.train.brain_trainer import _grouped_order, _instruction_groups
+    from textdreamer.brains.inputs import grouped_order, instruction_groups
 
     samples = [Sample(f"instr {i % 5}", "s", f"v{i}", 0.0, "t") for i in range(23)]
-    order = _grouped_order(_instruction_groups(samples), 3, np.random.default_rng(0))
+    order = grouped_order(instruction_groups(samples), 3, np.random.default_rng(0))
     assert sorted(order.tolist()) == list(range(23))
     runs, at = [], 0
     while at < len(order):  # consecutive records of one instruction, cut at 3

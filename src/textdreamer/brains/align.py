@@ -39,10 +39,11 @@ from tqdm import tqdm
 
 from ..brain_config import BrainConfig
 from .brain import Brain
-from .inputs import Observer, Sample
+from .inputs import Observer, Sample, grouped_order, instruction_groups
 
 INIT_TEMPERATURE = 0.07  # CLIP's initial tau
 MAX_LOGIT_SCALE = 100.0  # CLIP's clamp of 1 / tau
+ALIGN_STREAM = 1_000_003  # the alignment's batch order: a seed stream apart from the LM stage's
 
 
 class TargetEmbedder:
@@ -119,16 +120,11 @@ def pose_retrieval(
 
 def grouped_batches(samples: list[Sample], k: int, batch: int, seed: int):
     """Endless batches of ``batch`` records in runs of ``k`` records of one instruction, epoch by epoch
-    (each epoch: every record once, order a function of (seed, epoch))."""
-    groups: dict[str, list[int]] = {}
-    for i, s in enumerate(samples):
-        groups.setdefault(s.instruction, []).append(i)
-    groups = [np.array(g) for g in groups.values()]
+    (:func:`~textdreamer.brains.inputs.grouped_order`: every record once an epoch, seeded by (seed, epoch))."""
+    groups = instruction_groups(samples)
     epoch = 0
     while True:
-        rng = np.random.default_rng([seed, 1_000_003, epoch])
-        runs = [g[i : i + k] for g in groups for g in [rng.permutation(g)] for i in range(0, len(g), k)]
-        order = np.concatenate([runs[i] for i in rng.permutation(len(runs))])
+        order = grouped_order(groups, k, np.random.default_rng([seed, ALIGN_STREAM, epoch]))
         for j in range(0, len(order) - batch + 1, batch):
             yield [samples[i] for i in order[j : j + batch]]
         epoch += 1

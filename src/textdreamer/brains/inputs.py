@@ -72,3 +72,18 @@ class Observer:
             targets=targets,
             view_dirs=torch.from_numpy(np.stack([marks for _, marks in cands])),
         )
+
+
+def instruction_groups(samples: list[Sample]) -> list[np.ndarray]:
+    """Indices of the samples of each instruction, in first-seen order."""
+    groups: dict[str, list[int]] = {}
+    for i, s in enumerate(samples):
+        groups.setdefault(s.instruction, []).append(i)
+    return [np.array(g) for g in groups.values()]
+
+
+def grouped_order(groups: list[np.ndarray], k: int, rng: np.random.Generator) -> np.ndarray:
+    """An epoch's order of runs of at most ``k`` records of one instruction (``brain.records_per_instruction``):
+    each instruction's records shuffled and cut into runs, the runs shuffled; every record once."""
+    runs = [g[i : i + k] for g in groups for g in [rng.permutation(g)] for i in range(0, len(g), k)]
+    return np.concatenate([runs[i] for i in rng.permutation(len(runs))])

@@ -40,7 +40,7 @@ from ..brain_config import BrainConfig
 from ..brains.align import align_qformer
 from ..brains.backbone import load_backbone
 from ..brains.brain import Brain, make_brain
-from ..brains.inputs import Observer, Sample
+from ..brains.inputs import Observer, Sample, grouped_order, instruction_groups
 from ..brains.labels import labels_path, read_labels
 from ..brains.llm_sources import is_source
 from ..brains.trained import STATE, brain_digest, load_trainable
@@ -76,21 +76,6 @@ def load_optimizer(opt: torch.optim.Optimizer, path: Path) -> None:
 
 def _samples(records: list[dict]) -> list[Sample]:
     return [Sample(r["instruction"], r["scan"], r["viewpoint"], float(r["heading"]), r["target"]) for r in records]
-
-
-def _instruction_groups(samples: list[Sample]) -> list[np.ndarray]:
-    """Indices of the samples of each instruction, in first-seen order."""
-    groups: dict[str, list[int]] = {}
-    for i, s in enumerate(samples):
-        groups.setdefault(s.instruction, []).append(i)
-    return [np.array(g) for g in groups.values()]
-
-
-def _grouped_order(groups: list[np.ndarray], k: int, rng: np.random.Generator) -> np.ndarray:
-    """An epoch's order of runs of at most ``k`` records of one instruction (``brain.records_per_instruction``):
-    each instruction's records shuffled and cut into runs, the runs shuffled; every record once."""
-    runs = [g[i : i + k] for g in groups for g in [rng.permutation(g)] for i in range(0, len(g), k)]
-    return np.concatenate([runs[i] for i in rng.permutation(len(runs))])
 
 
 @torch.no_grad()
@@ -185,13 +170,13 @@ def train_brain(
     per_epoch = max(len(train) // bs, 1)
     t0 = time.time() - meta["wall_s"]
 
-    groups = _instruction_groups(train) if cfg.records_per_instruction > 0 else None
+    groups = instruction_groups(train) if cfg.records_per_instruction > 0 else None
 
     def step() -> dict[str, float]:
         epoch, j = divmod(loop.step, per_epoch)
         rng = np.random.default_rng([cfg.seed, epoch])
         order = (
-            rng.permutation(len(train)) if groups is None else _grouped_order(groups, cfg.records_per_instruction, rng)
+            rng.permutation(len(train)) if groups is None else grouped_order(groups, cfg.records_per_instruction, rng)
         )
         batch = obs.batch([train[i] for i in order[j * bs : (j + 1) * bs]])
         return loop.optimize(lambda: {"loss": brain(batch)})
