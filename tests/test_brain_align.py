@@ -3,12 +3,14 @@ summaries, its loss, pose retrieval, the blind twin's limit, and ``brain train``
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
 import torch
 
 from atdfixture import one_torch_thread
+from textdreamer.brain_config import BrainConfig
 from textdreamer.brains.align import TargetEmbedder, align_logits, align_qformer, grouped_batches, pose_retrieval
 from textdreamer.brains.backbone import load_backbone
 from textdreamer.brains.brain import make_brain
@@ -17,7 +19,7 @@ from textdreamer.brains.labels import collect_labels
 from textdreamer.brains.testing import save_tiny_llama
 from textdreamer.brains.trained import load_brain
 from textdreamer.cli import main
-from textdreamer.config import load_config
+from textdreamer.config import compatible, load_config
 from textdreamer.data.features import FeatureFile
 from textdreamer.data.root import DatasetRoot
 from textdreamer.train.brain_trainer import _load_records, _samples
@@ -48,6 +50,13 @@ def _brain(lm, *ov):
 
 def _records(root, split):
     return _samples(_load_records(root, "R2R", "state", split))
+
+
+def test_runs_written_before_the_align_keys_still_resume():
+    now = dataclasses.asdict(BrainConfig())
+    before = {k: v for k, v in now.items() if not k.startswith("align_")}
+    assert compatible(before, now)
+    assert not compatible(before, {**now, "align_steps": 10})  # switching it on is a new run
 
 
 def test_target_summary_is_the_centred_mean_of_the_lms_token_embeddings(setup):

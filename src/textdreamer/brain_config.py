@@ -69,9 +69,10 @@ class BrainConfig:
     records_per_instruction: int = 0
     # BLIP-2's first stage before the LM steps (brains/align.py): InfoNCE of the projected queries' mean
     # against the frozen LM's embedding of the target words, batches of runs of one instruction; no LM pass
+    # (the align_* keys are off at their defaults, so runs written before they existed still resume)
     align_steps: int = 0
-    align_batch_size: int = 64  # records per alignment step
-    align_records_per_instruction: int = 8  # a run of one instruction's records: its other poses are the negatives
+    align_batch_size: int = 0  # records per alignment step (0: 64)
+    align_records_per_instruction: int = 0  # runs of one instruction's records, its other poses the negatives (0: 8)
     align_through_projection: bool = False  # align W_p itself instead of a head of the stage alone (BLIP-2's)
     lr: float = 3e-4  # AdamW learning rate (paper: 1e-5)
     weight_decay: float = 0.05  # AdamW weight decay (paper: 0.05)

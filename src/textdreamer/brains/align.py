@@ -12,8 +12,8 @@ already carry what the text needs of the image, then connects it to the LLM. Her
     loss           InfoNCE(z_b, t): cross-entropy of cos(z_b, t_u) / tau over the U distinct targets of
                    the batch, tau learnable (CLIP's logit scale, not kept after the stage)
 
-Batches are runs of ``brain.align_records_per_instruction`` records of one instruction (the LLM stage's
-``records_per_instruction`` grouping): the instruction's other poses are the hard negatives, so the
+Batches of ``brain.align_batch_size`` (64) records are runs of ``brain.align_records_per_instruction``
+(8) records of one instruction (the LM stage's ``records_per_instruction`` grouping): the instruction's other poses are the hard negatives, so the
 queries must tell the poses apart from the views; records of one instruction with the same target text
 share their column. No LM forward: the target summary reads the frozen input embedding table only, so a
 step costs the Q-Former's (milliseconds on the cpu preset). The LM stage then starts from this Q-Former
@@ -43,6 +43,8 @@ from .inputs import Observer, Sample, grouped_order, instruction_groups
 
 INIT_TEMPERATURE = 0.07  # CLIP's initial tau
 MAX_LOGIT_SCALE = 100.0  # CLIP's clamp of 1 / tau
+ALIGN_BATCH = 64  # records per step when brain.align_batch_size is 0
+ALIGN_RUN = 8  # records of one instruction in a row when brain.align_records_per_instruction is 0
 ALIGN_STREAM = 1_000_003  # the alignment's batch order: a seed stream apart from the LM stage's
 
 
@@ -143,7 +145,7 @@ def align_qformer(
     "wall_s"}. Seeded by ``cfg.seed``."""
     torch.manual_seed(cfg.seed)
     embed = TargetEmbedder(brain)
-    bs = cfg.align_batch_size
+    bs = cfg.align_batch_size or ALIGN_BATCH
     w_p = brain.language_projection
     head = None if cfg.align_through_projection else nn.Linear(w_p.in_features, w_p.out_features)
     before = pose_retrieval(brain, obs, val, embed, bs, head)
@@ -156,7 +158,7 @@ def align_qformer(
         return min((s + 1) / warm, 0.5 * (1 + math.cos(math.pi * min(s / cfg.align_steps, 1.0))))
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
-    batches = grouped_batches(train, max(cfg.align_records_per_instruction, 1), bs, cfg.seed)
+    batches = grouped_batches(train, cfg.align_records_per_instruction or ALIGN_RUN, bs, cfg.seed)
     brain.train()
     t0, window, acc = time.time(), [], []
     bar = tqdm(range(cfg.align_steps), desc=f"align {brain.kind}", mininterval=2)
