@@ -89,6 +89,20 @@ def test_most_frequent_answers():
     assert im.text(_rec("c", 0, "up: a hall; left: a bedroom"), []) == "up: a kitchen; left: a kitchen"
 
 
+def test_blind_ceiling_is_each_instructions_most_frequent_now():
+    from textdreamer.brains.quality import blind_ceiling
+
+    split = [
+        _rec("a", 0, "done: nothing yet; now: go up the stairs; next landmark: stairs"),
+        _rec("a", 1, "done: go up the stairs; now: enter the bedroom; next landmark: bedroom"),
+        _rec("a", 2, "done: go up the stairs; now: enter the bedroom; next landmark: bedroom"),
+        _rec("b", 0, "done: nothing yet; now: turn right; next landmark: bedroom"),
+    ]
+    # a: "enter the bedroom" (2 of 3) is what a text for all of a's poses gets right at best; b: its only clause
+    assert blind_ceiling(split, split) == {"acc": 0.75, "items": 4}
+    assert blind_ceiling(split, split[:1]) == {"acc": 0.0, "items": 1}  # the sample is scored, the split counts
+
+
 def test_paired_bootstrap():
     out = paired_bootstrap([1, 1, 0, 1], [0, 1, 0, 0])
     assert out["diff"] == 0.5 and out["lo"] <= 0.5 <= out["hi"] and out["lo"] >= 0 and out["items"] == 4
@@ -134,6 +148,7 @@ def test_eval_cli_scores_a_brain_against_its_blind_twin(tiny_brains, tmp_path, c
     rep = json.loads(out.read_text())
     assert rep == json.loads(capsys.readouterr().out)
     assert rep["kind"] == "state" and rep["records"] == 6 and [b["blind"] for b in rep["brains"]] == [False, True]
+    assert rep["blind_ceiling"]["now"]["items"] == rep["most_frequent"]["now"]["items"]
     for k in ("now", "landmark"):
         n = rep["most_frequent"][k]["items"]
         assert n == 6 and all(b[k]["items"] == n for b in rep["brains"])

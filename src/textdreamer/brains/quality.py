@@ -17,6 +17,10 @@ position in the episode, their most frequent landmark, their most frequent room.
 (``--against``, e.g. the blind twin) is scored on the same items; the difference gets a paired
 bootstrap 95% interval.
 
+``blind_ceiling`` (state): the share of records whose ``now`` clause is their instruction's most frequent
+one over the split's records, the most any brain that ignores its views can score (it reads the split's
+labels: a bound to compare with, not an answer).
+
 Whether a brain looks at all: ``view_change`` (:func:`view_change`), the cosine distance between its
 outputs for a record's own panorama and another record's (0 for a blind twin).
 
@@ -93,6 +97,21 @@ def pick(generated: str | None, clauses: list[str]) -> int | None:
     scores = [jaccard(generated, c) for c in clauses]
     best = int(np.argmax(scores)) if scores else 0
     return best if scores and scores[best] > 0 else None
+
+
+def blind_ceiling(records: list[dict], chosen: list[dict]) -> dict:
+    """{"acc", "items"}: over ``chosen``, is the ``now`` clause the most frequent one of its instr_id among
+    ``records`` (the whole split)? The best a view-blind state brain can do (one text per instruction)."""
+    counts: dict[str, Counter] = {}
+    for r in records:
+        if (now := fields(r["target"]).get("now")) is not None:
+            counts.setdefault(r["instr_id"], Counter())[now] += 1
+    hits = [
+        float(now == counts[r["instr_id"]].most_common(1)[0][0])
+        for r in chosen
+        if (now := fields(r["target"]).get("now")) is not None
+    ]
+    return {"acc": round(float(np.mean(hits)), 4) if hits else 0.0, "items": len(hits)}
 
 
 class MostFrequent:
@@ -311,6 +330,7 @@ def evaluate_brains(
             for (d, m, s), (b, _) in zip(rows, loaded, strict=True)
         ],
         "most_frequent": summarize(mf_scores, kind),
+        **({"blind_ceiling": {"now": blind_ceiling(records, chosen)}} if kind == "state" else {}),
         "paired": {
             k: {
                 "vs_most_frequent": paired_bootstrap(flat(first, k), flat(mf_scores, k), seed=seed),
