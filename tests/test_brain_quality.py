@@ -69,13 +69,18 @@ def test_imagination_room_per_direction():
     assert got == {"room": [1.0, 0.0]}
 
 
-def test_most_frequent_answers():
-    train = [
+def _two_episodes() -> list[dict]:
+    """Episode a: one step on its first clause, two on its second; episode b: one clause."""
+    return [
         _rec("a", 0, "done: nothing yet; now: go up the stairs; next landmark: stairs"),
         _rec("a", 1, "done: go up the stairs; now: enter the bedroom; next landmark: bedroom"),
         _rec("a", 2, "done: go up the stairs; now: enter the bedroom; next landmark: bedroom"),
         _rec("b", 0, "done: nothing yet; now: turn right; next landmark: bedroom"),
     ]
+
+
+def test_most_frequent_answers():
+    train = _two_episodes()
     assert now_clauses(train) == {"a": ["go up the stairs", "enter the bedroom"], "b": ["turn right"]}
     mf = MostFrequent("state", train)
     assert (mf.position, mf.landmark) == (0, "bedroom")  # position 0 twice, position 1 twice: the first seen
@@ -92,12 +97,7 @@ def test_most_frequent_answers():
 def test_blind_ceiling_is_each_instructions_most_frequent_now():
     from textdreamer.brains.quality import blind_ceiling
 
-    split = [
-        _rec("a", 0, "done: nothing yet; now: go up the stairs; next landmark: stairs"),
-        _rec("a", 1, "done: go up the stairs; now: enter the bedroom; next landmark: bedroom"),
-        _rec("a", 2, "done: go up the stairs; now: enter the bedroom; next landmark: bedroom"),
-        _rec("b", 0, "done: nothing yet; now: turn right; next landmark: bedroom"),
-    ]
+    split = _two_episodes()
     # a: "enter the bedroom" (2 of 3) is what a text for all of a's poses gets right at best; b: its only clause
     assert blind_ceiling(split, split) == {"acc": 0.75, "items": 4}
     assert blind_ceiling(split, split[:1]) == {"acc": 0.0, "items": 1}  # the sample is scored, the split counts
