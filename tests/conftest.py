@@ -15,6 +15,15 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 from tinyroot import make_tiny_root  # noqa: E402
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a whole module (``pytestmark = pytest.mark.usefixtures("one_thread")``)."""
+    from atdfixture import one_torch_thread
+
+    with one_torch_thread():
+        yield
+
+
 @pytest.fixture
 def tiny_root(tmp_path) -> Path:
     """A fresh tiny dataset root (2 scans, R2R + REVERIE annotations, bboxes, captions)."""

@@ -9,37 +9,29 @@ import json
 import pytest
 import torch
 
-from atdfixture import one_torch_thread
 from textdreamer.brain_config import BrainConfig
 from textdreamer.brains.align import TargetEmbedder, align_logits, align_qformer, grouped_batches, pose_retrieval
 from textdreamer.brains.backbone import load_backbone
 from textdreamer.brains.brain import make_brain
 from textdreamer.brains.inputs import Observer, Sample
-from textdreamer.brains.labels import collect_labels
 from textdreamer.brains.testing import save_tiny_llama
 from textdreamer.brains.trained import load_brain
 from textdreamer.cli import main
 from textdreamer.config import compatible, load_config
 from textdreamer.data.features import FeatureFile
-from textdreamer.data.root import DatasetRoot
 from textdreamer.train.brain_trainer import _load_records, _samples
-from tinyroot import make_tiny_root, write_random_features
+from tinyroot import labelled_tiny_root
 
 DIM = 16
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    with one_torch_thread():
-        yield
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory, one_thread):
     base = tmp_path_factory.mktemp("align")
-    root = DatasetRoot(make_tiny_root(base / "root"))
-    write_random_features(root, DIM)
-    collect_labels(root, "R2R", "state", ["train", "val_seen", "val_unseen"])
+    root = labelled_tiny_root(base / "root", DIM, ("state",))
     return root, save_tiny_llama(base / "llama"), Observer(root, FeatureFile(root.feature_file()))
 
 

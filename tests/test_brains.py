@@ -12,22 +12,19 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from atdfixture import one_torch_thread
 from textdreamer.brains.backbone import load_backbone
 from textdreamer.brains.brain import ImaginationBrain, StateEstimationBrain, make_brain
 from textdreamer.brains.cache import EmbeddingCache, Query
 from textdreamer.brains.inputs import Observer, Sample
-from textdreamer.brains.labels import collect_labels
 from textdreamer.brains.testing import save_tiny_instructblip
 from textdreamer.brains.trained import load_brain
 from textdreamer.cli import main
 from textdreamer.config import load_config
 from textdreamer.data.features import FeatureFile
-from textdreamer.data.root import DatasetRoot
 from textdreamer.errors import ConfigError
 from textdreamer.train.brain_trainer import train_brain
 from textdreamer.train.lm_trainer import pretrain_lm
-from tinyroot import make_tiny_root, write_random_features
+from tinyroot import labelled_tiny_root
 
 TRAINABLE = (
     "query_tokens",
@@ -45,20 +42,14 @@ def _quiet(*_):
     pass
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    with one_torch_thread():
-        yield
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory, one_thread):
     """Tiny root with random view features, both label kinds, and a tiny T5 pretrained on its train text."""
     base = tmp_path_factory.mktemp("brains")
-    root = DatasetRoot(make_tiny_root(base / "root"))
-    write_random_features(root, DIM)
-    for brain in ("state", "imagination"):
-        collect_labels(root, "R2R", brain, ["train", "val_seen", "val_unseen"])
+    root = labelled_tiny_root(base / "root", DIM)
     lm = base / "lm"
     pretrain_lm(root, "R2R", load_config("tiny", ["lm.steps=100", "lm.dropout=0.0"]).lm, lm, log=_quiet)
     return root, lm

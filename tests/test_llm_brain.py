@@ -23,13 +23,11 @@ from transformers import (
 )
 from transformers.convert_slow_tokenizer import bytes_to_unicode
 
-from atdfixture import one_torch_thread
 from textdreamer.brains import llm_sources
 from textdreamer.brains.backbone import lm_states, load_backbone
 from textdreamer.brains.brain import BrainInput, make_brain
 from textdreamer.brains.cache import EmbeddingCache, Query
 from textdreamer.brains.inputs import Observer, Sample
-from textdreamer.brains.labels import collect_labels
 from textdreamer.brains.testing import save_tiny_llama
 from textdreamer.brains.trained import load_brain
 from textdreamer.cli import main
@@ -37,7 +35,7 @@ from textdreamer.config import load_config
 from textdreamer.data.features import FeatureFile
 from textdreamer.data.root import DatasetRoot
 from textdreamer.errors import ConfigError, DataError
-from tinyroot import make_tiny_root, write_random_features
+from tinyroot import labelled_tiny_root
 
 DIM = 16
 TRAINABLE = ("query_tokens", "qformer.", "language_projection.", "view_proj.", "view_norm.")
@@ -47,21 +45,14 @@ def _quiet(*_):
     pass
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    with one_torch_thread():
-        yield
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory, one_thread):
     """Tiny root with random view features and both label kinds, and a tiny random LLaMA directory."""
     base = tmp_path_factory.mktemp("llm_brain")
-    root = DatasetRoot(make_tiny_root(base / "root"))
-    write_random_features(root, DIM)
-    for brain in ("state", "imagination"):
-        collect_labels(root, "R2R", brain, ["train", "val_seen", "val_unseen"])
-    return root, save_tiny_llama(base / "llama")
+    return labelled_tiny_root(base / "root", DIM), save_tiny_llama(base / "llama")
 
 
 def _cfg(*ov):

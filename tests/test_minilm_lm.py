@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from atdfixture import one_torch_thread
 from textdreamer.brains.backbone import load_backbone
 from textdreamer.brains.brain import make_brain
 from textdreamer.brains.inputs import Observer, Sample
@@ -25,10 +24,7 @@ DIM = 16
 TINY_DECODER = {"num_decoder_layers": 1, "num_heads": 2, "d_kv": 16, "d_ff": 64}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    with one_torch_thread():
-        yield
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -200,3 +200,16 @@ def write_random_features(root, dim: int, name: str = "rand", seed: int = 0) -> 
     rng = np.random.default_rng(seed)
     items = [(k, rng.standard_normal((36, dim)).astype(np.float32)) for k in root_keys(root)]
     return write_features(root.features_dir() / f"{name}.hdf5", items, {"name": name, "source": "test"})
+
+
+def labelled_tiny_root(path, dim: int, brains: tuple[str, ...] = ("state", "imagination")):
+    """A tiny root (a DatasetRoot) with random view features of width ``dim`` and the R2R labels of
+    ``brains`` on every split."""
+    from textdreamer.brains.labels import collect_labels
+    from textdreamer.data.root import DatasetRoot
+
+    root = DatasetRoot(make_tiny_root(path))
+    write_random_features(root, dim)
+    for brain in brains:
+        collect_labels(root, "R2R", brain, ["train", "val_seen", "val_unseen"])
+    return root
