@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
 from atdfixture import one_torch_thread
+from textdreamer.brains.inputs import Observer
 from textdreamer.brains.labels import collect_labels, labels_path, read_labels
 from textdreamer.brains.quality import (
     MostFrequent,
@@ -14,11 +16,15 @@ from textdreamer.brains.quality import (
     now_clauses,
     paired_bootstrap,
     pick,
+    rank_targets,
     room_of,
     score,
+    target_candidates,
 )
+from textdreamer.brains.trained import load_brain
 from textdreamer.cli import main
 from textdreamer.config import load_config
+from textdreamer.data.features import FeatureFile
 from textdreamer.data.root import DatasetRoot
 from textdreamer.train.brain_trainer import train_brain
 from textdreamer.train.lm_trainer import pretrain_lm
@@ -201,3 +207,48 @@ def test_probe_fits_separable_classes_and_runs_on_brains(tiny_brains, tmp_path):
     probe = json.loads(out.read_text())["probe"]
     assert probe["train_records"] == 12 and len(probe["brains"]) == 2
     assert probe["paired"]["vs_1"]["items"] == probe["paired"]["vs_majority"]["items"] == 6
+
+
+def test_target_candidates_and_ranking_pick_the_least_surprising_text(tiny_brains):
+    """--rank: the candidates are each instruction's distinct label texts in step order; the pick is the
+    text of the lowest target_nll (the first on ties); a blind twin picks one text per instruction, and
+    the eval's ranked rows are scored like generated texts."""
+    recs = [_rec("a", 1, "t1"), _rec("a", 0, "t0"), _rec("a", 2, "t1"), _rec("b", 0, "u")]
+    assert target_candidates(recs) == {"a": ["t0", "t1"], "b": ["u"]}
+
+    class Prefers:  # a brain that finds the texts ending in "1" more likely; the rest all alike
+        training = False
+
+        def eval(self):
+            return self
+
+        def train(self, mode=True):
+            return self
+
+        def target_nll(self, inp):
+            import torch
+
+            return torch.tensor([1.0 if t.endswith("1") else 2.0 for t in inp.targets])
+
+    root, dirs = tiny_brains
+    obs = Observer(root, FeatureFile(root.feature_file()))
+    val = read_labels(labels_path(root, "state", "val_unseen"), "R2R")
+    cands = {r["instr_id"]: ["x0", "x1", "y1"] for r in val}
+    assert rank_targets(Prefers(), obs, val[:5], cands, batch_size=4) == ["x1"] * 5
+    blind, _ = load_brain(dirs["blind"])
+    picks = rank_targets(blind, obs, val, target_candidates(val), batch_size=8)
+    by_instruction = {}
+    for r, t in zip(val, picks):
+        assert t in target_candidates(val)[r["instr_id"]]
+        by_instruction.setdefault(r["instr_id"], set()).add(t)
+    assert all(len(t) == 1 for t in by_instruction.values())  # the blind twin cannot tell the poses apart
+    out = Path(dirs["state"]).parent / "ranked.json"
+    argv = ["brain", "eval", "--brain", str(dirs["state"]), "--against", str(dirs["blind"]), "--root", str(root.path)]
+    with one_torch_thread():
+        assert main([*argv, "--dataset", "R2R", "--max-records", "6", "--rank", "--out", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    ranked = rep["ranked"]
+    assert len(ranked["brains"]) == 2 and ranked["candidates_per_record"] >= 1
+    for k in ("now", "landmark"):
+        assert all(b[k]["items"] == rep["most_frequent"][k]["items"] for b in ranked["brains"])
+        assert ranked["paired"][k]["vs_1"]["items"] == rep["most_frequent"][k]["items"]

@@ -176,25 +176,35 @@ def test_states_shapes_prefix_mask_and_rows_alone(setup):
             assert torch.allclose(alone[0], hidden[b, :k], atol=1e-5)
 
 
+def _hf_target_losses(brain, inp: BrainInput) -> list[float]:
+    """Each row's summed target cross-entropy by HF's own loss over the brain's [prompt; target] sequence."""
+    tok = brain.tokenizer
+    embeds, mask = brain.lm_inputs(inp)
+    rows = []
+    for b, target in enumerate(inp.targets):
+        ids = tok(target, add_special_tokens=False)["input_ids"] + [tok.eos_token_id]
+        k = int(mask[b].sum())
+        seq = torch.cat([embeds[b, :k], brain.lm.get_input_embeddings()(torch.tensor(ids))])[None]
+        labels = torch.tensor([[-100] * k + ids])
+        rows.append(float(brain.lm(inputs_embeds=seq, labels=labels).loss) * len(ids))  # HF's shift and CE
+    return rows
+
+
 def test_loss_is_the_lms_own_loss_on_the_targets(setup):
+    """The brain's loss and each row's summed target cross-entropy (``target_nll``, what ``brain eval --rank``
+    ranks by) equal HF's own loss over [prompt; target] row by row; with prompt_first too."""
     root, lm = setup
     brain = _brain(lm).eval()
     _, inp = _batch(root)
-    tok = brain.tokenizer
+    n_tokens = sum(len(brain.tokenizer(t, add_special_tokens=False)["input_ids"]) + 1 for t in inp.targets)
     with torch.no_grad():
         loss, correct, total = brain.loss_and_accuracy(inp)
-        embeds, mask = brain.lm_inputs(inp)
-        want, n_tokens = 0.0, 0
-        for b, target in enumerate(inp.targets):
-            ids = tok(target, add_special_tokens=False)["input_ids"] + [tok.eos_token_id]
-            k = int(mask[b].sum())
-            seq = torch.cat([embeds[b, :k], brain.lm.get_input_embeddings()(torch.tensor(ids))])[None]
-            labels = torch.tensor([[-100] * k + ids])
-            row = brain.lm(inputs_embeds=seq, labels=labels).loss  # HF's own shift and cross-entropy
-            want += float(row) * len(ids)
-            n_tokens += len(ids)
+        rows = _hf_target_losses(brain, inp)
+        assert brain.target_nll(inp).tolist() == pytest.approx(rows, rel=1e-5)
+        first = _brain(lm, "imagination", "brain.prompt_first=true").eval()
+        assert first.target_nll(inp).tolist() == pytest.approx(_hf_target_losses(first, inp), rel=1e-4)
     assert total == n_tokens and 0 <= correct <= total
-    assert float(loss) == pytest.approx(want / n_tokens, rel=1e-5, abs=1e-5)
+    assert float(loss) == pytest.approx(sum(rows) / n_tokens, rel=1e-5, abs=1e-5)
 
 
 def test_training_moves_the_qformer_not_the_lm(setup):
@@ -253,9 +263,12 @@ def test_prompt_first_reuses_the_prefix_and_equals_one_sequence(setup):
     assert calls == [1, len(inp), 1, len(inp)]  # one instruction: one prefix row for the whole batch
     embeds, full_mask = brain.lm_inputs(inp)  # the same sequence in one piece
     with torch.no_grad():
-        want, _, n = brain._causal_loss(embeds, full_mask, brain._target_rows(inp.targets))
+        logits, gold, _ = brain._causal_logits(
+            *brain._causal_states(embeds, full_mask, brain._target_rows(inp.targets))
+        )
+        want = torch.nn.functional.cross_entropy(logits, gold)
         full = lm_states(brain.lm, full_mask, inputs_embeds=embeds)
-    assert total == n and float(loss) == pytest.approx(float(want), rel=1e-5)
+    assert total == len(gold) and float(loss) == pytest.approx(float(want), rel=1e-5)
     nq = brain.num_queries
     for k in range(len(inp)):
         rows = full[k, 1 : int(full_mask[k].sum())]  # <bos> left out: prefix, queries, rest

@@ -343,25 +343,38 @@ class Brain(nn.Module):
 
     def loss_and_accuracy(self, inp: BrainInput) -> tuple[torch.Tensor, int, int]:
         """(mean token CE, correct argmax target tokens, target tokens) under teacher forcing."""
+        logits, gold, _ = self._target_logits(inp)
+        loss = nn.functional.cross_entropy(logits.float(), gold)
+        return loss, int((logits.argmax(-1) == gold).sum()), int(gold.numel())
+
+    def target_nll(self, inp: BrainInput) -> torch.Tensor:
+        """[B] each row's summed target cross-entropy under teacher forcing, -log p(target | views, prompt)
+        (</s> included): the score of a candidate text, e.g. ``brain eval --rank``."""
+        logits, gold, row = self._target_logits(inp)
+        nll = nn.functional.cross_entropy(logits.float(), gold, reduction="none")
+        return torch.zeros(len(inp), device=nll.device).index_add_(0, row, nll)
+
+    def _target_logits(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The logits of every target token under teacher forcing: (logits [N, vocab], gold ids [N], the row
+        of each [N]); N: the batch's target tokens."""
         if inp.targets is None:
             raise ValueError("BrainInput.targets is required for the loss")
         if self.prompt_first:
             hidden, _, labels, _ = self._prefixed_states(inp, self._target_rows(inp.targets))
-            return self._target_loss(hidden, labels)
+            return self._causal_logits(hidden, labels)
         embeds, mask = self.lm_inputs(inp)
         if self.decoder_only:
-            return self._causal_loss(embeds, mask, self._target_rows(inp.targets))
+            return self._causal_logits(*self._causal_states(embeds, mask, self._target_rows(inp.targets)))
         labels = self._target_ids(inp.targets)
-        out = self.lm(inputs_embeds=embeds, attention_mask=mask, labels=labels)
-        valid = labels != -100
-        correct = int(((out.logits.argmax(-1) == labels) & valid).sum())
-        return out.loss, correct, int(valid.sum())
+        logits = self.lm(inputs_embeds=embeds, attention_mask=mask, labels=labels).logits
+        at = labels != -100
+        return logits[at], labels[at], at.nonzero()[:, 0]
 
-    def _causal_loss(
+    def _causal_states(
         self, embeds: torch.Tensor, mask: torch.Tensor, targets: list[list[int]]
-    ) -> tuple[torch.Tensor, int, int]:
-        """A causal LM's target cross-entropy: each row's target embeddings follow its own prompt (embeds
-        [B, S, d_lm], mask [B, S] right-padded), logits only where a target token is predicted."""
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A causal LM over each row's target embeddings after its own prompt (embeds [B, S, d_lm], mask
+        [B, S] right-padded): (hidden [B, S', d_lm], labels [B, S'] of the target positions, -100 elsewhere)."""
         lengths = mask.sum(1).tolist()
         t_ids, t_mask = _pad(targets, self.tokenizer.pad_token_id, self.device)
         t_emb = self.lm.get_input_embeddings()(t_ids)  # [B, T, d_lm]
@@ -373,19 +386,19 @@ class Brain(nn.Module):
             seq[b, :n], seq[b, n : n + len(t)] = embeds[b, :n], t_emb[b, : len(t)]
             seq_mask[b, : n + len(t)] = 1
             labels[b, n : n + len(t)] = t_ids[b, : len(t)]
-        return self._target_loss(lm_states(self.lm, seq_mask, inputs_embeds=seq), labels)
+        return lm_states(self.lm, seq_mask, inputs_embeds=seq), labels
 
-    def _target_loss(self, hidden: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, int, int]:
-        """Cross-entropy of the labelled tokens (labels [B, S], -100 elsewhere) from the LM's hidden states
-        [B, S, d_lm] of the same positions; (loss, correct argmax tokens, tokens)."""
+    def _causal_logits(
+        self, hidden: torch.Tensor, labels: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Logits of the labelled tokens (labels [B, S], -100 elsewhere) from the hidden states [B, S, d_lm] of
+        the positions before them, the LM head applied there alone: (logits [N, vocab], gold [N], row [N])."""
         at = labels[:, 1:] != -100  # position p - 1 predicts the token at p
         logits = self.lm.get_output_embeddings()(hidden[:, :-1][at])  # [N, vocab]
         cap = getattr(self.lm.config, "final_logit_softcapping", None)  # (Gemma)
         if cap:
             logits = torch.tanh(logits / cap) * cap
-        gold = labels[:, 1:][at]
-        loss = nn.functional.cross_entropy(logits.float(), gold)
-        return loss, int((logits.argmax(-1) == gold).sum()), int(gold.numel())
+        return logits, labels[:, 1:][at], at.nonzero()[:, 0]
 
     def _prefix_cache(self, prefixes: list[tuple[int, ...]]) -> tuple[DynamicCache, torch.Tensor, torch.Tensor]:
         """The frozen LM over each row's ``[<bos>; prefix]``, without gradient, once per distinct prefix:

@@ -24,6 +24,13 @@ labels: a bound to compare with, not an answer).
 Whether a brain looks at all: ``view_change`` (:func:`view_change`), the cosine distance between its
 outputs for a record's own panorama and another record's (0 for a blind twin).
 
+``--rank`` scores the brains a second way, without free decoding: per record, the brain's pick among the
+distinct label texts of its instruction's records in the split (:func:`target_candidates`) is the one it
+gives the highest likelihood (lowest :meth:`~textdreamer.brains.brain.Brain.target_nll`), then scored as a
+generated text. Greedy decoding can follow the instruction's most likely wording while the views move
+the likelihoods; a blind twin ranks every pose of an instruction alike, so its ranked ``now`` is at most
+the blind ceiling.
+
 The texts are what a person reads; the policy reads E_t. ``--probe N`` (state brains) fits a linear
 probe (multinomial logistic regression, :func:`fit_probe`) of the now clause's position in its episode
 from E_t (mean over the valid states and over the query rows, :func:`probe_features`) on N train
@@ -164,6 +171,41 @@ def score(kind: str, record: dict, generated: str, clauses: list[str]) -> dict[s
     return {"room": rooms}
 
 
+def target_candidates(records: list[dict]) -> dict[str, list[str]]:
+    """Per instr_id, the distinct target texts of its label records, in step order."""
+    out: dict[str, list[str]] = {}
+    for r in sorted(records, key=lambda r: (r["instr_id"], r["step"])):
+        texts = out.setdefault(r["instr_id"], [])
+        if r["target"] not in texts:
+            texts.append(r["target"])
+    return out
+
+
+@torch.no_grad()
+def rank_targets(
+    brain, obs: Observer, chosen: list[dict], candidates: dict[str, list[str]], batch_size: int = 32
+) -> list[str]:
+    """Per record of ``chosen``, the candidate text of its instr_id the brain finds most likely (lowest
+    summed target cross-entropy; the first on ties), scored in batches of (record, candidate) pairs."""
+    pairs = [(j, t) for j, r in enumerate(chosen) for t in candidates[r["instr_id"]]]
+    was = brain.training
+    brain.eval()
+    nll = []
+    for i in range(0, len(pairs), batch_size):
+        part = pairs[i : i + batch_size]
+        r = [chosen[j] for j, _ in part]
+        samples = [
+            Sample(x["instruction"], x["scan"], x["viewpoint"], float(x["heading"]), t) for x, (_, t) in zip(r, part)
+        ]
+        nll += brain.target_nll(obs.batch(samples)).tolist()
+    brain.train(was)
+    best: dict[int, tuple[float, str]] = {}
+    for (j, t), v in zip(pairs, nll):
+        if j not in best or v < best[j][0]:
+            best[j] = (v, t)
+    return [best[j][1] for j in range(len(chosen))]
+
+
 def paired_bootstrap(a: list[float], b: list[float], n: int = 2000, seed: int = 0) -> dict:
     """Mean of a - b over paired items and its 95% percentile interval (``n`` resamples)."""
     x = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
@@ -277,12 +319,14 @@ def evaluate_brains(
     repetition_penalty: float = 1.0,
     probe: int = 0,
     max_new_tokens: int = 0,
+    rank: bool = False,
 ) -> dict:
     """Score the brains in ``brain_dirs`` (one kind; the first is the one compared) on the same seeded
     sample of ``max_records`` label records of ``split``; returns the report ``brain eval`` prints.
     ``probe`` > 0 (state brains): a linear probe of the now clause's position from E_t, fit on that many
     train records, scored on the same sample (what the policy could read off the states). ``max_new_tokens``
-    > 0 sets every brain's greedy length (default: each brain's own, ``Brain.generation_tokens``)."""
+    > 0 sets every brain's greedy length (default: each brain's own, ``Brain.generation_tokens``). ``rank``: also
+    score each brain's most likely label text of the record's instruction (:func:`rank_targets`)."""
     loaded = [load_brain(d) for d in brain_dirs]
     kind = loaded[0][1]["kind"]
     if any(m["kind"] != kind for _, m in loaded):
@@ -346,9 +390,46 @@ def evaluate_brains(
             for j, r in enumerate(chosen[:3])
         ],
     }
+    if rank:
+        report["ranked"] = _ranked(loaded, obs, chosen, records, clauses, mf_scores, kind, batch_size, seed)
     if probe and kind == "state":
         report["probe"] = _probe(loaded, obs, train, chosen, clauses, probe, seed)
     return report
+
+
+def _ranked(
+    loaded: list,
+    obs: Observer,
+    chosen: list[dict],
+    records: list[dict],
+    clauses: dict,
+    mf_scores: list,
+    kind: str,
+    batch_size: int,
+    seed: int,
+) -> dict:
+    """The ``--rank`` part of the report: each brain's picks among its records' instruction texts, scored
+    like generated texts, paired vs the most frequent answer and vs the first brain."""
+    candidates = target_candidates(records)
+    rows = []
+    for brain, _ in loaded:
+        picks = rank_targets(brain, obs, chosen, candidates, batch_size)
+        rows.append([score(kind, r, t, clauses[r["instr_id"]]) for r, t in zip(chosen, picks, strict=True)])
+    first = rows[0]
+    return {
+        "candidates_per_record": round(float(np.mean([len(candidates[r["instr_id"]]) for r in chosen])), 3),
+        "brains": [summarize(sc, kind) for sc in rows],
+        "paired": {
+            k: {
+                "vs_most_frequent": paired_bootstrap(flat(first, k), flat(mf_scores, k), seed=seed),
+                **{
+                    f"vs_{i}": paired_bootstrap(flat(first, k), flat(sc, k), seed=seed)
+                    for i, sc in enumerate(rows[1:], 1)
+                },
+            }
+            for k in KINDS[kind]
+        },
+    }
 
 
 def _probe(

@@ -150,6 +150,11 @@ def register(sub) -> None:
         help="state brains: fit a linear probe of the current sub-instruction's position on the E_t of this "
         "many train records (0: off)",
     )
+    q.add_argument(
+        "--rank",
+        action="store_true",
+        help="also score each brain's most likely text among the labels of the record's instruction (no decoding)",
+    )
     q.add_argument("--out", default=None, help="also write the report (JSON) here")
     q.set_defaults(func=run_eval)
     k = bsub.add_parser(
@@ -251,6 +256,7 @@ def run_eval(args) -> int:
         repetition_penalty=args.repetition_penalty,
         probe=args.probe,
         max_new_tokens=args.max_new_tokens,
+        rank=args.rank,
     )
     if args.out:
         write_json_atomic(args.out, report)
