@@ -10,7 +10,15 @@ import pytest
 import torch
 
 from textdreamer.brain_config import BrainConfig
-from textdreamer.brains.align import TargetEmbedder, align_logits, align_qformer, grouped_batches, pose_retrieval
+from textdreamer.brains.align import (
+    TargetEmbedder,
+    align_logits,
+    align_qformer,
+    grouped_batches,
+    lm_pose_retrieval,
+    pose_rank_loss,
+    pose_retrieval,
+)
 from textdreamer.brains.backbone import load_backbone
 from textdreamer.brains.brain import make_brain
 from textdreamer.brains.inputs import Observer, Sample
@@ -151,3 +159,56 @@ def test_brain_train_aligns_first_then_takes_the_lm_steps(setup, tmp_path):
     (out / "align.jsonl").unlink()
     assert main(["brain", "train", "--brain", "state", *args, *ov, "--resume"]) == 0
     assert not (out / "align.jsonl").exists()
+
+
+def test_pose_rank_loss_by_hand(setup):
+    """brain.rank_weight's loss: the own targets' token CE equals the brain's loss; the rank term is the CE of
+    each record's own target among its instruction's distinct targets in the batch, scored by -target_nll;
+    a record alone with its target is left out; the rank term alone reaches the queries."""
+    root, lm, obs = setup
+    brain, _ = _brain(lm)
+    brain.eval()
+    a, b = root.episodes("R2R", "train")[:2]
+    samples = [
+        Sample(a.instruction, a.scan, a.path[0], 0.0, "now: walk ahead"),
+        Sample(a.instruction, a.scan, a.path[1], 1.0, "now: turn left"),
+        Sample(a.instruction, a.scan, a.path[2], 2.0, "now: walk ahead"),
+        Sample(b.instruction, b.scan, b.path[0], 0.0, "now: stop"),
+    ]
+    inp = obs.batch(samples)
+    r = pose_rank_loss(brain, inp)
+    with torch.no_grad():
+        assert r["lm"].item() == pytest.approx(float(brain(inp)), rel=1e-5)
+        cands = ["now: walk ahead", "now: turn left"]
+        nll = [brain.target_nll(obs.batch([dataclasses.replace(s, target=t) for t in cands])) for s in samples[:3]]
+    own = [0, 1, 0]
+    want = [float(-torch.log_softmax(-n, 0)[k]) for n, k in zip(nll, own)]
+    assert r["rank"].item() == pytest.approx(sum(want) / 3, rel=1e-4)
+    assert float(r["rank_acc"]) == pytest.approx(sum(int(n.argmin()) == k for n, k in zip(nll, own)) / 3)
+    brain.zero_grad()
+    r["rank"].backward()
+    assert float(brain.query_tokens.grad.norm()) > 0
+
+
+def test_lm_pose_retrieval_of_a_blind_twin_is_within_its_ceiling(setup):
+    root, lm, obs = setup
+    brain, _ = _brain(lm, "brain.zero_visual=true")
+    val = _records(root, "val_unseen")
+    r = lm_pose_retrieval(brain, obs, val, val, batch=8)
+    multi = {s.instruction for s in val if len({t.target for t in val if t.instruction == s.instruction}) > 1}
+    assert r["pose_rank_records"] == sum(s.instruction in multi for s in val) > 0
+    assert 0 <= r["pose_rank_acc"] <= r["blind_ceiling"] <= 1
+
+
+def test_brain_train_with_the_rank_loss(setup, tmp_path, capsys):
+    root, lm, _ = setup
+    out = tmp_path / "brain"
+    args = ["--root", str(root.path), "--dataset", "R2R", "--lm", str(lm), "--config", "tiny", "--out", str(out)]
+    ov = ["brain.steps=2", "brain.eval_every=2", "brain.rank_weight=1", "brain.batch_size=4"]
+    assert main(["brain", "train", "--brain", "state", *args, *ov]) == 2
+    assert "brain.rank_weight needs brain.records_per_instruction >= 2" in capsys.readouterr().err
+    assert main(["brain", "train", "--brain", "state", *args, *ov, "brain.records_per_instruction=2"]) == 0
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert any("rank_loss" in x for x in lines)
+    _, meta = load_brain(out)
+    assert 0 <= meta["best"]["pose_rank_acc"] <= 1 and meta["best"]["pose_rank_records"] >= 0

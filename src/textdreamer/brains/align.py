@@ -21,6 +21,12 @@ and queries, and a fresh W_p (BLIP-2's second stage). Aligning through W_p itsel
 near the words of their answer) started the SmolLM2 state brain's LM stage worse: val_seen loss 0.994 /
 0.688 at LM steps 50 / 100 against 0.692 / 0.403 without alignment.
 
+The LM stage can keep the same contrast (``brain.rank_weight``, :func:`pose_rank_loss`): beside the target's
+token cross-entropy, a sequence-level InfoNCE through the frozen LM, each record's own target against the
+other distinct targets of the batch's records of its instruction (``brain.records_per_instruction`` >= 2),
+scored by their log-likelihoods: the LM's reading of the queries, not only the queries, must tell the poses
+apart. A record's candidates cost one LM pass each.
+
 Measured by ``pose retrieval``: per validation record, the target of its own pose among the distinct
 targets of the records of the same instruction (chance: the mean of 1 / their number); a blind twin
 (``brain.zero_visual``) can only learn the instruction's most likely pose.
@@ -28,8 +34,10 @@ targets of the records of the same instruction (chance: the mean of 1 / their nu
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
+from collections import Counter
 from collections.abc import Callable
 
 import numpy as np
@@ -38,7 +46,7 @@ from torch import nn
 from tqdm import tqdm
 
 from ..brain_config import BrainConfig
-from .brain import Brain
+from .brain import Brain, BrainInput
 from .inputs import Observer, Sample, grouped_order, instruction_groups
 
 INIT_TEMPERATURE = 0.07  # CLIP's initial tau
@@ -185,3 +193,87 @@ def align_qformer(
     result = {"steps": cfg.align_steps, "val_before": before, "val": after, "wall_s": round(time.time() - t0, 1)}
     log_metrics({"align_step": cfg.align_steps, "align_val": after, "align_val_before": before})
     return result
+
+
+def select_rows(inp: BrainInput, rows: list[int], targets: list[str]) -> BrainInput:
+    """The batch's rows ``rows`` (repeats allowed) with ``targets`` as their targets."""
+    idx = torch.tensor(rows, dtype=torch.long)
+    return BrainInput(
+        [inp.instructions[i] for i in rows],
+        inp.views[idx],
+        inp.angles[idx],
+        None if inp.candidates is None else [inp.candidates[i] for i in rows],
+        targets,
+        None if inp.view_dirs is None else inp.view_dirs[idx],
+    )
+
+
+def pose_rank_loss(brain: Brain, inp: BrainInput) -> dict[str, torch.Tensor]:
+    """The LM stage's loss with ``brain.rank_weight`` (one LM pass per record and candidate):
+    {"lm": the mean token cross-entropy of the records' own targets (``Brain.forward``'s loss),
+    "rank": the mean over records with >= 2 candidates of -log softmax_u(-nll(target_u | record)) at its own
+    target, u over the distinct targets of the batch's records of its instruction (0 without such records),
+    "rank_acc": the share of those records whose own target is the most likely}."""
+    if inp.targets is None:
+        raise ValueError("BrainInput.targets is required for the loss")
+    by_instruction: dict[str, list[str]] = {}
+    for ins, t in zip(inp.instructions, inp.targets, strict=True):
+        by_instruction.setdefault(ins, [])
+        if t not in by_instruction[ins]:
+            by_instruction[ins].append(t)
+    rows, texts, spans = [], [], []
+    for b, ins in enumerate(inp.instructions):
+        cands = by_instruction[ins]
+        spans.append((len(rows), len(cands), cands.index(inp.targets[b])))
+        rows += [b] * len(cands)
+        texts += cands
+    nll = brain.target_nll(select_rows(inp, rows, texts))  # [P]
+    tokens = sum(len(r) for r in brain._target_rows(inp.targets))
+    own = torch.stack([nll[start + k] for start, _, k in spans])
+    ranked = [(start, n, k) for start, n, k in spans if n > 1]
+    zero = nll.new_zeros(())
+    if not ranked:
+        return {"lm": own.sum() / tokens, "rank": zero, "rank_acc": zero}
+    ce = [nn.functional.cross_entropy(-nll[s : s + n][None], torch.tensor([k])) for s, n, k in ranked]
+    acc = [float(int(nll[s : s + n].argmin()) == k) for s, n, k in ranked]
+    return {"lm": own.sum() / tokens, "rank": torch.stack(ce).mean(), "rank_acc": torch.tensor(float(np.mean(acc)))}
+
+
+@torch.no_grad()
+def most_likely_targets(
+    brain: Brain, obs: Observer, samples: list[Sample], candidates: list[list[str]], batch: int = 32
+) -> list[str]:
+    """Per sample, the candidate text of lowest summed target cross-entropy (the first on ties), scored in
+    batches of (sample, candidate) pairs."""
+    pairs = [(j, t) for j, cands in enumerate(candidates) for t in cands]
+    was = brain.training
+    brain.eval()
+    nll: list[float] = []
+    for i in range(0, len(pairs), batch):
+        part = pairs[i : i + batch]
+        nll += brain.target_nll(obs.batch([dataclasses.replace(samples[j], target=t) for j, t in part])).tolist()
+    brain.train(was)
+    best: dict[int, tuple[float, str]] = {}
+    for (j, t), v in zip(pairs, nll, strict=True):
+        if j not in best or v < best[j][0]:
+            best[j] = (v, t)
+    return [best[j][1] for j in range(len(samples))]
+
+
+def lm_pose_retrieval(brain: Brain, obs: Observer, samples: list[Sample], pool: list[Sample], batch: int) -> dict:
+    """:func:`pose_retrieval` through the LM: per record of ``samples`` whose instruction has >= 2 distinct
+    targets in ``pool``, is its own target the most likely of them? {"pose_rank_acc", "blind_ceiling",
+    "pose_rank_records"}."""
+    texts: dict[str, Counter] = {}
+    for s in pool:
+        texts.setdefault(s.instruction, Counter())[s.target] += 1
+    ranked = [s for s in samples if len(texts.get(s.instruction, ())) > 1]
+    picks = most_likely_targets(brain, obs, ranked, [list(texts[s.instruction]) for s in ranked], batch)
+    hits = [p == s.target for p, s in zip(picks, ranked, strict=True)]
+    ceiling = [texts[s.instruction].most_common(1)[0][0] == s.target for s in ranked]
+    n = max(len(ranked), 1)
+    return {
+        "pose_rank_acc": round(sum(hits) / n, 5),
+        "blind_ceiling": round(sum(ceiling) / n, 5),
+        "pose_rank_records": len(ranked),
+    }

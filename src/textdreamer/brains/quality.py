@@ -54,6 +54,7 @@ from tqdm import tqdm
 from ..data.features import FeatureFile
 from ..data.root import DatasetRoot
 from ..errors import ConfigError, DataError
+from .align import most_likely_targets
 from .directions import DIRECTIONS
 from .inputs import Observer, Sample
 from .labels import labels_path, read_labels
@@ -181,29 +182,13 @@ def target_candidates(records: list[dict]) -> dict[str, list[str]]:
     return out
 
 
-@torch.no_grad()
 def rank_targets(
     brain, obs: Observer, chosen: list[dict], candidates: dict[str, list[str]], batch_size: int = 32
 ) -> list[str]:
     """Per record of ``chosen``, the candidate text of its instr_id the brain finds most likely (lowest
-    summed target cross-entropy; the first on ties), scored in batches of (record, candidate) pairs."""
-    pairs = [(j, t) for j, r in enumerate(chosen) for t in candidates[r["instr_id"]]]
-    was = brain.training
-    brain.eval()
-    nll = []
-    for i in range(0, len(pairs), batch_size):
-        part = pairs[i : i + batch_size]
-        r = [chosen[j] for j, _ in part]
-        samples = [
-            Sample(x["instruction"], x["scan"], x["viewpoint"], float(x["heading"]), t) for x, (_, t) in zip(r, part)
-        ]
-        nll += brain.target_nll(obs.batch(samples)).tolist()
-    brain.train(was)
-    best: dict[int, tuple[float, str]] = {}
-    for (j, t), v in zip(pairs, nll):
-        if j not in best or v < best[j][0]:
-            best[j] = (v, t)
-    return [best[j][1] for j in range(len(chosen))]
+    summed target cross-entropy; the first on ties, :func:`~textdreamer.brains.align.most_likely_targets`)."""
+    samples = [Sample(r["instruction"], r["scan"], r["viewpoint"], float(r["heading"])) for r in chosen]
+    return most_likely_targets(brain, obs, samples, [candidates[r["instr_id"]] for r in chosen], batch_size)
 
 
 def paired_bootstrap(a: list[float], b: list[float], n: int = 2000, seed: int = 0) -> dict:

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from ..brain_config import BrainConfig
-from ..brains.align import align_qformer
+from ..brains.align import align_qformer, lm_pose_retrieval, pose_rank_loss
 from ..brains.backbone import load_backbone
 from ..brains.brain import Brain, make_brain
 from ..brains.inputs import Observer, Sample, grouped_order, instruction_groups
@@ -171,6 +171,16 @@ def train_brain(
     t0 = time.time() - meta["wall_s"]
 
     groups = instruction_groups(train) if cfg.records_per_instruction > 0 else None
+    if cfg.rank_weight and cfg.records_per_instruction < 2:
+        raise ConfigError("brain.rank_weight needs brain.records_per_instruction >= 2 (the poses it ranks)")
+
+    def losses(batch) -> dict[str, torch.Tensor]:
+        if not cfg.rank_weight:
+            return {"loss": brain(batch)}
+        r = pose_rank_loss(brain, batch)
+        return {"total": r["lm"] + cfg.rank_weight * r["rank"], "loss": r["lm"], "rank_loss": r["rank"]} | {
+            "rank_acc": r["rank_acc"]
+        }
 
     def step() -> dict[str, float]:
         epoch, j = divmod(loop.step, per_epoch)
@@ -179,10 +189,12 @@ def train_brain(
             rng.permutation(len(train)) if groups is None else grouped_order(groups, cfg.records_per_instruction, rng)
         )
         batch = obs.batch([train[i] for i in order[j * bs : (j + 1) * bs]])
-        return loop.optimize(lambda: {"loss": brain(batch)})
+        return loop.optimize(lambda: losses(batch))
 
     def evaluate() -> dict[str, dict]:
         meta["last"] = validate(brain, obs, val, bs)
+        if cfg.rank_weight:  # the instruction's texts of the whole split are the candidates
+            meta["last"] |= lm_pose_retrieval(brain, obs, val, val_all, 4 * bs)
         return {"val": meta["last"]}
 
     def save(new_best: bool) -> None:
