@@ -241,15 +241,20 @@ def pose_rank_loss(brain: Brain, inp: BrainInput) -> dict[str, torch.Tensor]:
 
 @torch.no_grad()
 def most_likely_targets(
-    brain: Brain, obs: Observer, samples: list[Sample], candidates: list[list[str]], batch: int = 32
+    brain: Brain,
+    obs: Observer,
+    samples: list[Sample],
+    candidates: list[list[str]],
+    batch: int = 32,
+    progress: bool = False,
 ) -> list[str]:
     """Per sample, the candidate text of lowest summed target cross-entropy (the first on ties), scored in
-    batches of (sample, candidate) pairs."""
+    batches of (sample, candidate) pairs (a progress bar with ``progress``)."""
     pairs = [(j, t) for j, cands in enumerate(candidates) for t in cands]
     was = brain.training
     brain.eval()
     nll: list[float] = []
-    for i in range(0, len(pairs), batch):
+    for i in tqdm(range(0, len(pairs), batch), desc="rank texts", disable=not progress, leave=False):
         part = pairs[i : i + batch]
         nll += brain.target_nll(obs.batch([dataclasses.replace(samples[j], target=t) for j, t in part])).tolist()
     brain.train(was)

@@ -183,12 +183,18 @@ def target_candidates(records: list[dict]) -> dict[str, list[str]]:
 
 
 def rank_targets(
-    brain, obs: Observer, chosen: list[dict], candidates: dict[str, list[str]], batch_size: int = 32
+    brain,
+    obs: Observer,
+    chosen: list[dict],
+    candidates: dict[str, list[str]],
+    batch_size: int = 32,
+    progress: bool = False,
 ) -> list[str]:
     """Per record of ``chosen``, the candidate text of its instr_id the brain finds most likely (lowest
     summed target cross-entropy; the first on ties, :func:`~textdreamer.brains.align.most_likely_targets`)."""
     samples = [Sample(r["instruction"], r["scan"], r["viewpoint"], float(r["heading"])) for r in chosen]
-    return most_likely_targets(brain, obs, samples, [candidates[r["instr_id"]] for r in chosen], batch_size)
+    cands = [candidates[r["instr_id"]] for r in chosen]
+    return most_likely_targets(brain, obs, samples, cands, batch_size, progress)
 
 
 def paired_bootstrap(a: list[float], b: list[float], n: int = 2000, seed: int = 0) -> dict:
@@ -376,7 +382,7 @@ def evaluate_brains(
         ],
     }
     if rank:
-        report["ranked"] = _ranked(loaded, obs, chosen, records, clauses, mf_scores, kind, batch_size, seed)
+        report["ranked"] = _ranked(loaded, obs, chosen, records, clauses, mf_scores, kind, batch_size, seed, progress)
     if probe and kind == "state":
         report["probe"] = _probe(loaded, obs, train, chosen, clauses, probe, seed)
     return report
@@ -392,13 +398,14 @@ def _ranked(
     kind: str,
     batch_size: int,
     seed: int,
+    progress: bool = False,
 ) -> dict:
     """The ``--rank`` part of the report: each brain's picks among its records' instruction texts, scored
     like generated texts, paired vs the most frequent answer and vs the first brain."""
     candidates = target_candidates(records)
     rows = []
     for brain, _ in loaded:
-        picks = rank_targets(brain, obs, chosen, candidates, batch_size)
+        picks = rank_targets(brain, obs, chosen, candidates, batch_size, progress)
         rows.append([score(kind, r, t, clauses[r["instr_id"]]) for r, t in zip(chosen, picks, strict=True)])
     first = rows[0]
     return {
