@@ -245,11 +245,13 @@ def fit_probe(x: torch.Tensor, y: torch.Tensor, classes: int, weight_decay: floa
 
 
 @torch.no_grad()
-def probe_features(brain, obs: Observer, records: list[dict], batch_size: int = 64) -> torch.Tensor:
+def probe_features(
+    brain, obs: Observer, records: list[dict], batch_size: int = 64, progress: bool = False
+) -> torch.Tensor:
     """[N, 2 d_lm] what the policy reads of each record's E_t: the mean over its valid states and the
     mean over its query rows."""
     rows = []
-    for i in range(0, len(records), batch_size):
+    for i in tqdm(range(0, len(records), batch_size), desc="probe states", disable=not progress, leave=False):
         rs = records[i : i + batch_size]
         hidden, mask = brain.encode(
             obs.batch([Sample(r["instruction"], r["scan"], r["viewpoint"], float(r["heading"])) for r in rs])
@@ -384,7 +386,7 @@ def evaluate_brains(
     if rank:
         report["ranked"] = _ranked(loaded, obs, chosen, records, clauses, mf_scores, kind, batch_size, seed, progress)
     if probe and kind == "state":
-        report["probe"] = _probe(loaded, obs, train, chosen, clauses, probe, seed)
+        report["probe"] = _probe(loaded, obs, train, chosen, clauses, probe, seed, progress)
     return report
 
 
@@ -425,7 +427,14 @@ def _ranked(
 
 
 def _probe(
-    loaded: list, obs: Observer, train: list[dict], chosen: list[dict], clauses: dict, n: int, seed: int
+    loaded: list,
+    obs: Observer,
+    train: list[dict],
+    chosen: list[dict],
+    clauses: dict,
+    n: int,
+    seed: int,
+    progress: bool = False,
 ) -> dict:
     """Linear probe of the now position from each brain's E_t; accuracy on ``chosen`` (a sample of the split
     whose now clauses are ``clauses``) and paired vs the first."""
@@ -433,8 +442,8 @@ def _probe(
     y_fit, y = now_positions(fit, now_clauses(train)), now_positions(chosen, clauses)
     hits = []
     for brain, _ in loaded:
-        predict = fit_probe(probe_features(brain, obs, fit), y_fit, PROBE_CLASSES)
-        hits.append((predict(probe_features(brain, obs, chosen)) == y).float().tolist())
+        predict = fit_probe(probe_features(brain, obs, fit, progress=progress), y_fit, PROBE_CLASSES)
+        hits.append((predict(probe_features(brain, obs, chosen, progress=progress)) == y).float().tolist())
     majority = (y == torch.bincount(y_fit, minlength=PROBE_CLASSES).argmax()).float().tolist()
     return {
         "target": f"now clause position (0-{PROBE_CLASSES - 1})",
