@@ -163,7 +163,7 @@ def test_brain_train_aligns_first_then_takes_the_lm_steps(setup, tmp_path):
 
 def test_pose_rank_loss_by_hand(setup):
     """brain.rank_weight's loss: the own targets' token CE equals the brain's loss; the rank term is the CE of
-    each record's own target among its instruction's distinct targets in the batch, scored by -target_nll;
+    each record's own target among its instruction's distinct targets in the batch, scored by -target_nll per token;
     a record alone with its target is left out; the rank term alone reaches the queries."""
     root, lm, obs = setup
     brain, _ = _brain(lm)
@@ -180,7 +180,11 @@ def test_pose_rank_loss_by_hand(setup):
     with torch.no_grad():
         assert r["lm"].item() == pytest.approx(float(brain(inp)), rel=1e-5)
         cands = ["now: walk ahead", "now: turn left"]
-        nll = [brain.target_nll(obs.batch([dataclasses.replace(s, target=t) for t in cands])) for s in samples[:3]]
+        lengths = torch.tensor([len(r) for r in brain._target_rows(cands)], dtype=torch.float32)
+        nll = [
+            brain.target_nll(obs.batch([dataclasses.replace(s, target=t) for t in cands])) / lengths
+            for s in samples[:3]
+        ]
     own = [0, 1, 0]
     want = [float(-torch.log_softmax(-n, 0)[k]) for n, k in zip(nll, own)]
     assert r["rank"].item() == pytest.approx(sum(want) / 3, rel=1e-4)

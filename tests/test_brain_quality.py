@@ -225,6 +225,9 @@ def test_target_candidates_and_ranking_pick_the_least_surprising_text(tiny_brain
         def train(self, mode=True):
             return self
 
+        def _target_rows(self, texts):  # token ids: one a character
+            return [[0] * len(t) for t in texts]
+
         def target_nll(self, inp):
             import torch
 

@@ -211,9 +211,11 @@ def select_rows(inp: BrainInput, rows: list[int], targets: list[str]) -> BrainIn
 def pose_rank_loss(brain: Brain, inp: BrainInput) -> dict[str, torch.Tensor]:
     """The LM stage's loss with ``brain.rank_weight`` (one LM pass per record and candidate):
     {"lm": the mean token cross-entropy of the records' own targets (``Brain.forward``'s loss),
-    "rank": the mean over records with >= 2 candidates of -log softmax_u(-nll(target_u | record)) at its own
-    target, u over the distinct targets of the batch's records of its instruction (0 without such records),
-    "rank_acc": the share of those records whose own target is the most likely}."""
+    "rank": the mean over records with >= 2 candidates of -log softmax_u(-nll(target_u | record) / |target_u|)
+    at its own target, u over the distinct targets of the batch's records of its instruction (0 without such
+    records; per token: on summed log-likelihoods the SYN state brain's rank term was 5.9 nats at step 50, its
+    gradient norm 57 against the LM loss's 2, and the LM loss stayed at twice the plain run's), "rank_acc":
+    the share of those records whose own target scores best}."""
     if inp.targets is None:
         raise ValueError("BrainInput.targets is required for the loss")
     by_instruction: dict[str, list[str]] = {}
@@ -228,15 +230,21 @@ def pose_rank_loss(brain: Brain, inp: BrainInput) -> dict[str, torch.Tensor]:
         rows += [b] * len(cands)
         texts += cands
     nll = brain.target_nll(select_rows(inp, rows, texts))  # [P]
+    per_token = nll / target_lengths(brain, texts)  # [P]
     tokens = sum(len(r) for r in brain._target_rows(inp.targets))
     own = torch.stack([nll[start + k] for start, _, k in spans])
     ranked = [(start, n, k) for start, n, k in spans if n > 1]
     zero = nll.new_zeros(())
     if not ranked:
         return {"lm": own.sum() / tokens, "rank": zero, "rank_acc": zero}
-    ce = [nn.functional.cross_entropy(-nll[s : s + n][None], torch.tensor([k])) for s, n, k in ranked]
-    acc = [float(int(nll[s : s + n].argmin()) == k) for s, n, k in ranked]
+    ce = [nn.functional.cross_entropy(-per_token[s : s + n][None], torch.tensor([k])) for s, n, k in ranked]
+    acc = [float(int(per_token[s : s + n].argmin()) == k) for s, n, k in ranked]
     return {"lm": own.sum() / tokens, "rank": torch.stack(ce).mean(), "rank_acc": torch.tensor(float(np.mean(acc)))}
+
+
+def target_lengths(brain: Brain, texts: list[str]) -> torch.Tensor:
+    """[P] the target tokens of each text (</s> included): what :meth:`Brain.target_nll` sums over."""
+    return torch.tensor([len(r) for r in brain._target_rows(texts)], dtype=torch.float32)
 
 
 @torch.no_grad()
@@ -248,15 +256,17 @@ def most_likely_targets(
     batch: int = 32,
     progress: bool = False,
 ) -> list[str]:
-    """Per sample, the candidate text of lowest summed target cross-entropy (the first on ties), scored in
-    batches of (sample, candidate) pairs (a progress bar with ``progress``)."""
+    """Per sample, the candidate text of lowest mean target cross-entropy per token (the first on ties; the
+    score :func:`pose_rank_loss` trains), in batches of (sample, candidate) pairs (``progress``: a bar)."""
     pairs = [(j, t) for j, cands in enumerate(candidates) for t in cands]
     was = brain.training
     brain.eval()
     nll: list[float] = []
     for i in tqdm(range(0, len(pairs), batch), desc="rank texts", disable=not progress, leave=False):
         part = pairs[i : i + batch]
-        nll += brain.target_nll(obs.batch([dataclasses.replace(samples[j], target=t) for j, t in part])).tolist()
+        texts = [t for _, t in part]
+        scores = brain.target_nll(obs.batch([dataclasses.replace(samples[j], target=t) for j, t in part]))
+        nll += (scores / target_lengths(brain, texts)).tolist()
     brain.train(was)
     best: dict[int, tuple[float, str]] = {}
     for (j, t), v in zip(pairs, nll, strict=True):

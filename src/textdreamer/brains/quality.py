@@ -26,8 +26,8 @@ outputs for a record's own panorama and another record's (0 for a blind twin).
 
 ``--rank`` scores the brains a second way, without free decoding: per record, the brain's pick among the
 distinct label texts of its instruction's records in the split (:func:`target_candidates`) is the one it
-gives the highest likelihood (lowest :meth:`~textdreamer.brains.brain.Brain.target_nll`), then scored as a
-generated text. Greedy decoding can follow the instruction's most likely wording while the views move
+gives the highest likelihood per token (lowest :meth:`~textdreamer.brains.brain.Brain.target_nll` over the
+text's tokens), then scored as a generated text. Greedy decoding can follow the instruction's most likely wording while the views move
 the likelihoods; a blind twin ranks every pose of an instruction alike, so its ranked ``now`` is at most
 the blind ceiling.
 
@@ -191,7 +191,7 @@ def rank_targets(
     progress: bool = False,
 ) -> list[str]:
     """Per record of ``chosen``, the candidate text of its instr_id the brain finds most likely (lowest
-    summed target cross-entropy; the first on ties, :func:`~textdreamer.brains.align.most_likely_targets`)."""
+    target cross-entropy per token; the first on ties, :func:`~textdreamer.brains.align.most_likely_targets`)."""
     samples = [Sample(r["instruction"], r["scan"], r["viewpoint"], float(r["heading"])) for r in chosen]
     cands = [candidates[r["instr_id"]] for r in chosen]
     return most_likely_targets(brain, obs, samples, cands, batch_size, progress)
