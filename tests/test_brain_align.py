@@ -24,6 +24,7 @@ from textdreamer.brains.brain import make_brain
 from textdreamer.brains.inputs import Observer, Sample
 from textdreamer.brains.testing import save_tiny_llama
 from textdreamer.brains.trained import load_brain
+from textdreamer.checkpoint import MODEL_FILE, read_tensors
 from textdreamer.cli import main
 from textdreamer.config import compatible, load_config
 from textdreamer.data.features import FeatureFile
@@ -216,3 +217,20 @@ def test_brain_train_with_the_rank_loss(setup, tmp_path, capsys):
     assert any("rank_loss" in x for x in lines)
     _, meta = load_brain(out)
     assert 0 <= meta["best"]["pose_rank_acc"] <= 1 and meta["best"]["pose_rank_records"] >= 0
+
+
+def test_freeze_aligned_trains_w_p_alone_after_the_alignment(setup, tmp_path, capsys):
+    """brain.freeze_aligned: the LM steps move W_p and nothing the alignment trained; without an alignment it is
+    a one-line config error."""
+    root, lm, _ = setup
+    out = tmp_path / "brain"
+    args = ["--root", str(root.path), "--dataset", "R2R", "--lm", str(lm), "--config", "tiny", "--out", str(out)]
+    ov = ["brain.steps=2", "brain.eval_every=1", "brain.freeze_aligned=true", "brain.lr=1e-2"]
+    assert main(["brain", "train", "--brain", "state", *args, *ov]) == 2
+    assert "brain.freeze_aligned needs brain.align_steps > 0" in capsys.readouterr().err
+    ov += ["brain.align_steps=4", "brain.align_batch_size=4"]
+    assert main(["brain", "train", "--brain", "state", *args, *ov]) == 0
+    first, second = (read_tensors(out / "ckpt" / f"step_{s:07d}" / MODEL_FILE) for s in (1, 2))
+    moved = {k for k in first if not torch.equal(first[k], second[k])}
+    assert moved and all(k.startswith("language_projection.") for k in moved)
+    assert any(k.startswith("qformer.") for k in first) and "query_tokens" in first

@@ -74,6 +74,9 @@ class BrainConfig:
     align_batch_size: int = 0  # records per alignment step (0: 64)
     align_records_per_instruction: int = 0  # runs of one instruction's records, its other poses the negatives (0: 8)
     align_through_projection: bool = False  # align W_p itself instead of a head of the stage alone (BLIP-2's)
+    # the LM stage trains W_p (language_projection) alone: the aligned queries, Q-Former and view projection stay
+    # as the alignment left them, LLaVA's first stage (needs align_steps; False: everything trains on)
+    freeze_aligned: bool = False
     # the LM stage's sequence-level InfoNCE (brains/align.py pose_rank_loss), weighted: each record's target
     # against the other targets of its instruction's records in the batch, by their LM likelihoods (needs
     # records_per_instruction >= 2); the validation then also ranks each record's instruction texts (0: off)

@@ -17,7 +17,8 @@ Brain directory (never pickle; checkpoints written by :mod:`textdreamer.checkpoi
                           LOG_EVERY steps; {"step", "val_loss", "val_token_acc", "val_tokens", "val_s"} per validation
 
 With ``brain.align_steps`` a fresh run first aligns the Q-Former without the LM (:mod:`textdreamer.brains.align`,
-BLIP-2's first stage; records in ``align.jsonl``, its summary in state.json's "align"), then takes the LM steps.
+BLIP-2's first stage; records in ``align.jsonl``, its summary in state.json's "align"), then takes the LM steps
+(``brain.freeze_aligned``: on W_p alone, the aligned Q-Former kept as it is).
 
 ``--resume`` continues from the last checkpoint, or from the previous one (a one-line warning naming
 the damaged file) when the last does not read whole; the batch order is a function of (seed, epoch),
@@ -125,7 +126,14 @@ def train_brain(
         train = [train[i] for i in np.random.default_rng(cfg.seed).permutation(len(train))[: cfg.max_train_records]]
     val_all = _samples(_load_records(root, dataset, kind, cfg.val_split))
     val = [val_all[i] for i in sorted(np.random.default_rng(cfg.seed).permutation(len(val_all))[: cfg.max_val_records])]
-    params = [p for p in brain.parameters() if p.requires_grad]
+    if cfg.freeze_aligned and not cfg.align_steps:
+        raise ConfigError("brain.freeze_aligned needs brain.align_steps > 0 (the alignment it keeps)")
+    # with freeze_aligned the LM stage's optimizer holds W_p alone (the alignment, below, has its own)
+    params = (
+        list(brain.language_projection.parameters())
+        if cfg.freeze_aligned
+        else [p for p in brain.parameters() if p.requires_grad]
+    )
     opt = adamw(params, cfg.lr, cfg.weight_decay)
     loop = TrainLoop(
         out,
@@ -166,6 +174,8 @@ def train_brain(
         log(f"brain train: resuming {kind} at step {meta['step']}")
     if cfg.align_steps and not resumed:
         meta["align"] = _align(brain, obs, train, val_all, cfg, out, log)  # every val record: whole runs
+    if cfg.freeze_aligned:
+        brain.freeze_all_but_projection()
     bs = cfg.batch_size
     per_epoch = max(len(train) // bs, 1)
     t0 = time.time() - meta["wall_s"]
