@@ -109,6 +109,21 @@ def test_blind_ceiling_is_each_instructions_most_frequent_now():
     assert blind_ceiling(split, split[:1]) == {"acc": 0.0, "items": 1}  # the sample is scored, the split counts
 
 
+def test_room_blind_ceiling_is_each_prompts_most_frequent_room_per_direction():
+    from textdreamer.brains.quality import room_blind_ceiling
+
+    split = [
+        _rec("a", 0, "left: a kitchen; right: a hall"),
+        _rec("a", 1, "left: a kitchen; right: a bedroom"),
+        _rec("a", 2, "left: a bathroom; right: a hall"),
+        _rec("a", 3, "ahead: a bathroom"),  # another prompt of the same instruction: its own counts
+        _rec("b", 0, "left: a hall; right: a hall"),
+    ]
+    # a's left/right prompt: kitchen and hall, each 2 of 3 at best; a's ahead and b: all of theirs
+    assert room_blind_ceiling(split, split) == {"acc": 0.7778, "items": 9}
+    assert room_blind_ceiling(split, split[2:3]) == {"acc": 0.5, "items": 2}
+
+
 def test_paired_bootstrap():
     out = paired_bootstrap([1, 1, 0, 1], [0, 1, 0, 0])
     assert out["diff"] == 0.5 and out["lo"] <= 0.5 <= out["hi"] and out["lo"] >= 0 and out["items"] == 4

@@ -17,9 +17,11 @@ position in the episode, their most frequent landmark, their most frequent room.
 (``--against``, e.g. the blind twin) is scored on the same items; the difference gets a paired
 bootstrap 95% interval.
 
-``blind_ceiling`` (state): the share of records whose ``now`` clause is their instruction's most frequent
+``blind_ceiling``: state, the share of records whose ``now`` clause is their instruction's most frequent
 one over the split's records, the most any brain that ignores its views can score (it reads the split's
-labels: a bound to compare with, not an answer).
+labels: a bound to compare with, not an answer); imagination, the share of directions whose room is the
+most frequent one of that direction over the split's records of the same prompt (instruction and
+candidate directions), :func:`room_blind_ceiling`.
 
 Whether a brain looks at all: ``view_change`` (:func:`view_change`), the cosine distance between its
 outputs for a record's own panorama and another record's (0 for a blind twin).
@@ -119,6 +121,25 @@ def blind_ceiling(records: list[dict], chosen: list[dict]) -> dict:
         for r in chosen
         if (now := fields(r["target"]).get("now")) is not None
     ]
+    return {"acc": round(float(np.mean(hits)), 4) if hits else 0.0, "items": len(hits)}
+
+
+def room_blind_ceiling(records: list[dict], chosen: list[dict]) -> dict:
+    """{"acc", "items"}: per direction of each label in ``chosen``, is its room the most frequent one of that
+    direction among the ``records`` (the whole split) of the same prompt: the instruction and the candidates'
+    direction words, all a view-blind imagination brain reads. The best such a brain can do."""
+
+    def rooms(r: dict) -> list[tuple[str, str]]:
+        return [(d, room) for d, item in fields(r["target"]).items() if d in DIRECTIONS and (room := room_of(item))]
+
+    def prompt(r: dict) -> tuple:
+        return (r["instr_id"], tuple(d for d in fields(r["target"]) if d in DIRECTIONS))
+
+    counts: dict[tuple, Counter] = {}
+    for r in records:
+        for d, room in rooms(r):
+            counts.setdefault((*prompt(r), d), Counter())[room] += 1
+    hits = [float(room == counts[(*prompt(r), d)].most_common(1)[0][0]) for r in chosen for d, room in rooms(r)]
     return {"acc": round(float(np.mean(hits)), 4) if hits else 0.0, "items": len(hits)}
 
 
@@ -367,7 +388,11 @@ def evaluate_brains(
             for (d, m, s), (b, _) in zip(rows, loaded, strict=True)
         ],
         "most_frequent": summarize(mf_scores, kind),
-        **({"blind_ceiling": {"now": blind_ceiling(records, chosen)}} if kind == "state" else {}),
+        "blind_ceiling": (
+            {"now": blind_ceiling(records, chosen)}
+            if kind == "state"
+            else {"room": room_blind_ceiling(records, chosen)}
+        ),
         "paired": {
             k: {
                 "vs_most_frequent": paired_bootstrap(flat(first, k), flat(mf_scores, k), seed=seed),
