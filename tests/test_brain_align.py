@@ -49,6 +49,18 @@ def _brain(lm, *ov):
     return make_brain("state", load_backbone(lm), cfg, DIM), cfg
 
 
+def _train_args(root, lm, out) -> list[str]:
+    """``brain train``'s arguments on the tiny root and LM (the brain and overrides follow)."""
+    return ["--root", str(root.path), "--dataset", "R2R", "--lm", str(lm), "--config", "tiny", "--out", str(out)]
+
+
+def _refused_then_trained(capsys, args: list[str], ov: list[str], error: str, fix: list[str]) -> None:
+    """``brain train`` with ``ov`` is one config error (exit 2) naming ``error``; with ``fix`` added it trains."""
+    assert main(["brain", "train", "--brain", "state", *args, *ov]) == 2
+    assert error in capsys.readouterr().err
+    assert main(["brain", "train", "--brain", "state", *args, *ov, *fix]) == 0
+
+
 def _records(root, split):
     return _samples(_load_records(root, "R2R", "state", split))
 
@@ -149,7 +161,7 @@ def test_a_blind_twin_gives_every_pose_of_an_instruction_one_summary(setup):
 def test_brain_train_aligns_first_then_takes_the_lm_steps(setup, tmp_path):
     root, lm, _ = setup
     out = tmp_path / "brain"
-    args = ["--root", str(root.path), "--dataset", "R2R", "--lm", str(lm), "--config", "tiny", "--out", str(out)]
+    args = _train_args(root, lm, out)
     ov = ["brain.steps=2", "brain.eval_every=2", "brain.align_steps=4", "brain.align_batch_size=4"]
     assert main(["brain", "train", "--brain", "state", *args, *ov]) == 0
     lines = [json.loads(x) for x in (out / "align.jsonl").read_text().splitlines()]
@@ -208,11 +220,9 @@ def test_lm_pose_retrieval_of_a_blind_twin_is_within_its_ceiling(setup):
 def test_brain_train_with_the_rank_loss(setup, tmp_path, capsys):
     root, lm, _ = setup
     out = tmp_path / "brain"
-    args = ["--root", str(root.path), "--dataset", "R2R", "--lm", str(lm), "--config", "tiny", "--out", str(out)]
     ov = ["brain.steps=2", "brain.eval_every=2", "brain.rank_weight=1", "brain.batch_size=4"]
-    assert main(["brain", "train", "--brain", "state", *args, *ov]) == 2
-    assert "brain.rank_weight needs brain.records_per_instruction >= 2" in capsys.readouterr().err
-    assert main(["brain", "train", "--brain", "state", *args, *ov, "brain.records_per_instruction=2"]) == 0
+    error = "brain.rank_weight needs brain.records_per_instruction >= 2"
+    _refused_then_trained(capsys, _train_args(root, lm, out), ov, error, ["brain.records_per_instruction=2"])
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert any("rank_loss" in x for x in lines)
     _, meta = load_brain(out)
@@ -224,12 +234,11 @@ def test_freeze_aligned_trains_w_p_alone_after_the_alignment(setup, tmp_path, ca
     a one-line config error."""
     root, lm, _ = setup
     out = tmp_path / "brain"
-    args = ["--root", str(root.path), "--dataset", "R2R", "--lm", str(lm), "--config", "tiny", "--out", str(out)]
     ov = ["brain.steps=2", "brain.eval_every=1", "brain.freeze_aligned=true", "brain.lr=1e-2"]
-    assert main(["brain", "train", "--brain", "state", *args, *ov]) == 2
-    assert "brain.freeze_aligned needs brain.align_steps > 0" in capsys.readouterr().err
-    ov += ["brain.align_steps=4", "brain.align_batch_size=4"]
-    assert main(["brain", "train", "--brain", "state", *args, *ov]) == 0
+    error = "brain.freeze_aligned needs brain.align_steps > 0"
+    _refused_then_trained(
+        capsys, _train_args(root, lm, out), ov, error, ["brain.align_steps=4", "brain.align_batch_size=4"]
+    )
     first, second = (read_tensors(out / "ckpt" / f"step_{s:07d}" / MODEL_FILE) for s in (1, 2))
     moved = {k for k in first if not torch.equal(first[k], second[k])}
     assert moved and all(k.startswith("language_projection.") for k in moved)
