@@ -190,6 +190,21 @@ def _hf_target_losses(brain, inp: BrainInput) -> list[float]:
     return rows
 
 
+def test_query_norm_puts_each_query_at_the_lms_token_norm(setup):
+    """brain.query_norm: every projected query row has the frozen LM's mean token-embedding norm, its direction
+    is W_p's, and nothing new is saved."""
+    root, lm = setup
+    plain, normed = _brain(lm).eval(), _brain(lm, "imagination", "brain.query_norm=true").eval()
+    normed.load_trainable_state_dict(plain.trainable_state_dict())  # the same trained weights
+    assert normed.trainable_state_dict().keys() == plain.trainable_state_dict().keys()
+    _, inp = _batch(root)
+    with torch.no_grad():
+        q, q0 = normed.queries(inp), plain.queries(inp)
+    token_norm = normed.lm.get_input_embeddings().weight.norm(dim=-1).mean()
+    assert torch.allclose(q.norm(dim=-1), token_norm.expand(q.shape[:2]), rtol=1e-5)
+    assert torch.allclose(torch.nn.functional.cosine_similarity(q, q0, dim=-1), torch.ones(q.shape[:2]), atol=1e-5)
+
+
 def test_loss_is_the_lms_own_loss_on_the_targets(setup):
     """The brain's loss and each row's summed target cross-entropy (``target_nll``, what ``brain eval --rank``
     ranks by) equal HF's own loss over [prompt; target] row by row; with prompt_first too."""

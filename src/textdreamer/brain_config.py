@@ -77,6 +77,9 @@ class BrainConfig:
     # the LM stage trains W_p (language_projection) alone: the aligned queries, Q-Former and view projection stay
     # as the alignment left them, LLaVA's first stage (needs align_steps; False: everything trains on)
     freeze_aligned: bool = False
+    # each projected query row rescaled to the frozen LM's mean token-embedding norm: the queries enter the
+    # LM's residual stream at a token's scale (SmolLM2: projected queries ~25-31, its token embeddings 3.2)
+    query_norm: bool = False
     # the LM stage's sequence-level InfoNCE (brains/align.py pose_rank_loss), weighted: each record's target
     # against the other targets of its instruction's records in the batch, by their LM likelihoods (needs
     # records_per_instruction >= 2); the validation then also ranks each record's instruction texts (0: off)

@@ -143,6 +143,9 @@ class Brain(nn.Module):
         self.query_tokens = nn.Parameter(torch.randn(1, n, qcfg.hidden_size) * qcfg.initializer_range)
         self.qformer = InstructBlipQFormerModel(qcfg)
         self.language_projection = nn.Linear(qcfg.hidden_size, lm_width(self.lm))
+        # brain.query_norm: the LM's mean token-embedding norm (a constant of the frozen LM, not saved)
+        token_norm = self.lm.get_input_embeddings().weight.detach().norm(dim=-1).mean() if cfg.query_norm else None
+        self.register_buffer("token_norm", token_norm, persistent=False)
         if init is not None:
             self._load_init(init, qcfg)
 
@@ -298,7 +301,10 @@ class Brain(nn.Module):
     # ---- model --------------------------------------------------------------------------------------
     def queries(self, inp: BrainInput) -> torch.Tensor:
         """Q-Former query outputs projected to the LM width: [B, n, d_lm] (Eqs. 1, 3)."""
-        return self.language_projection(self.qformer_queries(inp))
+        q = self.language_projection(self.qformer_queries(inp))
+        if self.token_norm is not None:  # brain.query_norm: each row at the LM's token-embedding norm
+            q = q * (self.token_norm / q.norm(dim=-1, keepdim=True).clamp_min(1e-6))
+        return q
 
     def qformer_queries(self, inp: BrainInput) -> torch.Tensor:
         """The Q-Former's query outputs before W_p: [B, n, d1]."""
