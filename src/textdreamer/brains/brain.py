@@ -177,12 +177,11 @@ class Brain(nn.Module):
         self.lm.eval()  # the LM is frozen in both stages: never in train mode
         return self
 
-    def freeze_all_but_projection(self) -> list[nn.Parameter]:
-        """``brain.freeze_aligned``: stop the gradients of every trained weight but W_p; returns W_p's parameters."""
+    def freeze_all_but_projection(self) -> None:
+        """``brain.freeze_aligned``: stop the gradients of every trained weight but W_p (language_projection)."""
         for name, p in self.named_parameters():
             if not name.startswith(("lm.", "language_projection.")):
                 p.requires_grad_(False)
-        return list(self.language_projection.parameters())
 
     def trainable_state_dict(self) -> dict[str, torch.Tensor]:
         """Only the trained weights (queries, Q-Former, projections): what a checkpoint stores."""

@@ -29,8 +29,8 @@ outputs for a record's own panorama and another record's (0 for a blind twin).
 ``--rank`` scores the brains a second way, without free decoding: per record, the brain's pick among the
 distinct label texts of its instruction's records in the split (:func:`target_candidates`) is the one it
 gives the highest likelihood per token (lowest :meth:`~textdreamer.brains.brain.Brain.target_nll` over the
-text's tokens), then scored as a generated text. Greedy decoding can follow the instruction's most likely wording while the views move
-the likelihoods; a blind twin ranks every pose of an instruction alike, so its ranked ``now`` is at most
+text's tokens), then scored as a generated text. Greedy decoding can follow the instruction's most likely
+wording while the views move the likelihoods; a blind twin ranks every pose of an instruction alike, so its ranked ``now`` is at most
 the blind ceiling.
 
 The texts are what a person reads; the policy reads E_t. ``--probe N`` (state brains) fits a linear
@@ -109,19 +109,24 @@ def pick(generated: str | None, clauses: list[str]) -> int | None:
     return best if scores and scores[best] > 0 else None
 
 
+def _most_frequent_share(seen: list[tuple], scored: list[tuple]) -> dict:
+    """{"acc", "items"}: the share of the (key, value) pairs ``scored`` whose value is the most frequent one of
+    its key among ``seen``."""
+    counts: dict = {}
+    for key, value in seen:
+        counts.setdefault(key, Counter())[value] += 1
+    hits = [float(value == counts[key].most_common(1)[0][0]) for key, value in scored]
+    return {"acc": round(float(np.mean(hits)), 4) if hits else 0.0, "items": len(hits)}
+
+
 def blind_ceiling(records: list[dict], chosen: list[dict]) -> dict:
     """{"acc", "items"}: over ``chosen``, is the ``now`` clause the most frequent one of its instr_id among
     ``records`` (the whole split)? The best a view-blind state brain can do (one text per instruction)."""
-    counts: dict[str, Counter] = {}
-    for r in records:
-        if (now := fields(r["target"]).get("now")) is not None:
-            counts.setdefault(r["instr_id"], Counter())[now] += 1
-    hits = [
-        float(now == counts[r["instr_id"]].most_common(1)[0][0])
-        for r in chosen
-        if (now := fields(r["target"]).get("now")) is not None
-    ]
-    return {"acc": round(float(np.mean(hits)), 4) if hits else 0.0, "items": len(hits)}
+
+    def nows(rs: list[dict]) -> list[tuple]:
+        return [(r["instr_id"], now) for r in rs if (now := fields(r["target"]).get("now")) is not None]
+
+    return _most_frequent_share(nows(records), nows(chosen))
 
 
 def room_blind_ceiling(records: list[dict], chosen: list[dict]) -> dict:
@@ -129,18 +134,15 @@ def room_blind_ceiling(records: list[dict], chosen: list[dict]) -> dict:
     direction among the ``records`` (the whole split) of the same prompt: the instruction and the candidates'
     direction words, all a view-blind imagination brain reads. The best such a brain can do."""
 
-    def rooms(r: dict) -> list[tuple[str, str]]:
-        return [(d, room) for d, item in fields(r["target"]).items() if d in DIRECTIONS and (room := room_of(item))]
+    def rooms(rs: list[dict]) -> list[tuple]:
+        out = []
+        for r in rs:
+            label = fields(r["target"])
+            prompt = (r["instr_id"], tuple(d for d in label if d in DIRECTIONS))
+            out += [((*prompt, d), room) for d, item in label.items() if d in DIRECTIONS and (room := room_of(item))]
+        return out
 
-    def prompt(r: dict) -> tuple:
-        return (r["instr_id"], tuple(d for d in fields(r["target"]) if d in DIRECTIONS))
-
-    counts: dict[tuple, Counter] = {}
-    for r in records:
-        for d, room in rooms(r):
-            counts.setdefault((*prompt(r), d), Counter())[room] += 1
-    hits = [float(room == counts[(*prompt(r), d)].most_common(1)[0][0]) for r in chosen for d, room in rooms(r)]
-    return {"acc": round(float(np.mean(hits)), 4) if hits else 0.0, "items": len(hits)}
+    return _most_frequent_share(rooms(records), rooms(chosen))
 
 
 class MostFrequent:
