@@ -205,6 +205,27 @@ def test_query_norm_puts_each_query_at_the_lms_token_norm(setup):
     assert torch.allclose(torch.nn.functional.cosine_similarity(q, q0, dim=-1), torch.ones(q.shape[:2]), atol=1e-5)
 
 
+def test_soft_words_are_mixtures_of_the_lms_token_embeddings(setup):
+    """brain.soft_words: each query row is softmax(W_p Q' E^T) E over the frozen input embedding table (a row made
+    one-hot is exactly a token's embedding), gradients reach W_p and not E, and nothing new is saved."""
+    root, lm = setup
+    plain, soft = _brain(lm).eval(), _brain(lm, "imagination", "brain.soft_words=true").eval()
+    soft.load_trainable_state_dict(plain.trainable_state_dict())
+    assert soft.trainable_state_dict().keys() == plain.trainable_state_dict().keys()
+    _, inp = _batch(root)
+    table = soft.lm.get_input_embeddings().weight
+    q = soft.queries(inp)
+    with torch.no_grad():
+        expected = torch.softmax(plain.queries(inp) @ table.T, -1) @ table
+    assert q.shape == expected.shape and torch.allclose(q, expected, atol=1e-5)
+    one_hot = soft.soft_words(table[3:4] * 1e3)[0]  # a row far along token 3's embedding: the softmax is one-hot
+    assert torch.allclose(one_hot, table[3], atol=1e-4)
+    table_before = table.detach().clone()
+    q.pow(2).sum().backward()
+    assert soft.language_projection.weight.grad is not None and soft.language_projection.weight.grad.abs().sum() > 0
+    assert table.grad is None and torch.equal(table, table_before)
+
+
 def test_loss_is_the_lms_own_loss_on_the_targets(setup):
     """The brain's loss and each row's summed target cross-entropy (``target_nll``, what ``brain eval --rank``
     ranks by) equal HF's own loss over [prompt; target] row by row; with prompt_first too."""

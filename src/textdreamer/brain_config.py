@@ -80,6 +80,10 @@ class BrainConfig:
     # each projected query row rescaled to the frozen LM's mean token-embedding norm: the queries enter the
     # LM's residual stream at a token's scale (SmolLM2: projected queries ~25-31, its token embeddings 3.2)
     query_norm: bool = False
+    # each projected query read as the frozen LM's next-token distribution (its logits against the input embedding
+    # table, a tied LM head's) and entered as the expected token embedding, softmax(q E^T) E: the queries are soft
+    # words, mixtures of the LM's own token embeddings, which a pretrained LM copies from its context (False: W_p Q')
+    soft_words: bool = False
     # the LM stage's sequence-level InfoNCE (brains/align.py pose_rank_loss), weighted: each record's target
     # against the other targets of its instruction's records in the batch, by their LM likelihoods (needs
     # records_per_instruction >= 2); the validation then also ranks each record's instruction texts (0: off)

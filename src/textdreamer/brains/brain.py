@@ -7,6 +7,7 @@ Both brains are one :class:`Brain`; :class:`StateEstimationBrain` (left) and :cl
                   (``brain.visual_gate``: V = tanh(g) V, one learnable scalar g = 0 at the start, Flamingo style)
     queries       Q' = QFormer(Q, instruction tokens, cross-attn V)[:, :n]   [B, n, d1]      (Eq. 1 / 3)
     LM input      X = [W_p Q' ; Embed(prompt tokens)]               [B, n + L, d_lm]
+                  (``brain.soft_words``: softmax(W_p Q' E^T) E instead of W_p Q', E the LM's input embeddings [V, d_lm])
     text          R_t / I_t = T5(X) (generate), loss = CE(T5(X), target)  (Eqs. 2, 4, 5)
     State E_t / Imagine E_t = T5.encoder(X)                         [B, n + L, d_lm]
 
@@ -301,9 +302,19 @@ class Brain(nn.Module):
     def queries(self, inp: BrainInput) -> torch.Tensor:
         """Q-Former query outputs projected to the LM width: [B, n, d_lm] (Eqs. 1, 3)."""
         q = self.language_projection(self.qformer_queries(inp))
+        if self.cfg.soft_words:  # brain.soft_words: softmax(q E^T) E, each query a mixture of token embeddings
+            q = self.soft_words(q)
         if self.token_norm is not None:  # brain.query_norm: each row at the LM's token-embedding norm
             q = q * (self.token_norm / q.norm(dim=-1, keepdim=True).clamp_min(1e-6))
         return q
+
+    def soft_words(self, q: torch.Tensor) -> torch.Tensor:
+        """[B, n, d_lm] -> [B, n, d_lm]: each row as the LM reads it, softmax(q E^T) E over the frozen input
+        embedding table E [V, d_lm] (times the LM's embedding scale, Gemma's sqrt(d_lm), so a one-hot row is
+        exactly a token's input embedding)."""
+        emb = self.lm.get_input_embeddings()
+        table = emb.weight.detach() * getattr(emb, "embed_scale", 1.0)  # [V, d_lm]
+        return torch.softmax(q @ table.T, dim=-1) @ table
 
     def qformer_queries(self, inp: BrainInput) -> torch.Tensor:
         """The Q-Former's query outputs before W_p: [B, n, d1]."""
