@@ -1,5 +1,5 @@
 """The bad-input sweep: every kind of file a user hands the CLI, damaged in several ways, run through the
-real CLI (``textdreamer.cli.main`` in-process; a few as a subprocess, to see no traceback).
+real CLI (``textdreamer.cli.main`` in-process; a few as a subprocess, ``python -m textdreamer``, to see no traceback).
 
 An error case must end with exactly one line on stderr (``textdreamer: error: FILE: ...: what``) naming the
 file and what is wrong, exit code 2, no traceback, nothing new written under the case's workspace (no
@@ -502,7 +502,7 @@ def run_cli(case: Case, argv: list[str], capsys) -> tuple[int, str]:
     if case.proc:
         env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1")
         p = subprocess.run(
-            [sys.executable, "-m", "textdreamer.cli", *argv], capture_output=True, text=True, env=env, timeout=300
+            [sys.executable, "-m", "textdreamer", *argv], capture_output=True, text=True, env=env, timeout=300
         )
         return p.returncode, p.stderr
     capsys.readouterr()
