@@ -18,6 +18,7 @@ from textdreamer.brains.align import (
     lm_pose_retrieval,
     pose_rank_loss,
     pose_retrieval,
+    word_loss,
 )
 from textdreamer.brains.backbone import load_backbone
 from textdreamer.brains.brain import make_brain
@@ -243,3 +244,49 @@ def test_freeze_aligned_trains_w_p_alone_after_the_alignment(setup, tmp_path, ca
     moved = {k for k in first if not torch.equal(first[k], second[k])}
     assert moved and all(k.startswith("language_projection.") for k in moved)
     assert any(k.startswith("qformer.") for k in first) and "query_tokens" in first
+
+
+def test_word_loss_by_hand_and_the_alignment_lowers_it(setup):
+    """brain.align_words: per record, the mean over its target's distinct tokens of -log of the queries' mixed
+    token distribution; align_qformer lowers it (on the records it trains on) and leaves the LM alone."""
+    root, lm, obs = setup
+    brain, cfg = _brain(
+        lm,
+        "brain.soft_words=true",
+        "brain.align_words=true",
+        "brain.align_steps=30",
+        "brain.align_batch_size=8",
+        "brain.lr=3e-3",
+    )
+    lm_before = {k: v.clone() for k, v in brain.lm.state_dict().items()}
+    train, val = _records(root, "train"), _records(root, "val_seen")
+    inp = obs.batch(train[:8])
+    brain.eval()
+    with torch.no_grad():
+        loss, recall = word_loss(brain, inp)
+        q = brain.language_projection(brain.qformer_queries(inp))
+        p = torch.softmax(q @ brain.lm.get_input_embeddings().weight.T, -1).mean(1)  # [B, V]
+        rows = [sorted(set(brain.tokenizer(s.target, add_special_tokens=False)["input_ids"])) for s in train[:8]]
+        want = sum(-p[b, ids].log().mean() for b, ids in enumerate(rows)) / len(rows)
+    assert float(loss) == pytest.approx(float(want), rel=1e-4) and 0 <= recall <= 1
+    recs = []
+    align_qformer(brain, obs, train, val, cfg, recs.append)
+    brain.eval()
+    with torch.no_grad():
+        after, recall_after = word_loss(brain, inp)
+    assert float(after) < float(loss) and recall_after >= recall
+    assert all(torch.equal(v, lm_before[k]) for k, v in brain.lm.state_dict().items())
+    assert "pose_acc" in recs[-1]["align_val"]
+
+
+def test_align_words_needs_soft_words_and_an_alignment(setup, tmp_path, capsys):
+    root, lm, _ = setup
+    ov = [
+        "brain.steps=1",
+        "brain.eval_every=1",
+        "brain.align_words=true",
+        "brain.align_steps=2",
+        "brain.align_batch_size=4",
+    ]
+    error = "brain.align_words needs brain.soft_words=true and brain.align_steps > 0"
+    _refused_then_trained(capsys, _train_args(root, lm, tmp_path / "brain"), ov, error, ["brain.soft_words=true"])

@@ -84,6 +84,10 @@ class BrainConfig:
     # table, a tied LM head's) and entered as the expected token embedding, softmax(q E^T) E: the queries are soft
     # words, mixtures of the LM's own token embeddings, which a pretrained LM copies from its context (False: W_p Q')
     soft_words: bool = False
+    # the alignment (brain.align_steps) trains the soft words themselves instead of the InfoNCE: the cross-entropy
+    # of the queries' mixed token distribution, mean_n softmax(W_p Q'_n E^T), on each distinct token of the
+    # record's target, so the queries become the answer's words before the LM stage (needs soft_words)
+    align_words: bool = False
     # the LM stage's sequence-level InfoNCE (brains/align.py pose_rank_loss), weighted: each record's target
     # against the other targets of its instruction's records in the batch, by their LM likelihoods (needs
     # records_per_instruction >= 2); the validation then also ranks each record's instruction texts (0: off)

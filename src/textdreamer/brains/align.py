@@ -21,6 +21,11 @@ and queries, and a fresh W_p (BLIP-2's second stage). Aligning through W_p itsel
 near the words of their answer) started the SmolLM2 state brain's LM stage worse: val_seen loss 0.994 /
 0.688 at LM steps 50 / 100 against 0.692 / 0.403 without alignment.
 
+With ``brain.soft_words`` the queries are mixtures of the LM's token embeddings, and ``brain.align_words``
+trains them to be the answer's words instead (:func:`word_loss`): per record, the mean over the distinct
+tokens t of its target of -log mean_n softmax(W_p Q'_n E^T)[t], a bag of words drawn from a random query;
+still no LM forward (a [B, n, V] product with the embedding table).
+
 The LM stage can keep the same contrast (``brain.rank_weight``, :func:`pose_rank_loss`): beside the target's
 token cross-entropy, a sequence-level InfoNCE through the frozen LM, each record's own target against the
 other distinct targets of the batch's records of its instruction (``brain.records_per_instruction`` >= 2),
@@ -83,6 +88,23 @@ def align_logits(
     z = nn.functional.normalize(query_summaries(brain, inp, head), dim=-1)  # [B, d_lm]
     t = nn.functional.normalize(targets.to(z.device), dim=-1)
     return logit_scale.exp().clamp(max=MAX_LOGIT_SCALE) * z @ t.T
+
+
+def word_loss(brain: Brain, inp: BrainInput) -> tuple[torch.Tensor, float]:
+    """(loss, top-k word recall) of ``brain.align_words``: the mean over the records of -mean over the distinct
+    tokens t of its target (without </s>) of log pbar_b(t), pbar_b = mean_n softmax(W_p Q'_n E^T) [B, V]; the
+    recall is the share of those tokens among the |target| most likely of pbar_b."""
+    q = brain.language_projection(brain.qformer_queries(inp))  # [B, n, d_lm]
+    logp = torch.log_softmax(q @ brain.word_table().T, dim=-1)  # [B, n, V]
+    mixed = torch.logsumexp(logp, dim=1) - math.log(q.shape[1])  # [B, V]
+    losses, hits, total = [], 0, 0
+    for b, row in enumerate(brain._target_rows(inp.targets)):
+        ids = torch.tensor(sorted(set(row[:-1] or row)), device=mixed.device)
+        losses.append(-mixed[b, ids].mean())
+        top = mixed[b].detach().topk(len(ids)).indices
+        hits += int(torch.isin(ids, top).sum())
+        total += len(ids)
+    return torch.stack(losses).mean(), hits / max(total, 1)
 
 
 def _columns(texts: list[str]) -> tuple[list[str], torch.Tensor]:
@@ -148,14 +170,14 @@ def align_qformer(
     cfg: BrainConfig,
     log_metrics: Callable[[dict], None] = lambda rec: None,
 ) -> dict:
-    """``cfg.align_steps`` InfoNCE steps on the brain's trainable weights (AdamW at ``cfg.lr``, linear warmup
+    """``cfg.align_steps`` InfoNCE (``brain.align_words``: word-loss) steps on the brain's trainable weights (AdamW at ``cfg.lr``, linear warmup
     over a tenth of the steps, cosine decay); returns {"steps", "loss", "val": pose_retrieval before/after,
     "wall_s"}. Seeded by ``cfg.seed``."""
     torch.manual_seed(cfg.seed)
     embed = TargetEmbedder(brain)
     bs = cfg.align_batch_size or ALIGN_BATCH
     w_p = brain.language_projection
-    head = None if cfg.align_through_projection else nn.Linear(w_p.in_features, w_p.out_features)
+    head = None if cfg.align_through_projection or cfg.align_words else nn.Linear(w_p.in_features, w_p.out_features)
     before = pose_retrieval(brain, obs, val, embed, bs, head)
     logit_scale = nn.Parameter(torch.tensor(math.log(1 / INIT_TEMPERATURE)))
     params = [p for p in brain.parameters() if p.requires_grad] + ([] if head is None else list(head.parameters()))
@@ -172,16 +194,20 @@ def align_qformer(
     bar = tqdm(range(cfg.align_steps), desc=f"align {brain.kind}", mininterval=2)
     for s in bar:
         samples = next(batches)
-        unique, cols = _columns([x.target for x in samples])
-        logits = align_logits(brain, obs.batch(samples), embed(unique), logit_scale, head)
-        loss = nn.functional.cross_entropy(logits, cols)
+        if cfg.align_words:
+            loss, hit = word_loss(brain, obs.batch(samples))
+        else:
+            unique, cols = _columns([x.target for x in samples])
+            logits = align_logits(brain, obs.batch(samples), embed(unique), logit_scale, head)
+            loss = nn.functional.cross_entropy(logits, cols)
+            hit = float((logits.argmax(1) == cols).float().mean())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
         sched.step()
         window.append(loss.item())
-        acc.append(float((logits.argmax(1) == cols).float().mean()))
+        acc.append(hit)  # InfoNCE: the batch's retrieval accuracy; align_words: the target words' recall
         if (s + 1) % 50 == 0 or s + 1 == cfg.align_steps:
             rec = {"align_step": s + 1, "align_loss": round(float(np.mean(window)), 5)}
             rec["align_batch_acc"] = round(float(np.mean(acc)), 4)

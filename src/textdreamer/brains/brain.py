@@ -312,9 +312,13 @@ class Brain(nn.Module):
         """[B, n, d_lm] -> [B, n, d_lm]: each row as the LM reads it, softmax(q E^T) E over the frozen input
         embedding table E [V, d_lm] (times the LM's embedding scale, Gemma's sqrt(d_lm), so a one-hot row is
         exactly a token's input embedding)."""
-        emb = self.lm.get_input_embeddings()
-        table = emb.weight.detach() * getattr(emb, "embed_scale", 1.0)  # [V, d_lm]
+        table = self.word_table()
         return torch.softmax(q @ table.T, dim=-1) @ table
+
+    def word_table(self) -> torch.Tensor:
+        """[V, d_lm] the frozen LM's input embeddings as its inputs see them (times Gemma's embedding scale)."""
+        emb = self.lm.get_input_embeddings()
+        return emb.weight.detach() * getattr(emb, "embed_scale", 1.0)
 
     def qformer_queries(self, inp: BrainInput) -> torch.Tensor:
         """The Q-Former's query outputs before W_p: [B, n, d1]."""

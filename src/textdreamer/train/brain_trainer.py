@@ -128,6 +128,10 @@ def train_brain(
     val = [val_all[i] for i in sorted(np.random.default_rng(cfg.seed).permutation(len(val_all))[: cfg.max_val_records])]
     if cfg.freeze_aligned and not cfg.align_steps:
         raise ConfigError("brain.freeze_aligned needs brain.align_steps > 0 (the alignment it keeps)")
+    if cfg.align_words and not (cfg.soft_words and cfg.align_steps):
+        raise ConfigError(
+            "brain.align_words needs brain.soft_words=true and brain.align_steps > 0 (the words it aligns)"
+        )
     # with freeze_aligned the LM stage's optimizer holds W_p alone (the alignment, below, has its own)
     params = (
         list(brain.language_projection.parameters())
