@@ -24,6 +24,7 @@ from textdreamer.brains.backbone import load_backbone
 from textdreamer.brains.brain import make_brain
 from textdreamer.brains.inputs import Observer, Sample
 from textdreamer.brains.testing import save_tiny_llama
+from textdreamer.brains.text import fields
 from textdreamer.brains.trained import load_brain
 from textdreamer.checkpoint import MODEL_FILE, read_tensors
 from textdreamer.cli import main
@@ -247,12 +248,12 @@ def test_freeze_aligned_trains_w_p_alone_after_the_alignment(setup, tmp_path, ca
 
 
 def test_word_loss_by_hand_and_the_alignment_lowers_it(setup):
-    """brain.align_words: per record, the mean over its target's distinct tokens of -log of the queries' mixed
-    token distribution; align_qformer lowers it (on the records it trains on) and leaves the LM alone."""
+    """brain.align_words: per record, the mean over its target's distinct tokens of -log of the soft words' mixed
+    token distribution (the last 2 of 4 queries); align_qformer lowers it (on the records it trains on) and leaves the LM alone."""
     root, lm, obs = setup
     brain, cfg = _brain(
         lm,
-        "brain.soft_words=true",
+        "brain.soft_words=2",
         "brain.align_words=true",
         "brain.align_steps=30",
         "brain.align_batch_size=8",
@@ -264,11 +265,16 @@ def test_word_loss_by_hand_and_the_alignment_lowers_it(setup):
     brain.eval()
     with torch.no_grad():
         loss, recall = word_loss(brain, inp)
-        q = brain.language_projection(brain.qformer_queries(inp))
+        q = brain.language_projection(brain.qformer_queries(inp))[:, -2:]  # the 2 soft words of 4 queries
         p = torch.softmax(q @ brain.lm.get_input_embeddings().weight.T, -1).mean(1)  # [B, V]
         rows = [sorted(set(brain.tokenizer(s.target, add_special_tokens=False)["input_ids"])) for s in train[:8]]
         want = sum(-p[b, ids].log().mean() for b, ids in enumerate(rows)) / len(rows)
     assert float(loss) == pytest.approx(float(want), rel=1e-4) and 0 <= recall <= 1
+    with torch.no_grad():  # brain.align_words_field=now: the tokens of each target's now clause alone
+        now = [fields(s.target)["now"] for s in train[:8]]
+        rows = [sorted(set(brain.tokenizer(t, add_special_tokens=False)["input_ids"])) for t in now]
+        want_now = sum(-p[b, ids].log().mean() for b, ids in enumerate(rows)) / len(rows)
+        assert float(word_loss(brain, inp, "now")[0]) == pytest.approx(float(want_now), rel=1e-4)
     recs = []
     align_qformer(brain, obs, train, val, cfg, recs.append)
     brain.eval()
@@ -288,5 +294,5 @@ def test_align_words_needs_soft_words_and_an_alignment(setup, tmp_path, capsys):
         "brain.align_steps=2",
         "brain.align_batch_size=4",
     ]
-    error = "brain.align_words needs brain.soft_words=true and brain.align_steps > 0"
-    _refused_then_trained(capsys, _train_args(root, lm, tmp_path / "brain"), ov, error, ["brain.soft_words=true"])
+    error = "brain.align_words needs brain.soft_words > 0 and brain.align_steps > 0"
+    _refused_then_trained(capsys, _train_args(root, lm, tmp_path / "brain"), ov, error, ["brain.soft_words=2"])

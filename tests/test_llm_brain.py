@@ -206,18 +206,21 @@ def test_query_norm_puts_each_query_at_the_lms_token_norm(setup):
 
 
 def test_soft_words_are_mixtures_of_the_lms_token_embeddings(setup):
-    """brain.soft_words: each query row is softmax(W_p Q' E^T) E over the frozen input embedding table (a row made
-    one-hot is exactly a token's embedding), gradients reach W_p and not E, and nothing new is saved."""
+    """brain.soft_words=k: the last k query rows are softmax(W_p Q' E^T) E over the frozen input embedding table (a
+    row made one-hot is exactly a token's embedding), the others stay W_p Q'; gradients reach W_p and not E, and
+    nothing new is saved."""
     root, lm = setup
-    plain, soft = _brain(lm).eval(), _brain(lm, "imagination", "brain.soft_words=true").eval()
+    plain, soft = _brain(lm).eval(), _brain(lm, "imagination", "brain.soft_words=2").eval()
     soft.load_trainable_state_dict(plain.trainable_state_dict())
     assert soft.trainable_state_dict().keys() == plain.trainable_state_dict().keys()
     _, inp = _batch(root)
     table = soft.lm.get_input_embeddings().weight
     q = soft.queries(inp)
     with torch.no_grad():
-        expected = torch.softmax(plain.queries(inp) @ table.T, -1) @ table
-    assert q.shape == expected.shape and torch.allclose(q, expected, atol=1e-5)
+        free = plain.queries(inp)
+        expected = torch.cat([free[:, :-2], torch.softmax(free[:, -2:] @ table.T, -1) @ table], 1)
+    assert q.shape == free.shape and plain.num_queries == 4 and torch.allclose(q, expected, atol=1e-5)
+    assert not torch.allclose(q[:, -2:], free[:, -2:])
     one_hot = soft.soft_words(table[3:4] * 1e3)[0]  # a row far along token 3's embedding: the softmax is one-hot
     assert torch.allclose(one_hot, table[3], atol=1e-4)
     table_before = table.detach().clone()

@@ -80,14 +80,18 @@ class BrainConfig:
     # each projected query row rescaled to the frozen LM's mean token-embedding norm: the queries enter the
     # LM's residual stream at a token's scale (SmolLM2: projected queries ~25-31, its token embeddings 3.2)
     query_norm: bool = False
-    # each projected query read as the frozen LM's next-token distribution (its logits against the input embedding
-    # table, a tied LM head's) and entered as the expected token embedding, softmax(q E^T) E: the queries are soft
-    # words, mixtures of the LM's own token embeddings, which a pretrained LM copies from its context (False: W_p Q')
-    soft_words: bool = False
+    # the last k projected queries read as the frozen LM's next-token distribution (their logits against the input
+    # embedding table, a tied LM head's) and entered as the expected token embedding, softmax(q E^T) E: soft words,
+    # mixtures of the LM's own token embeddings, which a pretrained LM copies from its context; the other queries
+    # stay free soft-prompt vectors (0: none; k = num_query_tokens: all; the instance's n caps k)
+    soft_words: int = 0
     # the alignment (brain.align_steps) trains the soft words themselves instead of the InfoNCE: the cross-entropy
-    # of the queries' mixed token distribution, mean_n softmax(W_p Q'_n E^T), on each distinct token of the
-    # record's target, so the queries become the answer's words before the LM stage (needs soft_words)
+    # of the soft words' mixed token distribution, mean_n softmax(W_p Q'_n E^T), on each distinct token of the
+    # record's target, so the soft words become the answer's words before the LM stage (needs soft_words)
     align_words: bool = False
+    # with align_words, the words of this field of the target alone ("now": the state's current sub-instruction,
+    # whose words tell the poses apart where the whole state target's bag does not; "": the whole target)
+    align_words_field: str = ""
     # the LM stage's sequence-level InfoNCE (brains/align.py pose_rank_loss), weighted: each record's target
     # against the other targets of its instruction's records in the batch, by their LM likelihoods (needs
     # records_per_instruction >= 2); the validation then also ranks each record's instruction texts (0: off)

@@ -21,9 +21,10 @@ and queries, and a fresh W_p (BLIP-2's second stage). Aligning through W_p itsel
 near the words of their answer) started the SmolLM2 state brain's LM stage worse: val_seen loss 0.994 /
 0.688 at LM steps 50 / 100 against 0.692 / 0.403 without alignment.
 
-With ``brain.soft_words`` the queries are mixtures of the LM's token embeddings, and ``brain.align_words``
-trains them to be the answer's words instead (:func:`word_loss`): per record, the mean over the distinct
-tokens t of its target of -log mean_n softmax(W_p Q'_n E^T)[t], a bag of words drawn from a random query;
+With ``brain.soft_words=k`` the last k queries are mixtures of the LM's token embeddings, and
+``brain.align_words`` trains them to be the answer's words instead (:func:`word_loss`): per record, the mean
+over the distinct tokens t of its target of -log mean_n softmax(W_p Q'_n E^T)[t], a bag of words drawn from
+a random soft word (the free queries are left to the LM stage);
 still no LM forward (a [B, n, V] product with the embedding table).
 
 The LM stage can keep the same contrast (``brain.rank_weight``, :func:`pose_rank_loss`): beside the target's
@@ -53,6 +54,7 @@ from tqdm import tqdm
 from ..brain_config import BrainConfig
 from .brain import Brain, BrainInput
 from .inputs import Observer, Sample, grouped_order, instruction_groups
+from .text import fields
 
 INIT_TEMPERATURE = 0.07  # CLIP's initial tau
 MAX_LOGIT_SCALE = 100.0  # CLIP's clamp of 1 / tau
@@ -90,15 +92,18 @@ def align_logits(
     return logit_scale.exp().clamp(max=MAX_LOGIT_SCALE) * z @ t.T
 
 
-def word_loss(brain: Brain, inp: BrainInput) -> tuple[torch.Tensor, float]:
+def word_loss(brain: Brain, inp: BrainInput, field: str = "") -> tuple[torch.Tensor, float]:
     """(loss, top-k word recall) of ``brain.align_words``: the mean over the records of -mean over the distinct
-    tokens t of its target (without </s>) of log pbar_b(t), pbar_b = mean_n softmax(W_p Q'_n E^T) [B, V]; the
-    recall is the share of those tokens among the |target| most likely of pbar_b."""
-    q = brain.language_projection(brain.qformer_queries(inp))  # [B, n, d_lm]
+    tokens t of its target (without </s>) of log pbar_b(t), pbar_b = mean_n softmax(W_p Q'_n E^T) [B, V] over the
+    k soft words (``brain.soft_words``, the last k queries); the
+    recall is the share of those tokens among the |target| most likely of pbar_b. ``field``: the tokens of that
+    field of each target alone (:func:`~textdreamer.brains.text.fields`; the whole target where it is absent)."""
+    q = brain.language_projection(brain.qformer_queries(inp))[:, -brain.num_soft_words :]  # [B, k, d_lm]
     logp = torch.log_softmax(q @ brain.word_table().T, dim=-1)  # [B, n, V]
     mixed = torch.logsumexp(logp, dim=1) - math.log(q.shape[1])  # [B, V]
     losses, hits, total = [], 0, 0
-    for b, row in enumerate(brain._target_rows(inp.targets)):
+    texts = [fields(t).get(field, t) if field else t for t in inp.targets]  # brain.align_words_field
+    for b, row in enumerate(brain._target_rows(texts)):
         ids = torch.tensor(sorted(set(row[:-1] or row)), device=mixed.device)
         losses.append(-mixed[b, ids].mean())
         top = mixed[b].detach().topk(len(ids)).indices
@@ -195,7 +200,7 @@ def align_qformer(
     for s in bar:
         samples = next(batches)
         if cfg.align_words:
-            loss, hit = word_loss(brain, obs.batch(samples))
+            loss, hit = word_loss(brain, obs.batch(samples), cfg.align_words_field)
         else:
             unique, cols = _columns([x.target for x in samples])
             logits = align_logits(brain, obs.batch(samples), embed(unique), logit_scale, head)

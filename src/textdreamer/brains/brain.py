@@ -7,7 +7,7 @@ Both brains are one :class:`Brain`; :class:`StateEstimationBrain` (left) and :cl
                   (``brain.visual_gate``: V = tanh(g) V, one learnable scalar g = 0 at the start, Flamingo style)
     queries       Q' = QFormer(Q, instruction tokens, cross-attn V)[:, :n]   [B, n, d1]      (Eq. 1 / 3)
     LM input      X = [W_p Q' ; Embed(prompt tokens)]               [B, n + L, d_lm]
-                  (``brain.soft_words``: softmax(W_p Q' E^T) E instead of W_p Q', E the LM's input embeddings [V, d_lm])
+                  (``brain.soft_words=k``: its last k rows softmax(W_p Q' E^T) E, E the LM's input embeddings [V, d_lm])
     text          R_t / I_t = T5(X) (generate), loss = CE(T5(X), target)  (Eqs. 2, 4, 5)
     State E_t / Imagine E_t = T5.encoder(X)                         [B, n + L, d_lm]
 
@@ -127,6 +127,7 @@ class Brain(nn.Module):
             )
             n = cfg.num_query_tokens
         self.num_queries = n
+        self.num_soft_words = min(int(cfg.soft_words), n)  # brain.soft_words: the last k queries
         limit = getattr(self.lm, "max_input_tokens", None)  # absolute positions (the MiniLM encoder): a cap
         if limit is not None and n + cfg.max_prompt_tokens > limit:
             raise ConfigError(
@@ -302,8 +303,9 @@ class Brain(nn.Module):
     def queries(self, inp: BrainInput) -> torch.Tensor:
         """Q-Former query outputs projected to the LM width: [B, n, d_lm] (Eqs. 1, 3)."""
         q = self.language_projection(self.qformer_queries(inp))
-        if self.cfg.soft_words:  # brain.soft_words: softmax(q E^T) E, each query a mixture of token embeddings
-            q = self.soft_words(q)
+        if self.num_soft_words:  # brain.soft_words: the last k rows softmax(q E^T) E, mixtures of token embeddings
+            k = self.num_soft_words
+            q = torch.cat([q[:, :-k], self.soft_words(q[:, -k:])], 1)
         if self.token_norm is not None:  # brain.query_norm: each row at the LM's token-embedding norm
             q = q * (self.token_norm / q.norm(dim=-1, keepdim=True).clamp_min(1e-6))
         return q

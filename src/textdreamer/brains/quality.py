@@ -43,7 +43,6 @@ instruction, next to the majority position and the ``--against`` brains.
 from __future__ import annotations
 
 import dataclasses
-import re
 from collections import Counter
 from pathlib import Path
 
@@ -60,21 +59,10 @@ from .align import most_likely_targets
 from .directions import DIRECTIONS
 from .inputs import Observer, Sample
 from .labels import labels_path, read_labels
-from .text import canonical_room, room_words_in, words
+from .text import canonical_room, fields, room_words_in, words
 from .trained import load_brain
 
 KINDS = {"state": ("now", "landmark"), "imagination": ("room",)}
-_FIELD = re.compile(r"^\s*(done|now|next landmark|" + "|".join(DIRECTIONS) + r")\s*:\s*(.*)$", re.I)
-
-
-def fields(text: str) -> dict[str, str]:
-    """'done: x; now: y; next landmark: z' -> {'done': 'x', 'now': 'y', 'next landmark': 'z'} (first of each)."""
-    out: dict[str, str] = {}
-    for part in text.split(";"):
-        m = _FIELD.match(part)
-        if m:
-            out.setdefault(m.group(1).lower(), m.group(2).strip().rstrip("."))
-    return out
 
 
 def jaccard(a: str, b: str) -> float:

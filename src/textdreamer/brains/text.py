@@ -18,6 +18,7 @@ import re
 from collections import Counter
 
 from ..data.views import ViewText, object_name
+from .directions import DIRECTIONS
 
 # Room words of SYN and of Matterport3D regions (longest first when matched).
 ROOM_WORDS = (
@@ -272,3 +273,17 @@ class LandmarkFinder:
     def find(self, text: str) -> str | None:
         found = self.all(text)
         return found[-1] if found else None
+
+
+# ---- label fields ---------------------------------------------------------------------------------------
+_FIELD = re.compile(r"^\s*(done|now|next landmark|" + "|".join(DIRECTIONS) + r")\s*:\s*(.*)$", re.I)
+
+
+def fields(text: str) -> dict[str, str]:
+    """'done: x; now: y; next landmark: z' -> {'done': 'x', 'now': 'y', 'next landmark': 'z'} (first of each)."""
+    out: dict[str, str] = {}
+    for part in text.split(";"):
+        m = _FIELD.match(part)
+        if m:
+            out.setdefault(m.group(1).lower(), m.group(2).strip().rstrip("."))
+    return out

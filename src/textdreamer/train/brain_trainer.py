@@ -130,7 +130,7 @@ def train_brain(
         raise ConfigError("brain.freeze_aligned needs brain.align_steps > 0 (the alignment it keeps)")
     if cfg.align_words and not (cfg.soft_words and cfg.align_steps):
         raise ConfigError(
-            "brain.align_words needs brain.soft_words=true and brain.align_steps > 0 (the words it aligns)"
+            "brain.align_words needs brain.soft_words > 0 and brain.align_steps > 0 (the words it aligns)"
         )
     # with freeze_aligned the LM stage's optimizer holds W_p alone (the alignment, below, has its own)
     params = (
