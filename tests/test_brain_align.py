@@ -18,6 +18,7 @@ from textdreamer.brains.align import (
     lm_pose_retrieval,
     pose_rank_loss,
     pose_retrieval,
+    query_summaries,
     word_loss,
 )
 from textdreamer.brains.backbone import load_backbone
@@ -283,6 +284,8 @@ def test_word_loss_by_hand_and_the_alignment_lowers_it(setup):
     assert float(after) < float(loss) and recall_after >= recall
     assert all(torch.equal(v, lm_before[k]) for k, v in brain.lm.state_dict().items())
     assert "pose_acc" in recs[-1]["align_val"]
+    with torch.no_grad():  # the alignment's pose retrieval reads the soft words alone
+        assert torch.allclose(query_summaries(brain, inp, soft_only=True), brain.queries(inp)[:, -2:].mean(1))
 
 
 def test_align_words_needs_soft_words_and_an_alignment(setup, tmp_path, capsys):

@@ -78,8 +78,11 @@ class TargetEmbedder:
         return torch.stack([self.table[torch.tensor(r)].mean(0) for r in rows]) - self.center
 
 
-def query_summaries(brain: Brain, inp, head: nn.Module | None = None) -> torch.Tensor:
-    """[B, d_lm] mean over the queries of ``head`` (None: W_p) of the Q-Former's query outputs."""
+def query_summaries(brain: Brain, inp, head: nn.Module | None = None, soft_only: bool = False) -> torch.Tensor:
+    """[B, d_lm] mean over the queries of ``head`` (None: W_p) of the Q-Former's query outputs (``soft_only``:
+    over the soft words alone, ``brain.soft_words``'s last k queries, which ``brain.align_words`` aligns)."""
+    if soft_only:
+        return brain.queries(inp)[:, -brain.num_soft_words :].mean(1)
     return (brain.queries(inp) if head is None else head(brain.qformer_queries(inp))).mean(1)
 
 
@@ -121,17 +124,26 @@ def _columns(texts: list[str]) -> tuple[list[str], torch.Tensor]:
 
 @torch.no_grad()
 def pose_retrieval(
-    brain: Brain, obs: Observer, samples: list[Sample], embed: TargetEmbedder, batch: int, head: nn.Module | None = None
+    brain: Brain,
+    obs: Observer,
+    samples: list[Sample],
+    embed: TargetEmbedder,
+    batch: int,
+    head: nn.Module | None = None,
+    soft_only: bool = False,
+    field: str = "",
 ) -> dict:
     """Per record, is its own target the closest of the distinct targets of its instruction's records?
     {"pose_acc", "pose_chance" (mean 1 / candidates), "blind_ceiling" (the share of records whose target is
     their instruction's most frequent one: the best a view-blind summary can score), "records" (those of
-    instructions with >= 2 distinct targets)}."""
+    instructions with >= 2 distinct targets)}. ``soft_only``: the soft words' summary (:func:`query_summaries`);
+    ``field``: each candidate target embedded by that field's words alone (``brain.align_words_field``)."""
     was = brain.training
     brain.eval()
     z = []
     for i in range(0, len(samples), batch):
-        z.append(nn.functional.normalize(query_summaries(brain, obs.batch(samples[i : i + batch]), head), dim=-1))
+        q = query_summaries(brain, obs.batch(samples[i : i + batch]), head, soft_only)
+        z.append(nn.functional.normalize(q, dim=-1))
     z = torch.cat(z)
     brain.train(was)
     groups: dict[str, list[int]] = {}
@@ -142,7 +154,7 @@ def pose_retrieval(
         unique, cols = _columns([samples[i].target for i in idx])
         if len(unique) < 2:
             continue
-        t = nn.functional.normalize(embed(unique), dim=-1)
+        t = nn.functional.normalize(embed([fields(u).get(field, u) if field else u for u in unique]), dim=-1)
         hits += int(((z[idx] @ t.T).argmax(1) == cols).sum())
         chance += len(idx) / len(unique)
         ceiling += int(cols.bincount().max())
@@ -183,7 +195,8 @@ def align_qformer(
     bs = cfg.align_batch_size or ALIGN_BATCH
     w_p = brain.language_projection
     head = None if cfg.align_through_projection or cfg.align_words else nn.Linear(w_p.in_features, w_p.out_features)
-    before = pose_retrieval(brain, obs, val, embed, bs, head)
+    probe = {"soft_only": cfg.align_words, "field": cfg.align_words_field if cfg.align_words else ""}
+    before = pose_retrieval(brain, obs, val, embed, bs, head, **probe)
     logit_scale = nn.Parameter(torch.tensor(math.log(1 / INIT_TEMPERATURE)))
     params = [p for p in brain.parameters() if p.requires_grad] + ([] if head is None else list(head.parameters()))
     opt = torch.optim.AdamW([{"params": params}, {"params": [logit_scale], "weight_decay": 0.0}], lr=cfg.lr)
@@ -220,7 +233,7 @@ def align_qformer(
             log_metrics(rec)
             bar.set_postfix(loss=f"{rec['align_loss']:.3f}", acc=f"{rec['align_batch_acc']:.2f}")
             window, acc = [], []
-    after = pose_retrieval(brain, obs, val, embed, bs, head)
+    after = pose_retrieval(brain, obs, val, embed, bs, head, **probe)
     result = {"steps": cfg.align_steps, "val_before": before, "val": after, "wall_s": round(time.time() - t0, 1)}
     log_metrics({"align_step": cfg.align_steps, "align_val": after, "align_val_before": before})
     return result
