@@ -48,6 +48,7 @@ LAYERS = (
             "textdreamer.viz",
             "textdreamer.commands",
             "textdreamer.cli",
+            "textdreamer.__main__",  # python -m textdreamer
         ),
     ),
 )
