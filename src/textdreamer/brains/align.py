@@ -54,7 +54,7 @@ from tqdm import tqdm
 from ..brain_config import BrainConfig
 from .brain import Brain, BrainInput
 from .inputs import Observer, Sample, grouped_order, instruction_groups
-from .text import fields
+from .text import field_text
 
 INIT_TEMPERATURE = 0.07  # CLIP's initial tau
 MAX_LOGIT_SCALE = 100.0  # CLIP's clamp of 1 / tau
@@ -98,15 +98,13 @@ def align_logits(
 def word_loss(brain: Brain, inp: BrainInput, field: str = "") -> tuple[torch.Tensor, float]:
     """(loss, top-k word recall) of ``brain.align_words``: the mean over the records of -mean over the distinct
     tokens t of its target (without </s>) of log pbar_b(t), pbar_b = mean_n softmax(W_p Q'_n E^T) [B, V] over the
-    k soft words (``brain.soft_words``, the last k queries); the
-    recall is the share of those tokens among the |target| most likely of pbar_b. ``field``: the tokens of that
+    k soft words (``brain.soft_words``, the last k queries); the recall is the share of those tokens among the |target| most likely of pbar_b. ``field``: the tokens of that
     field of each target alone (:func:`~textdreamer.brains.text.fields`; the whole target where it is absent)."""
     q = brain.language_projection(brain.qformer_queries(inp))[:, -brain.num_soft_words :]  # [B, k, d_lm]
-    logp = torch.log_softmax(q @ brain.word_table().T, dim=-1)  # [B, n, V]
+    logp = torch.log_softmax(q @ brain.word_table().T, dim=-1)  # [B, k, V]
     mixed = torch.logsumexp(logp, dim=1) - math.log(q.shape[1])  # [B, V]
     losses, hits, total = [], 0, 0
-    texts = [fields(t).get(field, t) if field else t for t in inp.targets]  # brain.align_words_field
-    for b, row in enumerate(brain._target_rows(texts)):
+    for b, row in enumerate(brain._target_rows([field_text(t, field) for t in inp.targets])):
         ids = torch.tensor(sorted(set(row[:-1] or row)), device=mixed.device)
         losses.append(-mixed[b, ids].mean())
         top = mixed[b].detach().topk(len(ids)).indices
@@ -154,7 +152,7 @@ def pose_retrieval(
         unique, cols = _columns([samples[i].target for i in idx])
         if len(unique) < 2:
             continue
-        t = nn.functional.normalize(embed([fields(u).get(field, u) if field else u for u in unique]), dim=-1)
+        t = nn.functional.normalize(embed([field_text(u, field) for u in unique]), dim=-1)
         hits += int(((z[idx] @ t.T).argmax(1) == cols).sum())
         chance += len(idx) / len(unique)
         ceiling += int(cols.bincount().max())
@@ -187,8 +185,8 @@ def align_qformer(
     cfg: BrainConfig,
     log_metrics: Callable[[dict], None] = lambda rec: None,
 ) -> dict:
-    """``cfg.align_steps`` InfoNCE (``brain.align_words``: word-loss) steps on the brain's trainable weights (AdamW at ``cfg.lr``, linear warmup
-    over a tenth of the steps, cosine decay); returns {"steps", "loss", "val": pose_retrieval before/after,
+    """``cfg.align_steps`` InfoNCE (``brain.align_words``: :func:`word_loss`) steps on the brain's trainable
+    weights (AdamW at ``cfg.lr``, linear warmup over a tenth of the steps, cosine decay); returns {"steps", "loss", "val": pose_retrieval before/after,
     "wall_s"}. Seeded by ``cfg.seed``."""
     torch.manual_seed(cfg.seed)
     embed = TargetEmbedder(brain)

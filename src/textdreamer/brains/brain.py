@@ -320,7 +320,8 @@ class Brain(nn.Module):
     def word_table(self) -> torch.Tensor:
         """[V, d_lm] the frozen LM's input embeddings as its inputs see them (times Gemma's embedding scale)."""
         emb = self.lm.get_input_embeddings()
-        return emb.weight.detach() * getattr(emb, "embed_scale", 1.0)
+        scale = getattr(emb, "embed_scale", None)  # absent (LLaMA, SmolLM2): the table itself, no [V, d_lm] copy
+        return emb.weight.detach() if scale is None else emb.weight.detach() * scale
 
     def qformer_queries(self, inp: BrainInput) -> torch.Tensor:
         """The Q-Former's query outputs before W_p: [B, n, d1]."""

@@ -287,3 +287,8 @@ def fields(text: str) -> dict[str, str]:
         if m:
             out.setdefault(m.group(1).lower(), m.group(2).strip().rstrip("."))
     return out
+
+
+def field_text(text: str, field: str) -> str:
+    """The text of one field of a label (``text`` itself when ``field`` is "" or the label has no such field)."""
+    return fields(text).get(field, text) if field else text
