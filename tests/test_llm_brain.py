@@ -4,6 +4,7 @@ packaged LLMs, their lookup through distribution metadata, and the one-line erro
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -27,6 +28,7 @@ from textdreamer.brains import llm_sources
 from textdreamer.brains.backbone import lm_states, load_backbone
 from textdreamer.brains.brain import BrainInput, make_brain
 from textdreamer.brains.cache import EmbeddingCache, Query
+from textdreamer.brains.directions import candidates, snap_heading
 from textdreamer.brains.inputs import Observer, Sample
 from textdreamer.brains.testing import save_tiny_llama
 from textdreamer.brains.trained import load_brain
@@ -34,7 +36,9 @@ from textdreamer.cli import main
 from textdreamer.config import load_config
 from textdreamer.data.features import FeatureFile
 from textdreamer.data.root import DatasetRoot
+from textdreamer.data.views import ViewText
 from textdreamer.errors import ConfigError, DataError
+from textdreamer.viz.figures import prompt_token_groups
 from tinyroot import labelled_tiny_root
 
 DIM = 16
@@ -89,6 +93,7 @@ def _row(inp: BrainInput, b: int) -> BrainInput:
         None if inp.candidates is None else inp.candidates[b : b + 1],
         None if inp.targets is None else inp.targets[b : b + 1],
         None if inp.view_dirs is None else inp.view_dirs[b : b + 1],
+        None if inp.candidate_captions is None else inp.candidate_captions[b : b + 1],
     )
 
 
@@ -319,6 +324,53 @@ def test_prompt_first_reuses_the_prefix_and_equals_one_sequence(setup):
     brain.train()
     brain(inp).backward()
     assert brain.query_tokens.grad is not None and float(brain.query_tokens.grad.norm()) > 0
+
+
+def test_view_captions_put_each_candidates_caption_in_the_prompt(setup, tmp_path):
+    """``brain.view_captions``: the Observer gives each candidate the caption of the view toward it; the
+    imagination prompt lists "left (caption)", the state prompt "Around: ..."; the blind twin's prompt is the
+    plain one; a batch without captions is one ValueError line, a root without its captions file a DataError."""
+    root, lm = setup
+    obs = Observer(root, FeatureFile(root.feature_file()), view_captions=True)
+    samples = _samples(root)
+    inp = obs.batch(samples)
+    text = ViewText(root)
+    for s, words, caps in zip(samples, inp.candidates, inp.candidate_captions, strict=True):
+        g = root.graph(s.scan)
+        cands = candidates(g, s.viewpoint, snap_heading(s.heading))
+        assert [w for _, w in cands] == words and len(caps) == len(words) > 0
+        want = [text.global_caption(s.scan, s.viewpoint, g.candidate_view(s.viewpoint, nb)) for nb, _ in cands]
+        assert caps == [" ".join(c.lower().split()).rstrip(".") for c in want]
+    inp.targets = ["left: a kitchen", "ahead: a hall", "right: stairs with a rug"]
+    imagination = _brain(lm, "imagination", "brain.view_captions=true").eval()
+    items = imagination.prompt_candidates(inp)
+    assert items == [[f"{w} ({c})" for w, c in zip(ws, cs)] for ws, cs in zip(inp.candidates, inp.candidate_captions)]
+
+    def prompt(brain):  # (the tiny tokenizer lower-cases and has no brackets: <unk>, skipped)
+        return brain.tokenizer.decode(brain._prompt_ids(inp)[0][0], skip_special_tokens=True)
+
+    listed = ", ".join(items[0]).replace("(", "").replace(")", "")
+    assert f"candidates: {listed}." in prompt(imagination)
+    state = _brain(lm, "state", "brain.view_captions=true").eval()
+    assert f"around: {listed}. answer as: done:" in prompt(state)
+    plain, blind = (
+        _brain(lm, "imagination").eval(),
+        _brain(lm, "imagination", "brain.view_captions=true", "brain.zero_visual=true"),
+    )
+    assert blind.prompt_candidates(inp) == inp.candidates
+    assert torch.equal(blind._prompt_ids(inp)[0], plain._prompt_ids(inp)[0])
+    with torch.no_grad():
+        assert torch.isfinite(imagination(inp))
+        seen, plain_rows = imagination.encode(inp)[1].sum(1), plain.encode(inp)[1].sum(1)
+    assert bool((seen > plain_rows).all())  # the captions are prompt tokens the states cover
+    groups, _, _ = prompt_token_groups(imagination, obs, samples[0])
+    assert items[0] == [g for g in groups if g in items[0]]  # each captioned candidate is one group of the figure
+    with pytest.raises(ValueError, match="brain.view_captions needs BrainInput.candidate_captions"):
+        imagination.prompt_candidates(Observer(root, FeatureFile(root.feature_file())).batch(samples))
+    bare = DatasetRoot(shutil.copytree(root.path, tmp_path / "bare"), work=tmp_path / "bare_work")
+    shutil.rmtree(bare.captions_file(samples[0].scan).parent)
+    with pytest.raises(DataError, match="captions file not found"):
+        Observer(bare, FeatureFile(root.feature_file()), view_captions=True).batch(samples)
 
 
 def _samples(root: DatasetRoot) -> list[Sample]:

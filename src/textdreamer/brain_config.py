@@ -58,6 +58,10 @@ class BrainConfig:
     max_target_tokens: int = 64  # target text tokens (longer labels are cut)
     zero_visual: bool = False  # ablation: zero the Q-Former's visual input (the blind baseline)
     candidate_views: bool = False  # add a learned embedding of its direction word to the view toward each candidate
+    # the views as text: the prompt lists each candidate with the BLIP caption of the view toward it ("left (a
+    # kitchen with a stove)"; the state brain as "Around: ..."), which a pretrained LM reads; the blind twin
+    # (zero_visual) keeps the plain prompt. Needs the root's captions files
+    view_captions: bool = False
     visual_gate: bool = (
         False  # scale the view tokens by tanh(g), g learnable from 0: the brain starts as its blind twin
     )

@@ -121,14 +121,16 @@ class BrainSource:
             )
         self.serve, self.rows = cfg.brain_serve, cfg.brain_rows
         self.brains, self.caches = {}, {}
-        self.observer = Observer(root, features)
         self.oracle = None
         if self.serve == "oracle":
+            self.observer = Observer(root, features)
             self.oracle = OracleSource(brain_dirs(cfg), root)
             self.dim = self.oracle.dim
             return
+        loaded = {kind: load_brain(path) for kind, path in brain_dirs(cfg).items()}
+        self.observer = Observer(root, features, view_captions=any(b.cfg.view_captions for b, _ in loaded.values()))
         for kind, path in brain_dirs(cfg).items():
-            brain, meta = load_brain(path)
+            brain, meta = loaded[kind]
             if int(meta["feature_dim"]) != features.dim:
                 raise ConfigError(
                     f"{features.path}: features have dimension {features.dim} but the {kind} brain "

@@ -9,6 +9,9 @@ Both brains are one :class:`Brain`; :class:`StateEstimationBrain` (left) and :cl
     LM input      X = [W_p Q' ; Embed(prompt tokens)]               [B, n + L, d_lm]
                   (``brain.soft_words=k``: its last k rows softmax(W_p Q' E^T) E, E the LM's input embeddings [V, d_lm])
     text          R_t / I_t = T5(X) (generate), loss = CE(T5(X), target)  (Eqs. 2, 4, 5)
+                  (``brain.view_captions``: the prompt lists each candidate with the caption of the view toward
+                  it, "left (a kitchen with a stove)": the views as text, which a pretrained LM reads; the state
+                  brain's prompt gets them as "Around: ..."; its blind twin, ``zero_visual``, keeps the plain prompt)
     State E_t / Imagine E_t = T5.encoder(X)                         [B, n + L, d_lm]
 
 A decoder-only LM (InstructBLIP-Vicuna's layout: SmolLM2, Gemma, LLaMA) reads the same input as one causal
@@ -55,6 +58,8 @@ class BrainInput:
         targets: B target strings (training and validation only).
         view_dirs: [B, 36] long: 1 + the ``DIRECTIONS`` index of the candidate a view points at, 0 for
             the other views (``brain.candidate_views``).
+        candidate_captions: per sample, the caption of the view toward each candidate, in ``candidates``
+            order (``brain.view_captions``; ``inputs.Observer(view_captions=True)`` fills it).
     """
 
     instructions: list[str]
@@ -63,6 +68,7 @@ class BrainInput:
     candidates: list[list[str]] | None = None
     targets: list[str] | None = None
     view_dirs: torch.Tensor | None = None
+    candidate_captions: list[list[str]] | None = None
 
     def __len__(self) -> int:
         return len(self.instructions)
@@ -200,6 +206,23 @@ class Brain(nn.Module):
         return self.query_tokens.device
 
     # ---- text ---------------------------------------------------------------------------------------
+    @property
+    def reads_captions(self) -> bool:
+        """``brain.view_captions`` on a sighted brain: its prompt names what each candidate's view shows."""
+        return self.cfg.view_captions and not self.cfg.zero_visual
+
+    def prompt_candidates(self, inp: BrainInput) -> list[list[str]] | None:
+        """Per sample the candidates as the prompt lists them: the direction words, or with
+        :attr:`reads_captions` each followed by its view's caption ("left (a kitchen with a stove)")."""
+        if not self.reads_captions or inp.candidates is None:
+            return inp.candidates
+        if inp.candidate_captions is None:
+            raise ValueError("brain.view_captions needs BrainInput.candidate_captions (inputs.Observer.for_brain)")
+        return [
+            [f"{w} ({c})" for w, c in zip(words, caps, strict=True)]
+            for words, caps in zip(inp.candidates, inp.candidate_captions, strict=True)
+        ]
+
     def prompt_parts(self, instruction: str, candidates: list[str] | None) -> tuple[str, str, str]:
         """(prefix, instruction, suffix) of the LM prompt; only the instruction part is truncated."""
         return f"{self.system_prompt} Instruction:", instruction, self.task_prompt
@@ -248,7 +271,7 @@ class Brain(nn.Module):
         return memo[key]
 
     def _prompt_ids(self, inp: BrainInput) -> tuple[torch.Tensor, torch.Tensor]:
-        cands = inp.candidates or [None] * len(inp)
+        cands = self.prompt_candidates(inp) or [None] * len(inp)
         budget = (self.cfg.max_prompt_tokens, self.cfg.max_instruction_tokens)
         rows = [
             self._memo(("lm", instr, c and tuple(c), budget), lambda i=instr, c=c: self._prompt_row(i, c))
@@ -258,7 +281,7 @@ class Brain(nn.Module):
 
     def _split_rows(self, inp: BrainInput) -> list[tuple[tuple[int, ...], list[int]]]:
         """Per record (prefix ids, the rest's ids) of its prompt (``brain.prompt_first``)."""
-        cands = inp.candidates or [None] * len(inp)
+        cands = self.prompt_candidates(inp) or [None] * len(inp)
         budget = (self.cfg.max_prompt_tokens, self.cfg.max_instruction_tokens)
         return [
             self._memo(("split", i, c and tuple(c), budget), lambda i=i, c=c: self._prompt_row(i, c, split=True))
@@ -267,10 +290,12 @@ class Brain(nn.Module):
 
     def prompt_tokens(self, instruction: str, candidates: list[str] | None) -> list[PromptToken]:
         """The prompt's tokens as the LM encoder sees them (after the queries), with where each comes from
-        (a part missing was cut at ``brain.max_prompt_tokens``)."""
+        (a part missing was cut at ``brain.max_prompt_tokens``); ``candidates`` as :meth:`prompt_candidates`
+        gives them (a captioned candidate's tokens all belong to it)."""
         ids, where = self._prompt_row(instruction, candidates, spans=True)
         post = self.prompt_parts(instruction, candidates)[2]
-        spans, at = [], post.find("Candidates:")
+        at = max(post.find("Candidates:"), post.find("Around:"))
+        spans = []
         for word in candidates if candidates and at >= 0 else []:
             at = post.find(word, at)
             spans.append((at, at + len(word)))
@@ -539,6 +564,13 @@ class StateEstimationBrain(Brain):
     kind = "state"
     system_prompt = "You are a navigation state estimator. Given the observation and the instruction, tell where the agent is in the instruction."
     task_prompt = "Answer as: done: ...; now: ...; next landmark: ..."
+
+    def prompt_parts(self, instruction: str, candidates: list[str] | None) -> tuple[str, str, str]:
+        """With :attr:`reads_captions` the task follows what the agent sees: "Around: left (...), ..."."""
+        pre, mid, post = super().prompt_parts(instruction, candidates)
+        if self.reads_captions and candidates is not None:
+            post = f"Around: {', '.join(candidates) or 'nothing'}. {post}"
+        return pre, mid, post
 
 
 class ImaginationBrain(Brain):

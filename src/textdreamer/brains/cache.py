@@ -528,5 +528,5 @@ def brain_cache_writer(
     brain loaded frozen from ``brain_dir``, observing ``root`` (a DatasetRoot) through ``features``
     (default: the feature file the brain was trained on)."""
     brain, meta = load_brain(brain_dir)
-    obs = Observer(root, FeatureFile(features or meta["features"]))
+    obs = Observer.for_brain(root, FeatureFile(features or meta["features"]), brain.cfg)
     return EmbeddingCache(path or Path(brain_dir) / "cache.h5", brain, obs, mode="a", pool=pool)

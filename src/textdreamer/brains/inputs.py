@@ -3,6 +3,9 @@
 The heading is snapped to ``HEADING_BIN_DEG`` (30 deg, the spacing of the 36 views) before the angle
 features and the candidate directions are computed, so a brain's output is a function of
 (instruction, viewpoint, heading bin) only: exactly what the embedding cache keys on.
+
+``Observer(view_captions=True)`` (a brain with ``brain.view_captions``) also reads, per candidate, the BLIP
+caption of the view toward it: the views as text, which a pretrained LM reads in its prompt.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import torch
 
 from ..data.features import FeatureFile
 from ..data.root import DatasetRoot
+from ..data.views import ViewText
 from .brain import BrainInput
 from .directions import DIRECTIONS, candidates, snap_heading, view_angles
 
@@ -30,11 +34,23 @@ class Sample:
 
 
 class Observer:
-    """Builds brain batches from a dataset root's graphs and a feature file (preloaded in memory)."""
+    """Builds brain batches from a dataset root's graphs and a feature file (preloaded in memory).
 
-    def __init__(self, root: DatasetRoot, features: FeatureFile):
+    Args:
+        view_captions: also give each candidate the caption of the view toward it
+            (``BrainInput.candidate_captions``; the root's captions files, each parsed once).
+    """
+
+    def __init__(self, root: DatasetRoot, features: FeatureFile, view_captions: bool = False):
         self.root, self.features = root, features
         self.features.preload()
+        self.view_text = ViewText(root, cache_scans=1) if view_captions else None
+        self._captions: dict[str, dict[str, list[str]]] = {}  # scan -> vp -> its 36 tidy global captions
+
+    @classmethod
+    def for_brain(cls, root: DatasetRoot, features: FeatureFile, cfg) -> Observer:
+        """The Observer a brain of config ``cfg`` (a BrainConfig) reads its inputs from."""
+        return cls(root, features, view_captions=cfg.view_captions)
 
     @property
     def feature_dim(self) -> int:
@@ -58,8 +74,31 @@ class Observer:
             words.append(word)
         return words, marks
 
+    def view_caption(self, scan: str, vp: str, ix: int) -> str:
+        """The global caption of view ``ix`` of ``vp``, lower case, without its closing period ('a kitchen
+        with a stove'); each scan's captions file is read once and only its global captions are kept."""
+        per_scan = self._captions.get(scan)
+        if per_scan is None:
+            text = self.view_text
+            per_scan = self._captions[scan] = {
+                v: [" ".join(text.global_caption(scan, v, i).lower().split()).rstrip(".") for i in range(36)]
+                for v in text.scan_captions(scan)
+            }
+        views = per_scan.get(vp)
+        if views is None:  # the reader's one-line DataError naming the file and the viewpoint
+            self.view_text.global_caption(scan, vp, ix)
+        return views[ix]
+
+    def candidate_captions(self, scan: str, vp: str, heading: float) -> list[str]:
+        """The caption of the view toward each candidate at the snapped heading, in candidate order."""
+        g = self.root.graph(scan)
+        return [
+            self.view_caption(scan, vp, g.candidate_view(vp, nb)) for nb, _ in candidates(g, vp, snap_heading(heading))
+        ]
+
     def batch(self, samples: list[Sample]) -> BrainInput:
-        """BrainInput of B samples: views [B, 36, D], angles [B, 36, 4], view_dirs [B, 36]."""
+        """BrainInput of B samples: views [B, 36, D], angles [B, 36, 4], view_dirs [B, 36] (and, with
+        ``view_captions``, each candidate's view caption)."""
         views = np.stack([self.features.get(s.scan, s.viewpoint) for s in samples])
         angles = np.stack([view_angles(snap_heading(s.heading)) for s in samples])
         targets = [s.target for s in samples] if all(s.target is not None for s in samples) else None
@@ -71,6 +110,9 @@ class Observer:
             candidates=[words for words, _ in cands],
             targets=targets,
             view_dirs=torch.from_numpy(np.stack([marks for _, marks in cands])),
+            candidate_captions=None
+            if self.view_text is None
+            else [self.candidate_captions(s.scan, s.viewpoint, s.heading) for s in samples],
         )
 
 

@@ -342,7 +342,11 @@ def evaluate_brains(
         raise DataError(path if not records else labels_path(root, kind, "train"), dataset, "no label records")
     clauses = now_clauses(records)
     chosen = [records[i] for i in sorted(np.random.default_rng(seed).permutation(len(records))[:max_records])]
-    obs = Observer(root, FeatureFile(features and root.feature_file(features) or loaded[0][1]["features"]))
+    obs = Observer(
+        root,
+        FeatureFile(features and root.feature_file(features) or loaded[0][1]["features"]),
+        view_captions=any(b.cfg.view_captions for b, _ in loaded),
+    )
     samples = [Sample(r["instruction"], r["scan"], r["viewpoint"], float(r["heading"])) for r in chosen]
     rows, texts = [], []
     for brain_dir, (brain, meta) in zip(brain_dirs, loaded, strict=True):

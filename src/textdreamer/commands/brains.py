@@ -322,7 +322,7 @@ def run_explain(args) -> int:
     graph = root.graph(ep.scan)
     heading = move_heading(graph, ep.path, args.step, ep.heading)
     feats = FeatureFile(args.features and root.feature_file(args.features) or meta["features"])
-    obs = Observer(root, feats)
+    obs = Observer.for_brain(root, feats, brain.cfg)
     text = brain.generate(obs.batch([Sample(ep.instruction, ep.scan, vp, heading)]))[0]
     describe, cands = Describer(root), candidates(graph, vp, snap_heading(heading))
     label = episode_labels(root, args.dataset, meta["kind"], ep.instr_id).get(args.step)

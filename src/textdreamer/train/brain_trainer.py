@@ -118,7 +118,7 @@ def train_brain(
     if state_file.is_file() and not resume:
         raise ConfigError(f"{out}: a brain checkpoint exists there (pass --resume to continue, or another --out)")
     feats = FeatureFile(root.feature_file(features))
-    obs = Observer(root, feats)
+    obs = Observer.for_brain(root, feats, cfg)
     backbone = load_backbone(lm_dir)
     brain = make_brain(kind, backbone, cfg, feats.dim)
     train = _samples(_load_records(root, dataset, kind, "train"))

@@ -31,6 +31,7 @@ import torch  # noqa: E402
 
 from ..agents.explain import has_sgca, trace_episode
 from ..agents.policy import init_source, load_policy_agent
+from ..brains.inputs import Sample
 from ..data.root import DatasetRoot  # noqa: E402
 from ..errors import ConfigError, DataError  # noqa: E402
 from ..train.run_log import METRICS_FILE, val_records
@@ -111,7 +112,8 @@ def prompt_token_groups(
     prompt]`` (the rest) and ``</s>``; a fixed part's label gives its token count (``[system prompt: 98
     tokens]``: its column sums that many tokens' attention). The note says when ``brain.max_prompt_tokens`` cut the instruction
     or the candidates off the prompt."""
-    words = observer.directions(observation.scan, observation.viewpoint, observation.heading)
+    o = observation
+    words = brain.prompt_candidates(observer.batch([Sample(o.instruction, o.scan, o.viewpoint, o.heading)]))[0]
     tokens = brain.prompt_tokens(observation.instruction, words)
     names = candidate_names or words
     spans = [(m.end(), m.group()) for m in re.finditer(r"\S+", observation.instruction)]
