@@ -12,6 +12,7 @@ from textdreamer.brains.inputs import Observer
 from textdreamer.brains.labels import collect_labels, labels_path, read_labels
 from textdreamer.brains.quality import (
     MostFrequent,
+    evaluate_brains,
     fields,
     now_clauses,
     paired_bootstrap,
@@ -20,12 +21,14 @@ from textdreamer.brains.quality import (
     room_of,
     score,
     target_candidates,
+    view_caption_text,
 )
 from textdreamer.brains.trained import load_brain
 from textdreamer.cli import main
 from textdreamer.config import load_config
 from textdreamer.data.features import FeatureFile
 from textdreamer.data.root import DatasetRoot
+from textdreamer.data.views import ViewText
 from textdreamer.train.brain_trainer import train_brain
 from textdreamer.train.lm_trainer import pretrain_lm
 from tinyroot import make_tiny_root, write_random_features
@@ -190,6 +193,26 @@ def test_eval_cli_scores_a_brain_against_its_blind_twin(tiny_brains, tmp_path, c
         "repetition_penalty": 1.2,
         "max_new_tokens": [5, 5],
     }
+
+
+def test_imagination_eval_scores_the_view_caption_answer(tiny_brains):
+    """The imagination report has the copy-the-view-captions answer beside the most frequent one, scored on
+    the same directions and paired with the brain; its text is each candidate's view caption."""
+    root, dirs = tiny_brains
+    with one_torch_thread():
+        rep = evaluate_brains([dirs["imagination"]], root, "R2R", "val_seen", max_records=5)
+    n = rep["brains"][0]["room"]["items"]
+    assert n > 0 and rep["view_caption"]["room"]["items"] == rep["most_frequent"]["room"]["items"] == n
+    assert rep["paired"]["room"]["vs_view_caption"]["items"] == n
+    rec = read_labels(labels_path(root, "imagination", "val_seen"), "R2R")[0]
+    obs = Observer(root, FeatureFile(root.feature_file()), view_captions=True)
+    text, g = ViewText(root), root.graph(rec["scan"])
+    caps = [
+        text.global_caption(rec["scan"], rec["viewpoint"], g.candidate_view(rec["viewpoint"], nb))
+        for nb, _ in rec["candidates"]
+    ]
+    want = "; ".join(f"{d}: {' '.join(c.lower().split()).rstrip('.')}" for (_, d), c in zip(rec["candidates"], caps))
+    assert view_caption_text(obs, rec) == want
 
 
 def test_eval_cli_bad_input(tiny_brains, capsys):

@@ -23,6 +23,10 @@ labels: a bound to compare with, not an answer); imagination, the share of direc
 most frequent one of that direction over the split's records of the same prompt (instruction and
 candidate directions), :func:`room_blind_ceiling`.
 
+``view_caption`` (imagination, on a root with captions files): per candidate, the caption of the view
+toward it, copied (:func:`view_caption_text`): how much a brain adds over reading its views, paired on the
+same directions (``vs_view_caption``). A ``brain.view_captions`` brain reads exactly these in its prompt.
+
 Whether a brain looks at all: ``view_change`` (:func:`view_change`), the cosine distance between its
 outputs for a record's own panorama and another record's (0 for a blind twin).
 
@@ -164,6 +168,14 @@ class MostFrequent:
             return f"now: {now}; next landmark: {self.landmark}"
         dirs = [d for d in fields(record["target"]) if d in DIRECTIONS]
         return "; ".join(f"{d}: a {self.room}" for d in dirs)
+
+
+def view_caption_text(obs: Observer, record: dict) -> str:
+    """The imagination answer that copies, per candidate of ``record``, the caption of the view toward it
+    ("left: a kitchen with a stove; ..."); ``obs`` reads captions (``Observer(view_captions=True)``)."""
+    scan, vp = record["scan"], record["viewpoint"]
+    g = obs.root.graph(scan)
+    return "; ".join(f"{d}: {obs.view_caption(scan, vp, g.candidate_view(vp, nb))}" for nb, d in record["candidates"])
 
 
 def score(kind: str, record: dict, generated: str, clauses: list[str]) -> dict[str, list[float]]:
@@ -342,10 +354,11 @@ def evaluate_brains(
         raise DataError(path if not records else labels_path(root, kind, "train"), dataset, "no label records")
     clauses = now_clauses(records)
     chosen = [records[i] for i in sorted(np.random.default_rng(seed).permutation(len(records))[:max_records])]
+    copy_captions = kind == "imagination" and root.captions_file(chosen[0]["scan"]).is_file()
     obs = Observer(
         root,
         FeatureFile(features and root.feature_file(features) or loaded[0][1]["features"]),
-        view_captions=any(b.cfg.view_captions for b, _ in loaded),
+        view_captions=copy_captions or any(b.cfg.view_captions for b, _ in loaded),
     )
     samples = [Sample(r["instruction"], r["scan"], r["viewpoint"], float(r["heading"])) for r in chosen]
     rows, texts = [], []
@@ -360,6 +373,9 @@ def evaluate_brains(
         rows.append((str(brain_dir), meta, sc))
     mf = MostFrequent(kind, train)
     mf_scores = [score(kind, r, mf.text(r, clauses[r["instr_id"]]), clauses[r["instr_id"]]) for r in chosen]
+    references = {"most_frequent": mf_scores}
+    if copy_captions:
+        references["view_caption"] = [score(kind, r, view_caption_text(obs, r), clauses[r["instr_id"]]) for r in chosen]
     first = rows[0][2]
     report = {
         "kind": kind,
@@ -381,7 +397,7 @@ def evaluate_brains(
             }
             for (d, m, s), (b, _) in zip(rows, loaded, strict=True)
         ],
-        "most_frequent": summarize(mf_scores, kind),
+        **{name: summarize(sc, kind) for name, sc in references.items()},
         "blind_ceiling": (
             {"now": blind_ceiling(records, chosen)}
             if kind == "state"
@@ -389,7 +405,10 @@ def evaluate_brains(
         ),
         "paired": {
             k: {
-                "vs_most_frequent": paired_bootstrap(flat(first, k), flat(mf_scores, k), seed=seed),
+                **{
+                    f"vs_{name}": paired_bootstrap(flat(first, k), flat(sc, k), seed=seed)
+                    for name, sc in references.items()
+                },
                 **{
                     f"vs_{i}": paired_bootstrap(flat(first, k), flat(s, k), seed=seed)
                     for i, (_, _, s) in enumerate(rows[1:], 1)
