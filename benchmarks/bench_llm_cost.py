@@ -9,7 +9,7 @@ of ``--labels``; without it, the tiny test texts):
   an episode's poses together; what a cache miss costs), with the entry's
   positions and its size in the cache (float16, unpooled and pooled into ``--pool`` segments);
 - ``generate_s_per_record``: greedy text of ``--gen-tokens`` tokens, batches of 8.
-Random view features (the cost does not depend on their values).
+Random view features; with ``brain.view_captions=true`` every candidate gets a caption of typical length (the cost does not depend on their values).
 
 Run: ``.venv/bin/python -m benchmarks.bench_llm_cost [--lm smollm2] [--labels F.jsonl] [--out F.json]
 [--settings "a=1 b=2" ...]`` -> benchmarks/results/llm_brain_cost.json
@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 OUT = Path(__file__).parent / "results" / "llm_brain_cost.json"
+TYPICAL_CAPTION = "a living room with a couch and a coffee table"
 SETTINGS = (
     "",
     "brain.prompt_first=true",
@@ -67,12 +68,16 @@ def measure(lm: str, setting: str, kind: str, records: list, batch: int, pool: i
 
     def inp(rows):
         b = len(rows)
+        # a labels record's candidates are [neighbour, direction word] pairs
+        words = [[c[1] if isinstance(c, list) else c for c in r[2] or ["left", "ahead"]] for r in rows]
         return BrainInput(
             [r[0] for r in rows],
             torch.randn(b, 36, 384),
             torch.randn(b, 36, 4),
-            candidates=[r[2] or ["left", "ahead"] for r in rows] if kind == "imagination" else None,
+            candidates=words if kind == "imagination" or cfg.view_captions else None,
             targets=[r[1] for r in rows],
+            # brain.view_captions: a caption of the typical length (R2R-Cap: 9 words) per candidate
+            candidate_captions=[[TYPICAL_CAPTION] * len(w) for w in words] if cfg.view_captions else None,
         )
 
     opt = torch.optim.AdamW([p for p in brain.parameters() if p.requires_grad], lr=1e-4)
