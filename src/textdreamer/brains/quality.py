@@ -290,15 +290,20 @@ def masked_mean(hidden: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def view_change(brain, obs: Observer, samples: list[Sample], batch_size: int = 32) -> dict[str, float]:
+def view_change(
+    brain, obs: Observer, samples: list[Sample], batch_size: int = 32, progress: bool = False
+) -> dict[str, float]:
     """Does the brain look? Each sample encoded twice: with its own panorama and with the next sample's
     (its instruction, heading and candidates kept); the mean cosine distance (1 - cos) between the two
     Q-Former query outputs ([n, d_lm], per query) and between the two E_t (mean over the valid states).
-    0: the brain's outputs do not depend on what it sees (a blind twin's: 0 but for float64 rounding)."""
+    0: the brain's outputs do not depend on what it sees (a blind twin's: 0 but for float64 rounding).
+    Only the view features move: a ``brain.view_captions`` brain keeps its own candidates' captions (they
+    belong to its candidates), so this measures what its Q-Former adds to them."""
     if len(samples) < 2:
         return {"queries": 0.0, "states": 0.0}
     out = {"queries": [], "states": []}
-    for i in range(0, len(samples), batch_size):
+    starts = range(0, len(samples), batch_size)
+    for i in tqdm(starts, desc=f"view change {brain.kind}", disable=not progress, leave=False):
         batch = obs.batch(samples[i : i + batch_size])
         if len(batch) < 2:
             break
@@ -393,7 +398,7 @@ def evaluate_brains(
                 "digest": m["best"]["digest"],
                 "blind": bool(m["config"].get("zero_visual")),
                 **summarize(s, kind),
-                "view_change": view_change(b, obs, samples, batch_size),
+                "view_change": view_change(b, obs, samples, batch_size, progress),
             }
             for (d, m, s), (b, _) in zip(rows, loaded, strict=True)
         ],
