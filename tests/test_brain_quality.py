@@ -28,7 +28,7 @@ from textdreamer.cli import main
 from textdreamer.config import load_config
 from textdreamer.data.features import FeatureFile
 from textdreamer.data.root import DatasetRoot
-from textdreamer.data.views import ViewText
+from textdreamer.data.views import GlobalCaptions, ViewText
 from textdreamer.train.brain_trainer import train_brain
 from textdreamer.train.lm_trainer import pretrain_lm
 from tinyroot import make_tiny_root, write_random_features
@@ -205,14 +205,13 @@ def test_imagination_eval_scores_the_view_caption_answer(tiny_brains):
     assert n > 0 and rep["view_caption"]["room"]["items"] == rep["most_frequent"]["room"]["items"] == n
     assert rep["paired"]["room"]["vs_view_caption"]["items"] == n
     rec = read_labels(labels_path(root, "imagination", "val_seen"), "R2R")[0]
-    obs = Observer(root, FeatureFile(root.feature_file()), view_captions=True)
     text, g = ViewText(root), root.graph(rec["scan"])
     caps = [
         text.global_caption(rec["scan"], rec["viewpoint"], g.candidate_view(rec["viewpoint"], nb))
         for nb, _ in rec["candidates"]
     ]
     want = "; ".join(f"{d}: {' '.join(c.lower().split()).rstrip('.')}" for (_, d), c in zip(rec["candidates"], caps))
-    assert view_caption_text(obs, rec) == want
+    assert view_caption_text(GlobalCaptions(root), rec) == want
 
 
 def test_eval_cli_bad_input(tiny_brains, capsys):

@@ -17,7 +17,7 @@ import torch
 
 from ..data.features import FeatureFile
 from ..data.root import DatasetRoot
-from ..data.views import ViewText
+from ..data.views import GlobalCaptions
 from .brain import BrainInput
 from .directions import DIRECTIONS, candidates, snap_heading, view_angles
 
@@ -38,14 +38,13 @@ class Observer:
 
     Args:
         view_captions: also give each candidate the caption of the view toward it
-            (``BrainInput.candidate_captions``; the root's captions files, each parsed once).
+            (``BrainInput.candidate_captions``, from :class:`~textdreamer.data.views.GlobalCaptions`).
     """
 
     def __init__(self, root: DatasetRoot, features: FeatureFile, view_captions: bool = False):
         self.root, self.features = root, features
         self.features.preload()
-        self.view_text = ViewText(root, cache_scans=1) if view_captions else None
-        self._captions: dict[str, dict[str, list[str]]] = {}  # scan -> vp -> its 36 tidy global captions
+        self.captions = GlobalCaptions(root) if view_captions else None
 
     @classmethod
     def for_brain(cls, root: DatasetRoot, features: FeatureFile, cfg) -> Observer:
@@ -74,27 +73,10 @@ class Observer:
             words.append(word)
         return words, marks
 
-    def view_caption(self, scan: str, vp: str, ix: int) -> str:
-        """The global caption of view ``ix`` of ``vp``, lower case, without its closing period ('a kitchen
-        with a stove'); each scan's captions file is read once and only its global captions are kept."""
-        per_scan = self._captions.get(scan)
-        if per_scan is None:
-            text = self.view_text
-            per_scan = self._captions[scan] = {
-                v: [" ".join(text.global_caption(scan, v, i).lower().split()).rstrip(".") for i in range(36)]
-                for v in text.scan_captions(scan)
-            }
-        views = per_scan.get(vp)
-        if views is None:  # the reader's one-line DataError naming the file and the viewpoint
-            self.view_text.global_caption(scan, vp, ix)
-        return views[ix]
-
     def candidate_captions(self, scan: str, vp: str, heading: float) -> list[str]:
         """The caption of the view toward each candidate at the snapped heading, in candidate order."""
         g = self.root.graph(scan)
-        return [
-            self.view_caption(scan, vp, g.candidate_view(vp, nb)) for nb, _ in candidates(g, vp, snap_heading(heading))
-        ]
+        return [self.captions.toward(scan, vp, nb) for nb, _ in candidates(g, vp, snap_heading(heading))]
 
     def batch(self, samples: list[Sample]) -> BrainInput:
         """BrainInput of B samples: views [B, 36, D], angles [B, 36, 4], view_dirs [B, 36] (and, with
@@ -111,7 +93,7 @@ class Observer:
             targets=targets,
             view_dirs=torch.from_numpy(np.stack([marks for _, marks in cands])),
             candidate_captions=None
-            if self.view_text is None
+            if self.captions is None
             else [self.candidate_captions(s.scan, s.viewpoint, s.heading) for s in samples],
         )
 

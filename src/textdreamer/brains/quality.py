@@ -58,6 +58,7 @@ from tqdm import tqdm
 
 from ..data.features import FeatureFile
 from ..data.root import DatasetRoot
+from ..data.views import GlobalCaptions
 from ..errors import ConfigError, DataError
 from .align import most_likely_targets
 from .directions import DIRECTIONS
@@ -170,12 +171,11 @@ class MostFrequent:
         return "; ".join(f"{d}: a {self.room}" for d in dirs)
 
 
-def view_caption_text(obs: Observer, record: dict) -> str:
+def view_caption_text(captions: GlobalCaptions, record: dict) -> str:
     """The imagination answer that copies, per candidate of ``record``, the caption of the view toward it
-    ("left: a kitchen with a stove; ..."); ``obs`` reads captions (``Observer(view_captions=True)``)."""
+    ("left: a kitchen with a stove; ...")."""
     scan, vp = record["scan"], record["viewpoint"]
-    g = obs.root.graph(scan)
-    return "; ".join(f"{d}: {obs.view_caption(scan, vp, g.candidate_view(vp, nb))}" for nb, d in record["candidates"])
+    return "; ".join(f"{d}: {captions.toward(scan, vp, nb)}" for nb, d in record["candidates"])
 
 
 def score(kind: str, record: dict, generated: str, clauses: list[str]) -> dict[str, list[float]]:
@@ -380,7 +380,9 @@ def evaluate_brains(
     mf_scores = [score(kind, r, mf.text(r, clauses[r["instr_id"]]), clauses[r["instr_id"]]) for r in chosen]
     references = {"most_frequent": mf_scores}
     if copy_captions:
-        references["view_caption"] = [score(kind, r, view_caption_text(obs, r), clauses[r["instr_id"]]) for r in chosen]
+        references["view_caption"] = [
+            score(kind, r, view_caption_text(obs.captions, r), clauses[r["instr_id"]]) for r in chosen
+        ]
     first = rows[0][2]
     report = {
         "kind": kind,

@@ -156,3 +156,30 @@ class ViewText:
         return ViewDescription(
             self.global_caption(scan, vp, ix), self.dense_captions(scan, vp, ix), self.objects(scan, vp, ix)
         )
+
+
+class GlobalCaptions:
+    """The BLIP caption of every view, lower case, without its closing period ('a kitchen with a stove'):
+    each scan's captions file is read once and only its global captions are kept (a few MB for R2R's 90
+    scans, where the parsed files with their dense captions hold far more)."""
+
+    def __init__(self, root: DatasetRoot):
+        self.root, self.text = root, ViewText(root, cache_scans=1)
+        self._scans: dict[str, dict[str, list[str]]] = {}  # scan -> vp -> its 36 captions
+
+    def __call__(self, scan: str, vp: str, ix: int) -> str:
+        """The caption of view ``ix`` (0..35) of ``vp``; DataError naming the file and key when absent."""
+        views = self._scans.get(scan)
+        if views is None:
+            text = self.text
+            views = self._scans[scan] = {
+                v: [" ".join(text.global_caption(scan, v, i).lower().split()).rstrip(".") for i in range(NUM_VIEWS)]
+                for v in text.scan_captions(scan)
+            }
+        if vp not in views:  # the reader's one-line DataError naming the file and the viewpoint
+            self.text.global_caption(scan, vp, ix)
+        return views[vp][ix]
+
+    def toward(self, scan: str, vp: str, neighbour: str) -> str:
+        """The caption of the view of ``vp`` that looks toward its neighbour ``neighbour``."""
+        return self(scan, vp, self.root.graph(scan).candidate_view(vp, neighbour))
