@@ -63,20 +63,17 @@ class Observer:
         """[36] 1 + DIRECTIONS index of the candidate each view points at (0: no candidate)."""
         return self._candidates(scan, vp, heading)[1]
 
-    def _candidates(self, scan: str, vp: str, heading: float) -> tuple[list[str], np.ndarray]:
-        """(direction words of the candidates, [36] view markers), from one walk over the candidates."""
+    def _candidates(self, scan: str, vp: str, heading: float) -> tuple[list[str], np.ndarray, list[int]]:
+        """(direction words of the candidates, [36] view markers, the view toward each candidate), from one
+        walk over the candidates."""
         g = self.root.graph(scan)
         marks = np.zeros(36, dtype=np.int64)
-        words = []
+        words, views = [], []
         for nb, word in candidates(g, vp, snap_heading(heading)):
-            marks[g.candidate_view(vp, nb)] = 1 + DIRECTIONS.index(word)
+            views.append(g.candidate_view(vp, nb))
+            marks[views[-1]] = 1 + DIRECTIONS.index(word)
             words.append(word)
-        return words, marks
-
-    def candidate_captions(self, scan: str, vp: str, heading: float) -> list[str]:
-        """The caption of the view toward each candidate at the snapped heading, in candidate order."""
-        g = self.root.graph(scan)
-        return [self.captions.toward(scan, vp, nb) for nb, _ in candidates(g, vp, snap_heading(heading))]
+        return words, marks, views
 
     def batch(self, samples: list[Sample]) -> BrainInput:
         """BrainInput of B samples: views [B, 36, D], angles [B, 36, 4], view_dirs [B, 36] (and, with
@@ -89,12 +86,12 @@ class Observer:
             instructions=[s.instruction for s in samples],
             views=torch.from_numpy(views),
             angles=torch.from_numpy(angles),
-            candidates=[words for words, _ in cands],
+            candidates=[words for words, _, _ in cands],
             targets=targets,
-            view_dirs=torch.from_numpy(np.stack([marks for _, marks in cands])),
+            view_dirs=torch.from_numpy(np.stack([marks for _, marks, _ in cands])),
             candidate_captions=None
             if self.captions is None
-            else [self.candidate_captions(s.scan, s.viewpoint, s.heading) for s in samples],
+            else [[self.captions(s.scan, s.viewpoint, ix) for ix in c[2]] for s, c in zip(samples, cands)],
         )
 
 
